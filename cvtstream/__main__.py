@@ -1,0 +1,3 @@
+from cvtstream.cli import main
+
+main()

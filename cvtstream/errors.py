@@ -1,0 +1,45 @@
+"""The project's exceptions: one small hierarchy, so callers catch what they can handle.
+
+Library code raises these; only the CLI turns them into one-line messages and exit codes.
+"""
+
+from __future__ import annotations
+
+
+class CvtstreamError(Exception):
+    """Base of every error the library raises on purpose."""
+
+
+class ConfigError(CvtstreamError):
+    """A setting, preset or pipeline definition is invalid."""
+
+
+class SourceError(CvtstreamError):
+    """An input (log, pose file, dataset folder) cannot be used as it is.
+
+    ``path`` names the file, so a message always says which input is wrong.
+    """
+
+    def __init__(self, path: object, reason: str) -> None:
+        self.path = str(path)
+        self.reason = reason
+        super().__init__(f"{self.path}: {reason}")
+
+
+class NotMcapError(SourceError):
+    """The file is not an MCAP log at all (empty, wrong magic, a directory)."""
+
+
+class MessageDecodeError(CvtstreamError):
+    """One message could not be decoded; the reader skips it and goes on.
+
+    Raised without file context by the decoders; the reader adds where it happened.
+    """
+
+
+class PointCloudLayoutError(MessageDecodeError):
+    """A point cloud's fields, steps or data length contradict each other."""
+
+
+class PoseFileError(SourceError):
+    """An external pose file cannot be parsed."""

@@ -1,0 +1,523 @@
+"""MCAP container reading that never loads a whole log and never gives up on a damaged one.
+
+Two strategies, chosen per file:
+
+* ``indexed``: the summary is sound (CRC, chunk indexes pointing at chunks, every channel's
+  schema present). Chunks are decompressed one at a time in log-time order, merged through a
+  heap only where chunks overlap in time.
+* ``stream``: no summary, an unusable one, or damage. A record-by-record scan of the data
+  section that skips what it cannot trust (a chunk with a bad CRC, an unknown record) and stops
+  at the first record whose framing is broken (truncation, garbage), saying where and why.
+
+The mcap package's own readers are not used for iteration: its indexed reader raises KeyError on
+summaries without schemas, its ``log_time_order=False`` path decompresses the whole file first,
+and a truncated file surfaces as a bare ``struct.error``. Its record classes are used for
+parsing record bodies.
+"""
+
+from __future__ import annotations
+
+import heapq
+import io
+import struct
+import zlib
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+from mcap.data_stream import ReadDataStream
+from mcap.records import Channel, ChunkIndex, Schema, Statistics
+
+from cvtstream.errors import NotMcapError, SourceError
+
+MAGIC = b"\x89MCAP0\r\n"
+_RECORD_HEADER = struct.Struct("<BQ")
+_MESSAGE_HEADER = struct.Struct("<HIQQ")
+_CHUNK_FIXED = struct.Struct("<QQQI")
+_FOOTER_LEN = 9 + 20  # opcode, length, summary_start, summary_offset_start, summary_crc
+
+#: Records larger than this are refused rather than allocated (a damaged length field can
+#: claim anything up to 2**64). Raise it for logs with bigger chunks or attachments.
+MAX_RECORD_BYTES = 1 << 31
+
+OP_HEADER = 0x01
+OP_FOOTER = 0x02
+OP_SCHEMA = 0x03
+OP_CHANNEL = 0x04
+OP_MESSAGE = 0x05
+OP_CHUNK = 0x06
+OP_CHUNK_INDEX = 0x08
+OP_STATISTICS = 0x0B
+OP_DATA_END = 0x0F
+
+_OPCODE_NAMES = {
+    0x01: "Header",
+    0x02: "Footer",
+    0x03: "Schema",
+    0x04: "Channel",
+    0x05: "Message",
+    0x06: "Chunk",
+    0x07: "MessageIndex",
+    0x08: "ChunkIndex",
+    0x09: "Attachment",
+    0x0A: "AttachmentIndex",
+    0x0B: "Statistics",
+    0x0C: "Metadata",
+    0x0D: "MetadataIndex",
+    0x0E: "SummaryOffset",
+    0x0F: "DataEnd",
+}
+
+
+def opcode_name(opcode: int) -> str:
+    return _OPCODE_NAMES.get(opcode, f"opcode 0x{opcode:02x}")
+
+
+class _Damaged(Exception):
+    """Internal: a record cannot be trusted. Carries the byte offset for the report."""
+
+    def __init__(self, offset: int, reason: str) -> None:
+        super().__init__(reason)
+        self.offset = offset
+        self.reason = reason
+
+
+@dataclass(frozen=True)
+class Damage:
+    """One problem found in a log, where it is, and whether reading stopped there."""
+
+    offset: int
+    reason: str
+    stopped: bool
+
+    def __str__(self) -> str:
+        what = "reading stopped" if self.stopped else "skipped"
+        return f"byte {self.offset}: {self.reason} ({what})"
+
+
+@dataclass(frozen=True)
+class LogMessage:
+    """One message with the channel and schema it belongs to; ``data`` is not decoded."""
+
+    channel: Channel
+    schema: Schema | None
+    log_time: int
+    publish_time: int
+    sequence: int
+    data: memoryview
+
+    @property
+    def topic(self) -> str:
+        return self.channel.topic
+
+
+@dataclass
+class Summary:
+    """What a sound summary section says: enough to plan reading without touching the data."""
+
+    schemas: dict[int, Schema] = field(default_factory=dict)
+    channels: dict[int, Channel] = field(default_factory=dict)
+    chunk_indexes: list[ChunkIndex] = field(default_factory=list)
+    statistics: Statistics | None = None
+
+
+def _parse(cls: Any, body: bytes | memoryview, offset: int) -> Any:
+    """Parse a record body with the mcap record class; any failure is damage, never a crash."""
+    try:
+        return cls.read(ReadDataStream(io.BytesIO(bytes(body))))
+    except Exception as exc:  # struct.error, EndOfFile, UnicodeDecodeError, ...
+        raise _Damaged(offset, f"malformed {cls.__name__} record ({exc or type(exc).__name__})")
+
+
+class McapLog:
+    """One MCAP file, read with bounded memory whatever state it is in.
+
+    ``damage`` fills while ``messages()`` runs; ``mode`` says which strategy was used.
+    """
+
+    def __init__(self, path: str | Path, *, max_record_bytes: int = MAX_RECORD_BYTES) -> None:
+        self.path = Path(path)
+        self.max_record_bytes = max_record_bytes
+        if self.path.is_dir():
+            raise NotMcapError(self.path, "is a directory, not an MCAP file")
+        try:
+            self.size = self.path.stat().st_size
+            with self.path.open("rb") as f:
+                head = f.read(len(MAGIC))
+        except OSError as exc:
+            raise SourceError(self.path, f"cannot read: {exc.strerror or exc}") from exc
+        if self.size == 0:
+            raise NotMcapError(self.path, "empty file (0 bytes)")
+        if head != MAGIC:
+            raise NotMcapError(
+                self.path, f"not an MCAP file (starts with {head[:8]!r}, expected MCAP magic)"
+            )
+        self.damage: list[Damage] = []
+        self.summary: Summary | None = None
+        #: Why the summary is not used (informational: a log may simply have none).
+        self.summary_problem: str | None = None
+        #: Set when a summary exists but cannot be trusted: that is damage, not a choice.
+        self.summary_damage: Damage | None = None
+        self._footer_missing = False
+        self._load_summary()
+        self.mode = "indexed" if self._indexable() else "stream"
+
+    # ----------------------------------------------------------------- summary
+    def _load_summary(self) -> None:
+        if self.size < len(MAGIC) * 2 + _FOOTER_LEN:
+            self.summary_problem = "file too short for a footer"
+            return
+        with self.path.open("rb") as f:
+            f.seek(self.size - len(MAGIC) - _FOOTER_LEN)
+            tail = f.read(_FOOTER_LEN + len(MAGIC))
+            if tail[-len(MAGIC) :] != MAGIC:
+                self.summary_problem = "no footer magic at the end (truncated or garbage appended)"
+                self._footer_missing = True
+                return
+            opcode, length = _RECORD_HEADER.unpack_from(tail, 0)
+            if opcode != OP_FOOTER or length != 20:
+                self.summary_problem = "no footer record before the end magic"
+                return
+            summary_start, _offset_start, summary_crc = struct.unpack_from("<QQI", tail, 9)
+            if summary_start == 0:
+                self.summary_problem = "no summary section"
+                return
+            footer_at = self.size - len(MAGIC) - _FOOTER_LEN
+            if not len(MAGIC) <= summary_start <= footer_at:
+                self._summary_damaged(
+                    footer_at, f"footer points at summary offset {summary_start}, outside the file"
+                )
+                return
+            if footer_at - summary_start > self.max_record_bytes:
+                self.summary_problem = "summary section larger than the record size limit"
+                return
+            f.seek(summary_start)
+            section = f.read(footer_at - summary_start)
+        if summary_crc != 0:
+            # The CRC covers the summary section and the footer up to the crc field itself.
+            crc = zlib.crc32(tail[: 9 + 16], zlib.crc32(section))
+            if crc != summary_crc:
+                self._summary_damaged(summary_start, "summary CRC mismatch; summary ignored")
+                return
+        summary = Summary()
+        try:
+            for offset, opcode, body in _iter_records(section, summary_start):
+                if opcode == OP_SCHEMA:
+                    schema = _parse(Schema, body, offset)
+                    summary.schemas[schema.id] = schema
+                elif opcode == OP_CHANNEL:
+                    channel = _parse(Channel, body, offset)
+                    summary.channels[channel.id] = channel
+                elif opcode == OP_CHUNK_INDEX:
+                    summary.chunk_indexes.append(_parse(ChunkIndex, body, offset))
+                elif opcode == OP_STATISTICS:
+                    summary.statistics = _parse(Statistics, body, offset)
+        except _Damaged as exc:
+            self._summary_damaged(exc.offset, f"summary damaged ({exc.reason}); summary ignored")
+            return
+        self.summary = summary
+
+    def _summary_damaged(self, offset: int, reason: str) -> None:
+        self.summary_problem = reason
+        self.summary_damage = Damage(offset, reason, stopped=False)
+
+    def _indexable(self) -> bool:
+        summary = self.summary
+        if summary is None or not summary.chunk_indexes:
+            return False
+        for channel in summary.channels.values():
+            if channel.schema_id != 0 and channel.schema_id not in summary.schemas:
+                self.summary_problem = (
+                    f"summary lists channel {channel.id} but not its schema {channel.schema_id}"
+                )
+                return False
+        # A summary that lies about chunk offsets is caught here, before anything is yielded.
+        with self.path.open("rb") as f:
+            for index in summary.chunk_indexes:
+                start, length = index.chunk_start_offset, index.chunk_length
+                if start < len(MAGIC) or start + length > self.size or length < 9:
+                    self._summary_damaged(
+                        start, "summary's chunk index points outside the file; summary ignored"
+                    )
+                    return False
+                f.seek(start)
+                head = f.read(9)
+                opcode, body_len = _RECORD_HEADER.unpack(head)
+                if opcode != OP_CHUNK or body_len + 9 != length:
+                    self._summary_damaged(
+                        start, "summary's chunk index does not point at a chunk; summary ignored"
+                    )
+                    return False
+        return True
+
+    def topics(self) -> dict[int, Channel]:
+        """Channels known from the summary (empty for logs without one)."""
+        return dict(self.summary.channels) if self.summary else {}
+
+    # ---------------------------------------------------------------- messages
+    def messages(
+        self,
+        topics: Iterable[str] | None = None,
+        start_ns: int | None = None,
+        end_ns: int | None = None,
+    ) -> Iterator[LogMessage]:
+        """Messages with ``start_ns <= log_time < end_ns`` on ``topics`` (all when None).
+
+        Indexed logs come in log-time order; stream-read logs in file order, each chunk's
+        messages sorted by log time.
+        """
+        self.damage = [self.summary_damage] if self.summary_damage else []
+        wanted = set(topics) if topics is not None else None
+        source = (
+            self._indexed(wanted, start_ns, end_ns) if self.mode == "indexed" else self._stream()
+        )
+        for msg in source:
+            if wanted is not None and msg.channel.topic not in wanted:
+                continue
+            if start_ns is not None and msg.log_time < start_ns:
+                continue
+            if end_ns is not None and msg.log_time >= end_ns:
+                continue
+            yield msg
+
+    def _report(self, offset: int, reason: str, *, stopped: bool) -> None:
+        self.damage.append(Damage(offset, reason, stopped))
+
+    def _indexed(
+        self, wanted: set[str] | None, start_ns: int | None, end_ns: int | None
+    ) -> Iterator[LogMessage]:
+        assert self.summary is not None
+        summary = self.summary
+        schemas = dict(summary.schemas)
+        channels = dict(summary.channels)
+        wanted_ids = (
+            {c.id for c in channels.values() if c.topic in wanted} if wanted is not None else None
+        )
+
+        def needed(index: ChunkIndex) -> bool:
+            if start_ns is not None and index.message_end_time < start_ns:
+                return False
+            if end_ns is not None and index.message_start_time >= end_ns:
+                return False
+            # Without message indexes a chunk's channels are unknown: it must be read.
+            if wanted_ids is not None and index.message_index_offsets:
+                return not wanted_ids.isdisjoint(index.message_index_offsets)
+            return True
+
+        chunks = sorted(
+            (c for c in summary.chunk_indexes if needed(c)),
+            key=lambda c: (c.message_start_time, c.chunk_start_offset),
+        )
+        heap: list[tuple[int, int, int, LogMessage]] = []
+        next_chunk = 0
+        with self.path.open("rb") as f:
+            while next_chunk < len(chunks) or heap:
+                while next_chunk < len(chunks) and (
+                    not heap or chunks[next_chunk].message_start_time <= heap[0][0]
+                ):
+                    index = chunks[next_chunk]
+                    f.seek(index.chunk_start_offset + 9)
+                    body = f.read(index.chunk_length - 9)
+                    for position, msg in enumerate(
+                        self._chunk_messages(body, index.chunk_start_offset, schemas, channels)
+                    ):
+                        heapq.heappush(heap, (msg.log_time, next_chunk, position, msg))
+                    next_chunk += 1
+                if heap:
+                    yield heapq.heappop(heap)[3]
+
+    def _stream(self) -> Iterator[LogMessage]:
+        schemas: dict[int, Schema] = {}
+        channels: dict[int, Channel] = {}
+        with self.path.open("rb") as f:
+            f.seek(len(MAGIC))
+            for offset, opcode, body in self._framed_records(f):
+                try:
+                    if opcode == OP_SCHEMA:
+                        schema = _parse(Schema, body, offset)
+                        schemas[schema.id] = schema
+                    elif opcode == OP_CHANNEL:
+                        channel = _parse(Channel, body, offset)
+                        channels[channel.id] = channel
+                    elif opcode == OP_MESSAGE:
+                        msg = _message(body, offset, schemas, channels)
+                        if msg is not None:
+                            yield msg
+                        else:
+                            self._report(offset, "message on an unknown channel", stopped=False)
+                    elif opcode == OP_CHUNK:
+                        yield from sorted(
+                            self._chunk_messages(body, offset, schemas, channels),
+                            key=lambda m: m.log_time,
+                        )
+                    elif opcode in (OP_DATA_END, OP_FOOTER):
+                        if self._footer_missing:
+                            self._report(
+                                offset,
+                                "file ends after the data section without a footer (truncated "
+                                "summary); every message was read",
+                                stopped=False,
+                            )
+                        return  # summary records repeat what the data section held
+                except _Damaged as exc:
+                    self._report(exc.offset, exc.reason, stopped=False)
+
+    def _framed_records(self, f: IO[bytes]) -> Iterator[tuple[int, int, memoryview]]:
+        """Records of the data section; stops (and reports) where the framing breaks."""
+        offset = len(MAGIC)
+        while True:
+            head = f.read(9)
+            if not head:
+                self._report(offset, "ends without a DataEnd or Footer (truncated)", stopped=True)
+                return
+            if len(head) < 9:
+                self._report(
+                    offset, f"truncated: {len(head)} stray bytes, not a record", stopped=True
+                )
+                return
+            opcode, length = _RECORD_HEADER.unpack(head)
+            remaining = self.size - offset - 9
+            if opcode == 0:
+                self._report(offset, "invalid opcode 0x00 (garbage or corruption)", stopped=True)
+                return
+            if length > remaining:
+                self._report(
+                    offset,
+                    f"{opcode_name(opcode)} record claims {length} bytes but only {remaining} "
+                    "remain (truncated or corrupt length)",
+                    stopped=True,
+                )
+                return
+            if length > self.max_record_bytes:
+                self._report(
+                    offset,
+                    f"{opcode_name(opcode)} record of {length} bytes exceeds the limit of "
+                    f"{self.max_record_bytes}",
+                    stopped=True,
+                )
+                return
+            body = f.read(length)
+            yield offset, opcode, memoryview(body)
+            if opcode in (OP_DATA_END, OP_FOOTER):
+                return
+            offset += 9 + length
+
+    def _chunk_messages(
+        self,
+        body: bytes | memoryview,
+        offset: int,
+        schemas: dict[int, Schema],
+        channels: dict[int, Channel],
+    ) -> list[LogMessage]:
+        """Every message of one chunk, or none (reported) when the chunk cannot be trusted."""
+        try:
+            records = _decompress_chunk(body, offset, self.max_record_bytes)
+            out: list[LogMessage] = []
+            for inner_offset, opcode, inner in _iter_records(records, 0):
+                where = offset  # inner offsets are relative to the decompressed records
+                if opcode == OP_SCHEMA:
+                    schema = _parse(Schema, inner, where)
+                    schemas[schema.id] = schema
+                elif opcode == OP_CHANNEL:
+                    channel = _parse(Channel, inner, where)
+                    channels[channel.id] = channel
+                elif opcode == OP_MESSAGE:
+                    msg = _message(inner, where, schemas, channels)
+                    if msg is None:
+                        raise _Damaged(
+                            offset, f"chunk message at +{inner_offset} on an unknown channel"
+                        )
+                    out.append(msg)
+            return out
+        except _Damaged as exc:
+            self._report(exc.offset, exc.reason, stopped=False)
+            return []
+
+
+def _message(
+    body: memoryview, offset: int, schemas: dict[int, Schema], channels: dict[int, Channel]
+) -> LogMessage | None:
+    if len(body) < _MESSAGE_HEADER.size:
+        raise _Damaged(offset, f"Message record of {len(body)} bytes is shorter than its header")
+    channel_id, sequence, log_time, publish_time = _MESSAGE_HEADER.unpack_from(body, 0)
+    channel = channels.get(channel_id)
+    if channel is None:
+        return None
+    schema = schemas.get(channel.schema_id) if channel.schema_id else None
+    return LogMessage(
+        channel=channel,
+        schema=schema,
+        log_time=log_time,
+        publish_time=publish_time,
+        sequence=sequence,
+        data=body[_MESSAGE_HEADER.size :],
+    )
+
+
+def _iter_records(
+    buf: bytes | memoryview, base_offset: int
+) -> Iterator[tuple[int, int, memoryview]]:
+    """Records packed in a buffer (a summary section or a decompressed chunk)."""
+    view = memoryview(buf)
+    pos = 0
+    while pos < len(view):
+        if pos + 9 > len(view):
+            raise _Damaged(base_offset + pos, "record header cut off at the end of its section")
+        opcode, length = _RECORD_HEADER.unpack_from(view, pos)
+        if length > len(view) - pos - 9:
+            raise _Damaged(
+                base_offset + pos,
+                f"{opcode_name(opcode)} record claims {length} bytes, "
+                f"only {len(view) - pos - 9} left in its section",
+            )
+        yield base_offset + pos, opcode, view[pos + 9 : pos + 9 + length]
+        pos += 9 + length
+
+
+def _decompress_chunk(body: bytes | memoryview, offset: int, limit: int) -> bytes | memoryview:
+    view = memoryview(body)
+    if len(view) < _CHUNK_FIXED.size + 4:
+        raise _Damaged(offset, "Chunk record too short for its header")
+    _start, _end, uncompressed_size, uncompressed_crc = _CHUNK_FIXED.unpack_from(view, 0)
+    pos = _CHUNK_FIXED.size
+    (name_len,) = struct.unpack_from("<I", view, pos)
+    pos += 4
+    if name_len > 64 or pos + name_len + 8 > len(view):
+        raise _Damaged(offset, "Chunk record has a malformed compression field")
+    compression = bytes(view[pos : pos + name_len]).decode("utf-8", "replace")
+    pos += name_len
+    (records_len,) = struct.unpack_from("<Q", view, pos)
+    pos += 8
+    if records_len > len(view) - pos:
+        raise _Damaged(offset, f"Chunk claims {records_len} record bytes, holds {len(view) - pos}")
+    if uncompressed_size > limit:
+        raise _Damaged(offset, f"Chunk claims {uncompressed_size} uncompressed bytes (over limit)")
+    compressed = view[pos : pos + records_len]
+    data: bytes | memoryview
+    try:
+        if compression == "":
+            data = compressed
+        elif compression == "zstd":
+            import zstandard
+
+            data = zstandard.ZstdDecompressor().decompress(
+                compressed, max_output_size=uncompressed_size
+            )
+        elif compression == "lz4":
+            import lz4.frame
+
+            data = lz4.frame.decompress(bytes(compressed))
+        else:
+            raise _Damaged(offset, f"Chunk uses unsupported compression {compression!r}")
+    except _Damaged:
+        raise
+    except Exception as exc:
+        raise _Damaged(offset, f"Chunk does not decompress ({compression}: {exc})") from exc
+    if len(data) != uncompressed_size:
+        raise _Damaged(
+            offset, f"Chunk decompressed to {len(data)} bytes, header says {uncompressed_size}"
+        )
+    if uncompressed_crc != 0 and zlib.crc32(data) != uncompressed_crc:
+        raise _Damaged(offset, "Chunk CRC mismatch (corrupt data)")
+    return data
