@@ -38,4 +38,14 @@ def __getattr__(name: str) -> Any:
     return getattr(importlib.import_module(module), name)
 
 
-__all__ = sorted(_EXPORTS)
+__all__ = [
+    "ConfigError",
+    "CvtstreamError",
+    "McapLog",
+    "Scan",
+    "ScanReader",
+    "SourceError",
+    "inspect_log",
+    "read_pose_file",
+    "read_scans",
+]

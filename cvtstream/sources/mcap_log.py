@@ -127,7 +127,8 @@ def _parse(cls: Any, body: bytes | memoryview, offset: int) -> Any:
     try:
         return cls.read(ReadDataStream(io.BytesIO(bytes(body))))
     except Exception as exc:  # struct.error, EndOfFile, UnicodeDecodeError, ...
-        raise _Damaged(offset, f"malformed {cls.__name__} record ({exc or type(exc).__name__})")
+        detail = str(exc) or type(exc).__name__
+        raise _Damaged(offset, f"malformed {cls.__name__} record ({detail})") from exc
 
 
 class McapLog:

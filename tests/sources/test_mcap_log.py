@@ -206,8 +206,8 @@ def test_empty_and_non_mcap_files_raise_clear_errors(tmp_path: Path) -> None:
     sorted(p.name for p in (DATA / "rosbag2").glob("*.mcap")) or ["missing"],
 )
 def test_rosbag2_written_files_read_like_the_mcap_package(name: str) -> None:
-    from mcap.stream_reader import StreamReader
     from mcap.records import Message
+    from mcap.stream_reader import StreamReader
 
     path = shared_path("data", "rosbag2", name)
     with path.open("rb") as f:

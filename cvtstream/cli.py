@@ -1,0 +1,287 @@
+"""The ``cvtstream`` command line. The only place that prints for people and exits.
+
+Heavy modules are imported inside commands so ``cvtstream --help`` answers at once.
+Exit codes: 0 everything read, 1 some input failed or was damaged, 2 usage errors.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from enum import Enum
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+from rich.logging import RichHandler
+from rich.table import Table
+
+from cvtstream.errors import CvtstreamError
+
+app = typer.Typer(
+    name="cvtstream",
+    help="LiDAR place recognition (CVTNet) over MCAP fleet logs.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+console = Console()
+err_console = Console(stderr=True)
+
+
+def _setup_logging(verbose: bool) -> None:
+    logging.basicConfig(
+        level=logging.INFO if verbose else logging.WARNING,
+        format="%(message)s",
+        handlers=[RichHandler(console=err_console, show_time=False, show_path=False)],
+        force=True,
+    )
+
+
+@app.callback()
+def _main(
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Say more.")] = False,
+) -> None:
+    _setup_logging(verbose)
+
+
+def _ns_to_s(ns: int | None) -> str:
+    return "-" if ns is None else f"{ns / 1e9:.3f}"
+
+
+def _print_inspection(info: Any) -> None:
+    console.rule(f"[bold]{info.path}")
+    if info.error:
+        console.print(f"[red]error:[/] {info.error}")
+        return
+    span = (
+        f"{_ns_to_s(info.start_ns)} .. {_ns_to_s(info.end_ns)} s "
+        f"({((info.end_ns or 0) - (info.start_ns or 0)) / 1e9:.2f} s)"
+        if info.start_ns is not None
+        else "no messages"
+    )
+    summary = "yes" if info.summary else "no"
+    note = f" ({info.summary_note})" if info.summary_note else ""
+    console.print(
+        f"{info.size_bytes / 1e6:.1f} MB, summary: {summary}{note}, read: {info.read_mode}, "
+        f"{info.messages} messages, time {span}"
+    )
+    topics = Table("topic", "schema", "encoding", "messages", box=None, pad_edge=False)
+    for t in info.topics:
+        topics.add_row(t.topic, t.schema or "-", t.encoding, str(t.count))
+    console.print(topics)
+    if info.point_cloud_topics:
+        clouds = Table(
+            "point cloud topic",
+            "frame",
+            "fields",
+            "scans",
+            "points/scan",
+            "rate",
+            "NaN pts",
+            box=None,
+            pad_edge=False,
+        )
+        for c in info.point_cloud_topics:
+            per_scan = (
+                f"{c.points_min}..{c.points_max} (mean {c.points_mean:g})" if c.scans else "-"
+            )
+            rate = f"{c.rate_hz:g} Hz" if c.rate_hz else "-"
+            bad = f" [red]{c.bad_scans} bad[/]" if c.bad_scans else ""
+            clouds.add_row(
+                c.topic,
+                c.frame_id,
+                ",".join(c.fields),
+                f"{c.scans}{bad}",
+                per_scan,
+                rate,
+                str(c.nonfinite_points),
+            )
+        console.print(clouds)
+        for c in info.point_cloud_topics:
+            if c.first_error:
+                console.print(f"[red]bad cloud on {c.topic}:[/] {c.first_error}")
+    else:
+        console.print("no point cloud topics")
+    if info.pose_topics:
+        poses = Table("pose topic", "schema", "messages", "frames", box=None, pad_edge=False)
+        for p in info.pose_topics:
+            poses.add_row(p.topic, p.schema, str(p.count), ", ".join(p.frames))
+        console.print(poses)
+    else:
+        console.print("no pose sources")
+    if info.damage:
+        console.print(f"[red]damage:[/] {info.damage}")
+
+
+@app.command()
+def inspect(
+    files: Annotated[list[Path], typer.Argument(help="MCAP files, folders or globs.")],
+    as_json: Annotated[bool, typer.Option("--json", help="One JSON object per file.")] = False,
+) -> None:
+    """Say what a log holds: topics, point clouds, pose sources, time span, damage."""
+    from cvtstream.sources.discovery import expand_paths
+    from cvtstream.sources.inspection import LogInspection, inspect_log
+
+    logs, missing = expand_paths(files)
+    failed = False
+    for problem in missing:
+        err_console.print(f"[red]error:[/] {problem}")
+        failed = True
+    for logfile in logs:
+        info: LogInspection = inspect_log(logfile.path)
+        failed |= bool(info.error or info.damage)
+        if as_json:
+            sys.stdout.write(json.dumps(info.to_dict()) + "\n")
+        else:
+            _print_inspection(info)
+    raise typer.Exit(1 if failed else 0)
+
+
+@app.command()
+def scans(
+    paths: Annotated[list[Path], typer.Argument(help="MCAP files, folders or globs.")],
+    topic: Annotated[str | None, typer.Option(help="Point cloud topic (default: all).")] = None,
+    poses: Annotated[
+        str,
+        typer.Option(help="auto | tf | topic:/name | navsatfix:/name | none | a pose file."),
+    ] = "auto",
+    limit: Annotated[int, typer.Option(help="Rows to print (0: all).")] = 20,
+) -> None:
+    """Decode every scan and print one line per scan with its pose."""
+    from cvtstream.sources.scans import read_scans
+
+    reader = read_scans(paths, topic=topic, poses=poses)
+    table = Table("session", "topic", "seq", "stamp s", "points", "x", "y", "z", box=None)
+    for i, scan in enumerate(reader):
+        if limit and i >= limit:
+            continue
+        xyz = scan.pose[:3, 3] if scan.pose is not None else None
+        table.add_row(
+            scan.session,
+            scan.topic,
+            str(scan.seq),
+            _ns_to_s(scan.stamp_ns),
+            str(scan.num_points),
+            *(f"{v:.2f}" for v in xyz) if xyz is not None else ("-", "-", "-"),
+        )
+    console.print(table)
+    _print_read_report(reader.report)
+    raise typer.Exit(1 if reader.report.failed or any(r.damage for r in reader.report.logs) else 0)
+
+
+def _print_read_report(report: Any) -> None:
+    summary = Table(
+        "log", "read", "scans", "skipped", "no pose", "NaN pts", "damage", box=None, pad_edge=False
+    )
+    for r in report.logs:
+        skipped = ", ".join(f"{n} {why}" for why, n in r.skipped.items()) or "0"
+        no_pose = ", ".join(f"{n} ({why})" for why, n in r.without_pose.items()) or "0"
+        damage = r.error or ("; ".join(str(d) for d in r.damage) if r.damage else "-")
+        summary.add_row(
+            Path(r.path).name,
+            r.mode or "-",
+            str(r.scans),
+            skipped,
+            no_pose,
+            str(r.nonfinite_points),
+            damage,
+        )
+    console.print(summary)
+    for missing in report.missing:
+        console.print(f"[red]error:[/] {missing}")
+
+
+class DatasetKind(str, Enum):
+    kitti = "kitti"
+    nclt = "nclt"
+    pcd = "pcd"
+
+
+@app.command()
+def convert(
+    kind: Annotated[DatasetKind, typer.Argument(help="Dataset layout of SRC.")],
+    src: Annotated[Path, typer.Argument(help="Folder of .bin or .pcd scans.")],
+    out: Annotated[Path, typer.Option("--out", help="Session log to write (.mcap).")],
+    poses: Annotated[Path | None, typer.Option(help="Pose file (KITTI, NCLT, TUM, CSV).")] = None,
+    calib: Annotated[Path | None, typer.Option(help="KITTI calib.txt (Tr: velo->cam).")] = None,
+    times: Annotated[Path | None, typer.Option(help="KITTI times.txt.")] = None,
+    start_ns: Annotated[int, typer.Option(help="Time of the first scan, ns.")] = 0,
+    axes: Annotated[str, typer.Option(help="NCLT axes: flu | released.")] = "flu",
+) -> None:
+    """Turn a KITTI, NCLT or PCD folder into a ROS 2 MCAP session."""
+    from cvtstream.sources.datasets import convert as convert_dataset
+
+    options: dict[str, Any] = {"start_ns": start_ns}
+    if kind is DatasetKind.kitti:
+        options.update(calib=calib, times=times)
+    elif kind is DatasetKind.nclt:
+        options.update(axes=axes)
+    result = convert_dataset(kind.value, src, out, poses=poses, **options)
+    console.print(
+        f"wrote {result.out}: {result.scans} scans ({result.with_pose} with pose, "
+        f"{result.without_pose} without, {result.skipped} skipped)"
+    )
+    raise typer.Exit(1 if result.skipped else 0)
+
+
+@app.command()
+def demo(
+    out: Annotated[Path, typer.Option(help="Folder for the demo fleet and its outputs.")] = Path(
+        "demo-output"
+    ),
+) -> None:
+    """Write the built-in demo fleet, inspect it and decode every scan with its pose."""
+    from cvtstream.demo import write_demo_fleet
+    from cvtstream.sources.inspection import inspect_log
+    from cvtstream.sources.scans import read_scans
+
+    fleet = out / "fleet"
+    logs = sorted(fleet.glob("*.mcap")) if fleet.is_dir() else []
+    if not logs:
+        console.print(f"writing the demo fleet to {fleet} ...")
+        logs = write_demo_fleet(fleet)
+    inspections = [inspect_log(p) for p in logs]
+    for info in inspections:
+        _print_inspection(info)
+    reader = read_scans(fleet)
+    rows = []
+    for scan in reader:
+        xyz = scan.pose[:3, 3].tolist() if scan.pose is not None else None
+        rows.append(
+            {
+                "session": scan.session,
+                "topic": scan.topic,
+                "seq": scan.seq,
+                "stamp_ns": scan.stamp_ns,
+                "num_points": scan.num_points,
+                "position": xyz,
+            }
+        )
+    console.rule("[bold]scans")
+    _print_read_report(reader.report)
+    report_path = out / "inspect.json"
+    scans_path = out / "scans.jsonl"
+    from cvtstream.atomic import write_text_atomic
+
+    write_text_atomic(report_path, json.dumps([i.to_dict() for i in inspections], indent=1))
+    write_text_atomic(scans_path, "".join(json.dumps(r) + "\n" for r in rows))
+    console.print(
+        f"\n[bold green]demo done:[/] {len(rows)} scans decoded from {len(logs)} logs.\n"
+        f"  logs:       {fleet}/\n  inspection: {report_path}\n  scans:      {scans_path}"
+    )
+
+
+def main() -> None:
+    """Console entry point: library errors become one line and exit code 2 (usage) or 1."""
+    try:
+        app()
+    except CvtstreamError as exc:
+        err_console.print(f"[red]error:[/] {exc}")
+        sys.exit(1)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,74 @@
+"""Which log files a list of paths, folders and globs names, and which session each belongs to."""
+
+from __future__ import annotations
+
+import glob
+import re
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+from cvtstream.errors import SourceError
+
+_GLOB_CHARS = re.compile(r"[*?\[]")
+_SPLIT_SUFFIX = re.compile(r"^(?P<stem>.+)_(?P<index>\d+)$")
+
+
+@dataclass(frozen=True)
+class LogFile:
+    path: Path
+    session: str
+
+
+def session_name(path: Path) -> str:
+    """The file stem, or the folder name for a split bag.
+
+    rosbag2 writes a split bag as ``NAME/NAME_0.mcap, NAME/NAME_1.mcap, ...`` beside a
+    ``metadata.yaml``: its parts are one session.
+    """
+    folder = path.parent
+    if (folder / "metadata.yaml").is_file():
+        return folder.name
+    match = _SPLIT_SUFFIX.match(path.stem)
+    if match and match.group("stem") == folder.name:
+        return folder.name
+    return path.stem
+
+
+def _split_index(path: Path) -> tuple[str, int]:
+    match = _SPLIT_SUFFIX.match(path.stem)
+    if match:
+        return (str(path.parent / match.group("stem")), int(match.group("index")))
+    return (str(path.with_suffix("")), -1)
+
+
+def expand_paths(paths: Iterable[str | Path]) -> tuple[list[LogFile], list[SourceError]]:
+    """Logs named by files, folders (searched recursively for ``*.mcap``) and globs.
+
+    Returns the logs in a stable order (split-bag parts by index) and one error per path that
+    names nothing, so a caller can report it and go on with the rest.
+    """
+    found: list[Path] = []
+    problems: list[SourceError] = []
+    for raw in [paths] if isinstance(paths, str | Path) else paths:
+        text = str(raw)
+        if _GLOB_CHARS.search(text) and not Path(text).exists():
+            matches = sorted(Path(m) for m in glob.glob(text, recursive=True))
+            files = [m for m in matches if m.is_file()]
+            if not files:
+                problems.append(SourceError(text, "pattern matches no file"))
+            found.extend(files)
+            continue
+        path = Path(text)
+        if path.is_dir():
+            files = sorted(p for p in path.rglob("*.mcap") if p.is_file())
+            if not files:
+                problems.append(SourceError(path, "folder holds no .mcap file"))
+            found.extend(files)
+        elif path.exists():
+            found.append(path)
+        else:
+            problems.append(SourceError(path, "no such file or folder"))
+    unique = list(dict.fromkeys(found))
+    unique.sort(key=_split_index)
+    return [LogFile(p, session_name(p)) for p in unique], problems

@@ -1,0 +1,331 @@
+"""Scans out of logs: point clouds decoded, each with its pose at its own stamp.
+
+One pass per log. Clouds wait in a short queue until the pose sources have moved past their
+stamp (poses must be interpolated, so the next pose sample is needed); the queue is bounded,
+so memory stays bounded whatever the log holds.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter, deque
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from cvtstream.errors import CvtstreamError, MessageDecodeError, SourceError
+from cvtstream.sources.discovery import LogFile, expand_paths
+from cvtstream.sources.mcap_log import Damage, LogMessage, McapLog
+from cvtstream.sources.messages import POINT_CLOUD_SCHEMAS, MessageDecoder, decode_cloud
+from cvtstream.sources.pose_files import PoseFile, read_pose_file
+from cvtstream.sources.poses import POSE_SCHEMAS, LookupStatus, PoseTracker, samples_from_message
+
+log = logging.getLogger("cvtstream.sources")
+
+#: Pose messages are read this far outside a requested time window, so that scans at its
+#: edges can still be interpolated.
+POSE_MARGIN_NS = 2_000_000_000
+_MAX_PROBLEMS_KEPT = 20
+
+
+@dataclass(frozen=True)
+class Scan:
+    """One LiDAR sweep: where it came from, when, its points and the sensor's pose."""
+
+    session: str
+    log: str
+    topic: str
+    seq: int
+    stamp_ns: int
+    log_time_ns: int
+    frame_id: str
+    points: np.ndarray
+    pose: np.ndarray | None
+    pose_source: str | None = None
+
+    @property
+    def num_points(self) -> int:
+        return int(self.points.shape[0])
+
+
+@dataclass
+class LogReport:
+    """What happened while reading one log; the CLI prints it, the indexer records it."""
+
+    path: str
+    session: str
+    mode: str | None = None
+    messages: int = 0
+    scans: int = 0
+    skipped: Counter[str] = field(default_factory=Counter)
+    problems: list[str] = field(default_factory=list)
+    damage: list[Damage] = field(default_factory=list)
+    nonfinite_points: int = 0
+    without_pose: Counter[str] = field(default_factory=Counter)
+    error: str | None = None
+
+    def problem(self, category: str, message: str) -> None:
+        self.skipped[category] += 1
+        if len(self.problems) < _MAX_PROBLEMS_KEPT:
+            self.problems.append(message)
+        log.warning(message)
+
+    @property
+    def ok(self) -> bool:
+        return self.error is None and not self.damage
+
+
+@dataclass
+class ReadReport:
+    logs: list[LogReport] = field(default_factory=list)
+    missing: list[str] = field(default_factory=list)
+
+    @property
+    def scans(self) -> int:
+        return sum(r.scans for r in self.logs)
+
+    @property
+    def failed(self) -> list[str]:
+        return self.missing + [f"{r.path}: {r.error}" for r in self.logs if r.error]
+
+
+@dataclass
+class _Cloud:
+    topic: str
+    seq: int
+    stamp_ns: int
+    log_time_ns: int
+    frame_id: str
+    points: np.ndarray
+
+
+class _LogScans:
+    """Reads one log, yielding scans; fills its :class:`LogReport` as it goes."""
+
+    def __init__(
+        self,
+        logfile: LogFile,
+        report: LogReport,
+        *,
+        topic: str | None,
+        start_ns: int | None,
+        end_ns: int | None,
+        poses: str | PoseFile,
+        max_pending: int,
+    ) -> None:
+        self.logfile = logfile
+        self.report = report
+        self.topic = topic
+        self.start_ns = start_ns
+        self.end_ns = end_ns
+        self.pose_file = poses if isinstance(poses, PoseFile) else None
+        self.tracker = PoseTracker(poses) if isinstance(poses, str) and poses != "none" else None
+        self.max_pending = max_pending
+        self.pending: deque[_Cloud] = deque()
+        self.seq: Counter[str] = Counter()
+
+    def _where(self, msg: LogMessage, seq: int | None = None) -> str:
+        at = f" #{seq}" if seq is not None else ""
+        return f"{self.logfile.path}: {msg.topic}{at} (log time {msg.log_time})"
+
+    def __iter__(self) -> Iterator[Scan]:
+        path = self.logfile.path
+        try:
+            mcap = McapLog(path)
+        except CvtstreamError as exc:
+            self.report.error = str(exc).removeprefix(f"{path}: ")
+            log.error(str(exc))
+            return
+        self.report.mode = mcap.mode
+        decoder = MessageDecoder()
+        margin = POSE_MARGIN_NS if self.tracker is not None else 0
+        start = None if self.start_ns is None else self.start_ns - margin
+        end = None if self.end_ns is None else self.end_ns + margin
+        try:
+            for msg in mcap.messages(start_ns=start, end_ns=end):
+                self.report.messages += 1
+                schema = msg.schema.name if msg.schema is not None else ""
+                if schema in POINT_CLOUD_SCHEMAS:
+                    self._on_cloud(msg, schema, decoder)
+                elif self.tracker is not None and schema in POSE_SCHEMAS:
+                    self._on_pose(msg, schema, decoder)
+                else:
+                    continue
+                yield from self._drain(final=False)
+            yield from self._drain(final=True)
+        finally:
+            self.report.damage = list(mcap.damage)
+            for damage in mcap.damage:
+                log.warning("%s: %s", path, damage)
+
+    def _on_cloud(self, msg: LogMessage, schema: str, decoder: MessageDecoder) -> None:
+        if self.topic is not None and msg.topic != self.topic:
+            return
+        seq = self.seq[msg.topic]
+        self.seq[msg.topic] += 1
+        if self.start_ns is not None and msg.log_time < self.start_ns:
+            return
+        if self.end_ns is not None and msg.log_time >= self.end_ns:
+            return
+        try:
+            stamp, frame_id, decoded = decode_cloud(schema, decoder.decode(msg))
+        except MessageDecodeError as exc:
+            self.report.problem("bad point cloud", f"{self._where(msg, seq)}: {exc}")
+            return
+        self.report.nonfinite_points += decoded.dropped_nonfinite
+        self.pending.append(_Cloud(msg.topic, seq, stamp, msg.log_time, frame_id, decoded.points))
+
+    def _on_pose(self, msg: LogMessage, schema: str, decoder: MessageDecoder) -> None:
+        assert self.tracker is not None
+        try:
+            samples = samples_from_message(schema, msg.topic, decoder.decode(msg))
+        except MessageDecodeError as exc:
+            self.report.problem("bad pose message", f"{self._where(msg)}: {exc}")
+            return
+        for sample in samples:
+            self.tracker.add(sample)
+
+    def _pose_for(self, cloud: _Cloud, final: bool) -> tuple[bool, np.ndarray | None, str | None]:
+        """(ready, pose, source or reason). Not ready means: wait for more pose messages."""
+        if self.pose_file is not None:
+            pf = self.pose_file
+            if pf.by_index is not None:
+                if cloud.seq < len(pf.by_index):
+                    return True, pf.by_index[cloud.seq], f"file:{pf.path}"
+                return True, None, "scan index past the end of the pose file"
+            assert pf.trajectory is not None
+            pose = pf.trajectory.at(cloud.stamp_ns)
+            if pose is None:
+                return True, None, "outside the pose file's time span"
+            return True, pose, f"file:{pf.path}"
+        if self.tracker is None:
+            return True, None, "poses not requested"
+        result = self.tracker.lookup(cloud.frame_id, cloud.stamp_ns, final=final)
+        if result.status is LookupStatus.WAIT:
+            return False, None, None
+        if result.status is LookupStatus.READY:
+            return True, result.matrix, result.source
+        return True, None, result.reason or "no pose"
+
+    def _drain(self, final: bool) -> Iterator[Scan]:
+        while self.pending:
+            cloud = self.pending[0]
+            force = final or len(self.pending) > self.max_pending
+            ready, pose, note = self._pose_for(cloud, force)
+            if not ready:
+                break
+            self.pending.popleft()
+            if pose is None:
+                self.report.without_pose[note or "no pose"] += 1
+            self.report.scans += 1
+            yield Scan(
+                session=self.logfile.session,
+                log=str(self.logfile.path),
+                topic=cloud.topic,
+                seq=cloud.seq,
+                stamp_ns=cloud.stamp_ns,
+                log_time_ns=cloud.log_time_ns,
+                frame_id=cloud.frame_id,
+                points=cloud.points,
+                pose=pose,
+                pose_source=note if pose is not None else None,
+            )
+        if self.tracker is not None and self.pending:
+            self.tracker.prune(min(c.stamp_ns for c in self.pending) - POSE_MARGIN_NS)
+
+
+class ScanReader(Iterator[Scan]):
+    """Iterator over the scans of many logs; ``report`` says what was read and what was not.
+
+    A log that cannot be read is reported and skipped: the rest is still read.
+    """
+
+    def __init__(
+        self,
+        paths: Iterable[str | Path] | str | Path,
+        *,
+        topic: str | None = None,
+        session: str | None = None,
+        start_ns: int | None = None,
+        end_ns: int | None = None,
+        poses: str | Path | PoseFile = "auto",
+        pose_time_offset_ns: int = 0,
+        max_pending: int = 16,
+    ) -> None:
+        logs, missing = expand_paths(paths if not isinstance(paths, str | Path) else [paths])
+        self.report = ReadReport(missing=[str(e) for e in missing])
+        for error in missing:
+            log.error(str(error))
+        pose_spec: str | PoseFile
+        if isinstance(poses, PoseFile):
+            pose_spec = poses
+        elif str(poses).startswith("file:") or (
+            isinstance(poses, Path) or Path(str(poses)).is_file()
+        ):
+            pose_spec = read_pose_file(
+                str(poses).removeprefix("file:"), time_offset_ns=pose_time_offset_ns
+            )
+        else:
+            pose_spec = str(poses)
+        self._iter = self._scans(logs, topic, session, start_ns, end_ns, pose_spec, max_pending)
+
+    def _scans(
+        self,
+        logs: list[LogFile],
+        topic: str | None,
+        session: str | None,
+        start_ns: int | None,
+        end_ns: int | None,
+        poses: str | PoseFile,
+        max_pending: int,
+    ) -> Iterator[Scan]:
+        for logfile in logs:
+            if session is not None:
+                logfile = LogFile(logfile.path, session)
+            report = LogReport(path=str(logfile.path), session=logfile.session)
+            self.report.logs.append(report)
+            yield from _LogScans(
+                logfile,
+                report,
+                topic=topic,
+                start_ns=start_ns,
+                end_ns=end_ns,
+                poses=poses,
+                max_pending=max_pending,
+            )
+
+    def __next__(self) -> Scan:
+        return next(self._iter)
+
+
+def read_scans(
+    paths: Iterable[str | Path] | str | Path,
+    *,
+    topic: str | None = None,
+    session: str | None = None,
+    start_ns: int | None = None,
+    end_ns: int | None = None,
+    poses: str | Path | PoseFile = "auto",
+    pose_time_offset_ns: int = 0,
+) -> ScanReader:
+    """Stream the scans of MCAP logs named by files, folders or globs.
+
+    ``start_ns``/``end_ns`` bound the log time (start inclusive, end exclusive). ``poses`` is
+    ``"auto"`` (tf, then pose topics, then NavSatFix), ``"tf"``, ``"topic:/name"``,
+    ``"navsatfix:/name"``, ``"none"``, or a pose file (KITTI, TUM, CSV) whose times are shifted
+    by ``pose_time_offset_ns``. Bad logs are reported in ``reader.report`` and skipped.
+    """
+    return ScanReader(
+        paths,
+        topic=topic,
+        session=session,
+        start_ns=start_ns,
+        end_ns=end_ns,
+        poses=poses,
+        pose_time_offset_ns=pose_time_offset_ns,
+    )
+
+
+__all__ = ["LogReport", "ReadReport", "Scan", "ScanReader", "SourceError", "read_scans"]

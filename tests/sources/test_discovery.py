@@ -1,0 +1,65 @@
+"""Paths, folders and globs to logs, and session names (split bags are one session)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from cvtstream.sources.discovery import expand_paths, session_name
+
+
+def _touch(path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(b"")
+    return path
+
+
+def test_file_folder_and_glob(tmp_path: Path) -> None:
+    a = _touch(tmp_path / "a.mcap")
+    b = _touch(tmp_path / "sub" / "b.mcap")
+    _touch(tmp_path / "sub" / "notes.txt")
+    logs, problems = expand_paths([tmp_path])
+    assert [log.path for log in logs] == [a, b]
+    assert problems == []
+    logs, _ = expand_paths([str(tmp_path / "**" / "*.mcap")])
+    assert {log.path for log in logs} == {a, b}
+    logs, _ = expand_paths([a, a])
+    assert [log.path for log in logs] == [a]
+
+
+def test_missing_paths_are_reported_not_raised(tmp_path: Path) -> None:
+    a = _touch(tmp_path / "a.mcap")
+    logs, problems = expand_paths([a, tmp_path / "nope.mcap", str(tmp_path / "x*.mcap")])
+    assert [log.path for log in logs] == [a]
+    assert len(problems) == 2
+    assert "nope.mcap" in str(problems[0]) and "no such file" in str(problems[0])
+    assert "matches no file" in str(problems[1])
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    _, problems = expand_paths([empty])
+    assert "no .mcap" in str(problems[0])
+
+
+def test_split_bag_is_one_session_in_part_order(tmp_path: Path) -> None:
+    bag = tmp_path / "drive"
+    parts = [_touch(bag / f"drive_{i}.mcap") for i in (10, 2, 0, 1)]
+    logs, _ = expand_paths([bag])
+    assert [log.path.name for log in logs] == [
+        "drive_0.mcap",
+        "drive_1.mcap",
+        "drive_2.mcap",
+        "drive_10.mcap",
+    ]
+    assert {log.session for log in logs} == {"drive"}
+    assert session_name(parts[0]) == "drive"
+
+
+def test_rosbag2_folder_with_metadata_is_one_session(tmp_path: Path) -> None:
+    bag = tmp_path / "rosbag2_2024_05_01"
+    _touch(bag / "metadata.yaml")
+    part = _touch(bag / "rosbag2_2024_05_01_0.mcap")
+    assert session_name(part) == "rosbag2_2024_05_01"
+
+
+def test_plain_file_session_is_its_stem(tmp_path: Path) -> None:
+    assert session_name(tmp_path / "logs" / "run_7.mcap") == "run_7"
+    assert session_name(tmp_path / "kitti00_sessionA.mcap") == "kitti00_sessionA"

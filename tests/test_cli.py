@@ -1,0 +1,95 @@
+"""The command line as a user runs it: a real subprocess, real files, exit codes."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import shared_path
+
+
+def _run(*args: str | Path, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "cvtstream", *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=cwd,
+    )
+
+
+def test_help_lists_the_commands() -> None:
+    result = _run("--help")
+    assert result.returncode == 0
+    for command in ("inspect", "scans", "convert", "demo"):
+        assert command in result.stdout
+
+
+def test_inspect_json_on_real_recordings() -> None:
+    kitti = shared_path("data", "real", "kitti00_sessionA_first_pass.mcap")
+    ouster = shared_path("data", "real", "ouster_real_sensor_scans.mcap")
+    result = _run("inspect", "--json", kitti, ouster)
+    assert result.returncode == 0, result.stderr
+    objects = [json.loads(line) for line in result.stdout.splitlines()]
+    assert [o["path"] for o in objects] == [str(kitti), str(ouster)]
+    first = objects[0]
+    assert first["summary"] is True and first["damage"] is None
+    assert first["messages"] == 30
+    assert {t["topic"]: t["count"] for t in first["topics"]} == {
+        "/ground_truth/pose": 10,
+        "/tf": 10,
+        "/velodyne_points": 10,
+    }
+    assert [c["topic"] for c in first["point_cloud_topics"]] == ["/velodyne_points"]
+    assert {p["topic"] for p in first["pose_topics"]} == {"/tf", "/ground_truth/pose"}
+    assert len(objects[1]["point_cloud_topics"]) == 6
+
+
+def test_inspect_human_output_and_damage_exit_code(tmp_path: Path) -> None:
+    kitti = shared_path("data", "real", "kitti00_sessionB_revisit.mcap")
+    result = _run("inspect", kitti)
+    assert result.returncode == 0
+    assert "/velodyne_points" in result.stdout and "map->velodyne" in result.stdout
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(kitti.read_bytes()[:300_000])
+    text = tmp_path / "notes.mcap"
+    text.write_text("hello")
+    result = _run("inspect", "--json", cut, text, tmp_path / "missing.mcap")
+    assert result.returncode == 1
+    objects = [json.loads(line) for line in result.stdout.splitlines()]
+    assert objects[0]["damage"] and "byte" in objects[0]["damage"]
+    assert "not an MCAP file" in objects[1]["error"]
+    assert "missing.mcap" in result.stderr
+
+
+def test_scans_command_prints_poses() -> None:
+    kitti = shared_path("data", "real", "kitti00_sessionA_first_pass.mcap")
+    result = _run("scans", kitti, "--limit", "3")
+    assert result.returncode == 0, result.stderr
+    assert "48.59" in result.stdout or "0.00" in result.stdout
+    assert "kitti00_sessionA_first_pass" in result.stdout
+
+
+def test_unknown_command_is_a_usage_error() -> None:
+    assert _run("frobnicate").returncode == 2
+
+
+@pytest.mark.slow
+def test_demo_writes_and_reads_its_fleet(tmp_path: Path) -> None:
+    out = tmp_path / "demo"
+    result = _run("demo", "--out", out)
+    assert result.returncode == 0, result.stderr
+    assert "demo done" in result.stdout
+    rows = [json.loads(line) for line in (out / "scans.jsonl").read_text().splitlines()]
+    assert len(rows) == 80
+    assert {r["session"] for r in rows} == {"drive_out", "drive_back"}
+    assert all(r["position"] is not None and r["num_points"] > 5000 for r in rows)
+    inspected = json.loads((out / "inspect.json").read_text())
+    assert sorted(Path(i["path"]).name for i in inspected) == ["drive_back.mcap", "drive_out.mcap"]
+    # A second run reuses the fleet and gives the same answer.
+    again = _run("demo", "--out", out)
+    assert again.returncode == 0 and "writing the demo fleet" not in again.stdout
