@@ -20,6 +20,7 @@ from cvtstream.sources.pointcloud import (
     decode_foxglove_pointcloud,
     decode_pointcloud2,
 )
+from cvtstream.sources.rostime import stamp_ns
 
 POINT_CLOUD_SCHEMAS = frozenset(
     {"sensor_msgs/msg/PointCloud2", "sensor_msgs/PointCloud2", "foxglove.PointCloud"}
@@ -68,20 +69,6 @@ class MessageDecoder:
         except Exception as exc:  # truncated CDR, bad protobuf, invalid JSON, ...
             detail = str(exc) or type(exc).__name__
             raise MessageDecodeError(f"payload does not decode: {detail}") from exc
-
-
-def stamp_ns(stamp: Any) -> int:
-    """Nanoseconds from a ROS 2 (sec/nanosec), ROS 1 (secs/nsecs) or protobuf/JSON time."""
-    if stamp is None:
-        return 0
-    if isinstance(stamp, dict):
-        sec = stamp.get("sec", stamp.get("seconds")) or 0
-        nsec = stamp.get("nsec", stamp.get("nanosec", stamp.get("nanos"))) or 0
-        return int(sec) * 1_000_000_000 + int(nsec)
-    for sec_name, nsec_name in (("sec", "nanosec"), ("secs", "nsecs"), ("seconds", "nanos")):
-        if hasattr(stamp, sec_name):
-            return int(getattr(stamp, sec_name)) * 1_000_000_000 + int(getattr(stamp, nsec_name))
-    raise MessageDecodeError(f"unrecognised time value {stamp!r}")
 
 
 def decode_cloud(schema_name: str, msg: Any) -> tuple[int, str, DecodedPoints]:
