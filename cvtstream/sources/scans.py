@@ -15,12 +15,18 @@ from pathlib import Path
 
 import numpy as np
 
-from cvtstream.errors import CvtstreamError, MessageDecodeError, SourceError
+from cvtstream.errors import CvtstreamError, MessageDecodeError
 from cvtstream.sources.discovery import LogFile, expand_paths
 from cvtstream.sources.mcap_log import Damage, LogMessage, McapLog
 from cvtstream.sources.messages import POINT_CLOUD_SCHEMAS, MessageDecoder, decode_cloud
 from cvtstream.sources.pose_files import PoseFile, read_pose_file
-from cvtstream.sources.poses import POSE_SCHEMAS, LookupStatus, PoseTracker, samples_from_message
+from cvtstream.sources.poses import (
+    POSE_SCHEMAS,
+    LookupStatus,
+    PoseTracker,
+    Sample,
+    samples_from_message,
+)
 
 log = logging.getLogger("cvtstream.sources")
 
@@ -64,6 +70,7 @@ class LogReport:
     damage: list[Damage] = field(default_factory=list)
     nonfinite_points: int = 0
     without_pose: Counter[str] = field(default_factory=Counter)
+    pose_sources: Counter[str] = field(default_factory=Counter)
     error: str | None = None
 
     def problem(self, category: str, message: str) -> None:
@@ -113,6 +120,7 @@ class _LogScans:
         start_ns: int | None,
         end_ns: int | None,
         poses: str | PoseFile,
+        world_frame: str | None,
         max_pending: int,
     ) -> None:
         self.logfile = logfile
@@ -121,7 +129,11 @@ class _LogScans:
         self.start_ns = start_ns
         self.end_ns = end_ns
         self.pose_file = poses if isinstance(poses, PoseFile) else None
-        self.tracker = PoseTracker(poses) if isinstance(poses, str) and poses != "none" else None
+        self.tracker = (
+            PoseTracker(poses, fixed_frame=world_frame)
+            if isinstance(poses, str) and poses != "none"
+            else None
+        )
         self.max_pending = max_pending
         self.pending: deque[_Cloud] = deque()
         self.seq: Counter[str] = Counter()
@@ -159,6 +171,14 @@ class _LogScans:
             self.report.damage = list(mcap.damage)
             for damage in mcap.damage:
                 log.warning("%s: %s", path, damage)
+            worlds = {s.split("->")[0] for s in self.report.pose_sources if s.startswith("tf:")}
+            if len(worlds) > 1:
+                log.warning(
+                    "%s: scan poses are in more than one world frame (%s): the tf tree's root "
+                    "changed during the log; pass world_frame to choose one",
+                    path,
+                    ", ".join(sorted(w.removeprefix("tf:") for w in worlds)),
+                )
 
     def _on_cloud(self, msg: LogMessage, schema: str, decoder: MessageDecoder) -> None:
         if self.topic is not None and msg.topic != self.topic:
@@ -219,6 +239,8 @@ class _LogScans:
             self.pending.popleft()
             if pose is None:
                 self.report.without_pose[note or "no pose"] += 1
+            else:
+                self.report.pose_sources[note or "?"] += 1
             self.report.scans += 1
             yield Scan(
                 session=self.logfile.session,
@@ -252,6 +274,7 @@ class ScanReader(Iterator[Scan]):
         end_ns: int | None = None,
         poses: str | Path | PoseFile = "auto",
         pose_time_offset_ns: int = 0,
+        world_frame: str | None = None,
         max_pending: int = 16,
     ) -> None:
         logs, missing = expand_paths(paths if not isinstance(paths, str | Path) else [paths])
@@ -269,7 +292,9 @@ class ScanReader(Iterator[Scan]):
             )
         else:
             pose_spec = str(poses)
-        self._iter = self._scans(logs, topic, session, start_ns, end_ns, pose_spec, max_pending)
+        self._iter = self._scans(
+            logs, topic, session, start_ns, end_ns, pose_spec, world_frame, max_pending
+        )
 
     def _scans(
         self,
@@ -279,6 +304,7 @@ class ScanReader(Iterator[Scan]):
         start_ns: int | None,
         end_ns: int | None,
         poses: str | PoseFile,
+        world_frame: str | None,
         max_pending: int,
     ) -> Iterator[Scan]:
         for logfile in logs:
@@ -293,6 +319,7 @@ class ScanReader(Iterator[Scan]):
                 start_ns=start_ns,
                 end_ns=end_ns,
                 poses=poses,
+                world_frame=world_frame,
                 max_pending=max_pending,
             )
 
@@ -309,13 +336,15 @@ def read_scans(
     end_ns: int | None = None,
     poses: str | Path | PoseFile = "auto",
     pose_time_offset_ns: int = 0,
+    world_frame: str | None = None,
 ) -> ScanReader:
     """Stream the scans of MCAP logs named by files, folders or globs.
 
     ``start_ns``/``end_ns`` bound the log time (start inclusive, end exclusive). ``poses`` is
     ``"auto"`` (tf, then pose topics, then NavSatFix), ``"tf"``, ``"topic:/name"``,
     ``"navsatfix:/name"``, ``"none"``, or a pose file (KITTI, TUM, CSV) whose times are shifted
-    by ``pose_time_offset_ns``. Bad logs are reported in ``reader.report`` and skipped.
+    by ``pose_time_offset_ns``. ``world_frame`` fixes the tf frame poses are expressed in
+    (default: the root of the tf tree). Bad logs are reported in ``reader.report`` and skipped.
     """
     return ScanReader(
         paths,
@@ -325,7 +354,35 @@ def read_scans(
         end_ns=end_ns,
         poses=poses,
         pose_time_offset_ns=pose_time_offset_ns,
+        world_frame=world_frame,
     )
 
 
-__all__ = ["LogReport", "ReadReport", "Scan", "ScanReader", "SourceError", "read_scans"]
+def iter_pose_samples(path: str | Path) -> Iterator[Sample]:
+    """Every pose sample (tf edges, pose topics, fixes) of one log, in reading order.
+
+    For logs without point clouds (a robot's localisation log) and for ground truth kept
+    apart from the LiDAR logs; feed them to a :class:`PoseTracker` to look poses up.
+    """
+    mcap = McapLog(path)
+    decoder = MessageDecoder()
+    for msg in mcap.messages():
+        schema = msg.schema.name if msg.schema is not None else ""
+        if schema not in POSE_SCHEMAS:
+            continue
+        try:
+            yield from samples_from_message(schema, msg.topic, decoder.decode(msg))
+        except MessageDecodeError as exc:
+            log.warning("%s: %s (log time %s): %s", path, msg.topic, msg.log_time, exc)
+    for damage in mcap.damage:
+        log.warning("%s: %s", path, damage)
+
+
+__all__ = [
+    "LogReport",
+    "ReadReport",
+    "Scan",
+    "ScanReader",
+    "iter_pose_samples",
+    "read_scans",
+]

@@ -399,3 +399,33 @@ def test_pose_file_by_index(tmp_path: Path) -> None:
         103.0,
         None,
     ]
+
+
+def test_nav2_poses_through_the_project_reader() -> None:
+    from cvtstream.sources.poses import LookupStatus, PoseSample, PoseTracker
+    from cvtstream.sources.scans import iter_pose_samples
+
+    path = shared_path("data", "poses", "nav2_turtlebot.mcap")
+    samples = list(iter_pose_samples(path))
+    forever = 10**15
+    tf_odom = PoseTracker("tf", fixed_frame="odom", horizon_ns=forever)
+    tf_map = PoseTracker("tf", fixed_frame="map", horizon_ns=forever)
+    for sample in samples:
+        tf_odom.add(sample)
+        tf_map.add(sample)
+    odom = [s for s in samples if isinstance(s, PoseSample) and s.source == "/odom"]
+    amcl = [s for s in samples if isinstance(s, PoseSample) and s.source == "/amcl_pose"]
+    assert len(odom) == 2639 and len(amcl) == 135
+    # /odom and the tf chain odom -> base_link are the same data.
+    for sample in odom[::50]:
+        result = tf_odom.lookup("base_link", sample.stamp_ns, final=True)
+        assert result.status is LookupStatus.READY and result.matrix is not None
+        np.testing.assert_allclose(result.matrix, sample.matrix, atol=1e-9)
+    # amcl's estimate and the tf chain map -> base_link agree to centimetres.
+    gaps = []
+    for sample in amcl:
+        result = tf_map.lookup("base_link", sample.stamp_ns, final=True)
+        if result.status is LookupStatus.READY and result.matrix is not None:
+            gaps.append(float(np.linalg.norm(result.matrix[:3, 3] - sample.matrix[:3, 3])))
+    assert len(gaps) >= 130
+    assert float(np.median(gaps)) < 0.05 and max(gaps) < 0.2
