@@ -12,6 +12,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import IO
 
+from cvtstream.errors import SourceError
+
 
 def _fsync_dir(folder: Path) -> None:
     with contextlib.suppress(OSError):  # some filesystems refuse to open folders
@@ -22,23 +24,54 @@ def _fsync_dir(folder: Path) -> None:
             os.close(fd)
 
 
+class AtomicFile:
+    """A temporary file beside ``path`` that takes its name only on :meth:`commit`."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(
+                prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent
+            )
+        except OSError as exc:
+            raise SourceError(self.path, f"cannot create output file: {exc.strerror}") from exc
+        self.temp_path = Path(tmp)
+        self.file: IO[bytes] = os.fdopen(fd, "wb")
+        self.done = False
+
+    def commit(self) -> None:
+        """Flush, fsync and rename onto the target; on any failure nothing is left behind."""
+        try:
+            self.file.flush()
+            os.fsync(self.file.fileno())
+            self.file.close()
+            os.chmod(self.temp_path, 0o644)  # mkstemp's 0600 is too strict for shared logs
+            os.replace(self.temp_path, self.path)
+        except BaseException:
+            self.abort()
+            raise
+        self.done = True
+        _fsync_dir(self.path.parent)
+
+    def abort(self) -> None:
+        """Drop what was written; the target is left as it was."""
+        self.done = True
+        with contextlib.suppress(OSError):
+            self.file.close()
+        self.temp_path.unlink(missing_ok=True)
+
+
 @contextlib.contextmanager
 def atomic_file(path: str | Path) -> Iterator[IO[bytes]]:
     """Binary file object whose contents replace ``path`` only when the block succeeds."""
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    tmp = Path(tmp_name)
+    out = AtomicFile(path)
     try:
-        with os.fdopen(fd, "wb") as f:
-            yield f
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, target)
+        yield out.file
     except BaseException:
-        tmp.unlink(missing_ok=True)
+        out.abort()
         raise
-    _fsync_dir(target.parent)
+    out.commit()
 
 
 def write_text_atomic(path: str | Path, text: str) -> None:

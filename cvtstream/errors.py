@@ -14,6 +14,10 @@ class ConfigError(CvtstreamError):
     """A setting, preset or pipeline definition is invalid."""
 
 
+class InvalidArgumentError(CvtstreamError, ValueError):
+    """A library call got a value it cannot use (a wrong array shape, an unknown name)."""
+
+
 class SourceError(CvtstreamError):
     """An input (log, pose file, dataset folder) cannot be used as it is.
 

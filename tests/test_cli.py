@@ -93,3 +93,37 @@ def test_demo_writes_and_reads_its_fleet(tmp_path: Path) -> None:
     # A second run reuses the fleet and gives the same answer.
     again = _run("demo", "--out", out)
     assert again.returncode == 0 and "writing the demo fleet" not in again.stdout
+
+
+def test_convert_kitti_folder_then_inspect(tmp_path: Path) -> None:
+    import numpy as np
+
+    from cvtstream.sources.scans import read_scans
+
+    source = shared_path("data", "real", "kitti00_sessionA_first_pass.mcap")
+    poses = shared_path("data", "real", "kitti00_gt_poses_with_times.txt")
+    velodyne = tmp_path / "00" / "velodyne"
+    velodyne.mkdir(parents=True)
+    frames = [0, 5, 15]
+    originals = []
+    for frame, scan in zip(frames, read_scans(source, poses="none"), strict=False):
+        scan.points.astype(np.float32).tofile(velodyne / f"{frame:06d}.bin")
+        originals.append(scan.points)
+    out = tmp_path / "seq00.mcap"
+    result = _run("convert", "kitti", velodyne, "--poses", poses, "--out", out)
+    assert result.returncode == 0, result.stderr
+    assert "3 scans (3 with pose" in result.stdout
+    converted = list(read_scans(out))
+    assert [s.num_points for s in converted] == [len(p) for p in originals]
+    np.testing.assert_array_equal(converted[2].points, originals[2])
+    assert all(s.pose is not None for s in converted)
+    info = json.loads(_run("inspect", "--json", out).stdout)
+    assert info["point_cloud_topics"][0]["scans"] == 3
+
+
+def test_convert_reports_a_missing_folder_in_one_line(tmp_path: Path) -> None:
+    result = _run("convert", "kitti", tmp_path / "nope", "--out", tmp_path / "x.mcap")
+    assert result.returncode == 1
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and "nope" in lines[0] and "error" in lines[0]
+    assert not (tmp_path / "x.mcap").exists()
