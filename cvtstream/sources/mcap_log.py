@@ -20,7 +20,6 @@ from __future__ import annotations
 import heapq
 import io
 import struct
-import zlib
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,6 +29,11 @@ from mcap.data_stream import ReadDataStream
 from mcap.records import Channel, ChunkIndex, Schema, Statistics
 
 from cvtstream.errors import NotMcapError, SourceError
+
+try:  # ISA-L's CRC32 runs ~7x faster than zlib's; same polynomial, same values
+    from isal.isal_zlib import crc32 as _crc32
+except ImportError:  # pragma: no cover - isal ships wheels for the usual platforms
+    from zlib import crc32 as _crc32
 
 MAGIC = b"\x89MCAP0\r\n"
 _RECORD_HEADER = struct.Struct("<BQ")
@@ -197,7 +201,7 @@ class McapLog:
             section = f.read(footer_at - summary_start)
         if summary_crc != 0:
             # The CRC covers the summary section and the footer up to the crc field itself.
-            crc = zlib.crc32(tail[: 9 + 16], zlib.crc32(section))
+            crc = _crc32(tail[: 9 + 16], _crc32(section))
             if crc != summary_crc:
                 self._summary_damaged(summary_start, "summary CRC mismatch; summary ignored")
                 return
@@ -519,6 +523,6 @@ def _decompress_chunk(body: bytes | memoryview, offset: int, limit: int) -> byte
         raise _Damaged(
             offset, f"Chunk decompressed to {len(data)} bytes, header says {uncompressed_size}"
         )
-    if uncompressed_crc != 0 and zlib.crc32(data) != uncompressed_crc:
+    if uncompressed_crc != 0 and _crc32(data) != uncompressed_crc:
         raise _Damaged(offset, "Chunk CRC mismatch (corrupt data)")
     return data

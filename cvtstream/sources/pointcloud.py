@@ -25,7 +25,7 @@ import base64
 import binascii
 import math
 import operator
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -296,6 +296,8 @@ def _read(buf: memoryview, plan: _Plan) -> FloatArray:
 
 def _drop_nonfinite(points: FloatArray) -> tuple[FloatArray, int]:
     """Remove rows whose x, y or z is not finite; returns the kept rows and how many went."""
+    if np.isfinite(points).all():  # one contiguous pass settles the common, all-finite case
+        return points, 0
     finite = np.isfinite(points[:, 0])
     finite &= np.isfinite(points[:, 1])
     finite &= np.isfinite(points[:, 2])
@@ -363,24 +365,36 @@ def _field_name(field: Any) -> str:
     return name
 
 
+def _point_fields(
+    msg: Any, datatype: Callable[[Any, str], int], *, counted: bool
+) -> tuple[PointField, ...]:
+    """The message's fields; ``datatype(field, name)`` reads a field's ROS type code.
+
+    ``counted`` reads each field's optional ``count`` (ROS); without it every count is 1
+    (foxglove fields have none).
+    """
+    fields = []
+    for raw in _iter_fields(msg):
+        name = _field_name(raw)
+        offset = _as_int(_get(raw, "offset"), f"field {name!r} offset")
+        code = datatype(raw, name)
+        count = _as_int(_get_optional(raw, "count", 1), f"field {name!r} count") if counted else 1
+        fields.append(PointField(name=name, offset=offset, datatype=code, count=count))
+    return tuple(fields)
+
+
+def _ros_type(field: Any, name: str) -> int:
+    """A ROS PointField's datatype code."""
+    return _as_int(_get(field, "datatype"), f"field {name!r} datatype")
+
+
 def layout_from_pointcloud2(msg: Any) -> CloudLayout:
     """Extract the layout of a ROS 1 or ROS 2 ``sensor_msgs/PointCloud2`` (duck-typed).
 
     Only reads attributes, so any decoder's message objects (or their dict form) work.
     """
-    fields = []
-    for raw in _iter_fields(msg):
-        name = _field_name(raw)
-        fields.append(
-            PointField(
-                name=name,
-                offset=_as_int(_get(raw, "offset"), f"field {name!r} offset"),
-                datatype=_as_int(_get(raw, "datatype"), f"field {name!r} datatype"),
-                count=_as_int(_get_optional(raw, "count", 1), f"field {name!r} count"),
-            )
-        )
     return CloudLayout(
-        fields=tuple(fields),
+        fields=_point_fields(msg, _ros_type, counted=True),
         point_step=_as_int(_get(msg, "point_step"), "point_step"),
         row_step=_as_int(_get(msg, "row_step"), "row_step"),
         width=_as_int(_get(msg, "width"), "width"),
@@ -394,8 +408,9 @@ def decode_pointcloud2(msg: Any) -> DecodedPoints:
     return decode_points(_get(msg, "data"), layout_from_pointcloud2(msg))
 
 
-def _foxglove_type(value: Any, name: str) -> int:
-    """Map a foxglove NumericType (number or enum name) to the ROS datatype code."""
+def _foxglove_type(field: Any, name: str) -> int:
+    """Map a foxglove field's NumericType (number or enum name) to the ROS datatype code."""
+    value = _get(field, "type")
     if isinstance(value, str):
         number = _FOXGLOVE_TYPE_NAMES.get(value.upper())
         if number is None:
@@ -476,16 +491,7 @@ def decode_foxglove_pointcloud(msg: Any) -> DecodedPoints:
     points in the message's frame.
     """
     stride = _as_int(_get(msg, "point_stride"), "point_stride")
-    fields = []
-    for raw in _iter_fields(msg):
-        name = _field_name(raw)
-        fields.append(
-            PointField(
-                name=name,
-                offset=_as_int(_get(raw, "offset"), f"field {name!r} offset"),
-                datatype=_foxglove_type(_get(raw, "type"), name),
-            )
-        )
+    fields = _point_fields(msg, _foxglove_type, counted=False)
     buf = _as_buffer(_foxglove_data(msg))
     nbytes = buf.nbytes
     if stride < 0:
@@ -501,7 +507,7 @@ def decode_foxglove_pointcloud(msg: Any) -> DecodedPoints:
             )
         width = nbytes // stride
     layout = CloudLayout(
-        fields=tuple(fields), point_step=stride, row_step=width * stride, width=width, height=1
+        fields=fields, point_step=stride, row_step=width * stride, width=width, height=1
     )
     decoded = decode_points(buf, layout)
     transform = _pose_transform(msg)

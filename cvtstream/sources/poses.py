@@ -98,10 +98,10 @@ _POSE_COV_SCHEMAS = frozenset(
     {"geometry_msgs/msg/PoseWithCovarianceStamped", "geometry_msgs/PoseWithCovarianceStamped"}
 )
 _FIX_SCHEMAS = frozenset({"sensor_msgs/msg/NavSatFix", "sensor_msgs/NavSatFix"})
+_POSE_MSG_SCHEMAS = _ODOM_SCHEMAS | _POSE_STAMPED_SCHEMAS | _POSE_COV_SCHEMAS
+"""Messages carrying one stamped pose (the pose of PoseStamped, pose.pose of the others)."""
 
-POSE_SCHEMAS: frozenset[str] = (
-    _TF_SCHEMAS | _ODOM_SCHEMAS | _POSE_STAMPED_SCHEMAS | _POSE_COV_SCHEMAS | _FIX_SCHEMAS
-)
+POSE_SCHEMAS: frozenset[str] = _TF_SCHEMAS | _POSE_MSG_SCHEMAS | _FIX_SCHEMAS
 """Schema names :func:`samples_from_message` understands (ROS 2 and ROS 1 spellings)."""
 
 
@@ -399,9 +399,11 @@ def samples_from_message(schema_name: str, topic: str, msg: Any) -> list[Sample]
                     )
                 )
             return out
-        if schema_name in _ODOM_SCHEMAS or schema_name in _POSE_COV_SCHEMAS:
+        if schema_name in _POSE_MSG_SCHEMAS:
             header = _field(msg, "header")
-            pose = _field(_field(msg, "pose"), "pose")
+            pose = _field(msg, "pose")
+            if schema_name not in _POSE_STAMPED_SCHEMAS:
+                pose = _field(pose, "pose")  # Odometry / PoseWithCovarianceStamped nest it
             body: str | None = None
             if schema_name in _ODOM_SCHEMAS:
                 body = _frame_id(_field(msg, "child_frame_id")) or None
@@ -413,21 +415,6 @@ def samples_from_message(schema_name: str, topic: str, msg: Any) -> list[Sample]
                     topic,
                     _frame_id(_field(header, "frame_id")),
                     body,
-                    rostime.stamp_ns(_field(header, "stamp")),
-                    matrix,
-                )
-            ]
-        if schema_name in _POSE_STAMPED_SCHEMAS:
-            header = _field(msg, "header")
-            pose = _field(msg, "pose")
-            matrix = _pose_from(
-                topic, "pose", _field(pose, "position"), _field(pose, "orientation")
-            )
-            return [
-                PoseSample(
-                    topic,
-                    _frame_id(_field(header, "frame_id")),
-                    None,
                     rostime.stamp_ns(_field(header, "stamp")),
                     matrix,
                 )

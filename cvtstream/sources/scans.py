@@ -259,9 +259,14 @@ class _LogScans:
 
 
 class ScanReader(Iterator[Scan]):
-    """Iterator over the scans of many logs; ``report`` says what was read and what was not.
+    """Stream the scans of MCAP logs named by files, folders or globs.
 
-    A log that cannot be read is reported and skipped: the rest is still read.
+    ``start_ns``/``end_ns`` bound the log time (start inclusive, end exclusive). ``poses`` is
+    ``"auto"`` (tf, then pose topics, then NavSatFix), ``"tf"``, ``"topic:/name"``,
+    ``"navsatfix:/name"``, ``"none"``, or a pose file (KITTI, TUM, CSV) whose times are shifted
+    by ``pose_time_offset_ns``. ``world_frame`` fixes the tf frame poses are expressed in
+    (default: the root of the tf tree). A log that cannot be read is reported in ``report``
+    and skipped: the rest is still read.
     """
 
     def __init__(
@@ -327,35 +332,8 @@ class ScanReader(Iterator[Scan]):
         return next(self._iter)
 
 
-def read_scans(
-    paths: Iterable[str | Path] | str | Path,
-    *,
-    topic: str | None = None,
-    session: str | None = None,
-    start_ns: int | None = None,
-    end_ns: int | None = None,
-    poses: str | Path | PoseFile = "auto",
-    pose_time_offset_ns: int = 0,
-    world_frame: str | None = None,
-) -> ScanReader:
-    """Stream the scans of MCAP logs named by files, folders or globs.
-
-    ``start_ns``/``end_ns`` bound the log time (start inclusive, end exclusive). ``poses`` is
-    ``"auto"`` (tf, then pose topics, then NavSatFix), ``"tf"``, ``"topic:/name"``,
-    ``"navsatfix:/name"``, ``"none"``, or a pose file (KITTI, TUM, CSV) whose times are shifted
-    by ``pose_time_offset_ns``. ``world_frame`` fixes the tf frame poses are expressed in
-    (default: the root of the tf tree). Bad logs are reported in ``reader.report`` and skipped.
-    """
-    return ScanReader(
-        paths,
-        topic=topic,
-        session=session,
-        start_ns=start_ns,
-        end_ns=end_ns,
-        poses=poses,
-        pose_time_offset_ns=pose_time_offset_ns,
-        world_frame=world_frame,
-    )
+#: The reading entry point: ``read_scans(paths, topic=..., poses=...)`` is a :class:`ScanReader`.
+read_scans = ScanReader
 
 
 def iter_pose_samples(path: str | Path) -> Iterator[Sample]:

@@ -33,9 +33,7 @@ from cvtstream.sources.pointcloud import (
     decode_points,
     layout_from_pointcloud2,
 )
-
-DATA_ROOT = Path(__file__).resolve().parents[2].parent / "shared" / "data"
-REAL = DATA_ROOT / "real"
+from tests.conftest import ROS1_POINTCLOUD2, shared_path
 
 INT8, UINT8, INT16, UINT16, INT32, UINT32, FLOAT32, FLOAT64 = range(1, 9)
 SIZES = {1: 1, 2: 1, 3: 2, 4: 2, 5: 4, 6: 4, 7: 4, 8: 8}
@@ -665,37 +663,6 @@ uint8  datatype
 uint32 count
 """
 
-ROS1_POINTCLOUD2 = """\
-std_msgs/Header header
-uint32 height
-uint32 width
-sensor_msgs/PointField[] fields
-bool    is_bigendian
-uint32  point_step
-uint32  row_step
-uint8[] data
-bool is_dense
-================================================================================
-MSG: std_msgs/Header
-uint32 seq
-time stamp
-string frame_id
-================================================================================
-MSG: sensor_msgs/PointField
-uint8 INT8    = 1
-uint8 UINT8   = 2
-uint8 INT16   = 3
-uint8 UINT16  = 4
-uint8 INT32   = 5
-uint8 UINT32  = 6
-uint8 FLOAT32 = 7
-uint8 FLOAT64 = 8
-string name
-uint32 offset
-uint8  datatype
-uint32 count
-"""
-
 
 def _sample_cloud() -> tuple[bytes, CloudLayout, np.ndarray]:
     """An organised, padded, mixed-type cloud with a NaN, shared by the container tests."""
@@ -1004,13 +971,6 @@ def test_foxglove_empty_cloud() -> None:
 # --------------------------------------------------------------------------- real data
 
 
-def _real(name: str) -> Path:
-    path = REAL / name
-    if not path.exists():
-        pytest.skip(f"real data not available: {path} is missing")
-    return path
-
-
 def _ros2_clouds(path: Path) -> Iterator[tuple[str, Any]]:
     from mcap_ros2.decoder import DecoderFactory
 
@@ -1040,7 +1000,7 @@ def _xyz_bytes(msg: Any) -> np.ndarray:
 )
 def test_real_clouds_decode(name: str, min_points: int) -> None:
     clouds = 0
-    for topic, msg in _ros2_clouds(_real(name)):
+    for topic, msg in _ros2_clouds(shared_path("data", "real", name)):
         result = decode_pointcloud2(msg)
         _assert_contract(result)
         clouds += 1
@@ -1054,7 +1014,7 @@ def test_real_clouds_decode(name: str, min_points: int) -> None:
 
 def test_real_ouster_organised_nan_counts() -> None:
     seen = 0
-    for topic, msg in _ros2_clouds(_real("ouster_real_sensor_scans.mcap")):
+    for topic, msg in _ros2_clouds(shared_path("data", "real", "ouster_real_sensor_scans.mcap")):
         assert msg.height in (32, 128) and msg.width == 1024, topic
         # Count non-finite by bit pattern (exponent all ones), not with np.isfinite on floats.
         bits = _xyz_bytes(msg).view("<u4")
@@ -1069,7 +1029,7 @@ def test_real_ouster_organised_nan_counts() -> None:
 
 
 def test_real_cloudini_unaligned_layout() -> None:
-    msgs = list(_ros2_clouds(_real("cloudini_real_cdr_pointcloud2.mcap")))
+    msgs = list(_ros2_clouds(shared_path("data", "real", "cloudini_real_cdr_pointcloud2.mcap")))
     assert len(msgs) == 1
     _, msg = msgs[0]
     assert msg.point_step == 26 and msg.width * msg.height == 64000
@@ -1145,10 +1105,8 @@ def _pcd_name(topic: str) -> str:
 
 
 def test_real_nebula_matches_driver_pcd_output() -> None:
-    path = _real("nebula_real_sensor_scans.mcap")
-    pcd_dir = REAL / "nebula-pcd"
-    if not pcd_dir.is_dir():
-        pytest.skip(f"ground truth not available: {pcd_dir} is missing")
+    path = shared_path("data", "real", "nebula_real_sensor_scans.mcap")
+    pcd_dir = shared_path("data", "real", "nebula-pcd")  # the driver's PCDs: the ground truth
     compared = []
     for topic, msg in _ros2_clouds(path):
         header, pcd = _read_pcd(pcd_dir / _pcd_name(topic))

@@ -17,9 +17,8 @@ from cvtstream.sources.poses import (
     quat_to_matrix,
     samples_from_message,
 )
+from tests.conftest import shared_path
 
-DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
-REAL = DATA / "real"
 S = 1_000_000_000
 
 # KITTI odometry sequence 00 calibration: velodyne -> left camera (Tr in calib.txt)
@@ -33,12 +32,6 @@ TR_00 = np.array(
 )
 KITTI00_FRAMES = [0, 5, 15, 52, 88, 94, 95, 198, 199, 850]
 KITTI_EPOCH_NS = 1317354000 * S  # the MCAPs place KITTI time 0 at this stamp
-
-
-def need(path: Path) -> Path:
-    if not path.exists():
-        pytest.skip(f"real test data not available at {path} (shared/ absent)")
-    return path
 
 
 def write(tmp_path: Path, name: str, text: str) -> Path:
@@ -172,9 +165,9 @@ def test_unreadable_pose_file(tmp_path: Path) -> None:
 
 
 def test_kitti_real_files_parse_and_agree() -> None:
-    with_times = read_pose_file(need(REAL / "kitti00_gt_poses_with_times.txt"))
-    plain = read_pose_file(need(REAL / "kitti00_gt_poses.csv"))
-    seq08 = read_pose_file(need(REAL / "kitti08_gt_poses_with_times.txt"))
+    with_times = read_pose_file(shared_path("data", "real", "kitti00_gt_poses_with_times.txt"))
+    plain = read_pose_file(shared_path("data", "real", "kitti00_gt_poses.csv"))
+    seq08 = read_pose_file(shared_path("data", "real", "kitti08_gt_poses_with_times.txt"))
     assert with_times.format == "kitti-times" and plain.format == "kitti"
     assert with_times.trajectory is not None and plain.by_index is not None
     assert len(with_times.trajectory) == 4541 and plain.by_index.shape == (4541, 4, 4)
@@ -189,9 +182,10 @@ def test_kitti_mcap_tf_and_pose_topic_match_ground_truth() -> None:
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
 
-    mcap_path = need(REAL / "kitti00_sessionA_first_pass.mcap")
+    mcap_path = shared_path("data", "real", "kitti00_sessionA_first_pass.mcap")
     gt = read_pose_file(
-        need(REAL / "kitti00_gt_poses_with_times.txt"), time_offset_ns=KITTI_EPOCH_NS
+        shared_path("data", "real", "kitti00_gt_poses_with_times.txt"),
+        time_offset_ns=KITTI_EPOCH_NS,
     )
     assert gt.trajectory is not None
     trackers = {

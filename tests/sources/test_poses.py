@@ -28,9 +28,8 @@ from cvtstream.sources.poses import (
     quat_to_matrix,
     samples_from_message,
 )
+from tests.conftest import shared_path
 
-DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
-NAV2 = DATA / "poses" / "nav2_turtlebot.mcap"
 S = 1_000_000_000
 MS = 1_000_000
 
@@ -587,9 +586,8 @@ def _read_samples(path: Path) -> list[tuple[str, str, Sample]]:
 
 @pytest.fixture(scope="module")
 def nav2() -> list[Sample]:
-    if not NAV2.exists():
-        pytest.skip(f"real nav2 log not available at {NAV2} (shared/ test data absent)")
-    return [s for _, _, s in _read_samples(NAV2)]
+    nav2_log = shared_path("data", "poses", "nav2_turtlebot.mcap")
+    return [s for _, _, s in _read_samples(nav2_log)]
 
 
 def _fed(samples: list[Sample], source: str, **kw: Any) -> PoseTracker:

@@ -14,7 +14,7 @@ from mcap_ros2.decoder import DecoderFactory
 from cvtstream.sources.pose_files import read_pose_file
 from cvtstream.sources.scans import read_scans
 from cvtstream.sources.session_writer import SessionWriter
-from tests.conftest import shared_path
+from tests.conftest import ROS1_POINTCLOUD2, shared_path
 
 KITTI_T0_NS = 1_317_354_000 * 1_000_000_000
 KITTI_A_FRAMES = [0, 5, 15, 52, 88, 94, 95, 198, 199, 850]
@@ -317,37 +317,6 @@ def test_ros1_and_foxglove_clouds_are_found_by_schema(tmp_path: Path) -> None:
         (scan,) = list(read_scans(path, poses="none"))
         assert scan.topic == topic and scan.stamp_ns == stamp
         np.testing.assert_array_equal(scan.points, pts)
-
-
-ROS1_POINTCLOUD2 = """Header header
-uint32 height
-uint32 width
-PointField[] fields
-bool is_bigendian
-uint32 point_step
-uint32 row_step
-uint8[] data
-bool is_dense
-================================================================================
-MSG: std_msgs/Header
-uint32 seq
-time stamp
-string frame_id
-================================================================================
-MSG: sensor_msgs/PointField
-uint8 INT8=1
-uint8 UINT8=2
-uint8 INT16=3
-uint8 UINT16=4
-uint8 INT32=5
-uint8 UINT32=6
-uint8 FLOAT32=7
-uint8 FLOAT64=8
-string name
-uint32 offset
-uint8 datatype
-uint32 count
-"""
 
 
 def _write_ros1_cloud(path: Path, pts: np.ndarray) -> None:

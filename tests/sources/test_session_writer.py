@@ -18,9 +18,7 @@ from cvtstream.errors import InvalidArgumentError, SourceError
 from cvtstream.sources.poses import quat_to_matrix
 from cvtstream.sources.ros2_msgdefs import MSGDEFS
 from cvtstream.sources.session_writer import SessionWriter, cloud_bytes
-
-SHARED = Path(__file__).resolve().parents[2].parent / "shared" / "data"
-REAL_KITTI = SHARED / "real" / "kitti00_sessionA_first_pass.mcap"
+from tests.conftest import shared_path
 
 
 def read_all(path: Path) -> list[tuple[str, str, int, int, Any]]:
@@ -287,9 +285,8 @@ def test_every_msgdef_round_trips_through_mcap_ros2(tmp_path: Path) -> None:
         assert log_time == 12_000_000_345 == stamp_ns(msg.header.stamp), name
 
 
-@pytest.mark.skipif(not REAL_KITTI.exists(), reason=f"shared real data missing: {REAL_KITTI}")
 def test_msgdefs_equal_those_in_a_real_session() -> None:
-    with REAL_KITTI.open("rb") as f:
+    with shared_path("data", "real", "kitti00_sessionA_first_pass.mcap").open("rb") as f:
         summary = make_reader(f).get_summary()
     assert summary is not None
     schemas = {s.name: s.data.decode() for s in summary.schemas.values()}

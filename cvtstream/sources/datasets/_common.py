@@ -12,6 +12,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from decimal import Decimal, InvalidOperation
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -26,6 +27,7 @@ __all__ = [
     "list_scan_files",
     "natural_key",
     "pose_at",
+    "read_records",
     "read_times_file",
     "report_skip",
     "seconds_to_ns",
@@ -85,6 +87,27 @@ def seconds_to_ns(token: str) -> int:
     if not value.is_finite():
         raise ValueError(f"not a finite time: {token!r}")
     return int((value * 1_000_000_000).to_integral_value())
+
+
+def read_records(path: Path, dtype: np.dtype[Any], what: str) -> npt.NDArray[Any]:
+    """A scan file of fixed-size ``dtype`` records; SourceError if it is unreadable or malformed.
+
+    ``what`` names a record's contents for the size error ("x, y, z, intensity float32").
+    """
+    try:
+        size = path.stat().st_size
+    except OSError as exc:
+        raise SourceError(path, f"cannot read scan: {exc.strerror}") from exc
+    if size == 0:
+        raise SourceError(path, "empty scan file")
+    if size % dtype.itemsize:
+        raise SourceError(
+            path, f"size {size} bytes is not a multiple of {dtype.itemsize} ({what} per point)"
+        )
+    try:
+        return np.fromfile(path, dtype=dtype)
+    except OSError as exc:
+        raise SourceError(path, f"cannot read scan: {exc}") from exc
 
 
 def read_times_file(path: Path, offset_ns: int = 0) -> list[int]:

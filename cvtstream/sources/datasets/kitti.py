@@ -22,6 +22,7 @@ from cvtstream.sources.datasets._common import (
     check_rigid,
     list_scan_files,
     pose_at,
+    read_records,
     read_times_file,
     report_skip,
 )
@@ -42,8 +43,9 @@ log = logging.getLogger(__name__)
 
 LIDAR_TOPIC = "/velodyne_points"
 FRAME_ID = "velodyne"
-RECORD_SIZE = 16
-"""Bytes per point: x, y, z, intensity as little-endian float32."""
+_POINT = np.dtype(("<f4", (4,)))
+RECORD_SIZE = _POINT.itemsize
+"""Bytes per point (16): x, y, z, intensity as little-endian float32."""
 
 AXES_CAM_FROM_VELO: npt.NDArray[np.float64] = np.array(
     [[0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0], [0, 0, 0, 1]], dtype=np.float64
@@ -62,23 +64,7 @@ _INDEX = re.compile(r"^\d+$")
 
 def read_bin(path: str | Path) -> npt.NDArray[np.float32]:
     """One KITTI scan as [N, 4] float32 (x, y, z, reflectance); SourceError if it is malformed."""
-    p = Path(path)
-    try:
-        size = p.stat().st_size
-    except OSError as exc:
-        raise SourceError(p, f"cannot read scan: {exc.strerror}") from exc
-    if size == 0:
-        raise SourceError(p, "empty scan file")
-    if size % RECORD_SIZE:
-        raise SourceError(
-            p,
-            f"size {size} bytes is not a multiple of {RECORD_SIZE} "
-            "(x, y, z, intensity float32 per point)",
-        )
-    try:
-        data = np.fromfile(p, dtype="<f4")
-    except OSError as exc:
-        raise SourceError(p, f"cannot read scan: {exc}") from exc
+    data = read_records(Path(path), _POINT, "x, y, z, intensity float32")
     return data.reshape(-1, 4).astype(np.float32, copy=False)
 
 

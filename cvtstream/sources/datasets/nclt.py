@@ -34,6 +34,7 @@ from cvtstream.sources.datasets._common import (
     SkipHandler,
     list_scan_files,
     pose_at,
+    read_records,
     report_skip,
 )
 from cvtstream.sources.pose_files import read_pose_file
@@ -53,8 +54,9 @@ log = logging.getLogger(__name__)
 
 LIDAR_TOPIC = "/velodyne_points"
 FRAME_ID = "velodyne"
-RECORD_SIZE = 8
-"""Bytes per point: x, y, z uint16 little-endian, intensity uint8, laser id uint8."""
+_RAW = np.dtype([("x", "<u2"), ("y", "<u2"), ("z", "<u2"), ("i", "u1"), ("l", "u1")])
+RECORD_SIZE = _RAW.itemsize
+"""Bytes per point (8): x, y, z uint16 little-endian, intensity uint8, laser id uint8."""
 SCALE = 0.005
 OFFSET = -100.0
 
@@ -65,29 +67,12 @@ AXES: dict[str, npt.NDArray[np.float64]] = {
 }
 """3x3 matrices taking NCLT coordinates to each output convention (see the module docstring)."""
 
-_RAW = np.dtype([("x", "<u2"), ("y", "<u2"), ("z", "<u2"), ("i", "u1"), ("l", "u1")])
 _UTIME = re.compile(r"(\d+)$")
 
 
 def read_velodyne_sync(path: str | Path) -> npt.NDArray[np.float32]:
     """One velodyne_sync scan in NCLT's own axes as [N, 4] float32 (x, y, z metres, intensity)."""
-    p = Path(path)
-    try:
-        size = p.stat().st_size
-    except OSError as exc:
-        raise SourceError(p, f"cannot read scan: {exc.strerror}") from exc
-    if size == 0:
-        raise SourceError(p, "empty scan file")
-    if size % RECORD_SIZE:
-        raise SourceError(
-            p,
-            f"size {size} bytes is not a multiple of {RECORD_SIZE} "
-            "(x, y, z uint16, intensity, laser id per point)",
-        )
-    try:
-        raw = np.fromfile(p, dtype=_RAW)
-    except OSError as exc:
-        raise SourceError(p, f"cannot read scan: {exc}") from exc
+    raw = read_records(Path(path), _RAW, "x, y, z uint16, intensity, laser id")
     out = np.empty((raw.shape[0], 4), dtype=np.float32)
     for c, name in enumerate(("x", "y", "z")):
         out[:, c] = raw[name] * SCALE + OFFSET

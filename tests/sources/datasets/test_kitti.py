@@ -8,16 +8,12 @@ from typing import Any
 
 import numpy as np
 import pytest
-from mcap.reader import make_reader
-from mcap_ros2.decoder import DecoderFactory
 
 from cvtstream.errors import ConfigError, PoseFileError, SourceError
 from cvtstream.sources.datasets import IMPORTERS, ConvertResult, convert, kitti
 from cvtstream.sources.poses import matrix_to_quat, quat_to_matrix
+from tests.conftest import read_session, shared_path
 
-SHARED = Path(__file__).resolve().parents[3].parent / "shared" / "data"
-REAL_SESSION = SHARED / "real" / "kitti00_sessionA_first_pass.mcap"
-REAL_POSES = SHARED / "real" / "kitti00_gt_poses_with_times.txt"
 REAL_FRAMES = [0, 5, 15, 52, 88, 94, 95, 198, 199, 850]
 SEQ00_TR = (
     "4.276802385584e-04 -9.999672484946e-01 -8.084491683471e-03 -1.198459927713e-02 "
@@ -25,15 +21,6 @@ SEQ00_TR = (
     "9.999738645903e-01 4.859485810390e-04 -7.206933692422e-03 -2.921968648686e-01"
 )
 START_NS = 1317354000 * 10**9
-
-
-def read_session(path: Path) -> dict[str, list[tuple[int, Any]]]:
-    out: dict[str, list[tuple[int, Any]]] = {}
-    with path.open("rb") as f:
-        reader = make_reader(f, decoder_factories=[DecoderFactory()])
-        for _, ch, m, d in reader.iter_decoded_messages():
-            out.setdefault(ch.topic, []).append((m.log_time, d))
-    return out
 
 
 def pose_matrix(pose: Any) -> np.ndarray:
@@ -224,12 +211,10 @@ def test_writer_options_pass_through(tmp_path: Path) -> None:
     assert s["/lidar"][0][1].header.frame_id == "top"
 
 
-@pytest.mark.skipif(
-    not (REAL_SESSION.exists() and REAL_POSES.exists()),
-    reason=f"shared real KITTI data missing under {SHARED / 'real'}",
-)
 def test_real_kitti00_round_trip_matches_the_recorded_session(tmp_path: Path) -> None:
-    original = read_session(REAL_SESSION)
+    real_session = shared_path("data", "real", "kitti00_sessionA_first_pass.mcap")
+    real_poses = shared_path("data", "real", "kitti00_gt_poses_with_times.txt")
+    original = read_session(real_session)
     clouds = original["/velodyne_points"]
     assert len(clouds) == len(REAL_FRAMES)
     velo = tmp_path / "velodyne"
@@ -240,7 +225,7 @@ def test_real_kitti00_round_trip_matches_the_recorded_session(tmp_path: Path) ->
     calib = tmp_path / "calib.txt"
     calib.write_text(f"Tr: {SEQ00_TR}\n")
     out = tmp_path / "converted.mcap"
-    res = convert("kitti", velo, out, poses=REAL_POSES, calib=calib, start_ns=START_NS)
+    res = convert("kitti", velo, out, poses=real_poses, calib=calib, start_ns=START_NS)
     assert res == ConvertResult(out, 10, 10, 0, 0)
 
     converted = read_session(out)
@@ -258,7 +243,7 @@ def test_real_kitti00_round_trip_matches_the_recorded_session(tmp_path: Path) ->
         assert np.linalg.norm(ma[:3, 3] - mb[:3, 3]) < 1e-4
         assert rotation_angle(ma, mb) < 1e-5
     # without calib the axis-only fallback is off by the real mounting (metres after 850 frames)
-    res = convert("kitti", velo, tmp_path / "nocalib.mcap", poses=REAL_POSES, start_ns=START_NS)
+    res = convert("kitti", velo, tmp_path / "nocalib.mcap", poses=real_poses, start_ns=START_NS)
     approx = read_session(tmp_path / "nocalib.mcap")["/ground_truth/pose"]
     worst = max(
         np.linalg.norm(pose_matrix(a.pose)[:3, 3] - pose_matrix(b.pose)[:3, 3])

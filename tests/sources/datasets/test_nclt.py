@@ -8,15 +8,14 @@ from typing import Any
 
 import numpy as np
 import pytest
-from mcap.reader import make_reader
-from mcap_ros2.decoder import DecoderFactory
 
 from cvtstream.errors import ConfigError, PoseFileError, SourceError
 from cvtstream.sources.datasets import IMPORTERS, convert, nclt
 from cvtstream.sources.poses import quat_to_matrix
+from tests.conftest import read_session, shared_path
 
-SHARED = Path(__file__).resolve().parents[3].parent / "shared" / "data"
-REAL_SCAN = SHARED / "real" / "nclt" / "2012-01-15_1326652795280148.bin"
+REAL_SCAN = "2012-01-15_1326652795280148.bin"
+"""A real velodyne_sync scan under shared/data/real/nclt."""
 REAL_UTIME = 1326652795280148
 RAW = np.dtype([("x", "<u2"), ("y", "<u2"), ("z", "<u2"), ("i", "u1"), ("l", "u1")])
 
@@ -25,15 +24,6 @@ def decode_reference(data: bytes) -> np.ndarray:
     """NCLT's documented decoding (read_vel_sync.py), written independently of the importer."""
     rec = np.frombuffer(data, dtype=RAW)
     return np.stack([rec[a] * 0.005 - 100.0 for a in "xyz"], axis=1)
-
-
-def read_session(path: Path) -> dict[str, list[tuple[int, Any]]]:
-    out: dict[str, list[tuple[int, Any]]] = {}
-    with path.open("rb") as f:
-        reader = make_reader(f, decoder_factories=[DecoderFactory()])
-        for _, ch, m, d in reader.iter_decoded_messages():
-            out.setdefault(ch.topic, []).append((m.log_time, d))
-    return out
 
 
 def cloud(msg: Any) -> np.ndarray:
@@ -65,9 +55,7 @@ def write_groundtruth(path: Path, utime: int) -> None:
 
 @pytest.fixture
 def real_scan() -> bytes:
-    if not REAL_SCAN.exists():
-        pytest.skip(f"shared real NCLT scan missing: {REAL_SCAN}")
-    return REAL_SCAN.read_bytes()
+    return shared_path("data", "real", "nclt", REAL_SCAN).read_bytes()
 
 
 def test_registry_entry() -> None:
@@ -80,7 +68,7 @@ def test_real_scan_both_axes(
     tmp_path: Path, real_scan: bytes, axes: str, signs: tuple[int]
 ) -> None:
     (tmp_path / "velodyne_sync").mkdir()
-    (tmp_path / "velodyne_sync" / REAL_SCAN.name).write_bytes(real_scan)
+    (tmp_path / "velodyne_sync" / REAL_SCAN).write_bytes(real_scan)
     write_groundtruth(tmp_path / "groundtruth_2012-01-15.csv", REAL_UTIME)
     out = tmp_path / f"{axes}.mcap"
     res = convert("nclt", tmp_path, out, poses=tmp_path / "groundtruth_2012-01-15.csv", axes=axes)

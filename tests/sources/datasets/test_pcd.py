@@ -8,15 +8,13 @@ from typing import Any
 
 import numpy as np
 import pytest
-from mcap.reader import make_reader
-from mcap_ros2.decoder import DecoderFactory
 
 from cvtstream.errors import SourceError
 from cvtstream.sources.datasets import convert, pcd
 from cvtstream.sources.datasets.pcd import read_pcd, stamp_from_stem
+from tests.conftest import DATA, read_session
 
-SHARED = Path(__file__).resolve().parents[3].parent / "shared" / "data"
-NEBULA = SHARED / "real" / "nebula-pcd"
+NEBULA = DATA / "real" / "nebula-pcd"
 NEBULA_FILES = sorted(NEBULA.glob("*.pcd")) if NEBULA.is_dir() else []
 
 # x y z ring(u2) normal(3 x f8) intensity(u1) time(f8): mixed sizes, a COUNT 3 field, and
@@ -73,15 +71,6 @@ def write_ascii(path: Path, rec: np.ndarray) -> None:
             vals += [repr(float(v)) if kind == "F" else str(int(v)) for v in items]
         rows.append(" ".join(vals))
     path.write_text(header(len(rec), "ascii") + "\n".join(rows) + "\n")
-
-
-def read_session(path: Path) -> dict[str, list[tuple[int, Any]]]:
-    out: dict[str, list[tuple[int, Any]]] = {}
-    with path.open("rb") as f:
-        reader = make_reader(f, decoder_factories=[DecoderFactory()])
-        for _, ch, m, d in reader.iter_decoded_messages():
-            out.setdefault(ch.topic, []).append((m.log_time, d))
-    return out
 
 
 @pytest.mark.parametrize("writer", [write_binary, write_ascii], ids=["binary", "ascii"])
