@@ -398,3 +398,81 @@ def test_nav2_poses_through_the_project_reader() -> None:
             gaps.append(float(np.linalg.norm(result.matrix[:3, 3] - sample.matrix[:3, 3])))
     assert len(gaps) >= 130
     assert float(np.median(gaps)) < 0.05 and max(gaps) < 0.2
+
+
+def _write_big_log(path: Path, scans: int, points: int, *, summary: bool) -> None:
+    """A log of ``scans`` PointCloud2 messages with tf, written with or without a summary."""
+    from mcap.writer import IndexType, Writer
+
+    from cvtstream.sources.ros2_msgdefs import MSGDEFS
+    from cvtstream.sources.session_writer import cloud_bytes
+
+    rng = np.random.default_rng(0)
+    with path.open("wb") as f:
+        writer = Writer(
+            f,
+            chunk_size=1 << 20,
+            index_types=IndexType.ALL if summary else IndexType.NONE,
+            repeat_channels=summary,
+            repeat_schemas=summary,
+            use_statistics=summary,
+            use_summary_offsets=summary,
+        )
+        writer.start(profile="ros2")
+        cloud_schema = writer.register_schema(
+            "sensor_msgs/msg/PointCloud2",
+            "ros2msg",
+            MSGDEFS["sensor_msgs/msg/PointCloud2"].encode(),
+        )
+        channel = writer.register_channel("/points", "cdr", cloud_schema)
+        from mcap_ros2._dynamic import serialize_dynamic
+
+        encode = serialize_dynamic(
+            "sensor_msgs/msg/PointCloud2", MSGDEFS["sensor_msgs/msg/PointCloud2"]
+        )["sensor_msgs/msg/PointCloud2"]
+        base = rng.normal(size=(points, 4)).astype(np.float32) * 20
+        for i in range(scans):
+            data, n = cloud_bytes(base + np.float32(i * 0.01))
+            body = encode(
+                {
+                    "header": {"stamp": {"sec": i, "nanosec": 0}, "frame_id": "lidar"},
+                    "height": 1,
+                    "width": n,
+                    "fields": [
+                        {"name": c, "offset": 4 * k, "datatype": 7, "count": 1}
+                        for k, c in enumerate(("x", "y", "z", "intensity"))
+                    ],
+                    "is_bigendian": False,
+                    "point_step": 16,
+                    "row_step": 16 * n,
+                    "data": data,
+                    "is_dense": True,
+                }
+            )
+            writer.add_message(channel, log_time=i * 10**9, data=body, publish_time=i * 10**9)
+        writer.finish()
+
+
+@pytest.mark.parametrize("summary", [True, False], ids=["indexed", "no-summary"])
+def test_reading_holds_a_bounded_amount_of_memory(tmp_path: Path, summary: bool) -> None:
+    """150 clouds of 1 MB each stream through while Python holds a few MB at a time."""
+    import tracemalloc
+
+    path = tmp_path / "big.mcap"
+    _write_big_log(path, scans=150, points=64_000, summary=summary)
+    tracemalloc.start()
+    try:
+        reader = read_scans(path)
+        count = 0
+        for scan in reader:
+            count += 1
+            assert scan.num_points == 64_000
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert count == 150
+    assert reader.report.logs[0].mode == ("indexed" if summary else "stream")
+    log_bytes = path.stat().st_size
+    assert log_bytes > 100e6
+    # The pending queue (16 scans without poses at most) plus one chunk: far from the log.
+    assert peak < 30e6, f"peak traced memory {peak / 1e6:.1f} MB for a {log_bytes / 1e6:.0f} MB log"
