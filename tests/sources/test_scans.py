@@ -476,3 +476,86 @@ def test_reading_holds_a_bounded_amount_of_memory(tmp_path: Path, summary: bool)
     assert log_bytes > 100e6
     # The pending queue (16 scans without poses at most) plus one chunk: far from the log.
     assert peak < 30e6, f"peak traced memory {peak / 1e6:.1f} MB for a {log_bytes / 1e6:.0f} MB log"
+
+
+def _header(t_ns: int, frame: str) -> dict[str, Any]:
+    return {"stamp": {"sec": t_ns // 10**9, "nanosec": t_ns % 10**9}, "frame_id": frame}
+
+
+def test_odometry_composed_with_static_extrinsics(tmp_path: Path) -> None:
+    """No tf tree reaches the cloud's frame except through /odom's child: odom then tf_static."""
+    path = tmp_path / "odom.mcap"
+    pts = np.ones((5, 3), np.float32)
+    lever = {
+        "header": _header(0, "base_link"),
+        "child_frame_id": "lidar",
+        "transform": {
+            "translation": {"x": 1.0, "y": 0.0, "z": 2.0},
+            "rotation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
+        },
+    }
+    with SessionWriter(path, lidar_topic="/points", frame_id="lidar") as writer:
+        writer.write_message("/tf_static", "tf2_msgs/msg/TFMessage", {"transforms": [lever]}, 0)
+        for i in range(5):
+            t = i * 10**9
+            odom = {
+                "header": _header(t, "odom"),
+                "child_frame_id": "base_link",
+                "pose": {
+                    "pose": {
+                        "position": {"x": float(i), "y": 0.0, "z": 0.0},
+                        "orientation": {
+                            "x": 0.0,
+                            "y": 0.0,
+                            "z": float(np.sin(i * 0.05)),
+                            "w": float(np.cos(i * 0.05)),
+                        },
+                    },
+                    "covariance": [0.0] * 36,
+                },
+                "twist": {
+                    "twist": {
+                        "linear": {"x": 0.0, "y": 0.0, "z": 0.0},
+                        "angular": {"x": 0.0, "y": 0.0, "z": 0.0},
+                    },
+                    "covariance": [0.0] * 36,
+                },
+            }
+            writer.write_message("/odom", "nav_msgs/msg/Odometry", odom, t)
+            writer.write_scan(t, pts)
+    scans = list(read_scans(path, poses="topic:/odom"))
+    assert len(scans) == 5
+    for i, scan in enumerate(scans):
+        assert scan.pose is not None
+        yaw = i * 0.1
+        expected = np.array([i + np.cos(yaw) * 1.0, np.sin(yaw) * 1.0, 2.0])
+        np.testing.assert_allclose(scan.pose[:3, 3], expected, atol=1e-9)
+
+
+def test_navsatfix_gives_metres_east_north_up(tmp_path: Path) -> None:
+    path = tmp_path / "gps.mcap"
+    pts = np.ones((5, 3), np.float32)
+    lat0, lon0 = 48.0, 11.0
+    with SessionWriter(path, lidar_topic="/points", frame_id="lidar") as writer:
+        for i in range(4):
+            t = i * 10**9
+            fix = {
+                "header": _header(t, "gps"),
+                "status": {"status": 0, "service": 1},
+                "latitude": lat0 + i * 1e-5,  # about 1.11 m north per step
+                "longitude": lon0,
+                "altitude": 500.0,
+                "position_covariance": [0.0] * 9,
+                "position_covariance_type": 0,
+            }
+            writer.write_message("/gps/fix", "sensor_msgs/msg/NavSatFix", fix, t)
+            writer.write_scan(t + 500_000_000, pts)
+    reader = read_scans(path)
+    scans = list(reader)
+    assert len(scans) == 4
+    for i, scan in enumerate(scans[:3]):
+        assert scan.pose is not None and scan.pose_source == "navsatfix:/gps/fix"
+        north = (i + 0.5) * 1e-5 * np.pi / 180 * 6_366_000  # metres per degree of latitude
+        np.testing.assert_allclose(scan.pose[:3, 3], [0.0, north, 0.0], atol=0.02)
+        np.testing.assert_allclose(scan.pose[:3, :3], np.eye(3))
+    assert scans[3].pose is None  # after the last fix
