@@ -15,10 +15,9 @@ from typing import Annotated, Any
 
 import typer
 from rich.console import Console
-from rich.logging import RichHandler
 from rich.table import Table
 
-from cvtstream.errors import CvtstreamError
+from cvtstream.errors import ConfigError, CvtstreamError, InvalidArgumentError
 
 app = typer.Typer(
     name="cvtstream",
@@ -32,12 +31,18 @@ console = Console(width=None if sys.stdout.isatty() else 160)
 err_console = Console(stderr=True, soft_wrap=True)
 
 
+class _OneLine(logging.Formatter):
+    """``warning: FILE: what is wrong`` on one line: greppable, never wrapped."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        return f"{record.levelname.lower()}: {record.getMessage()}"
+
+
 def _setup_logging(verbose: bool) -> None:
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(_OneLine())
     logging.basicConfig(
-        level=logging.INFO if verbose else logging.WARNING,
-        format="%(message)s",
-        handlers=[RichHandler(console=err_console, show_time=False, show_path=False)],
-        force=True,
+        level=logging.INFO if verbose else logging.WARNING, handlers=[handler], force=True
     )
 
 
@@ -190,9 +195,7 @@ def _print_read_report(report: Any) -> None:
             str(r.nonfinite_points),
             damage,
         )
-    console.print(summary)
-    for missing in report.missing:
-        console.print(f"[red]error:[/] {missing}")
+    console.print(summary)  # missing paths were already logged, one line each
 
 
 class DatasetKind(str, Enum):
@@ -276,9 +279,12 @@ def demo(
 
 
 def main() -> None:
-    """Console entry point: library errors become one line and exit code 2 (usage) or 1."""
+    """Console entry point: library errors become one line; exit 2 for usage, 1 for inputs."""
     try:
         app()
+    except (ConfigError, InvalidArgumentError) as exc:
+        err_console.print(f"[red]error:[/] {exc}")
+        sys.exit(2)
     except CvtstreamError as exc:
         err_console.print(f"[red]error:[/] {exc}")
         sys.exit(1)
