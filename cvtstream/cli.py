@@ -114,7 +114,10 @@ def _print_inspection(info: Any) -> None:
     if info.pose_topics:
         poses = Table("pose topic", "schema", "messages", "frames", box=None, pad_edge=False)
         for p in info.pose_topics:
-            poses.add_row(p.topic, p.schema, str(p.count), ", ".join(p.frames))
+            frames = ", ".join(p.frames[:8])
+            if len(p.frames) > 8:
+                frames += f", ... (+{len(p.frames) - 8} more; --json lists all)"
+            poses.add_row(p.topic, p.schema, str(p.count), frames)
         console.print(poses)
     else:
         console.print("no pose sources")

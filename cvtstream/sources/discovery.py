@@ -45,30 +45,28 @@ def _split_index(path: Path) -> tuple[str, int]:
 def expand_paths(paths: Iterable[str | Path]) -> tuple[list[LogFile], list[SourceError]]:
     """Logs named by files, folders (searched recursively for ``*.mcap``) and globs.
 
-    Returns the logs in a stable order (split-bag parts by index) and one error per path that
-    names nothing, so a caller can report it and go on with the rest.
+    Returns the logs in a stable order and one error per path that names nothing, so a caller
+    can report it and go on with the rest.
     """
     found: list[Path] = []
     problems: list[SourceError] = []
     for raw in [paths] if isinstance(paths, str | Path) else paths:
         text = str(raw)
         if _GLOB_CHARS.search(text) and not Path(text).exists():
-            matches = sorted(Path(m) for m in glob.glob(text, recursive=True))
-            files = [m for m in matches if m.is_file()]
+            files = [Path(m) for m in glob.glob(text, recursive=True) if Path(m).is_file()]
             if not files:
                 problems.append(SourceError(text, "pattern matches no file"))
-            found.extend(files)
-            continue
-        path = Path(text)
-        if path.is_dir():
-            files = sorted(p for p in path.rglob("*.mcap") if p.is_file())
+        elif Path(text).is_dir():
+            files = [p for p in Path(text).rglob("*.mcap") if p.is_file()]
             if not files:
-                problems.append(SourceError(path, "folder holds no .mcap file"))
-            found.extend(files)
-        elif path.exists():
-            found.append(path)
+                problems.append(SourceError(text, "folder holds no .mcap file"))
+        elif Path(text).exists():
+            files = [Path(text)]
         else:
-            problems.append(SourceError(path, "no such file or folder"))
+            problems.append(SourceError(text, "no such file or folder"))
+            files = []
+        # Arguments keep the caller's order; what one argument expands to is sorted, with
+        # split-bag parts in index order (drive_2 before drive_10).
+        found.extend(sorted(files, key=_split_index))
     unique = list(dict.fromkeys(found))
-    unique.sort(key=_split_index)
     return [LogFile(p, session_name(p)) for p in unique], problems

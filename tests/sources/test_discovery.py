@@ -63,3 +63,10 @@ def test_rosbag2_folder_with_metadata_is_one_session(tmp_path: Path) -> None:
 def test_plain_file_session_is_its_stem(tmp_path: Path) -> None:
     assert session_name(tmp_path / "logs" / "run_7.mcap") == "run_7"
     assert session_name(tmp_path / "kitti00_sessionA.mcap") == "kitti00_sessionA"
+
+
+def test_arguments_keep_their_order(tmp_path: Path) -> None:
+    b = _touch(tmp_path / "b.mcap")
+    a = _touch(tmp_path / "a.mcap")
+    logs, _ = expand_paths([b, a])
+    assert [log.path for log in logs] == [b, a]
