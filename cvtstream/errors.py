@@ -47,3 +47,19 @@ class PointCloudLayoutError(MessageDecodeError):
 
 class PoseFileError(SourceError):
     """An external pose file cannot be parsed."""
+
+
+class ModelError(CvtstreamError):
+    """A model cannot be built or run as asked (unknown precision, wrong input shape)."""
+
+
+class CheckpointError(ModelError):
+    """A weights file is missing, damaged, unsafe or does not fit the model.
+
+    The message names the file and, for a mismatch, the keys that differ.
+    """
+
+    def __init__(self, path: object, reason: str) -> None:
+        self.path = str(path)
+        self.reason = reason
+        super().__init__(f"{self.path}: {reason}")
