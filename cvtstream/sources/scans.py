@@ -108,6 +108,16 @@ class _Cloud:
     points: np.ndarray
 
 
+def _has_pose_channel(mcap: McapLog) -> bool:
+    summary = mcap.summary
+    assert summary is not None
+    return any(
+        summary.schemas[c.schema_id].name in POSE_SCHEMAS
+        for c in summary.channels.values()
+        if c.schema_id in summary.schemas
+    )
+
+
 class _LogScans:
     """Reads one log, yielding scans; fills its :class:`LogReport` as it goes."""
 
@@ -135,6 +145,7 @@ class _LogScans:
             else None
         )
         self.max_pending = max_pending
+        self.no_pose_reason = "poses not requested"
         self.pending: deque[_Cloud] = deque()
         self.seq: Counter[str] = Counter()
 
@@ -151,6 +162,10 @@ class _LogScans:
             log.error(str(exc))
             return
         self.report.mode = mcap.mode
+        if self.tracker is not None and mcap.mode == "indexed" and not _has_pose_channel(mcap):
+            # The index says no pose will ever come: do not hold scans back waiting for one.
+            self.tracker = None
+            self.no_pose_reason = "log has no pose source"
         decoder = MessageDecoder()
         margin = POSE_MARGIN_NS if self.tracker is not None else 0
         start = None if self.start_ns is None else self.start_ns - margin
@@ -221,7 +236,7 @@ class _LogScans:
                 return True, None, "outside the pose file's time span"
             return True, pose, f"file:{pf.path}"
         if self.tracker is None:
-            return True, None, "poses not requested"
+            return True, None, self.no_pose_reason
         result = self.tracker.lookup(cloud.frame_id, cloud.stamp_ns, final=final)
         if result.status is LookupStatus.WAIT:
             return False, None, None

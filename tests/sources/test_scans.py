@@ -559,3 +559,13 @@ def test_navsatfix_gives_metres_east_north_up(tmp_path: Path) -> None:
         np.testing.assert_allclose(scan.pose[:3, 3], [0.0, north, 0.0], atol=0.02)
         np.testing.assert_allclose(scan.pose[:3, :3], np.eye(3))
     assert scans[3].pose is None  # after the last fix
+
+
+def test_indexed_log_without_poses_is_not_held_back(tmp_path: Path) -> None:
+    path = tmp_path / "nopose.mcap"
+    _write_big_log(path, scans=5, points=100, summary=True)
+    reader = read_scans(path)
+    first = next(reader)
+    assert first.pose is None and first.seq == 0
+    assert len(list(reader)) == 4
+    assert reader.report.logs[0].without_pose == {"log has no pose source": 5}
