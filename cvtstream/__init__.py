@@ -18,6 +18,13 @@ _EXPORTS = {
     "inspect_log": "cvtstream.sources.inspection",
     "McapLog": "cvtstream.sources.mcap_log",
     "read_pose_file": "cvtstream.sources.pose_files",
+    "ProjectionConfig": "cvtstream.projection",
+    "preset": "cvtstream.projection",
+    "project": "cvtstream.projection",
+    "project_batch": "cvtstream.projection",
+    "scan_context": "cvtstream.projection",
+    "load_model": "cvtstream.models.embedder",
+    "ScanContextModel": "cvtstream.models.scancontext",
     "CvtstreamError": "cvtstream.errors",
     "SourceError": "cvtstream.errors",
     "ConfigError": "cvtstream.errors",
@@ -25,6 +32,9 @@ _EXPORTS = {
 
 if TYPE_CHECKING:
     from cvtstream.errors import ConfigError, CvtstreamError, SourceError
+    from cvtstream.models.embedder import load_model
+    from cvtstream.models.scancontext import ScanContextModel
+    from cvtstream.projection import ProjectionConfig, preset, project, project_batch, scan_context
     from cvtstream.sources.inspection import inspect_log
     from cvtstream.sources.mcap_log import McapLog
     from cvtstream.sources.pose_files import read_pose_file
@@ -42,10 +52,17 @@ __all__ = [
     "ConfigError",
     "CvtstreamError",
     "McapLog",
+    "ProjectionConfig",
     "Scan",
+    "ScanContextModel",
     "ScanReader",
     "SourceError",
     "inspect_log",
+    "load_model",
+    "preset",
+    "project",
+    "project_batch",
     "read_pose_file",
     "read_scans",
+    "scan_context",
 ]

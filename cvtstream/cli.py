@@ -234,14 +234,51 @@ def convert(
     raise typer.Exit(1 if result.skipped else 0)
 
 
+class ExportFormat(str, Enum):
+    torchscript = "torchscript"
+    onnx = "onnx"
+
+
+@app.command()
+def export(
+    out: Annotated[Path, typer.Argument(help="File to write (.pt for TorchScript, .onnx).")],
+    weights: Annotated[
+        Path | None, typer.Option(help="CVTNet checkpoint (*.pth.tar); none: random weights.")
+    ] = None,
+    fmt: Annotated[ExportFormat, typer.Option("--format", help="Output format.")] = (
+        ExportFormat.torchscript
+    ),
+    batch: Annotated[
+        int | None, typer.Option(help="Fixed batch size (ONNX); default: dynamic.")
+    ] = None,
+) -> None:
+    """Export CVTNet for C++ / ROS deployment, checked against the eager model."""
+    from cvtstream.models.export import export_model
+
+    path = export_model(weights, fmt.value, out, batch=batch)
+    console.print(f"wrote {path} ({fmt.value}, {path.stat().st_size / 1e6:.1f} MB)")
+
+
 @app.command()
 def demo(
     out: Annotated[Path, typer.Option(help="Folder for the demo fleet and its outputs.")] = Path(
         "demo-output"
     ),
+    weights: Annotated[
+        Path | None, typer.Option(help="CVTNet checkpoint; none: random weights (labelled).")
+    ] = None,
+    precision: Annotated[str, typer.Option(help="auto | fp32 | bf16")] = "auto",
 ) -> None:
-    """Write the built-in demo fleet, inspect it and decode every scan with its pose."""
-    from cvtstream.demo import write_demo_fleet
+    """Write the demo fleet, inspect it, decode every scan, project it and embed it."""
+    import time
+
+    import numpy as np
+
+    from cvtstream.atomic import atomic_file, write_text_atomic
+    from cvtstream.demo import DEMO_PRESET, write_demo_fleet
+    from cvtstream.models.embedder import load_model
+    from cvtstream.models.scancontext import ScanContextModel
+    from cvtstream.projection import project_batch, scan_context
     from cvtstream.sources.inspection import inspect_log
     from cvtstream.sources.scans import read_scans
 
@@ -254,30 +291,54 @@ def demo(
     for info in inspections:
         _print_inspection(info)
     reader = read_scans(fleet)
-    rows = []
-    for scan in reader:
-        xyz = scan.pose[:3, 3].tolist() if scan.pose is not None else None
-        rows.append(
-            {
-                "session": scan.session,
-                "topic": scan.topic,
-                "seq": scan.seq,
-                "stamp_ns": scan.stamp_ns,
-                "num_points": scan.num_points,
-                "position": xyz,
-            }
-        )
+    scans = list(reader)  # 80 small scans: the demo keeps them to time each stage apart
     console.rule("[bold]scans")
     _print_read_report(reader.report)
+
+    model = load_model(weights, precision=precision)
+    clock = time.perf_counter()
+    images = project_batch([s.points for s in scans], DEMO_PRESET)
+    projected = time.perf_counter()
+    cvtnet = np.concatenate([model.embed(images[i : i + 16]) for i in range(0, len(images), 16)])
+    embedded = time.perf_counter()
+    context = ScanContextModel().embed(np.stack([scan_context(s.points) for s in scans]))
+    n = len(scans)
+    label = "random weights: descriptors are meaningless" if model.random_init else str(weights)
+    console.print(
+        f"projection ({DEMO_PRESET}): {1e3 * (projected - clock) / n:.1f} ms/scan; "
+        f"CVTNet ({model.precision}, {label}): {1e3 * (embedded - projected) / n:.1f} ms/scan"
+    )
+
+    rows = [
+        {
+            "session": s.session,
+            "topic": s.topic,
+            "seq": s.seq,
+            "stamp_ns": s.stamp_ns,
+            "num_points": s.num_points,
+            "position": s.pose[:3, 3].tolist() if s.pose is not None else None,
+        }
+        for s in scans
+    ]
     report_path = out / "inspect.json"
     scans_path = out / "scans.jsonl"
-    from cvtstream.atomic import write_text_atomic
-
+    descriptors_path = out / "descriptors.npz"
     write_text_atomic(report_path, json.dumps([i.to_dict() for i in inspections], indent=1))
     write_text_atomic(scans_path, "".join(json.dumps(r) + "\n" for r in rows))
+    with atomic_file(descriptors_path) as f:
+        np.savez(
+            f,
+            session=np.array([s.session for s in scans]),
+            seq=np.array([s.seq for s in scans]),
+            cvtnet=cvtnet,
+            scancontext=context,
+            metadata=json.dumps(model.metadata, default=str),
+        )
     console.print(
-        f"\n[bold green]demo done:[/] {len(rows)} scans decoded from {len(logs)} logs.\n"
-        f"  logs:       {fleet}/\n  inspection: {report_path}\n  scans:      {scans_path}"
+        f"\n[bold green]demo done:[/] {n} scans from {len(logs)} logs decoded, projected and "
+        f"embedded.\n  logs:        {fleet}/\n  inspection:  {report_path}\n"
+        f"  scans:       {scans_path}\n  descriptors: {descriptors_path} "
+        f"(CVTNet {cvtnet.shape[1]}-d, Scan Context {context.shape[1]}-d)"
     )
 
 

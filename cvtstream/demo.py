@@ -12,6 +12,8 @@ import numpy as np
 
 from cvtstream.sources.session_writer import SessionWriter
 
+#: The demo sensor is a VLP-16 (16 beams, +-15 degrees): its projection preset.
+DEMO_PRESET = "vlp16"
 _BEAMS = np.deg2rad(np.linspace(-15.0, 15.0, 16))
 _AZIMUTHS = np.deg2rad(np.arange(0.0, 360.0, 0.4))
 _SENSOR_HEIGHT = 1.8

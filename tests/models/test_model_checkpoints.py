@@ -1,0 +1,153 @@
+"""Weights files: every layout users have, strict fit with readable errors, safe loading."""
+
+from __future__ import annotations
+
+import os
+import pickle
+from pathlib import Path
+
+import pytest
+import torch
+
+from cvtstream.errors import CheckpointError, ModelError
+from cvtstream.models.checkpoints import (
+    load_weights,
+    read_checkpoint,
+    save_checkpoint,
+)
+from cvtstream.models.cvtnet import CVTNet, prepare_for_inference
+
+
+@pytest.fixture(scope="module")
+def reference_state(reference_weights: Path) -> dict[str, torch.Tensor]:
+    state: dict[str, torch.Tensor] = torch.load(
+        reference_weights, map_location="cpu", weights_only=True
+    )["state_dict"]
+    return state
+
+
+def _same_weights(model: CVTNet, state: dict[str, torch.Tensor]) -> bool:
+    return all(torch.equal(model.state_dict()[k], v) for k, v in state.items())
+
+
+def test_reference_file_without_optimizer_loads(
+    reference_weights: Path, reference_state: dict[str, torch.Tensor]
+) -> None:
+    ckpt = read_checkpoint(reference_weights)
+    assert ckpt.epoch == 0 and ckpt.bev_head == "released" and ckpt.input_height == 32
+    assert ckpt.released_format and len(ckpt.sha256) == 64
+    assert _same_weights(load_weights(CVTNet(), ckpt), reference_state)
+
+
+@pytest.mark.parametrize("layout", ["released", "bare", "dataparallel"])
+def test_other_layouts_load(
+    layout: str, tmp_path: Path, reference_state: dict[str, torch.Tensor]
+) -> None:
+    if layout == "released":  # what the authors' train script writes
+        optimizer = torch.optim.Adam(torch.nn.Linear(2, 2).parameters())
+        payload: object = {
+            "epoch": 7,
+            "state_dict": reference_state,
+            "optimizer": optimizer.state_dict(),
+        }
+    elif layout == "bare":
+        payload = reference_state
+    else:
+        payload = {"state_dict": {f"module.{k}": v for k, v in reference_state.items()}}
+    path = tmp_path / "w.pth.tar"
+    torch.save(payload, path)
+    ckpt = read_checkpoint(path)
+    assert _same_weights(load_weights(CVTNet(), ckpt), reference_state)
+    assert ckpt.epoch == (7 if layout == "released" else None)
+
+
+def test_wrong_keys_and_shapes_are_named(
+    tmp_path: Path, reference_state: dict[str, torch.Tensor]
+) -> None:
+    state = dict(reference_state)
+    for key in list(state)[:7]:
+        del state[key]
+    state["extra.weight"] = torch.zeros(3)
+    state["attn1.out.bias"] = torch.zeros(7)
+    path = tmp_path / "wrong.pth.tar"
+    torch.save({"epoch": 0, "state_dict": state}, path)
+    with pytest.raises(CheckpointError) as info:
+        load_weights(CVTNet(), read_checkpoint(path))
+    message = str(info.value)
+    assert message.startswith(f"{path}: ")
+    assert "7 missing keys: featureExtracter_RI.conv1.weight" in message
+    assert "(+2 more)" in message
+    assert "1 unexpected keys: extra.weight" in message
+    assert "1 shape mismatches: attn1.out.bias (file [7], model [256])" in message
+
+
+def test_truncated_file_is_a_checkpoint_error(tmp_path: Path, reference_weights: Path) -> None:
+    path = tmp_path / "cut.pth.tar"
+    path.write_bytes(reference_weights.read_bytes()[:1_000_000])
+    with pytest.raises(CheckpointError, match="truncated"):
+        read_checkpoint(path)
+
+
+@pytest.mark.parametrize("content", [b"", b"hello, not a checkpoint\n", b"\x80\x04K\x01."])
+def test_non_checkpoints_are_refused(tmp_path: Path, content: bytes) -> None:
+    path = tmp_path / "x.pth.tar"
+    path.write_bytes(content)
+    with pytest.raises(CheckpointError) as info:
+        read_checkpoint(path)
+    assert str(info.value).startswith(str(path))
+
+
+def test_missing_file_and_directory(tmp_path: Path) -> None:
+    with pytest.raises(CheckpointError, match="no such file"):
+        read_checkpoint(tmp_path / "absent.pth.tar")
+    with pytest.raises(CheckpointError, match="directory"):
+        read_checkpoint(tmp_path)
+
+
+class _Payload:
+    """Unpickling this runs code (os.system here would be the attack)."""
+
+    def __reduce__(self) -> tuple[object, tuple[()]]:
+        return (os.getcwd, ())  # harmless, but still code the loader must not run
+
+
+def test_pickled_code_is_never_run(tmp_path: Path) -> None:
+    path = tmp_path / "evil.pth.tar"
+    torch.save({"state_dict": {}, "extra": _Payload()}, path)
+    with pytest.raises(CheckpointError, match="weights_only=True"):
+        read_checkpoint(path)
+    path.write_bytes(pickle.dumps({"state_dict": _Payload()}))
+    with pytest.raises(CheckpointError):
+        read_checkpoint(path)
+
+
+def test_save_round_trip_records_the_bev_head(
+    tmp_path: Path, reference_state: dict[str, torch.Tensor]
+) -> None:
+    model = CVTNet(bev_head="corrected")
+    model.load_state_dict(reference_state)
+    path = save_checkpoint(model, tmp_path / "sub" / "mine.pth.tar", epoch=3)
+    raw = torch.load(path, map_location="cpu", weights_only=True)
+    assert set(raw) == {"epoch", "state_dict", "optimizer", "cvtstream"}
+    assert raw["cvtstream"]["bev_head"] == "corrected" and raw["cvtstream"]["input_height"] == 32
+    assert list(raw["state_dict"]) == list(reference_state)
+    ckpt = read_checkpoint(path)
+    assert ckpt.bev_head == "corrected" and ckpt.epoch == 3 and not ckpt.released_format
+    assert _same_weights(load_weights(CVTNet(bev_head="corrected"), ckpt), reference_state)
+    assert not list(path.parent.glob(".*.tmp"))  # the atomic writer left nothing behind
+
+
+def test_bf16_prepared_model_is_not_saved(tmp_path: Path) -> None:
+    model = prepare_for_inference(CVTNet(), torch.bfloat16)
+    with pytest.raises(ModelError, match="fp32"):
+        save_checkpoint(model, tmp_path / "x.pth.tar")
+    assert not (tmp_path / "x.pth.tar").exists()
+
+
+def test_64_row_checkpoint_is_recognised(tmp_path: Path) -> None:
+    path = save_checkpoint(CVTNet(input_height=64), tmp_path / "kitti.pth.tar")
+    ckpt = read_checkpoint(path)
+    assert ckpt.input_height == 64
+    with pytest.raises(CheckpointError, match=r"unexpected keys: featureExtracter_RI\.conv0"):
+        # a 32-row model does not take 64-row weights (conv0 is extra, conv1 differs)
+        load_weights(CVTNet(), ckpt)
