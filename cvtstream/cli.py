@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import logging
 import sys
+import warnings
 from enum import Enum
 from pathlib import Path
 from typing import Annotated, Any
@@ -44,6 +45,11 @@ def _setup_logging(verbose: bool) -> None:
     logging.basicConfig(
         level=logging.INFO if verbose else logging.WARNING, handlers=[handler], force=True
     )
+
+    def show(message: Warning | str, *_: object, **__: object) -> None:
+        logging.getLogger("cvtstream").warning(str(message))
+
+    warnings.showwarning = show  # library warnings print as the same one-liners
 
 
 @app.callback()

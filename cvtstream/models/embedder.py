@@ -11,7 +11,6 @@ descriptors have cosine >= 0.99993 to fp32 ones.
 
 from __future__ import annotations
 
-import logging
 import warnings
 from pathlib import Path
 from typing import Any, Literal, cast
@@ -32,8 +31,6 @@ from cvtstream.models.cvtnet import (
     CVTNet,
     prepare_for_inference,
 )
-
-log = logging.getLogger(__name__)
 
 Precision = Literal["fp32", "bf16"]
 PRECISIONS = ("auto", "fp32", "bf16")
@@ -83,7 +80,6 @@ def build_network(
             f"{RANDOM_SEED}): its descriptors mean nothing for place recognition; pass weights=..."
         )
         warnings.warn(message, UserWarning, stacklevel=3)
-        log.warning(message)
         head = bev_head or "released"
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(RANDOM_SEED)
