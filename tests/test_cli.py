@@ -90,6 +90,13 @@ def test_demo_writes_and_reads_its_fleet(tmp_path: Path) -> None:
     assert all(r["position"] is not None and r["num_points"] > 5000 for r in rows)
     inspected = json.loads((out / "inspect.json").read_text())
     assert sorted(Path(i["path"]).name for i in inspected) == ["drive_back.mcap", "drive_out.mcap"]
+    import numpy as np
+
+    with np.load(out / "descriptors.npz") as d:
+        assert d["cvtnet"].shape == (80, 768) and d["scancontext"].shape == (80, 1200)
+        np.testing.assert_allclose(np.linalg.norm(d["cvtnet"], axis=1), np.sqrt(3), rtol=1e-3)
+        assert json.loads(str(d["metadata"]))["random_init"] is True
+    assert "random weights" in result.stdout
     # A second run reuses the fleet and gives the same answer.
     again = _run("demo", "--out", out)
     assert again.returncode == 0 and "writing the demo fleet" not in again.stdout
@@ -127,3 +134,23 @@ def test_convert_reports_a_missing_folder_in_one_line(tmp_path: Path) -> None:
     lines = [line for line in result.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and "nope" in lines[0] and "error" in lines[0]
     assert not (tmp_path / "x.mcap").exists()
+
+
+def test_export_torchscript_runs_like_the_eager_model(tmp_path: Path) -> None:
+    import numpy as np
+    import torch
+
+    from cvtstream.models import load_model
+
+    out = tmp_path / "cvtnet.pt"
+    result = _run("export", out, "--format", "torchscript")
+    assert result.returncode == 0, result.stderr
+    assert "RANDOMLY INITIALISED" in result.stderr  # no weights: said loudly, once
+    assert result.stderr.count("RANDOMLY INITIALISED") == 1
+    images = np.random.default_rng(0).uniform(0, 30, (2, 10, 32, 900)).astype(np.float32)
+    scripted = torch.jit.load(str(out))
+    with torch.inference_mode():
+        got = scripted(torch.from_numpy(images)).numpy()
+    want = load_model(None, precision="fp32").embed(images)
+    assert got.shape == (2, 768)
+    np.testing.assert_allclose(got, want, atol=1e-4)
