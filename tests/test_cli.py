@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import pytest
@@ -148,9 +149,13 @@ def test_export_torchscript_runs_like_the_eager_model(tmp_path: Path) -> None:
     assert "RANDOMLY INITIALISED" in result.stderr  # no weights: said loudly, once
     assert result.stderr.count("RANDOMLY INITIALISED") == 1
     images = np.random.default_rng(0).uniform(0, 30, (2, 10, 32, 900)).astype(np.float32)
-    scripted = torch.jit.load(str(out))
+    with warnings.catch_warnings():  # TorchScript is deprecated upstream, still what C++ loads
+        warnings.simplefilter("ignore", DeprecationWarning)
+        scripted = torch.jit.load(str(out))
     with torch.inference_mode():
         got = scripted(torch.from_numpy(images)).numpy()
-    want = load_model(None, precision="fp32").embed(images)
+    with pytest.warns(UserWarning, match="RANDOMLY INITIALISED"):
+        model = load_model(None, precision="fp32")
+    want = model.embed(images)
     assert got.shape == (2, 768)
     np.testing.assert_allclose(got, want, atol=1e-4)
