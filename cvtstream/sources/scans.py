@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 from collections import Counter, deque
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -98,16 +98,6 @@ class ReadReport:
         return self.missing + [f"{r.path}: {r.error}" for r in self.logs if r.error]
 
 
-@dataclass
-class _Cloud:
-    topic: str
-    seq: int
-    stamp_ns: int
-    log_time_ns: int
-    frame_id: str
-    points: np.ndarray
-
-
 def _has_pose_channel(mcap: McapLog) -> bool:
     summary = mcap.summary
     assert summary is not None
@@ -146,7 +136,7 @@ class _LogScans:
         )
         self.max_pending = max_pending
         self.no_pose_reason = "poses not requested"
-        self.pending: deque[_Cloud] = deque()
+        self.pending: deque[Scan] = deque()  # decoded, waiting for their pose
         self.seq: Counter[str] = Counter()
 
     def _where(self, msg: LogMessage, seq: int | None = None) -> str:
@@ -210,7 +200,19 @@ class _LogScans:
             self.report.problem("bad point cloud", f"{self._where(msg, seq)}: {exc}")
             return
         self.report.nonfinite_points += decoded.dropped_nonfinite
-        self.pending.append(_Cloud(msg.topic, seq, stamp, msg.log_time, frame_id, decoded.points))
+        self.pending.append(
+            Scan(
+                session=self.logfile.session,
+                log=str(self.logfile.path),
+                topic=msg.topic,
+                seq=seq,
+                stamp_ns=stamp,
+                log_time_ns=msg.log_time,
+                frame_id=frame_id,
+                points=decoded.points,
+                pose=None,
+            )
+        )
 
     def _on_pose(self, msg: LogMessage, schema: str, decoder: MessageDecoder) -> None:
         assert self.tracker is not None
@@ -222,7 +224,7 @@ class _LogScans:
         for sample in samples:
             self.tracker.add(sample)
 
-    def _pose_for(self, cloud: _Cloud, final: bool) -> tuple[bool, np.ndarray | None, str | None]:
+    def _pose_for(self, cloud: Scan, final: bool) -> tuple[bool, np.ndarray | None, str | None]:
         """(ready, pose, source or reason). Not ready means: wait for more pose messages."""
         if self.pose_file is not None:
             pf = self.pose_file
@@ -257,18 +259,7 @@ class _LogScans:
             else:
                 self.report.pose_sources[note or "?"] += 1
             self.report.scans += 1
-            yield Scan(
-                session=self.logfile.session,
-                log=str(self.logfile.path),
-                topic=cloud.topic,
-                seq=cloud.seq,
-                stamp_ns=cloud.stamp_ns,
-                log_time_ns=cloud.log_time_ns,
-                frame_id=cloud.frame_id,
-                points=cloud.points,
-                pose=pose,
-                pose_source=note if pose is not None else None,
-            )
+            yield cloud if pose is None else replace(cloud, pose=pose, pose_source=note)
         if self.tracker is not None and self.pending:
             self.tracker.prune(min(c.stamp_ns for c in self.pending) - POSE_MARGIN_NS)
 
