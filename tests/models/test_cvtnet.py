@@ -162,3 +162,19 @@ def test_the_last_two_rows_never_reach_the_output(reference_io: dict[str, Any]) 
         assert torch.equal(stack(changed), full)
     assert full.shape == cropped.shape == (1, 128, 1, 900)
     torch.testing.assert_close(cropped, full, rtol=1e-5, atol=1e-6)  # other GEMM blocking
+
+
+@pytest.mark.parametrize("head", ["released", "corrected"])
+def test_the_network_trains_and_only_the_corrected_head_uses_net_vlad_bev(head: str) -> None:
+    torch.manual_seed(0)
+    net = CVTNet(bev_head=head)
+    net.train()
+    out = net(torch.rand(2, 10, 32, 900) * 30)
+    out.sum().backward()
+    bev_grad = net.net_vlad_bev.cluster_weights.grad
+    assert net.net_vlad_ri.cluster_weights.grad is not None
+    assert float(net.net_vlad_ri.cluster_weights.grad.abs().sum()) > 0
+    if head == "released":
+        assert bev_grad is None  # as released: net_vlad_bev never reaches the output
+    else:
+        assert bev_grad is not None and float(bev_grad.abs().sum()) > 0
