@@ -93,6 +93,7 @@ def _print_inspection(info: Any) -> None:
             "points/scan",
             "rate",
             "NaN pts",
+            "no-return pts",
             box=None,
             pad_edge=False,
         )
@@ -110,6 +111,7 @@ def _print_inspection(info: Any) -> None:
                 per_scan,
                 rate,
                 str(c.nonfinite_points),
+                str(c.no_return_points),
             )
         console.print(clouds)
         for c in info.point_cloud_topics:
@@ -189,7 +191,16 @@ def scans(
 
 def _print_read_report(report: Any) -> None:
     summary = Table(
-        "log", "read", "scans", "skipped", "no pose", "NaN pts", "damage", box=None, pad_edge=False
+        "log",
+        "read",
+        "scans",
+        "skipped",
+        "no pose",
+        "NaN pts",
+        "no-return pts",
+        "damage",
+        box=None,
+        pad_edge=False,
     )
     for r in report.logs:
         skipped = ", ".join(f"{n} {why}" for why, n in r.skipped.items()) or "0"
@@ -202,6 +213,7 @@ def _print_read_report(report: Any) -> None:
             skipped,
             no_pose,
             str(r.nonfinite_points),
+            str(r.no_return_points),
             damage,
         )
     console.print(summary)  # missing paths were already logged, one line each
@@ -240,6 +252,55 @@ def convert(
     raise typer.Exit(1 if result.skipped else 0)
 
 
+@app.command()
+def synth(
+    out: Annotated[Path, typer.Option("--out", help="Folder to write the session logs into.")],
+    sessions: Annotated[int, typer.Option(help="Sessions (logs) to drive.")] = 3,
+    scans_per_session: Annotated[int, typer.Option(help="Sweeps per session (10 Hz).")] = 100,
+    sensor: Annotated[str, typer.Option(help="hdl32e | hdl64e | vlp16 | os1-128")] = "hdl32e",
+    seed: Annotated[int, typer.Option(help="Same seed, same town, same logs.")] = 0,
+    gnss: Annotated[bool, typer.Option(help="Also record a NavSatFix topic.")] = False,
+    blocks: Annotated[
+        int | None, typer.Option(help="Town size in blocks a side (default: by route length).")
+    ] = None,
+) -> None:
+    """Simulate a fleet: sessions driving one procedural town, written as ROS 2 MCAP logs.
+
+    Session 0 drives a route; the others revisit it (reverse, other lane, partly, again), with
+    parked cars, trees and a few buildings changed between days.
+    """
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
+
+    from cvtstream.synth import FleetConfig, write_fleet
+
+    config = FleetConfig(
+        sessions=sessions,
+        scans_per_session=scans_per_session,
+        sensor=sensor,
+        seed=seed,
+        gnss=gnss,
+        blocks=blocks,
+    )
+    columns = (*Progress.get_default_columns()[:1], BarColumn(), MofNCompleteColumn())
+    with Progress(*columns, TimeRemainingColumn(), console=err_console) as bar:
+        task = bar.add_task(f"synth {sensor}", total=sessions * scans_per_session)
+        logs = write_fleet(out, config, progress=lambda n: bar.advance(task, n))
+    table = Table("log", "kind", "scans", "route m", "lane", "start (UTC)", box=None)
+    from datetime import datetime, timezone
+
+    for log in logs:
+        start = datetime.fromtimestamp(log.start_ns / 1e9, tz=timezone.utc)
+        table.add_row(
+            str(log.path),
+            log.kind,
+            str(log.scans),
+            f"{log.route_m:.0f}",
+            "inner" if log.lane == 0 else "outer",
+            start.strftime("%Y-%m-%d %H:%M:%S"),
+        )
+    console.print(table)
+
+
 class ExportFormat(str, Enum):
     torchscript = "torchscript"
     onnx = "onnx"
@@ -275,57 +336,74 @@ def demo(
     ] = None,
     precision: Annotated[str, typer.Option(help="auto | fp32 | bf16")] = "auto",
 ) -> None:
-    """Write the demo fleet, inspect it, decode every scan, project it and embed it."""
+    """Simulate the demo fleet, inspect it, decode every scan, project it and embed it."""
     import time
 
     import numpy as np
 
     from cvtstream.atomic import atomic_file, write_text_atomic
-    from cvtstream.demo import DEMO_PRESET, write_demo_fleet
     from cvtstream.models.embedder import load_model
     from cvtstream.models.scancontext import ScanContextModel
     from cvtstream.projection import project_batch, scan_context
     from cvtstream.sources.inspection import inspect_log
     from cvtstream.sources.scans import read_scans
+    from cvtstream.synth import FleetConfig, write_fleet
 
+    config = FleetConfig(sessions=3, scans_per_session=40, sensor="vlp16", seed=7)
+    preset_name = config.sensor_model().projection_preset
     fleet = out / "fleet"
     logs = sorted(fleet.glob("*.mcap")) if fleet.is_dir() else []
-    if not logs:
+    if len(logs) != config.sessions:
         console.print(f"writing the demo fleet to {fleet} ...")
-        logs = write_demo_fleet(fleet)
+        logs = [log.path for log in write_fleet(fleet, config)]
     inspections = [inspect_log(p) for p in logs]
     for info in inspections:
         _print_inspection(info)
-    reader = read_scans(fleet)
-    scans = list(reader)  # 80 small scans: the demo keeps them to time each stage apart
-    console.rule("[bold]scans")
-    _print_read_report(reader.report)
 
     model = load_model(weights, precision=precision)
-    clock = time.perf_counter()
-    images = project_batch([s.points for s in scans], DEMO_PRESET)
-    projected = time.perf_counter()
-    cvtnet = np.concatenate([model.embed(images[i : i + 16]) for i in range(0, len(images), 16)])
-    embedded = time.perf_counter()
-    context = ScanContextModel().embed(np.stack([scan_context(s.points) for s in scans]))
-    n = len(scans)
+    context_model = ScanContextModel()
+    reader = read_scans(fleet)
+    rows: list[dict[str, Any]] = []
+    cvtnet_parts, context_parts = [], []
+    timings = {"project": 0.0, "embed": 0.0}
+    batch: list[Any] = []
+
+    def flush() -> None:
+        clock = time.perf_counter()
+        images = project_batch([s.points for s in batch], preset_name)
+        projected = time.perf_counter()
+        cvtnet_parts.append(model.embed(images))
+        timings["project"] += projected - clock
+        timings["embed"] += time.perf_counter() - projected
+        context_parts.append(context_model.embed(np.stack([scan_context(s.points) for s in batch])))
+        batch.clear()
+
+    for scan in reader:  # streamed in batches of 16: only descriptors are kept
+        rows.append(
+            {
+                "session": scan.session,
+                "topic": scan.topic,
+                "seq": scan.seq,
+                "stamp_ns": scan.stamp_ns,
+                "num_points": scan.num_points,
+                "position": scan.pose[:3, 3].tolist() if scan.pose is not None else None,
+            }
+        )
+        batch.append(scan)
+        if len(batch) == 16:
+            flush()
+    if batch:
+        flush()
+    console.rule("[bold]scans")
+    _print_read_report(reader.report)
+    cvtnet = np.concatenate(cvtnet_parts)
+    context = np.concatenate(context_parts)
+    n = len(rows)
     label = "random weights: descriptors are meaningless" if model.random_init else str(weights)
     console.print(
-        f"projection ({DEMO_PRESET}): {1e3 * (projected - clock) / n:.1f} ms/scan; "
-        f"CVTNet ({model.precision}, {label}): {1e3 * (embedded - projected) / n:.1f} ms/scan"
+        f"projection ({preset_name}): {1e3 * timings['project'] / n:.1f} ms/scan; "
+        f"CVTNet ({model.precision}, {label}): {1e3 * timings['embed'] / n:.1f} ms/scan"
     )
-
-    rows = [
-        {
-            "session": s.session,
-            "topic": s.topic,
-            "seq": s.seq,
-            "stamp_ns": s.stamp_ns,
-            "num_points": s.num_points,
-            "position": s.pose[:3, 3].tolist() if s.pose is not None else None,
-        }
-        for s in scans
-    ]
     report_path = out / "inspect.json"
     scans_path = out / "scans.jsonl"
     descriptors_path = out / "descriptors.npz"
@@ -334,8 +412,8 @@ def demo(
     with atomic_file(descriptors_path) as f:
         np.savez(
             f,
-            session=np.array([s.session for s in scans]),
-            seq=np.array([s.seq for s in scans]),
+            session=np.array([r["session"] for r in rows]),
+            seq=np.array([r["seq"] for r in rows]),
             cvtnet=cvtnet,
             scancontext=context,
             metadata=json.dumps(model.metadata, default=str),

@@ -48,19 +48,19 @@ across the batch.
 from __future__ import annotations
 
 import functools
-import importlib.resources
 import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Final
+from typing import Any, ClassVar, Final
 
 import numpy as np
 import numpy.typing as npt
-import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import Field, model_validator
 from pydantic_core import PydanticCustomError
 
+from cvtstream.config import Settings, pick
+from cvtstream.config import load_presets as config_presets
 from cvtstream.errors import ConfigError, InvalidArgumentError
 
 __all__ = [
@@ -81,11 +81,11 @@ RIV_EMPTY: Final = -1.0
 BEV_EMPTY: Final = 0.0
 """Value of a BEV pixel no point fell into (the released value)."""
 
-_PRESET_FILE: Final = "presets/projection.yaml"
+_PRESET_FILE: Final = "projection.yaml"
 _FLOAT_DTYPES: Final = (np.dtype(np.float32), np.dtype(np.float64))
 
 
-class ProjectionConfig(BaseModel):
+class ProjectionConfig(Settings):
     """How a cloud becomes RIV and BEV images; frozen, so it can key caches and be shared.
 
     Invalid settings raise :class:`~cvtstream.errors.ConfigError` naming the field. No field
@@ -93,7 +93,7 @@ class ProjectionConfig(BaseModel):
     see the module docstring) and ``bev_height_offset`` (the released hard-coded 2).
     """
 
-    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+    what: ClassVar[str] = "projection config"
 
     fov_up_deg: float = Field(
         ge=-90.0,
@@ -138,12 +138,6 @@ class ProjectionConfig(BaseModel):
         strict=True,
         description="Prepend the all-ranges RIV channel and the all-heights BEV channel.",
     )
-
-    def __init__(self, **data: Any) -> None:
-        try:
-            super().__init__(**data)
-        except ValidationError as exc:
-            raise ConfigError(f"invalid projection config: {_describe(exc)}") from exc
 
     @model_validator(mode="after")
     def _check(self) -> ProjectionConfig:
@@ -255,49 +249,20 @@ def _check_edges(name: str, edges: tuple[float, ...]) -> None:
             )
 
 
-def _describe(exc: ValidationError) -> str:
-    """One line per problem, ``field: message``, instead of pydantic's multi-line report."""
-    parts = []
-    for err in exc.errors():
-        where = ".".join(str(p) for p in err["loc"])
-        parts.append(f"{where}: {err['msg']}" if where else str(err["msg"]))
-    return "; ".join(parts)
-
-
-@functools.cache
-def _presets() -> dict[str, ProjectionConfig]:
-    """Presets parsed once per process; configs are frozen, so sharing them is safe."""
-    text = importlib.resources.files("cvtstream").joinpath(_PRESET_FILE).read_text("utf-8")
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{_PRESET_FILE}: not valid YAML: {exc}") from exc
-    if not isinstance(data, dict):
-        raise ConfigError(f"{_PRESET_FILE}: expected a mapping of preset name to settings")
-    out: dict[str, ProjectionConfig] = {}
-    for name, fields in data.items():
-        if not isinstance(fields, dict):
-            raise ConfigError(f"{_PRESET_FILE}: preset {name!r} is not a mapping")
-        try:
-            out[str(name)] = ProjectionConfig(**fields)
-        except ConfigError as exc:
-            raise ConfigError(f"{_PRESET_FILE}: preset {name!r}: {exc}") from exc
-    return out
-
-
 def load_presets() -> dict[str, ProjectionConfig]:
     """Every preset shipped in ``cvtstream/presets/projection.yaml``, by name (a fresh dict)."""
     return dict(_presets())
 
 
+@functools.cache
+def _presets() -> dict[str, ProjectionConfig]:
+    """Parsed once per process; configs are frozen, so sharing them is safe."""
+    return config_presets(_PRESET_FILE, ProjectionConfig)
+
+
 def preset(name: str) -> ProjectionConfig:
     """The named preset; an unknown name is a ConfigError that lists the known ones."""
-    presets = _presets()
-    try:
-        return presets[name]
-    except KeyError:
-        known = ", ".join(sorted(presets))
-        raise ConfigError(f"unknown projection preset {name!r}; known presets: {known}") from None
+    return pick(_presets(), name, "projection preset")
 
 
 def _resolve(config: ProjectionConfig | str) -> ProjectionConfig:

@@ -86,15 +86,16 @@ def test_demo_writes_and_reads_its_fleet(tmp_path: Path) -> None:
     assert result.returncode == 0, result.stderr
     assert "demo done" in result.stdout
     rows = [json.loads(line) for line in (out / "scans.jsonl").read_text().splitlines()]
-    assert len(rows) == 80
-    assert {r["session"] for r in rows} == {"drive_out", "drive_back"}
-    assert all(r["position"] is not None and r["num_points"] > 5000 for r in rows)
+    assert len(rows) == 120
+    assert {r["session"] for r in rows} == {"00-base", "01-reverse", "02-lane"}
+    assert all(r["position"] is not None and r["num_points"] > 15000 for r in rows)
     inspected = json.loads((out / "inspect.json").read_text())
-    assert sorted(Path(i["path"]).name for i in inspected) == ["drive_back.mcap", "drive_out.mcap"]
+    names = sorted(Path(i["path"]).name for i in inspected)
+    assert names == ["00-base.mcap", "01-reverse.mcap", "02-lane.mcap"]
     import numpy as np
 
     with np.load(out / "descriptors.npz") as d:
-        assert d["cvtnet"].shape == (80, 768) and d["scancontext"].shape == (80, 1200)
+        assert d["cvtnet"].shape == (120, 768) and d["scancontext"].shape == (120, 1200)
         np.testing.assert_allclose(np.linalg.norm(d["cvtnet"], axis=1), np.sqrt(3), rtol=1e-3)
         assert json.loads(str(d["metadata"]))["random_init"] is True
     assert "random weights" in result.stdout

@@ -37,6 +37,7 @@ class CloudTopicInfo:
     points_max: int = 0
     points_mean: float = 0.0
     nonfinite_points: int = 0
+    no_return_points: int = 0
     rate_hz: float | None = None
     first_error: str | None = None
 
@@ -164,5 +165,6 @@ def _inspect_cloud(
     cloud.points_max = max(cloud.points_max, n)
     cloud.points_mean += n
     cloud.nonfinite_points += points.dropped_nonfinite
+    cloud.no_return_points += points.dropped_no_return
     cloud.scans += 1
     stamps.append(stamp)

@@ -12,6 +12,9 @@ Conventions:
   when there is no ``intensity``), ``intensity``; every source type is cast to float32.
 * Points whose x, y or z is NaN or +-inf *after* the cast to float32 are dropped and counted
   (so a float64 coordinate beyond the float32 range counts as non-finite).
+* In an organized cloud (``height > 1``) a point at exactly (0, 0, 0) is "no return", the way
+  organized drivers (ouster-ros, velodyne with ``organize_cloud``) fill beams that saw nothing;
+  those are dropped and counted apart. An unorganized cloud keeps them.
 * A NaN intensity is kept as NaN: it is not a geometric defect, and the consumer decides how to
   fill it.
 * Every declared field is validated (known datatype, ``count >= 1``, inside ``point_step``),
@@ -113,6 +116,8 @@ class DecodedPoints:
     """Points removed because x, y or z was NaN or +-inf."""
     total_points: int
     """``width * height`` before dropping."""
+    dropped_no_return: int = 0
+    """Points of an organized cloud removed because they sat at exactly (0, 0, 0)."""
 
 
 @dataclass(frozen=True)
@@ -308,6 +313,17 @@ def _drop_nonfinite(points: FloatArray) -> tuple[FloatArray, int]:
     return np.compress(finite, points, axis=0), points.shape[0] - kept
 
 
+def _drop_no_return(points: FloatArray) -> tuple[FloatArray, int]:
+    """Remove rows at exactly (0, 0, 0): an organized driver's beams without a return."""
+    hit = points[:, 0] != 0.0
+    hit |= points[:, 1] != 0.0
+    hit |= points[:, 2] != 0.0
+    kept = int(np.count_nonzero(hit))
+    if kept == points.shape[0]:
+        return points, 0
+    return np.compress(hit, points, axis=0), points.shape[0] - kept
+
+
 def decode_points(data: bytes | bytearray | memoryview, layout: CloudLayout) -> DecodedPoints:
     """Decode x, y, z (and intensity) from a raw point buffer described by ``layout``.
 
@@ -324,7 +340,10 @@ def decode_points(data: bytes | bytearray | memoryview, layout: CloudLayout) -> 
         dropped = 0  # integer coordinates are always finite
     else:
         points, dropped = _drop_nonfinite(points)
-    return DecodedPoints(points, plan.columns, dropped, plan.n)
+    no_return = 0
+    if plan.height > 1:
+        points, no_return = _drop_no_return(points)
+    return DecodedPoints(points, plan.columns, dropped, plan.n, no_return)
 
 
 def _get(msg: Any, key: str) -> Any:

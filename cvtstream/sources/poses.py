@@ -267,6 +267,31 @@ def geodetic_to_enu(
     return enu
 
 
+def enu_to_geodetic(
+    enu: npt.ArrayLike, lat0: float, lon0: float, alt0: float
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """Latitude, longitude (degrees) and ellipsoidal altitude of ENU metres ``enu`` (..., 3).
+
+    The inverse of :func:`geodetic_to_enu` (to well under a millimetre): ENU to ECEF, then
+    ECEF to geodetic by Bowring's method with three refinements.
+    """
+    phi0, lam0 = math.radians(lat0), math.radians(lon0)
+    sp, cp, sl, cl = math.sin(phi0), math.cos(phi0), math.sin(lam0), math.cos(lam0)
+    rot = np.array([[-sl, cl, 0.0], [-sp * cl, -sp * sl, cp], [cp * cl, cp * sl, sp]])
+    ecef = np.asarray(enu, dtype=np.float64) @ rot + _geodetic_to_ecef(lat0, lon0, alt0)
+    x, y, z = ecef[..., 0], ecef[..., 1], ecef[..., 2]
+    lon = np.arctan2(y, x)
+    p = np.hypot(x, y)
+    lat = np.arctan2(z, p * (1.0 - _WGS84_E2))
+    for _ in range(3):
+        n = _WGS84_A / np.sqrt(1.0 - _WGS84_E2 * np.sin(lat) ** 2)
+        alt = p / np.cos(lat) - n
+        lat = np.arctan2(z, p * (1.0 - _WGS84_E2 * n / (n + alt)))
+    n = _WGS84_A / np.sqrt(1.0 - _WGS84_E2 * np.sin(lat) ** 2)
+    alt = p / np.cos(lat) - n
+    return np.degrees(lat), np.degrees(lon), alt
+
+
 # --------------------------------------------------------------------------------------------
 # Trajectory: an immutable, sorted pose series
 # --------------------------------------------------------------------------------------------

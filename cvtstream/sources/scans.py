@@ -69,6 +69,7 @@ class LogReport:
     problems: list[str] = field(default_factory=list)
     damage: list[Damage] = field(default_factory=list)
     nonfinite_points: int = 0
+    no_return_points: int = 0
     without_pose: Counter[str] = field(default_factory=Counter)
     pose_sources: Counter[str] = field(default_factory=Counter)
     error: str | None = None
@@ -200,6 +201,7 @@ class _LogScans:
             self.report.problem("bad point cloud", f"{self._where(msg, seq)}: {exc}")
             return
         self.report.nonfinite_points += decoded.dropped_nonfinite
+        self.report.no_return_points += decoded.dropped_no_return
         self.pending.append(
             Scan(
                 session=self.logfile.session,

@@ -80,6 +80,38 @@ def cloud_bytes(points: np.ndarray) -> tuple[bytes, int]:
     return out.tobytes(), int(out.shape[0])
 
 
+_NUMPY_TO_POINTFIELD = {"i1": 1, "u1": 2, "i2": 3, "u2": 4, "i4": 5, "u4": 6, "f4": 7, "f8": 8}
+
+
+def _cloud_fields(points: np.ndarray) -> dict[str, Any]:
+    """PointCloud2 geometry of a cloud: the 16-byte float layout, or a structured array's own.
+
+    A structured array (a driver's point type, padding and all) is written as it is: its
+    fields become PointFields, a 2-D array becomes an organized cloud (height = rows).
+    """
+    dtype = points.dtype
+    if dtype.names is None:
+        data, n = cloud_bytes(points)
+        return {"height": 1, "width": n, "fields": POINT_FIELDS, "point_step": 16, "data": data}
+    if points.ndim not in (1, 2):
+        raise InvalidArgumentError(f"a structured cloud must be 1-D or 2-D, got {points.shape}")
+    fields = []
+    for name in dtype.names:
+        sub, offset = dtype.fields[name][:2]  # type: ignore[index]
+        code = _NUMPY_TO_POINTFIELD.get(sub.str.lstrip("<|"))
+        if code is None or sub.byteorder == ">":
+            raise InvalidArgumentError(f"field {name!r} has a type PointCloud2 cannot carry: {sub}")
+        fields.append({"name": name, "offset": offset, "datatype": code, "count": 1})
+    height, width = (1, points.shape[0]) if points.ndim == 1 else points.shape
+    return {
+        "height": int(height),
+        "width": int(width),
+        "fields": fields,
+        "point_step": dtype.itemsize,
+        "data": np.ascontiguousarray(points).tobytes(),
+    }
+
+
 def _check_pose(pose: np.ndarray) -> np.ndarray:
     m = np.asarray(pose, dtype=np.float64)
     if m.shape != (4, 4) or not np.isfinite(m).all():
@@ -159,14 +191,24 @@ class SessionWriter:
         )
         self.messages_written += 1
 
-    def write_scan(self, stamp_ns: int, points: np.ndarray, pose: np.ndarray | None = None) -> None:
+    def write_scan(
+        self,
+        stamp_ns: int,
+        points: np.ndarray,
+        pose: np.ndarray | None = None,
+        *,
+        log_time_ns: int | None = None,
+    ) -> None:
         """Write one cloud and, when ``pose`` (world_from_sensor 4x4) is given, its pose and /tf.
 
-        Everything is validated before anything is written, so a bad argument leaves the log
-        consistent (no pose without its cloud).
+        ``points`` is float [N, 3 or 4] (x, y, z, intensity) or a structured array written
+        as it is (see :func:`_cloud_fields`). ``log_time_ns`` is when the recorder received the
+        cloud (default: its stamp). Everything is validated before anything is written, so a
+        bad argument leaves the log consistent (no pose without its cloud).
         """
         stamp = _check_stamp(stamp_ns)
-        data, n = cloud_bytes(points)
+        log_time = stamp if log_time_ns is None else _check_stamp(log_time_ns)
+        geometry = _cloud_fields(points)
         m = _check_pose(pose) if pose is not None else None
         header = {"stamp": _stamp(stamp), "frame_id": self.frame_id}
         if m is not None:
@@ -189,16 +231,12 @@ class SessionWriter:
             self.poses_written += 1
         cloud = {
             "header": header,
-            "height": 1,
-            "width": n,
-            "fields": POINT_FIELDS,
+            **geometry,
             "is_bigendian": False,
-            "point_step": 16,
-            "row_step": 16 * n,
-            "data": data,
+            "row_step": geometry["point_step"] * geometry["width"],
             "is_dense": True,
         }
-        self._write(self.lidar_topic, "sensor_msgs/msg/PointCloud2", cloud, stamp)
+        self._write(self.lidar_topic, "sensor_msgs/msg/PointCloud2", cloud, log_time)
         self.scans_written += 1
 
     def write_message(

@@ -1,0 +1,81 @@
+"""Typed, validated settings: the base model every config section uses, and preset files.
+
+Settings are pydantic models that refuse unknown keys and raise
+:class:`~cvtstream.errors.ConfigError` with one line per problem (``field: message``), so a
+typo in a YAML file or a CLI value reads as what it is. Presets are data: YAML files shipped in
+``cvtstream/presets/``, one mapping per name, parsed once per process.
+"""
+
+from __future__ import annotations
+
+import functools
+import importlib.resources
+from typing import Any, ClassVar, TypeVar
+
+import yaml
+from pydantic import BaseModel, ConfigDict, ValidationError
+
+from cvtstream.errors import ConfigError
+
+__all__ = ["Settings", "describe", "load_presets", "pick"]
+
+
+def describe(exc: ValidationError) -> str:
+    """One line per problem, ``field: message``, instead of pydantic's multi-line report."""
+    parts = []
+    for err in exc.errors():
+        where = ".".join(str(p) for p in err["loc"])
+        parts.append(f"{where}: {err['msg']}" if where else str(err["msg"]))
+    return "; ".join(parts)
+
+
+class Settings(BaseModel):
+    """Frozen (so configs can key caches and be shared), strict about unknown keys."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+    #: What error messages call this kind of settings ("projection config", ...).
+    what: ClassVar[str] = "settings"
+
+    def __init__(self, **data: Any) -> None:
+        try:
+            super().__init__(**data)
+        except ValidationError as exc:
+            raise ConfigError(f"invalid {self.what}: {describe(exc)}") from exc
+
+
+S = TypeVar("S", bound=Settings)
+
+
+@functools.cache
+def _read(filename: str) -> Any:
+    text = importlib.resources.files("cvtstream").joinpath("presets", filename).read_text("utf-8")
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"presets/{filename}: not valid YAML: {exc}") from exc
+
+
+def load_presets(filename: str, model: type[S]) -> dict[str, S]:
+    """Every preset of ``cvtstream/presets/<filename>``, by name, validated as ``model``."""
+    data = _read(filename)
+    if not isinstance(data, dict):
+        raise ConfigError(f"presets/{filename}: expected a mapping of preset name to settings")
+    out: dict[str, S] = {}
+    for name, fields in data.items():
+        if not isinstance(fields, dict):
+            raise ConfigError(f"presets/{filename}: preset {name!r} is not a mapping")
+        try:
+            out[str(name)] = model(**fields)
+        except ConfigError as exc:
+            raise ConfigError(f"presets/{filename}: preset {name!r}: {exc}") from exc
+    return out
+
+
+def pick(presets: dict[str, S], name: str, what: str) -> S:
+    """The named preset; an unknown name is a ConfigError listing the known ones."""
+    try:
+        return presets[name]
+    except KeyError:
+        known = ", ".join(sorted(presets))
+        raise ConfigError(f"unknown {what} {name!r}; known presets: {known}") from None
