@@ -115,7 +115,7 @@ class Drive:
         lateral_accel: float = 2.0,
         accel: float = 1.5,
         brake: float = 2.5,
-        step: float = 0.5,
+        step: float = 0.25,
     ) -> Drive:
         """Drive ``path`` from arc length ``start`` at up to ``cruise`` m/s, stopping at arc
         lengths ``stops`` for ``dwell`` seconds each; starts already moving (a log starts
@@ -157,7 +157,7 @@ class Drive:
     def arc_at(self, t: npt.ArrayLike) -> F64:
         return np.interp(np.asarray(t, dtype=np.float64), self.t, self.s)
 
-    def kinematics(self, t: npt.ArrayLike, h: float = 0.1) -> tuple[F64, F64, F64]:
+    def kinematics(self, t: npt.ArrayLike, h: float = 0.25) -> tuple[F64, F64, F64]:
         """Speed (m/s), acceleration along the path and lateral acceleration (m/s^2, left
         positive) at times ``t``, by central differences over ``h`` seconds."""
         t = np.asarray(t, dtype=np.float64)

@@ -2,9 +2,9 @@
 
 Session 0 (``base``) drives a random walk through the town. The others revisit it as fleets
 do: ``reverse`` drives the same streets the other way (in the opposite lane, as traffic does),
-``lane`` the same way one lane further out, ``partial`` shares the first half and then turns
-off into streets the base never saw, ``repeat`` the same way in the same lane on another day,
-at another speed, stopping elsewhere. Sessions after the fifth cycle through these again.
+``lane`` the same way one lane further out, ``partial`` comes from streets the base never saw
+and joins its route half-way through the session, ``repeat`` the same way in the same lane on
+another day, at another speed, stopping elsewhere. Later sessions cycle through these again.
 """
 
 from __future__ import annotations
@@ -118,21 +118,23 @@ def _drive(
     lane: int,
     cruise: float,
     rng: np.random.Generator,
-    begin: tuple[float, float] | None,
+    start: float,
 ) -> Drive:
-    """Time the route: stop lines before about a third of the intersections crossed. With
-    ``begin`` the drive starts at the point of the path nearest to it."""
+    """Time the route from arc length ``start``: stop lines before about a third of the
+    intersections crossed."""
     path = lane_path(grid, nodes, lane)
-    start = 0.0
-    if begin is not None:
-        probe = np.arange(0.0, path.total, 0.25)
-        x, y, _, _ = path.at(probe)
-        start = float(probe[int(np.argmin(np.hypot(x - begin[0], y - begin[1])))])
     arcs = _node_arcs(grid, nodes)[1:-1]
     chosen = arcs[rng.random(len(arcs)) < 0.3] - (ROAD_HALF_WIDTH + 4.0)
-    chosen = chosen[(chosen > 20.0) & (chosen < path.total - 20.0)]
+    chosen = chosen[(chosen > start + 20.0) & (chosen < path.total - 20.0)]
     dwell = rng.uniform(2.0, 8.0, len(chosen))
     return Drive.plan(path, cruise=cruise, stops=chosen, dwell=dwell, start=start)
+
+
+def _nearest_arc(path: Path, point: tuple[float, float], upto: float) -> float:
+    """Arc length in [0, upto] of the path point nearest to ``point``."""
+    probe = np.arange(0.0, min(upto, path.total), 0.25)
+    x, y, _, _ = path.at(probe)
+    return float(probe[int(np.argmin(np.hypot(x - point[0], y - point[1])))])
 
 
 def _covering(grid: StreetGrid, nodes: tuple[Node, ...], arc: float) -> tuple[Node, ...]:
@@ -157,12 +159,12 @@ def plan_sessions(grid: StreetGrid, seed: int, sessions: int, duration: float) -
         nodes: list[Node],
         lane: int,
         cruise: float,
-        begin: tuple[float, float] | None = None,
+        start: float = 0.0,
     ) -> SessionPlan:
         """Plan, extending the route by a random walk until the drive lasts long enough."""
         srng = np.random.default_rng([seed, 3, index])
         while True:
-            drive = _drive(grid, tuple(nodes), lane, cruise, srng, begin)
+            drive = _drive(grid, tuple(nodes), lane, cruise, srng, start)
             if drive.duration >= duration + 1.0:
                 return SessionPlan(index, kind, tuple(nodes), lane, cruise, drive)
             last = _direction(nodes[-2], nodes[-1])
@@ -179,19 +181,32 @@ def plan_sessions(grid: StreetGrid, seed: int, sessions: int, duration: float) -
         base = plans[0]
         driven = float(base.drive.arc_at(duration))
         if kind == "reverse":
-            # Back the way the base came, starting level with where the base stopped.
+            # Back the way the base came, starting level with where the base stopped (on the
+            # first street of the reversed route).
             nodes = list(reversed(_covering(grid, base.nodes, driven)))
             end_x, end_y, _ = base.drive.pose(duration)
-            plans.append(timed(index, kind, nodes, 0, cruise, (float(end_x), float(end_y))))
+            path = lane_path(grid, tuple(nodes), 0)
+            first_street = float(_node_arcs(grid, tuple(nodes))[1])
+            start = _nearest_arc(path, (float(end_x), float(end_y)), first_street)
+            plans.append(timed(index, kind, nodes, 0, cruise, start))
         elif kind == "lane":
             plans.append(timed(index, kind, list(base.nodes), 1, cruise))
         elif kind == "partial":
-            shared = list(_covering(grid, base.nodes, driven / 2))
-            onward = _direction(shared[-2], shared[-1])
-            turn_off = base.nodes[len(shared)] if len(base.nodes) > len(shared) else None
-            avoid = None if turn_off is None else _direction(shared[-1], turn_off)
-            nodes = _walk(grid, rng, shared, onward, cruise * duration + 200.0, avoid=avoid)
-            plans.append(timed(index, kind, nodes, 0, cruise))
+            # New streets first, then onto the base's route at its start: about half of the
+            # session overlaps the base, whatever the session length.
+            d0 = _direction(base.nodes[0], base.nodes[1])
+            approach = _walk(grid, rng, [base.nodes[0]], (d0 + 2) % 4, driven / 2 + 50.0)
+            nodes = list(reversed(approach)) + list(base.nodes[1:])
+            # Start so that the turn onto the base's route is done half-way through.
+            on_route = float(_node_arcs(grid, tuple(nodes))[len(approach) - 1]) + 12.0
+            start = max(on_route - driven / 2, 0.0)
+            for _ in range(4):
+                plan = timed(index, kind, nodes, 0, cruise, start)
+                late = float(np.interp(on_route, plan.drive.s, plan.drive.t)) - duration / 2
+                if abs(late) < 0.05 * duration or (start == 0.0 and late < 0):
+                    break
+                start = float(np.clip(start + late * cruise * 0.8, 0.0, on_route - 1.0))
+            plans.append(plan)
         else:
             plans.append(timed(index, kind, list(base.nodes), 0, cruise))
     return plans

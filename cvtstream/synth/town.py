@@ -86,16 +86,32 @@ class Town:
             gx, gy = gx + c * kx, gy + c * ky
         return gx, gy
 
+    def _rng(self, session: int, what: int) -> np.random.Generator:
+        return np.random.default_rng([self.seed, 7, session, what])
+
+    def parked_cars(self, session: int) -> Prisms:
+        """The cars parked on session ``session``'s day: about half the slots taken."""
+        return _parked_cars(self.slots, self._rng(session, 0))
+
+    def buildings_in(self, session: int) -> Prisms:
+        """The buildings as they stand on that day (session 0: as generated)."""
+        if session == 0:
+            return self.buildings
+        return _rebuild(self.buildings, self.building_group, self._rng(session, 1))
+
+    def trees_in(self, session: int) -> tuple[Cylinders, Ellipsoids]:
+        """Trunks and crowns on that day (session 0: as generated)."""
+        if session == 0:
+            return self.trunks, self.crowns
+        return _seasons(self.trunks, self.crowns, self._rng(session, 2))
+
     def scene(self, session: int) -> Scene:
         """The town as session ``session`` finds it (deterministic in seed and session)."""
-        rng = np.random.default_rng([self.seed, 7, session])
-        cars = _parked_cars(self.slots, rng)
-        buildings, trunks, crowns = self.buildings, self.trunks, self.crowns
-        if session > 0:
-            buildings = _rebuild(buildings, self.building_group, rng)
-            trunks, crowns = _seasons(trunks, crowns, rng)
+        trunks, crowns = self.trees_in(session)
         return Scene(
-            prisms=Prisms.concat([self.fixed.prisms, buildings, cars]),
+            prisms=Prisms.concat(
+                [self.fixed.prisms, self.buildings_in(session), self.parked_cars(session)]
+            ),
             cylinders=Cylinders.concat([self.fixed.cylinders, trunks]),
             ellipsoids=crowns,
             ground_reflectivity=self.fixed.ground_reflectivity,
@@ -135,12 +151,13 @@ def _block(
         inward = _left(along)
         yaw = math.atan2(along[1], along[0])
         depth_room = ((y1 - y0) if along[1] == 0 else (x1 - x0)) / 2 - SIDEWALK - 1.0
-        t = rng.uniform(0.0, 4.0)
-        while t < length - 6.0:
+        t = SIDEWALK + rng.uniform(0.0, 4.0)  # the cross street's sidewalk comes first
+        end = length - SIDEWALK
+        while t < end - 6.0:
             if rng.random() < 0.15:  # a vacant lot or a car park
                 t += rng.uniform(10.0, 25.0)
                 continue
-            front = min(rng.uniform(10.0, 30.0), length - t)
+            front = min(rng.uniform(10.0, 30.0), end - t)
             depth = rng.uniform(10.0, max(10.5, min(28.0, depth_room)))
             setback = rng.uniform(0.3, 4.0)
             height = float(np.clip(district * rng.uniform(0.6, 1.4), 3.5, 45.0))
@@ -157,8 +174,8 @@ def _block(
             if rng.random() < 0.2:  # an L-shaped building: a wing behind one end
                 wing = front * rng.uniform(0.3, 0.5)
                 extra = rng.uniform(5.0, 12.0)
-                end = t + (wing / 2 if rng.random() < 0.5 else front - wing / 2)
-                cw = start + along * end + inward * (SIDEWALK + setback + depth + extra / 2)
+                wing_at = t + (wing / 2 if rng.random() < 0.5 else front - wing / 2)
+                cw = start + along * wing_at + inward * (SIDEWALK + setback + depth + extra / 2)
                 buildings.append(
                     (cw[0], cw[1], CURB, CURB + height * rng.uniform(0.6, 1.0), refl,
                      wing / 2, extra / 2 + 0.5, yaw)
