@@ -26,7 +26,7 @@ def _run(*args: str | Path, cwd: Path | None = None) -> subprocess.CompletedProc
 def test_help_lists_the_commands() -> None:
     result = _run("--help")
     assert result.returncode == 0
-    for command in ("inspect", "scans", "convert", "demo"):
+    for command in ("inspect", "scans", "convert", "synth", "export", "demo"):
         assert command in result.stdout
 
 
@@ -73,6 +73,40 @@ def test_scans_command_prints_poses() -> None:
     assert result.returncode == 0, result.stderr
     assert "48.59" in result.stdout or "0.00" in result.stdout
     assert "kitti00_sessionA_first_pass" in result.stdout
+
+
+def test_synth_writes_a_fleet_that_inspect_describes(tmp_path: Path) -> None:
+    out = tmp_path / "fleet"
+    result = _run(
+        "synth", "--out", out, "--sessions", "3", "--scans-per-session", "5",
+        "--sensor", "hdl32e", "--seed", "4", "--gnss",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    for kind in ("base", "reverse", "lane"):
+        assert kind in result.stdout
+    logs = sorted(out.glob("*.mcap"))
+    assert [p.name for p in logs] == ["00-base.mcap", "01-reverse.mcap", "02-lane.mcap"]
+    described = _run("inspect", "--json", *logs)
+    assert described.returncode == 0, described.stderr
+    for info in map(json.loads, described.stdout.splitlines()):
+        assert info["summary"] and info["read_mode"] == "indexed" and not info["damage"]
+        (cloud,) = info["point_cloud_topics"]
+        assert cloud["topic"] == "/velodyne_points" and cloud["frame_id"] == "velodyne"
+        assert cloud["scans"] == 5 and cloud["rate_hz"] == 10.0 and cloud["bad_scans"] == 0
+        assert cloud["fields"] == ["x", "y", "z", "intensity", "ring", "time"]
+        assert 0.4 * 32 * 2250 < cloud["points_mean"] <= 32 * 2250
+        frames = {t["topic"]: t["frames"] for t in info["pose_topics"]}
+        assert frames["/tf"] == ["map->odom", "odom->base_link"]
+        assert frames["/tf_static"] == ["base_link->gnss", "base_link->velodyne"]
+        assert set(frames) == {"/tf", "/tf_static", "/odom", "/ground_truth/pose", "/gnss/fix"}
+        assert (info["end_ns"] - info["start_ns"]) / 1e9 == pytest.approx(0.5, abs=0.01)
+
+
+def test_synth_refuses_an_unknown_sensor_as_a_usage_error(tmp_path: Path) -> None:
+    result = _run("synth", "--out", tmp_path, "--sensor", "lidar9000")
+    assert result.returncode == 2
+    assert "unknown sensor 'lidar9000'" in result.stderr and len(result.stderr.splitlines()) == 1
+    assert not list(tmp_path.iterdir())
 
 
 def test_unknown_command_is_a_usage_error() -> None:

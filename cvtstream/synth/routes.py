@@ -149,8 +149,8 @@ def plan_sessions(grid: StreetGrid, seed: int, sessions: int, duration: float) -
     rng = np.random.default_rng([seed, 2])
     inner = [(i, j) for i in range(len(grid.xs)) for j in range(len(grid.ys))]
     inner = [n for n in inner if grid.inside(n)]
-    start = inner[int(rng.integers(len(inner)))]
-    heading = [d for d in range(4) if grid.inside(_step(start, d))]
+    origin = inner[int(rng.integers(len(inner)))]
+    heading = [d for d in range(4) if grid.inside(_step(origin, d))]
     first = heading[int(rng.integers(len(heading)))]
 
     def timed(
@@ -175,7 +175,7 @@ def plan_sessions(grid: StreetGrid, seed: int, sessions: int, duration: float) -
         kind = session_kind(index)
         cruise = float(rng.uniform(8.0, 12.0))
         if kind == "base":
-            nodes = _walk(grid, rng, [start], first, cruise * duration * 1.1 + 200.0)
+            nodes = _walk(grid, rng, [origin], first, cruise * duration * 1.1 + 200.0)
             plans.append(timed(index, kind, nodes, 0, cruise))
             continue
         base = plans[0]

@@ -130,6 +130,7 @@ class SensorModel(Settings):
         col_s = np.arange(self.azimuth_steps, dtype=np.float64) / (
             self.azimuth_steps * self.rate_hz
         )
+        out: npt.NDArray[np.void]
         if self.driver == "ouster":
             out = np.zeros(ranges.shape, dtype=OUSTER_POINT)
             out["x"], out["y"], out["z"] = x, y, z  # no return: r = 0 gives (0, 0, 0)

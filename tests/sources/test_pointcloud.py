@@ -305,6 +305,22 @@ def test_nonfinite_points_dropped_and_counted_in_organised_cloud() -> None:
     assert np.isnan(result.points[:, 3]).sum() == 2
 
 
+def test_origin_points_are_no_returns_only_in_organised_clouds() -> None:
+    rng = np.random.default_rng(16)
+    n = 12
+    values = {a: _values(FLOAT32, (n,), rng) for a in ("x", "y", "z")}
+    for axis in ("x", "y", "z"):
+        values[axis][[2, 9]] = 0.0  # what ouster-ros writes for a beam without a return
+    values["x"][[4]] = 0.0  # one coordinate at zero is a real point
+    organised, layout = _pack(_xyz_specs(FLOAT32), 12, values, width=4, height=3)
+    result = decode_points(organised, layout)
+    assert result.dropped_no_return == 2 and result.dropped_nonfinite == 0
+    assert result.points.shape == (10, 3) and result.total_points == 12
+    flat, layout = _pack(_xyz_specs(FLOAT32), 12, values, width=12)
+    kept = decode_points(flat, layout)
+    assert kept.dropped_no_return == 0 and kept.points.shape == (12, 3)
+
+
 def test_float64_beyond_float32_range_counts_as_nonfinite() -> None:
     values = {"x": np.array([1.0, 1e300]), "y": np.array([2.0, 0.0]), "z": np.array([3.0, 0.0])}
     data, layout = _pack(_xyz_specs(FLOAT64), 24, values, width=2)

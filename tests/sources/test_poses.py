@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
 
 from cvtstream.errors import ConfigError, CvtstreamError, MessageDecodeError
 from cvtstream.sources.poses import (
@@ -22,6 +23,7 @@ from cvtstream.sources.poses import (
     Sample,
     Trajectory,
     TransformSample,
+    enu_to_geodetic,
     geodetic_to_enu,
     interpolate_pose,
     matrix_to_quat,
@@ -161,6 +163,21 @@ def test_geodetic_to_enu_broadcasts_and_is_exact_far_away() -> None:
     # one degree north along the meridian: the chord is below the tangent plane (up < 0)
     assert out[1, 1] == pytest.approx(110_568, rel=1e-3)
     assert out[1, 2] < -900
+
+
+@given(
+    st.floats(-80, 80),
+    st.floats(-179, 179),
+    st.floats(-500, 3000),
+    hnp.arrays(np.float64, (5, 3), elements=st.floats(-20_000, 20_000)),
+)
+@settings(max_examples=60, deadline=None)
+def test_enu_to_geodetic_inverts_geodetic_to_enu(
+    lat0: float, lon0: float, alt0: float, enu: np.ndarray
+) -> None:
+    lat, lon, alt = enu_to_geodetic(enu, lat0, lon0, alt0)
+    back = geodetic_to_enu(lat, lon, alt, lat0, lon0, alt0)
+    np.testing.assert_allclose(back, enu, atol=1e-4)  # a tenth of a millimetre over 20 km
 
 
 # ------------------------------------------------------------------------------ Trajectory

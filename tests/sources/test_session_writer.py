@@ -110,6 +110,38 @@ def test_round_trip_clouds_poses_and_tf(tmp_path: Path) -> None:
         np.testing.assert_allclose(tf_pose, pose, atol=1e-12)
 
 
+def test_structured_clouds_are_written_as_the_driver_laid_them_out(tmp_path: Path) -> None:
+    """A driver's point type (padding, integer fields, organized rows) goes out as it is."""
+    from cvtstream.sources.scans import read_scans
+
+    point = np.dtype(
+        {"names": ["x", "y", "z", "ring"], "formats": ["<f4", "<f4", "<f4", "<u2"],
+         "offsets": [0, 4, 8, 16], "itemsize": 20}
+    )  # fmt: skip
+    cloud = np.zeros((2, 3), dtype=point)
+    cloud["x"] = [[1, 2, 0], [4, 5, 6]]
+    cloud["ring"] = [[0, 0, 0], [1, 1, 1]]
+    out = tmp_path / "organized.mcap"
+    with SessionWriter(out, lidar_topic="/points") as w:
+        w.write_scan(5_000_000_000, cloud, log_time_ns=5_100_000_000)
+    ((topic, _, log_time, _, msg),) = read_all(out)
+    assert (topic, log_time) == ("/points", 5_100_000_000)
+    assert (msg.height, msg.width, msg.point_step, msg.row_step) == (2, 3, 20, 60)
+    assert [(f.name, f.offset, f.datatype) for f in msg.fields] == [
+        ("x", 0, 7), ("y", 4, 7), ("z", 8, 7), ("ring", 16, 4)
+    ]  # fmt: skip
+    (scan,) = read_scans(out, poses="none")
+    assert scan.stamp_ns == 5_000_000_000 and scan.log_time_ns == 5_100_000_000
+    assert scan.points[:, 0].tolist() == [1, 2, 4, 5, 6]  # (0, 0, 0): no return, dropped
+    with pytest.raises(InvalidArgumentError, match="cannot carry"):
+        bad = np.zeros(3, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("c", "<c8")])
+        w2 = SessionWriter(tmp_path / "bad.mcap")
+        try:
+            w2.write_scan(1, bad)
+        finally:
+            w2.abort()
+
+
 def test_summary_has_chunk_indexes_and_statistics(tmp_path: Path) -> None:
     out = tmp_path / "s.mcap"
     pts = np.random.default_rng(2).normal(size=(20_000, 4)).astype(np.float32)
