@@ -15,7 +15,7 @@ The ground is the plane z = 0. Arrays, not objects, because a sweep tests tens o
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
-from typing import Self
+from typing import TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -23,6 +23,7 @@ import numpy.typing as npt
 __all__ = ["Cylinders", "Ellipsoids", "Prisms", "Scene"]
 
 F64 = npt.NDArray[np.float64]
+P = TypeVar("P", bound="_Primitives")
 
 
 def _empty(n: int = 0) -> F64:
@@ -42,7 +43,7 @@ class _Primitives:
     def __len__(self) -> int:
         return int(self.cx.shape[0])
 
-    def take(self, index: npt.ArrayLike) -> Self:
+    def take(self: P, index: npt.ArrayLike) -> P:
         """The primitives at ``index`` (an index array or a boolean mask), same kind."""
         idx = np.asarray(index)
         return type(self)(**{f.name: getattr(self, f.name)[idx] for f in fields(self)})
@@ -53,7 +54,7 @@ class _Primitives:
         raise NotImplementedError
 
     @classmethod
-    def concat(cls, parts: list[Self]) -> Self:
+    def concat(cls: type[P], parts: list[P]) -> P:
         if not parts:
             return cls(**{f.name: _empty() for f in fields(cls)})
         return cls(
