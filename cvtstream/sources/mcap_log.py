@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import heapq
 import io
+import itertools
 import struct
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
@@ -114,6 +115,17 @@ class LogMessage:
     @property
     def topic(self) -> str:
         return self.channel.topic
+
+
+@dataclass(frozen=True)
+class ChunkSpan:
+    """One chunk as the summary describes it: where, when, how big, how many of each topic."""
+
+    start_ns: int
+    end_ns: int
+    offset: int
+    compressed_bytes: int
+    messages: dict[str, int]
 
 
 @dataclass
@@ -259,6 +271,45 @@ class McapLog:
     def topics(self) -> dict[int, Channel]:
         """Channels known from the summary (empty for logs without one)."""
         return dict(self.summary.channels) if self.summary else {}
+
+    def chunk_spans(self) -> list[ChunkSpan] | None:
+        """The chunks in log-time order with their message counts per topic, from the summary
+        alone (message index lengths give the counts; nothing is decompressed).
+
+        None when that cannot be trusted: no usable summary, a chunk without message indexes,
+        or chunks that overlap in time (then a time range is not a chunk range).
+        """
+        if self.mode != "indexed" or self.summary is None:
+            return None
+        channels = self.summary.channels
+        spans = []
+        for index in sorted(
+            self.summary.chunk_indexes, key=lambda c: (c.message_start_time, c.chunk_start_offset)
+        ):
+            offsets = sorted(index.message_index_offsets.items(), key=lambda kv: kv[1])
+            if not offsets and index.uncompressed_size > 0:
+                return None
+            end = index.chunk_start_offset + index.chunk_length + index.message_index_length
+            counts: dict[str, int] = {}
+            for k, (channel_id, offset) in enumerate(offsets):
+                stop = offsets[k + 1][1] if k + 1 < len(offsets) else end
+                entries, rest = divmod(stop - offset - 15, 16)  # header 9, id 2, length 4
+                channel = channels.get(channel_id)
+                if rest or entries < 0 or channel is None:
+                    return None
+                counts[channel.topic] = counts.get(channel.topic, 0) + entries
+            spans.append(
+                ChunkSpan(
+                    index.message_start_time,
+                    index.message_end_time,
+                    index.chunk_start_offset,
+                    index.compressed_size,
+                    counts,
+                )
+            )
+        if any(a.end_ns >= b.start_ns for a, b in itertools.pairwise(spans)):
+            return None
+        return spans
 
     # ---------------------------------------------------------------- messages
     def messages(

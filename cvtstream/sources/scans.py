@@ -159,7 +159,7 @@ class _LogScans:
             self.no_pose_reason = "log has no pose source"
         decoder = MessageDecoder()
         margin = POSE_MARGIN_NS if self.tracker is not None else 0
-        start = None if self.start_ns is None else self.start_ns - margin
+        start = self._read_from(mcap, margin)
         end = None if self.end_ns is None else self.end_ns + margin
         try:
             for msg in mcap.messages(start_ns=start, end_ns=end):
@@ -185,6 +185,24 @@ class _LogScans:
                     path,
                     ", ".join(sorted(w.removeprefix("tf:") for w in worlds)),
                 )
+
+    def _read_from(self, mcap: McapLog, margin: int) -> int | None:
+        """Where reading starts so that ``seq`` still counts from the start of the log.
+
+        Without a window, the start. With one, the first chunk holding anything in the pose
+        margin before it, counting the scans of the chunks before (the summary has their
+        numbers); a log whose chunks cannot be counted that way is read from the start.
+        """
+        if self.start_ns is None:
+            return None
+        spans = mcap.chunk_spans()
+        if spans is None:
+            return None
+        want = self.start_ns - margin
+        first = next((i for i, span in enumerate(spans) if span.end_ns >= want), len(spans))
+        for span in spans[:first]:
+            self.seq.update(span.messages)
+        return spans[first].start_ns if first < len(spans) else want
 
     def _on_cloud(self, msg: LogMessage, schema: str, decoder: MessageDecoder) -> None:
         if self.topic is not None and msg.topic != self.topic:

@@ -11,6 +11,7 @@ import pytest
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
+from cvtstream.sources.mcap_log import McapLog
 from cvtstream.sources.pose_files import read_pose_file
 from cvtstream.sources.scans import read_scans
 from cvtstream.sources.session_writer import SessionWriter
@@ -160,6 +161,29 @@ def test_topic_filter_and_time_window() -> None:
     window = list(read_scans(kitti, start_ns=start, end_ns=end))
     assert [s.seq for s in window] == [2, 3, 4]  # seq keeps its place in the whole log
     assert all(s.pose is not None for s in window)
+
+
+@pytest.mark.parametrize("poses", ["auto", "none"])
+def test_windows_of_a_many_chunk_log_number_scans_as_the_whole_log(
+    tmp_path: Path, poses: str
+) -> None:
+    path = tmp_path / "long.mcap"
+    with SessionWriter(path, lidar_topic="/points", chunk_size=20_000) as writer:
+        for i in range(120):  # 30 s at 4 Hz, a chunk every 2-3 scans
+            pose = np.eye(4)
+            pose[0, 3] = float(i)
+            points = np.random.default_rng(i).normal(size=(500, 4)).astype(np.float32)
+            writer.write_scan(1_000_000_000 + i * 250_000_000, points, pose)
+    assert len(McapLog(path).chunk_spans() or []) > 30
+    whole = {s.log_time_ns: s.seq for s in read_scans(path, poses=poses)}
+    assert sorted(whole.values()) == list(range(120))
+    times = sorted(whole)
+    for a, b in ((0, 7), (50, 51), (60, 119), (100, 120)):
+        end = times[b] if b < len(times) else None
+        window = list(read_scans(path, poses=poses, start_ns=times[a], end_ns=end))
+        assert [s.seq for s in window] == list(range(a, b)), (a, b)
+        if poses == "auto":
+            assert all(s.pose is not None and s.pose[0, 3] == s.seq for s in window)
 
 
 def _write_session(path: Path, n: int, *, step_ns: int = 100_000_000) -> None:
