@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 demo: setup
-	$(VENV)/bin/cvtstream demo --out $(DEMO_OUT)
+	$(VENV)/bin/cvtstream run pipelines/demo.yaml
 
 test: setup
 	$(PY) -m pytest -q -n 2 --dist loadfile

@@ -301,6 +301,157 @@ def synth(
     console.print(table)
 
 
+class Engine(str, Enum):
+    local = "local"
+    ray = "ray"
+
+
+class Descriptor(str, Enum):
+    cvtnet = "cvtnet"
+    scancontext = "scancontext"
+
+
+def _index_events(label: str, bar: Any) -> Any:
+    """Progress hooks drawing one rich task per index: scans, scans/s, units done, ETA."""
+    from cvtstream.pipeline import IndexEvents
+
+    state: dict[str, Any] = {}
+
+    def planned(todo: int, done: int, scans: int) -> None:
+        state["task"] = bar.add_task(
+            f"{label}: {todo} units ({done} already done)", total=scans or None
+        )
+
+    def advance(n: int) -> None:
+        if "task" in state:
+            bar.advance(state["task"], n)
+
+    return IndexEvents(planned=planned, advance=advance)
+
+
+def _progress_bar() -> Any:
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TaskProgressColumn,
+        TextColumn,
+        TimeRemainingColumn,
+    )
+
+    class _Rate(TextColumn):
+        def render(self, task: Any) -> Any:
+            from rich.text import Text
+
+            speed = task.finished_speed or task.speed
+            return Text(f"{speed:.1f} scans/s" if speed else "", style="cyan")
+
+    return Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TaskProgressColumn(),
+        _Rate(""),
+        TimeRemainingColumn(),
+        console=err_console,
+    )
+
+
+def _print_index_result(name: str, result: Any) -> None:
+    table = Table(
+        "log", "session", "scans", "skipped", "no pose", "damage", title=f"{name}: {result.out}",
+        box=None, pad_edge=False,
+    )  # fmt: skip
+    for summary in sorted(result.logs.values(), key=lambda s: (s.session, s.log)):
+        skipped = ", ".join(f"{n} {why}" for why, n in summary.skipped.items()) or "0"
+        table.add_row(
+            Path(summary.log).name,
+            summary.session,
+            str(summary.scans),
+            skipped,
+            str(summary.without_pose),
+            "; ".join(summary.damage) or "-",
+        )
+    console.print(table)
+    rate = result.rows_written / result.seconds if result.seconds else 0.0
+    console.print(
+        f"{result.units} units: {result.indexed} indexed now ({result.rows_written} scans, "
+        f"{rate:.1f} scans/s), {result.already_done} already done; {result.scans} scans in "
+        f"the table; {result.seconds:.1f} s"
+    )
+    console.print(f"descriptors: {result.out / 'descriptors'}/session=*/part-*.parquet")
+    for line in result.empty:
+        console.print(f"[yellow]nothing to index:[/] {line}")
+    if result.failed or result.damaged:
+        console.print("[red]inputs that failed or are damaged:[/]")
+        for line in [*result.failed, *result.damaged]:
+            console.print(f"  {line}")
+
+
+@app.command()
+def index(
+    sources: Annotated[list[Path], typer.Argument(help="MCAP logs, folders or globs.")],
+    out: Annotated[Path, typer.Option("--out", help="Index folder (created or resumed).")],
+    session: Annotated[str | None, typer.Option(help="Session name for every log.")] = None,
+    topic: Annotated[str | None, typer.Option(help="Point cloud topic (default: all).")] = None,
+    preset: Annotated[str, typer.Option(help="Projection preset.")] = "official-nclt",
+    weights: Annotated[Path | None, typer.Option(help="CVTNet checkpoint.")] = None,
+    descriptor: Annotated[Descriptor, typer.Option(help="Descriptor model.")] = (Descriptor.cvtnet),
+    precision: Annotated[str, typer.Option(help="auto | fp32 | bf16")] = "auto",
+    workers: Annotated[int | None, typer.Option(help="Worker processes / Ray actors.")] = None,
+    threads: Annotated[int | None, typer.Option(help="Torch threads per worker.")] = None,
+    batch_size: Annotated[int, typer.Option(help="Scans per model call.")] = 16,
+    engine: Annotated[Engine, typer.Option(help="local | ray")] = Engine.local,
+    ray_address: Annotated[str | None, typer.Option(help="Existing Ray cluster.")] = None,
+    split_mb: Annotated[int, typer.Option(help="Split logs into parts of this many MB.")] = 256,
+) -> None:
+    """Index every scan of the logs into Parquet descriptors; re-runs resume where they stopped."""
+    from cvtstream.indexing.worker import IndexSpec
+    from cvtstream.pipeline import EngineSettings, index_logs
+
+    spec = IndexSpec(
+        descriptor=descriptor.value,
+        weights=weights,
+        precision=precision,  # type: ignore[arg-type]
+        preset=preset,
+        threads=threads,
+        batch_size=batch_size,
+    )
+    settings = EngineSettings(kind=engine.value, workers=workers, address=ray_address)
+    with _progress_bar() as bar:
+        result = index_logs(
+            sources,
+            out,
+            spec,
+            topic=topic,
+            session=session,
+            engine=settings,
+            split_bytes=split_mb * 2**20,
+            events=_index_events(descriptor.value, bar),
+        )
+    _print_index_result(descriptor.value, result)
+    raise typer.Exit(result.exit_code)
+
+
+@app.command()
+def run(
+    pipeline: Annotated[Path, typer.Argument(help="Pipeline file (pipelines/*.yaml).")],
+) -> None:
+    """Run a whole job declared in YAML: simulate (optional), then index with each model."""
+    from cvtstream.pipeline import load_pipeline, run_pipeline
+
+    config = load_pipeline(pipeline)
+    with _progress_bar() as bar:
+        results = run_pipeline(
+            config,
+            events=lambda name: _index_events(name, bar),
+            on_synth=lambda stage: console.print(f"writing the simulated fleet to {stage.out} ..."),
+        )
+    for name, result in results.items():
+        _print_index_result(name, result)
+    raise typer.Exit(max((r.exit_code for r in results.values()), default=0))
+
+
 class ExportFormat(str, Enum):
     torchscript = "torchscript"
     onnx = "onnx"
@@ -324,106 +475,6 @@ def export(
 
     path = export_model(weights, fmt.value, out, batch=batch)
     console.print(f"wrote {path} ({fmt.value}, {path.stat().st_size / 1e6:.1f} MB)")
-
-
-@app.command()
-def demo(
-    out: Annotated[Path, typer.Option(help="Folder for the demo fleet and its outputs.")] = Path(
-        "demo-output"
-    ),
-    weights: Annotated[
-        Path | None, typer.Option(help="CVTNet checkpoint; none: random weights (labelled).")
-    ] = None,
-    precision: Annotated[str, typer.Option(help="auto | fp32 | bf16")] = "auto",
-) -> None:
-    """Simulate the demo fleet, inspect it, decode every scan, project it and embed it."""
-    import time
-
-    import numpy as np
-
-    from cvtstream.atomic import atomic_file, write_text_atomic
-    from cvtstream.models.embedder import load_model
-    from cvtstream.models.scancontext import ScanContextModel
-    from cvtstream.projection import project_batch, scan_context
-    from cvtstream.sources.inspection import inspect_log
-    from cvtstream.sources.scans import read_scans
-    from cvtstream.synth import FleetConfig, write_fleet
-
-    config = FleetConfig(sessions=3, scans_per_session=40, sensor="vlp16", seed=7)
-    preset_name = config.sensor_model().projection_preset
-    fleet = out / "fleet"
-    logs = sorted(fleet.glob("*.mcap")) if fleet.is_dir() else []
-    if len(logs) != config.sessions:
-        console.print(f"writing the demo fleet to {fleet} ...")
-        logs = [log.path for log in write_fleet(fleet, config)]
-    inspections = [inspect_log(p) for p in logs]
-    for info in inspections:
-        _print_inspection(info)
-
-    model = load_model(weights, precision=precision)
-    context_model = ScanContextModel()
-    reader = read_scans(fleet)
-    rows: list[dict[str, Any]] = []
-    cvtnet_parts, context_parts = [], []
-    timings = {"project": 0.0, "embed": 0.0}
-    batch: list[Any] = []
-
-    def flush() -> None:
-        clock = time.perf_counter()
-        images = project_batch([s.points for s in batch], preset_name)
-        projected = time.perf_counter()
-        cvtnet_parts.append(model.embed(images))
-        timings["project"] += projected - clock
-        timings["embed"] += time.perf_counter() - projected
-        context_parts.append(context_model.embed(np.stack([scan_context(s.points) for s in batch])))
-        batch.clear()
-
-    for scan in reader:  # streamed in batches of 16: only descriptors are kept
-        rows.append(
-            {
-                "session": scan.session,
-                "topic": scan.topic,
-                "seq": scan.seq,
-                "stamp_ns": scan.stamp_ns,
-                "num_points": scan.num_points,
-                "position": scan.pose[:3, 3].tolist() if scan.pose is not None else None,
-            }
-        )
-        batch.append(scan)
-        if len(batch) == 16:
-            flush()
-    if batch:
-        flush()
-    console.rule("[bold]scans")
-    _print_read_report(reader.report)
-    cvtnet = np.concatenate(cvtnet_parts)
-    context = np.concatenate(context_parts)
-    n = len(rows)
-    label = "random weights: descriptors are meaningless" if model.random_init else str(weights)
-    console.print(
-        f"projection ({preset_name}): {1e3 * timings['project'] / n:.1f} ms/scan; "
-        f"CVTNet ({model.precision}, {label}): {1e3 * timings['embed'] / n:.1f} ms/scan"
-    )
-    report_path = out / "inspect.json"
-    scans_path = out / "scans.jsonl"
-    descriptors_path = out / "descriptors.npz"
-    write_text_atomic(report_path, json.dumps([i.to_dict() for i in inspections], indent=1))
-    write_text_atomic(scans_path, "".join(json.dumps(r) + "\n" for r in rows))
-    with atomic_file(descriptors_path) as f:
-        np.savez(
-            f,
-            session=np.array([r["session"] for r in rows]),
-            seq=np.array([r["seq"] for r in rows]),
-            cvtnet=cvtnet,
-            scancontext=context,
-            metadata=json.dumps(model.metadata, default=str),
-        )
-    console.print(
-        f"\n[bold green]demo done:[/] {n} scans from {len(logs)} logs decoded, projected and "
-        f"embedded.\n  logs:        {fleet}/\n  inspection:  {report_path}\n"
-        f"  scans:       {scans_path}\n  descriptors: {descriptors_path} "
-        f"(CVTNet {cvtnet.shape[1]}-d, Scan Context {context.shape[1]}-d)"
-    )
 
 
 def main() -> None:

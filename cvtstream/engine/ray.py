@@ -1,0 +1,170 @@
+"""The Ray engine: the same units on Ray Data, for when one machine is not enough.
+
+Units become a dataset (one row each, one block each, so they spread over the cluster);
+``map_batches`` runs them on an actor pool of :class:`_UnitIndexer` (each actor loads the model
+once) and returns pyarrow tables, so the descriptor column stays ``fixed_size_list`` all the
+way; the driver writes them, one writer, as the local engine does. The pool is sized to leave
+a CPU free for Ray's read tasks (an actor pool that takes every CPU hangs: ray#44687). The
+output folder must be one every node can reach (the driver writes, workers only read logs).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Iterable
+from typing import Any
+
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from cvtstream.engine.local import OnFailure, OnOutput, UnitFailure, run_unit
+from cvtstream.errors import ConfigError
+from cvtstream.indexing.plan import Unit
+from cvtstream.indexing.worker import DescriptorJob, IndexSpec, UnitOutput
+from cvtstream.store.schema import table_schema
+
+__all__ = ["run_ray"]
+
+_UNIT = "_unit"
+_INFO = "_info"  # JSON on the first row of each unit: the report, the row count or the failure
+
+
+class _UnitIndexer:
+    """A Ray actor: holds one model, indexes one unit per call."""
+
+    def __init__(self, spec: dict[str, Any]) -> None:
+        self.job = DescriptorJob.load(IndexSpec(**spec))
+
+    def __call__(self, batch: pa.Table) -> pa.Table:
+        outs = []
+        for row in batch.to_pylist():
+            unit = Unit(**json.loads(row["unit"]))
+            try:
+                out = run_unit(unit, self.job, None)
+            except UnitFailure as exc:
+                outs.append(_marker(unit, {"failure": str(exc)}, self.job))
+                continue
+            info = {"report": out.report, "rows": out.table.num_rows}
+            outs.append(_marker(unit, info, self.job))
+            if out.table.num_rows:
+                outs.append(_tag(out.table, unit, None))
+        return pa.concat_tables(outs)
+
+
+def _tag(table: pa.Table, unit: Unit, info: dict[str, Any] | None) -> pa.Table:
+    n = table.num_rows
+    table = table.append_column(_UNIT, pa.array([unit.id] * n, pa.string()))
+    first = [json.dumps({"unit": unit.as_dict(), **info})] if info is not None else []
+    return table.append_column(_INFO, pa.array(first + [None] * (n - len(first)), pa.string()))
+
+
+def _marker(unit: Unit, info: dict[str, Any], job: DescriptorJob) -> pa.Table:
+    """A one-row table carrying a unit's report (its ``seq`` is -1; the driver drops it)."""
+    schema = table_schema("descriptors", dim=job.model.dim)
+    row: dict[str, Any] = {f.name: [None] for f in schema}
+    row.update(session=[unit.session], log=[unit.log], topic=[unit.topic or ""], seq=[-1],
+               stamp_ns=[0], log_time_ns=[0], frame_id=[""], num_points=[0])  # fmt: skip
+    row["descriptor"] = pa.FixedSizeListArray.from_arrays(
+        pa.array([0.0] * job.model.dim, pa.float32()), job.model.dim
+    )
+    return _tag(pa.Table.from_pydict(row, schema=schema), unit, info)
+
+
+def run_ray(
+    units: Iterable[Unit],
+    spec: IndexSpec,
+    *,
+    workers: int | None,
+    on_output: OnOutput,
+    on_failure: OnFailure,
+    progress: Callable[[int], None] | None = None,
+    address: str | None = None,
+    num_cpus: int | None = None,
+) -> None:
+    """Do ``units`` on Ray: a local cluster (``num_cpus``) or the one at ``address``."""
+    try:
+        import ray
+        import ray.data
+    except ImportError as exc:
+        raise ConfigError(
+            "the ray engine needs Ray: pip install 'cvtstream[ray]' (or use --engine local)"
+        ) from exc
+    todo = list(units)
+    if not todo:
+        return
+    started = not ray.is_initialized()
+    if started:
+        ray.init(
+            address=address,
+            num_cpus=None if address else num_cpus,
+            include_dashboard=False,
+            log_to_driver=False,
+            configure_logging=False,
+            runtime_env={"env_vars": {"PYTHONWARNINGS": "ignore"}},
+        )
+    try:
+        cpus = int(ray.cluster_resources().get("CPU", 1))
+        pool = max(1, min(workers or cpus - 1, len(todo), max(cpus - 1, 1)))
+        per_actor = max(1, (cpus - 1) // pool) if cpus > 1 else 1
+        spec = spec.model_copy(update={"threads": spec.threads or per_actor})
+        ctx = ray.data.DataContext.get_current()
+        ctx.enable_progress_bars = False
+        ctx.verbose_stats_logs = False
+        items = [{"unit": json.dumps(u.as_dict())} for u in todo]
+        data = ray.data.from_items(items, override_num_blocks=len(items)).map_batches(
+            _UnitIndexer,
+            fn_constructor_kwargs={"spec": spec.model_dump(mode="json")},
+            batch_size=1,
+            batch_format="pyarrow",
+            concurrency=pool,
+            num_cpus=per_actor,
+        )
+        _collect(data, on_output, on_failure, progress)
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def _collect(
+    data: Any,
+    on_output: OnOutput,
+    on_failure: OnFailure,
+    progress: Callable[[int], None] | None,
+) -> None:
+    """Reassemble each unit's rows (they may arrive in several blocks) and hand it on."""
+    waiting: dict[str, tuple[Unit | None, dict[str, Any] | None, list[pa.Table]]] = {}
+    for block in data.iter_batches(batch_format="pyarrow", batch_size=None):
+        for unit_id in set(block.column(_UNIT).to_pylist()):
+            part = block.filter(pc.equal(block.column(_UNIT), unit_id))
+            unit, info, parts = waiting.get(unit_id, (None, None, []))
+            for text in part.column(_INFO).to_pylist():
+                if text is not None:
+                    meta = json.loads(text)
+                    unit, info = Unit(**meta.pop("unit")), meta
+            rows = part.filter(pc.greater_equal(part.column("seq"), 0))
+            if rows.num_rows:
+                parts.append(rows.drop_columns([_UNIT, _INFO]))
+                if progress is not None:
+                    progress(rows.num_rows)
+            waiting[unit_id] = (unit, info, parts)
+            if unit is None or info is None:
+                continue
+            if "failure" in info:
+                del waiting[unit_id]
+                on_failure(unit, info["failure"])
+            elif sum(p.num_rows for p in parts) == info["rows"]:
+                del waiting[unit_id]
+                table = (
+                    pa.concat_tables(parts)
+                    if parts
+                    else table_schema("descriptors", dim=_dim(block)).empty_table()
+                )
+                on_output(UnitOutput(unit, table, info["report"]))
+    for unit_id, (unit, _, _) in waiting.items():
+        if unit is not None:
+            on_failure(unit, f"{unit.log}: the Ray engine lost part of unit {unit_id}")
+
+
+def _dim(block: pa.Table) -> int:
+    size: int = block.schema.field("descriptor").type.list_size
+    return size

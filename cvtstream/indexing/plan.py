@@ -1,0 +1,170 @@
+"""Units of indexing work: one per (log, point cloud topic, part of the log).
+
+A unit is what one worker does in one go and what the manifest records as done. Large logs
+are cut at chunk boundaries into parts of about ``split_bytes`` compressed bytes, so two
+workers can share one log; scans are numbered as in the whole log whatever part reads them
+(see :class:`~cvtstream.sources.scans.ScanReader`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Iterable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from cvtstream.errors import CvtstreamError
+from cvtstream.sources.discovery import LogFile, expand_paths
+from cvtstream.sources.mcap_log import ChunkSpan, McapLog
+from cvtstream.sources.messages import POINT_CLOUD_SCHEMAS
+
+__all__ = ["DEFAULT_SPLIT_BYTES", "Plan", "Unit", "fingerprint", "plan_units"]
+
+DEFAULT_SPLIT_BYTES = 256 * 1024 * 1024
+_PROBE = 1024 * 1024
+
+
+@dataclass(frozen=True)
+class Unit:
+    """One piece of work: scans of ``topic`` (None: every cloud topic) with log time in
+    [start_ns, end_ns) (None: open) of one log."""
+
+    id: str
+    log: str
+    session: str
+    topic: str | None
+    start_ns: int | None
+    end_ns: int | None
+    part: int
+    parts: int
+    expected_scans: int | None
+    fingerprint: str
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass
+class Plan:
+    """The units of a set of inputs, and the inputs that gave none (with why)."""
+
+    units: list[Unit]
+    failed: list[str]  # inputs that could not be read at all
+    empty: list[str]  # logs without point clouds: reported, not failures
+
+
+def fingerprint(path: Path) -> str:
+    """Size plus the first and last MiB: cheap, and changes whenever a recorder appends to a
+    log, rewrites it or a copy is cut short (the summary and footer live at the end)."""
+    digest = hashlib.sha256()
+    size = path.stat().st_size
+    digest.update(str(size).encode())
+    with path.open("rb") as f:
+        digest.update(f.read(_PROBE))
+        if size > _PROBE:
+            f.seek(max(size - _PROBE, _PROBE))
+            digest.update(f.read(_PROBE))
+    return digest.hexdigest()[:32]
+
+
+def _unit_id(log: str, topic: str | None, start: int | None, end: int | None) -> str:
+    key = f"{log}\0{topic}\0{start}\0{end}".encode()
+    return hashlib.sha256(key).hexdigest()[:20]
+
+
+def _splits(
+    spans: list[ChunkSpan] | None, split_bytes: int
+) -> list[tuple[int | None, int | None, list[ChunkSpan] | None]]:
+    """Log-time ranges cut at chunk starts, each about ``split_bytes`` compressed."""
+    if not spans or sum(s.compressed_bytes for s in spans) <= split_bytes:
+        return [(None, None, spans)]
+    groups: list[list[ChunkSpan]] = [[]]
+    size = 0
+    for span in spans:
+        if groups[-1] and size + span.compressed_bytes > split_bytes:
+            groups.append([])
+            size = 0
+        groups[-1].append(span)
+        size += span.compressed_bytes
+    out: list[tuple[int | None, int | None, list[ChunkSpan] | None]] = []
+    for k, group in enumerate(groups):
+        start = None if k == 0 else group[0].start_ns
+        end = groups[k + 1][0].start_ns if k + 1 < len(groups) else None
+        out.append((start, end, group))
+    return out
+
+
+def _cloud_topics(mcap: McapLog) -> list[str] | None:
+    """Point cloud topics the summary names; None without a summary (read to find out)."""
+    if mcap.summary is None or mcap.mode != "indexed":
+        return None
+    schemas = mcap.summary.schemas
+    return sorted(
+        {
+            c.topic
+            for c in mcap.summary.channels.values()
+            if c.schema_id in schemas and schemas[c.schema_id].name in POINT_CLOUD_SCHEMAS
+        }
+    )
+
+
+def plan_units(
+    paths: Iterable[str | Path],
+    *,
+    topic: str | None = None,
+    session: str | None = None,
+    split_bytes: int = DEFAULT_SPLIT_BYTES,
+) -> Plan:
+    """The units for files, folders and globs, in input order."""
+    logs, missing = expand_paths(list(paths))
+    plan = Plan(units=[], failed=[str(e) for e in missing], empty=[])
+    for logfile in logs:
+        try:
+            plan.units.extend(_log_units(logfile, topic, session, split_bytes, plan))
+        except CvtstreamError as exc:
+            plan.failed.append(str(exc))
+        except OSError as exc:
+            plan.failed.append(f"{logfile.path}: cannot read: {exc.strerror or exc}")
+    return plan
+
+
+def _log_units(
+    logfile: LogFile, topic: str | None, session: str | None, split_bytes: int, plan: Plan
+) -> list[Unit]:
+    path = logfile.path.resolve()
+    mcap = McapLog(path)
+    found = _cloud_topics(mcap)
+    if found is not None and not found:
+        plan.empty.append(f"{path}: no point cloud topics")
+        return []
+    if topic is not None:
+        if found is not None and topic not in found:
+            plan.empty.append(f"{path}: no point clouds on {topic} (has {', '.join(found)})")
+            return []
+        topics: list[str | None] = [topic]
+    else:
+        topics = list(found) if found is not None else [None]
+    print_ = fingerprint(path)
+    splits = _splits(mcap.chunk_spans(), split_bytes)
+    units = []
+    for t in topics:
+        for k, (start, end, spans) in enumerate(splits):
+            expected = (
+                None if spans is None or t is None else sum(s.messages.get(t, 0) for s in spans)
+            )
+            units.append(
+                Unit(
+                    id=_unit_id(str(path), t, start, end),
+                    log=str(path),
+                    session=session or logfile.session,
+                    topic=t,
+                    start_ns=start,
+                    end_ns=end,
+                    part=k,
+                    parts=len(splits),
+                    expected_scans=expected,
+                    fingerprint=print_,
+                )
+            )
+    return units

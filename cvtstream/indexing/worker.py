@@ -1,0 +1,243 @@
+"""The work of one unit: read its scans, project them, embed them in batches, return rows.
+
+Reading and projecting run in a helper thread one batch ahead of the model (numpy, zstd and
+torch release the GIL for their heavy parts, so the two overlap on two cores); the queue
+between them holds two batches, so a slow model holds the reader back instead of letting it
+buffer the log.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import queue
+import threading
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, ClassVar, Literal
+
+import numpy as np
+import pyarrow as pa
+from pydantic import Field, field_validator
+
+from cvtstream.config import Settings
+from cvtstream.errors import ConfigError
+from cvtstream.indexing.plan import Unit
+from cvtstream.models.base import PlaceModel
+from cvtstream.projection import ProjectionConfig, preset, project_batch, scan_context
+from cvtstream.sources.poses import matrix_to_quat
+from cvtstream.sources.scans import LogReport, Scan, read_scans
+from cvtstream.store.schema import SCHEMA_VERSION, table_schema
+
+__all__ = ["DescriptorJob", "IndexSpec", "UnitOutput", "embed_unit"]
+
+Descriptor = Literal["cvtnet", "scancontext"]
+
+
+class IndexSpec(Settings):
+    """How scans become descriptors: everything a worker needs, and nothing it does not."""
+
+    what: ClassVar[str] = "index settings"
+
+    descriptor: Descriptor = "cvtnet"
+    weights: Path | None = None
+    precision: Literal["auto", "fp32", "bf16"] = "auto"
+    preset: str = "official-nclt"
+    bev_head: Literal["released", "corrected"] | None = None
+    threads: int | None = Field(default=None, ge=1, le=256)
+    batch_size: int = Field(default=16, strict=True, ge=1, le=1024)
+    poses: str = "auto"
+    world_frame: str | None = None
+
+    @field_validator("weights")
+    @classmethod
+    def _weights_exist(cls, weights: Path | None) -> Path | None:
+        if weights is not None and not weights.is_file():
+            raise ValueError(f"weights file {weights} does not exist")
+        return weights
+
+    @field_validator("preset")
+    @classmethod
+    def _known_preset(cls, name: str) -> str:
+        preset(name)  # ConfigError listing the known presets
+        return name
+
+    def projection(self) -> ProjectionConfig:
+        return preset(self.preset)
+
+
+@dataclass
+class DescriptorJob:
+    """A loaded model and the projection that feeds it (made once per worker)."""
+
+    spec: IndexSpec
+    model: PlaceModel
+    images: Callable[[list[np.ndarray]], np.ndarray]
+    projection: dict[str, Any]
+
+    @classmethod
+    def load(cls, spec: IndexSpec) -> DescriptorJob:
+        if spec.descriptor == "scancontext":
+            from cvtstream.models.scancontext import ScanContextModel
+
+            settings = {"rings": 20, "sectors": 60, "max_range": 80.0, "z_offset": 2.0}
+
+            def contexts(clouds: list[np.ndarray]) -> np.ndarray:
+                return np.stack([scan_context(points, **settings) for points in clouds])  # type: ignore[arg-type]
+
+            return cls(spec, ScanContextModel(), contexts, {"scan_context": settings})
+        from cvtstream.models.embedder import load_model
+
+        config = spec.projection()
+        model = load_model(
+            spec.weights, precision=spec.precision, threads=spec.threads, bev_head=spec.bev_head
+        )
+        if model.input_shape != config.shape:
+            raise ConfigError(
+                f"preset {spec.preset!r} makes {config.shape} images; the model takes "
+                f"{model.input_shape}"
+            )
+
+        def riv_bev(clouds: list[np.ndarray]) -> np.ndarray:
+            return project_batch(clouds, config)
+
+        return cls(spec, model, riv_bev, {"preset": spec.preset, **config.model_dump()})
+
+    def identity(self) -> dict[str, Any]:
+        """What must be equal for two runs' descriptors to share a table."""
+        meta = self.model.metadata
+        keep = ("model", "dim", "input_shape", "weights_sha256", "random_seed", "bev_head")
+        return {
+            "schema": {"table": "descriptors", "version": SCHEMA_VERSION},
+            "descriptor": {k: meta.get(k) for k in keep},
+            "projection": self.projection,
+        }
+
+    def metadata(self) -> dict[str, Any]:
+        from cvtstream import __version__
+
+        return {
+            "schema": {"table": "descriptors", "version": SCHEMA_VERSION},
+            "tool_version": __version__,
+            "descriptor": self.model.metadata,
+            "projection": self.projection,
+        }
+
+
+@dataclass
+class UnitOutput:
+    """One unit's rows (in scan order) and what reading its log found."""
+
+    unit: Unit
+    table: pa.Table
+    report: dict[str, Any]
+
+
+def _report(report: LogReport | None) -> dict[str, Any]:
+    if report is None:
+        return {"error": "log was not read"}
+    return {
+        "mode": report.mode,
+        "scans": report.scans,
+        "skipped": dict(report.skipped),
+        "problems": list(report.problems),
+        "damage": [str(d) for d in report.damage],
+        "without_pose": dict(report.without_pose),
+        "pose_sources": dict(report.pose_sources),
+        "nonfinite_points": report.nonfinite_points,
+        "no_return_points": report.no_return_points,
+        "error": report.error,
+    }
+
+
+_END = object()
+
+
+def _batches(scans: Iterator[Scan], size: int, images: Callable[..., np.ndarray]) -> Iterator[Any]:
+    """(scans, images) batches made in a helper thread, at most two ahead."""
+    out: queue.Queue[Any] = queue.Queue(maxsize=2)
+    stop = threading.Event()
+
+    def produce() -> None:
+        try:
+            batch: list[Scan] = []
+            for scan in scans:
+                if stop.is_set():
+                    return
+                batch.append(scan)
+                if len(batch) == size:
+                    out.put((batch, images([s.points for s in batch])))
+                    batch = []
+            if batch:
+                out.put((batch, images([s.points for s in batch])))
+            out.put(_END)
+        except BaseException as exc:  # handed to the consumer, raised there
+            out.put(exc)
+
+    thread = threading.Thread(target=produce, name="cvtstream-reader", daemon=True)
+    thread.start()
+    try:
+        while True:
+            item = out.get()
+            if item is _END:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()
+        while thread.is_alive():  # unblock a producer waiting on a full queue
+            with contextlib.suppress(queue.Empty):
+                out.get(timeout=0.1)
+
+
+def _rows(unit: Unit, scans: list[Scan], descriptors: np.ndarray, schema: pa.Schema) -> pa.Table:
+    n = len(scans)
+    pose = np.full((n, 7), np.nan)
+    has = np.zeros(n, dtype=bool)
+    for i, scan in enumerate(scans):
+        if scan.pose is not None:
+            q, t = matrix_to_quat(scan.pose)
+            pose[i, :3], pose[i, 3:] = t, q
+            has[i] = True
+    columns: dict[str, Any] = {
+        "session": [s.session for s in scans],
+        "log": [unit.log] * n,
+        "topic": [s.topic for s in scans],
+        "seq": [s.seq for s in scans],
+        "stamp_ns": [s.stamp_ns for s in scans],
+        "log_time_ns": [s.log_time_ns for s in scans],
+        "frame_id": [s.frame_id for s in scans],
+        "num_points": [s.num_points for s in scans],
+    }
+    for k, name in enumerate(("x", "y", "z", "qx", "qy", "qz", "qw")):
+        columns[name] = pa.array(pose[:, k], mask=~has)
+    dim = descriptors.shape[1]
+    flat = pa.array(np.ascontiguousarray(descriptors, dtype=np.float32).reshape(-1))
+    columns["descriptor"] = pa.FixedSizeListArray.from_arrays(flat, dim)
+    return pa.Table.from_pydict(columns, schema=schema)
+
+
+def embed_unit(
+    unit: Unit, job: DescriptorJob, progress: Callable[[int], None] | None = None
+) -> UnitOutput:
+    """Read, project and embed one unit; rows come back as one table (scan order)."""
+    spec = job.spec
+    reader = read_scans(
+        [unit.log],
+        topic=unit.topic,
+        session=unit.session,
+        start_ns=unit.start_ns,
+        end_ns=unit.end_ns,
+        poses=spec.poses,
+        world_frame=spec.world_frame,
+    )
+    schema = table_schema("descriptors", dim=job.model.dim)
+    tables = []
+    for scans, images in _batches(iter(reader), spec.batch_size, job.images):
+        tables.append(_rows(unit, scans, job.model.embed(images), schema))
+        if progress is not None:
+            progress(len(scans))
+    table = pa.concat_tables(tables) if tables else schema.empty_table()
+    report = reader.report.logs[0] if reader.report.logs else None
+    return UnitOutput(unit, table, _report(report))

@@ -1,0 +1,167 @@
+"""An index folder: what it holds (its identity), who is writing it (a lock), what is done.
+
+Layout::
+
+    OUT/index.json                              identity: schema, descriptor model, projection
+    OUT/descriptors/session=NAME/part-UNIT.parquet
+    OUT/manifest/UNIT.json                      one per finished unit of work
+    OUT/.lock                                   held while a run writes
+
+Exactly-once without a database: a unit's rows go into one part file named by the unit, so
+redoing a unit replaces its part instead of adding to the table; the manifest entry is written
+after the part, so a unit without one is simply done again. Every file is written beside its
+name and renamed (after fsync), so a run killed at any moment leaves whole files only.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import os
+from pathlib import Path
+from types import TracebackType
+from typing import IO, Any
+
+from cvtstream.atomic import write_text_atomic
+from cvtstream.errors import ConfigError, SourceError
+
+__all__ = ["IndexDir", "IndexLockedError"]
+
+
+class IndexLockedError(ConfigError):
+    """Another run holds the index folder."""
+
+
+class IndexDir:
+    """The folder of one descriptor index; use as a context manager to hold its lock."""
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root)
+        self.descriptors = self.root / "descriptors"
+        self.manifest = self.root / "manifest"
+        self._lock: IO[str] | None = None
+
+    # -------------------------------------------------------------------- lock
+    def __enter__(self) -> IndexDir:
+        try:
+            self.root.mkdir(parents=True, exist_ok=True)
+            lock = (self.root / ".lock").open("a+")
+        except OSError as exc:
+            raise SourceError(self.root, f"cannot write the index folder: {exc.strerror}") from exc
+        try:
+            fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            lock.seek(0)
+            holder = lock.read().strip() or "another process"
+            lock.close()
+            raise IndexLockedError(
+                f"{self.root}: another run is writing this index ({holder}); wait for it or "
+                "use another --out"
+            ) from None
+        lock.seek(0)
+        lock.truncate()
+        lock.write(f"pid {os.getpid()}")
+        lock.flush()
+        self._lock = lock
+        self._sweep_temporaries()
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        if self._lock is not None:
+            fcntl.flock(self._lock.fileno(), fcntl.LOCK_UN)
+            self._lock.close()
+            self._lock = None
+
+    def _sweep_temporaries(self) -> None:
+        """Remove what killed runs left half-written (only ever under a name starting '.')."""
+        for folder in (self.descriptors, self.manifest):
+            if folder.is_dir():
+                for stale in folder.rglob(".*.tmp"):
+                    with contextlib.suppress(OSError):
+                        stale.unlink()
+
+    # ---------------------------------------------------------------- identity
+    @property
+    def identity_path(self) -> Path:
+        return self.root / "index.json"
+
+    def identity(self) -> dict[str, Any] | None:
+        if not self.identity_path.exists():
+            return None
+        try:
+            value: dict[str, Any] = json.loads(self.identity_path.read_text())
+        except (OSError, ValueError) as exc:
+            raise SourceError(self.identity_path, f"unreadable index identity: {exc}") from exc
+        return value
+
+    def claim(self, identity: dict[str, Any]) -> None:
+        """Record what this index holds, or refuse when it already holds something else."""
+        identity = json.loads(json.dumps(identity, sort_keys=True))  # compare as stored
+        known = self.identity()
+        if known is None:
+            write_text_atomic(self.identity_path, json.dumps(identity, indent=1, sort_keys=True))
+            return
+        ours, theirs = _leaves(identity), _leaves(known)
+        differ = sorted(k for k in set(ours) | set(theirs) if ours.get(k) != theirs.get(k))
+        if differ:
+            detail = "; ".join(
+                f"{key}: index has {_short(theirs.get(key))}, this run {_short(ours.get(key))}"
+                for key in differ[:4]
+            )
+            more = f" (and {len(differ) - 4} more)" if len(differ) > 4 else ""
+            raise ConfigError(
+                f"{self.root} holds descriptors of another model or configuration ({detail}"
+                f"{more}); one table never mixes them: use another --out"
+            )
+
+    # ---------------------------------------------------------------- manifest
+    def _entry(self, unit: str) -> Path:
+        return self.manifest / f"{unit}.json"
+
+    def done(self, unit: str) -> dict[str, Any] | None:
+        """The manifest entry of a finished unit, or None."""
+        path = self._entry(unit)
+        if not path.exists():
+            return None
+        try:
+            value: dict[str, Any] = json.loads(path.read_text())
+        except (OSError, ValueError):
+            return None  # unreadable: do the unit again
+        return value
+
+    def entries(self) -> list[dict[str, Any]]:
+        if not self.manifest.is_dir():
+            return []
+        out = []
+        for path in sorted(self.manifest.glob("*.json")):
+            entry = self.done(path.stem)
+            if entry is not None:
+                out.append(entry)
+        return out
+
+    def finish(self, unit: str, entry: dict[str, Any]) -> None:
+        write_text_atomic(self._entry(unit), json.dumps(entry, indent=1, sort_keys=True))
+
+    def part_path(self, session: str, unit: str) -> Path:
+        return self.descriptors / f"session={session}" / f"part-{unit}.parquet"
+
+
+def _leaves(value: Any, prefix: str = "") -> dict[str, Any]:
+    """Nested mappings flattened to ``a.b.c`` keys, so a difference names its field."""
+    if isinstance(value, dict):
+        out: dict[str, Any] = {}
+        for key, item in value.items():
+            out.update(_leaves(item, f"{prefix}{key}."))
+        return out
+    return {prefix.rstrip("."): value}
+
+
+def _short(value: Any) -> str:
+    text = json.dumps(value, sort_keys=True)
+    return text if len(text) <= 80 else text[:77] + "..."
