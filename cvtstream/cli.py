@@ -400,7 +400,7 @@ def index(
     precision: Annotated[str, typer.Option(help="auto | fp32 | bf16")] = "auto",
     workers: Annotated[int | None, typer.Option(help="Worker processes / Ray actors.")] = None,
     threads: Annotated[int | None, typer.Option(help="Torch threads per worker.")] = None,
-    batch_size: Annotated[int, typer.Option(help="Scans per model call.")] = 16,
+    batch_size: Annotated[int, typer.Option(help="Scans per model call.")] = 8,
     engine: Annotated[Engine, typer.Option(help="local | ray")] = Engine.local,
     ray_address: Annotated[str | None, typer.Option(help="Existing Ray cluster.")] = None,
     split_mb: Annotated[int, typer.Option(help="Split logs into parts of this many MB.")] = 256,

@@ -8,6 +8,7 @@ typo in a YAML file or a CLI value reads as what it is. Presets are data: YAML f
 
 from __future__ import annotations
 
+import contextvars
 import functools
 import importlib.resources
 from typing import Any, ClassVar, TypeVar
@@ -38,13 +39,22 @@ class Settings(BaseModel):
     what: ClassVar[str] = "settings"
 
     def __init__(self, **data: Any) -> None:
+        # Sections nested in other settings are built through this __init__ too: only the
+        # outermost turns pydantic's error into one ConfigError, so locations stay whole
+        # ("index.engine.kind: ...").
+        token = _DEPTH.set(_DEPTH.get() + 1)
         try:
             super().__init__(**data)
         except ValidationError as exc:
+            if _DEPTH.get() > 1:
+                raise
             raise ConfigError(f"invalid {self.what}: {describe(exc)}") from exc
+        finally:
+            _DEPTH.reset(token)
 
 
 S = TypeVar("S", bound=Settings)
+_DEPTH: contextvars.ContextVar[int] = contextvars.ContextVar("settings_depth", default=0)
 
 
 @functools.cache

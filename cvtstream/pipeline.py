@@ -170,10 +170,13 @@ def index_logs(
         _reconcile(index, plan.units)
         todo = [u for u in plan.units if not _is_done(index, u)]
         result.already_done = len(plan.units) - len(todo)
-        if events.planned is not None:
-            events.planned(len(todo), result.already_done, sum(u.expected_scans or 0 for u in todo))
         metadata = job.metadata()
         schema = table_schema("descriptors", dim=job.model.dim)
+        in_process = engine.kind == "local" and (engine.workers or 1) == 1
+        local_job = job if in_process else None  # workers load their own; free this one
+        del job
+        if events.planned is not None:
+            events.planned(len(todo), result.already_done, sum(u.expected_scans or 0 for u in todo))
 
         def write(output: UnitOutput) -> None:
             unit = output.unit
@@ -223,7 +226,7 @@ def index_logs(
                 on_output=write,
                 on_failure=fail,
                 progress=events.advance,
-                job=job,
+                job=local_job,
             )
         planned = {u.id for u in plan.units}
         for entry in index.entries():

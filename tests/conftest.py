@@ -3,9 +3,12 @@ written session back, and the ROS 1 PointCloud2 definition the ROS 1 tests gener
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
@@ -63,3 +66,30 @@ uint32 offset
 uint8  datatype
 uint32 count
 """
+
+
+@pytest.fixture(scope="session")
+def small_fleet(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Three simulated VLP-16 sessions of 30 scans (base, reverse, lane): read-only, shared."""
+    from cvtstream.synth import FleetConfig, write_fleet
+
+    out = tmp_path_factory.mktemp("small_fleet")
+    write_fleet(out, FleetConfig(sessions=3, scans_per_session=30, sensor="vlp16", seed=2))
+    return out
+
+
+@pytest.fixture(scope="session")
+def reference_weights(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """``make_reference_weights.py`` run into a temporary folder (released checkpoint layout)."""
+    script = shared_path("reference", "make_reference_weights.py")
+    shapes = shared_path("reference", "cvtnet_state_dict_shapes.json")
+    out = tmp_path_factory.mktemp("weights") / "reference.pth.tar"
+    subprocess.run([sys.executable, str(script), str(shapes), str(out)], check=True, timeout=300)
+    return out
+
+
+@pytest.fixture(scope="session")
+def reference_io() -> dict[str, Any]:
+    """``names``, ``inputs`` [5, 10, 32, 900] and the released model's ``descriptors`` [5, 768]."""
+    with np.load(shared_path("reference", "cvtnet_reference_io.npz")) as data:
+        return {k: data[k] for k in data.files}

@@ -26,7 +26,7 @@ def _run(*args: str | Path, cwd: Path | None = None) -> subprocess.CompletedProc
 def test_help_lists_the_commands() -> None:
     result = _run("--help")
     assert result.returncode == 0
-    for command in ("inspect", "scans", "convert", "synth", "export", "demo"):
+    for command in ("inspect", "scans", "convert", "synth", "index", "run", "export"):
         assert command in result.stdout
 
 
@@ -114,28 +114,30 @@ def test_unknown_command_is_a_usage_error() -> None:
 
 
 @pytest.mark.slow
-def test_demo_writes_and_reads_its_fleet(tmp_path: Path) -> None:
-    out = tmp_path / "demo"
-    result = _run("demo", "--out", out)
+def test_make_demo_s_pipeline_runs_and_a_second_run_resumes(tmp_path: Path) -> None:
+    pipeline = Path(__file__).resolve().parents[1] / "pipelines" / "demo.yaml"
+    result = _run("run", pipeline, cwd=tmp_path)
     assert result.returncode == 0, result.stderr
-    assert "demo done" in result.stdout
-    rows = [json.loads(line) for line in (out / "scans.jsonl").read_text().splitlines()]
-    assert len(rows) == 120
-    assert {r["session"] for r in rows} == {"00-base", "01-reverse", "02-lane"}
-    assert all(r["position"] is not None and r["num_points"] > 15000 for r in rows)
-    inspected = json.loads((out / "inspect.json").read_text())
-    names = sorted(Path(i["path"]).name for i in inspected)
-    assert names == ["00-base.mcap", "01-reverse.mcap", "02-lane.mcap"]
-    import numpy as np
+    assert "writing the simulated fleet" in result.stdout
+    assert "random" in result.stderr.lower()  # the untrained model says what it is
+    import pyarrow.dataset as ds
 
-    with np.load(out / "descriptors.npz") as d:
-        assert d["cvtnet"].shape == (120, 768) and d["scancontext"].shape == (120, 1200)
-        np.testing.assert_allclose(np.linalg.norm(d["cvtnet"], axis=1), np.sqrt(3), rtol=1e-3)
-        assert json.loads(str(d["metadata"]))["random_init"] is True
-    assert "random weights" in result.stdout
-    # A second run reuses the fleet and gives the same answer.
-    again = _run("demo", "--out", out)
-    assert again.returncode == 0 and "writing the demo fleet" not in again.stdout
+    for model, dim in (("cvtnet", 768), ("scancontext", 1200)):
+        table = ds.dataset(tmp_path / "demo-output" / "index" / model / "descriptors").to_table()
+        assert table.num_rows == 120 and table.schema.field("descriptor").type.list_size == dim
+        assert f"{model}: demo-output/index/{model}" in result.stdout
+    again = _run("run", pipeline, cwd=tmp_path)
+    assert again.returncode == 0 and "writing the simulated fleet" not in again.stdout
+    assert again.stdout.count("3 already done") == 2
+
+
+def test_index_usage_errors_exit_2_with_one_line(tmp_path: Path) -> None:
+    result = _run("index", tmp_path, "--out", tmp_path / "o", "--preset", "nope")
+    assert result.returncode == 2
+    assert "unknown projection preset 'nope'" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+    missing = _run("index", tmp_path, "--out", tmp_path / "o", "--weights", tmp_path / "w.pth")
+    assert missing.returncode == 2 and "does not exist" in missing.stderr
 
 
 def test_convert_kitti_folder_then_inspect(tmp_path: Path) -> None:

@@ -38,8 +38,9 @@ class PartWriter:
             raise
 
     def write(self, table: pa.Table) -> None:
-        """Append ``table`` as one row group (its schema must be the part's, metadata aside)."""
-        self._writer.write_table(table.replace_schema_metadata(self.schema.metadata))
+        """Append ``table`` as one row group, cast to the part's schema (engines that move
+        tables between processes, Ray's among them, may loosen nullability on the way)."""
+        self._writer.write_table(table.cast(self.schema))
         self.rows += table.num_rows
 
     def close(self) -> None:

@@ -1,11 +1,9 @@
-"""Fixtures for the model tests: the deterministic reference weights (rebuilt once per session
-with the authors' manifest), the released model's inputs and outputs, and shared models."""
+"""Fixtures for the model tests: the manifest and shared models (the reference weights and
+the released inputs and outputs are in tests/conftest.py, the pipeline tests use them too)."""
 
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -21,23 +19,6 @@ def manifest() -> dict[str, list[int]]:
     path = shared_path("reference", "cvtnet_state_dict_shapes.json")
     data: dict[str, list[int]] = json.loads(path.read_text())
     return data
-
-
-@pytest.fixture(scope="session")
-def reference_weights(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """``make_reference_weights.py`` run into a temporary folder (released checkpoint layout)."""
-    script = shared_path("reference", "make_reference_weights.py")
-    shapes = shared_path("reference", "cvtnet_state_dict_shapes.json")
-    out = tmp_path_factory.mktemp("weights") / "reference.pth.tar"
-    subprocess.run([sys.executable, str(script), str(shapes), str(out)], check=True, timeout=300)
-    return out
-
-
-@pytest.fixture(scope="session")
-def reference_io() -> dict[str, Any]:
-    """``names``, ``inputs`` [5, 10, 32, 900] and the released model's ``descriptors`` [5, 768]."""
-    with np.load(shared_path("reference", "cvtnet_reference_io.npz")) as data:
-        return {k: data[k] for k in data.files}
 
 
 @pytest.fixture(scope="session")

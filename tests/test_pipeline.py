@@ -1,0 +1,221 @@
+"""Indexing end to end: resumable, exactly-once under SIGKILL, engines agree, real data checks."""
+
+from __future__ import annotations
+
+import os
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pytest
+
+from cvtstream.errors import ConfigError
+from cvtstream.indexing.worker import IndexSpec
+from cvtstream.pipeline import EngineSettings, index_logs, load_pipeline, run_pipeline
+from cvtstream.store.parquet import part_metadata, read_table
+from tests.conftest import shared_path
+
+REPO = Path(__file__).resolve().parents[1]
+CONTEXT = IndexSpec(descriptor="scancontext")
+CVTNET = IndexSpec(descriptor="cvtnet", preset="vlp16", precision="fp32", threads=1, batch_size=4)
+
+
+def _table(out: Path) -> pa.Table:
+    return read_table(out / "descriptors").sort_by([("session", "ascending"), ("seq", "ascending")])
+
+
+def _copy(src: Path, dst: Path, names: list[str] | None = None) -> Path:
+    dst.mkdir(parents=True, exist_ok=True)
+    for log in sorted(src.glob("*.mcap")):
+        if names is None or log.stem in names:
+            shutil.copy(log, dst / log.name)
+    return dst
+
+
+def _cli(*args: str | Path) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [sys.executable, "-m", "cvtstream", *map(str, args)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def test_index_then_again_skips_what_is_done(tmp_path: Path, small_fleet: Path) -> None:
+    out = tmp_path / "idx"
+    first = index_logs([small_fleet], out, CONTEXT)
+    assert first.exit_code == 0 and first.indexed == 3 and first.rows_written == 90
+    table = _table(out)
+    assert table.num_rows == 90 and table.column("seq").to_pylist()[:3] == [0, 1, 2]
+    assert set(table.column("session").to_pylist()) == {"00-base", "01-reverse", "02-lane"}
+    assert table.column("x").null_count == 0  # every simulated scan has its pose
+    again = index_logs([small_fleet], out, CONTEXT)
+    assert again.indexed == 0 and again.already_done == 3 and again.scans == 90
+    assert _table(out).equals(table)
+    meta = part_metadata(next((out / "descriptors").rglob("*.parquet")))
+    assert meta["descriptor"]["model"] == "scancontext" and meta["schema"]["version"] == 1
+    assert meta["unit"]["topic"] == "/velodyne_points"
+
+
+def test_new_logs_are_indexed_alone_and_changed_logs_replace_their_rows(
+    tmp_path: Path, small_fleet: Path
+) -> None:
+    logs = _copy(small_fleet, tmp_path / "logs", ["00-base"])
+    out = tmp_path / "idx"
+    assert index_logs([logs], out, CONTEXT).indexed == 1
+    _copy(small_fleet, logs, ["01-reverse"])
+    second = index_logs([logs], out, CONTEXT)
+    assert (second.indexed, second.already_done, second.scans) == (1, 1, 60)
+    # The base log is rewritten shorter (a recorder's new version): its old rows go.
+    from cvtstream.synth import FleetConfig, write_fleet
+
+    (short,) = write_fleet(tmp_path / "short", FleetConfig(sessions=1, scans_per_session=7,
+                                                           sensor="vlp16", seed=2))  # fmt: skip
+    shutil.copy(short.path, logs / "00-base.mcap")
+    third = index_logs([logs], out, CONTEXT)
+    assert third.indexed == 1 and third.scans == 37
+    names, counts = np.unique(_table(out).column("session").to_numpy(), return_counts=True)
+    assert dict(zip(names.tolist(), counts.tolist(), strict=True)) == {
+        "00-base": 7,
+        "01-reverse": 30,
+    }
+
+
+def test_an_index_never_mixes_models(tmp_path: Path, small_fleet: Path) -> None:
+    logs = _copy(small_fleet, tmp_path / "logs", ["02-lane"])
+    index_logs([logs], tmp_path / "idx", CONTEXT)
+    with pytest.raises(ConfigError, match=r'descriptor\.model: index has "scancontext"'):
+        index_logs([logs], tmp_path / "idx", CVTNET)
+
+
+def test_bad_inputs_are_reported_and_the_rest_is_indexed(tmp_path: Path, small_fleet: Path) -> None:
+    logs = _copy(small_fleet, tmp_path / "logs", ["00-base", "01-reverse"])
+    data = (logs / "01-reverse.mcap").read_bytes()
+    (logs / "01-reverse.mcap").write_bytes(data[: len(data) * 2 // 3])  # a copy cut short
+    (logs / "readme.mcap").write_text("these are not the logs you are looking for")
+    result = index_logs([logs], tmp_path / "idx", CONTEXT)
+    assert result.exit_code == 1
+    assert any("readme.mcap" in f and "not an MCAP file" in f for f in result.failed)
+    assert any("01-reverse.mcap" in d and "byte" in d for d in result.damaged)
+    rows = _table(tmp_path / "idx")
+    salvaged = rows.filter(pa.compute.equal(rows.column("session"), "01-reverse")).num_rows
+    assert 5 < salvaged < 30  # every intact scan, not more
+    assert rows.num_rows == 30 + salvaged
+    # The CLI says the same: exit code 1 and the list.
+    proc = _cli("index", logs, "--out", tmp_path / "idx", "--descriptor", "scancontext")
+    stdout, _ = proc.communicate(timeout=300)
+    assert proc.returncode == 1 and "readme.mcap" in stdout and "01-reverse.mcap" in stdout
+
+
+def test_sigkill_at_random_moments_then_a_rerun_gives_the_clean_table(
+    tmp_path: Path, small_fleet: Path
+) -> None:
+    args = ["--preset", "vlp16", "--precision", "fp32", "--threads", "1", "--batch-size", "4",
+            "--split-mb", "1"]  # fmt: skip
+    clean = tmp_path / "clean"
+    proc = _cli("index", small_fleet, "--out", clean, *args)
+    _, err = proc.communicate(timeout=600)
+    assert proc.returncode == 0, err
+    expected = _table(clean)
+    assert expected.num_rows == 90
+    rng = random.Random(7)
+    killed_while_running = 0
+    for seed in range(3):
+        out = tmp_path / f"killed{seed}"
+        for _ in range(2):  # two kills per seed, at random moments
+            proc = _cli("index", small_fleet, "--out", out, *args)
+            time.sleep(rng.uniform(2.0, 9.0))
+            if proc.poll() is None:
+                killed_while_running += 1
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.communicate()
+        proc = _cli("index", small_fleet, "--out", out, *args)
+        _, err = proc.communicate(timeout=600)
+        assert proc.returncode == 0, err
+        assert _table(out).equals(expected), seed
+        assert not list(out.rglob("*.tmp"))
+    assert killed_while_running >= 3  # the kills did land during runs
+
+
+@pytest.mark.slow
+def test_one_worker_two_workers_and_ray_give_the_same_rows(
+    tmp_path: Path, small_fleet: Path
+) -> None:
+    pytest.importorskip("ray")
+    one = index_logs([small_fleet], tmp_path / "one", CVTNET, split_bytes=2**20)
+    two = index_logs(
+        [small_fleet], tmp_path / "two", CVTNET, split_bytes=2**20,
+        engine=EngineSettings(kind="local", workers=2),
+    )  # fmt: skip
+    ray = index_logs(
+        [small_fleet], tmp_path / "ray", CVTNET, split_bytes=2**20,
+        engine=EngineSettings(kind="ray", workers=1, num_cpus=2),
+    )  # fmt: skip
+    assert one.exit_code == two.exit_code == ray.exit_code == 0
+    reference = _table(tmp_path / "one")
+    assert reference.num_rows == 90 and one.units > 3  # logs were split into parts
+    assert _table(tmp_path / "two").equals(reference)
+    assert _table(tmp_path / "ray").equals(reference)
+    descriptor = reference.schema.field("descriptor").type
+    assert pa.types.is_fixed_size_list(descriptor) and descriptor.list_size == 768
+
+
+def test_kitti_real_logs_give_the_released_descriptors(
+    tmp_path: Path, reference_weights: Path, reference_io: dict[str, Any]
+) -> None:
+    a = shared_path("data", "real", "kitti00_sessionA_first_pass.mcap")
+    b = shared_path("data", "real", "kitti00_sessionB_revisit.mcap")
+    spec = IndexSpec(weights=reference_weights, preset="official-nclt", precision="fp32")
+    result = index_logs([a, b], tmp_path / "kitti", spec)
+    assert result.exit_code == 0 and result.scans == 11
+    table = _table(tmp_path / "kitti").to_pylist()
+    rows = {(r["session"], r["seq"]): r for r in table}
+    names = list(reference_io["names"])
+    # Session A holds frames 0, 5, 15, 52, 88, ... (seq 3 is frame 52, seq 4 frame 88).
+    for key, frame in ((("kitti00_sessionA_first_pass", 3), "kitti00_000052"),
+                       (("kitti00_sessionA_first_pass", 4), "kitti00_000088"),
+                       (("kitti00_sessionB_revisit", 0), "kitti00_004501")):  # fmt: skip
+        released = reference_io["descriptors"][names.index(frame)]
+        ours = np.asarray(rows[key]["descriptor"], dtype=np.float32)
+        np.testing.assert_allclose(ours, released, atol=2e-5)
+        assert rows[key]["x"] is not None
+
+
+def test_shipped_pipelines_validate(tmp_path: Path) -> None:
+    demo = load_pipeline(REPO / "pipelines" / "demo.yaml")
+    assert demo.synth is not None and set(demo.index.models) == {"cvtnet", "scancontext"}
+    for name in ("nclt-official", "kitti"):
+        with pytest.raises(ConfigError, match=r"weights file weights/pretrained_model\.pth\.tar"):
+            load_pipeline(REPO / "pipelines" / f"{name}.yaml")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("index:\n  sources: [x]\n  out: y\n  enigne: {kind: ray}\n")
+    with pytest.raises(ConfigError, match=r"bad.yaml: invalid pipeline: index.enigne: Extra"):
+        load_pipeline(bad)
+    bad.write_text("index:\n  sources: [x]\n  out: y\n  models: {m: {descriptor: vgg}}\n")
+    with pytest.raises(ConfigError, match=r"index\.models\.m\.descriptor"):
+        load_pipeline(bad)
+    bad.write_text("index: [unclosed\n")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        load_pipeline(bad)
+
+
+def test_the_demo_pipeline_simulates_then_indexes_with_both_models(tmp_path: Path) -> None:
+    config = load_pipeline(REPO / "pipelines" / "demo.yaml")
+    assert config.synth is not None
+    synth = config.synth.model_copy(update={"out": tmp_path / "fleet", "scans_per_session": 6})
+    index = config.index.model_copy(
+        update={"sources": [str(tmp_path / "fleet")], "out": tmp_path / "index"}
+    )
+    results = run_pipeline(config.model_copy(update={"synth": synth, "index": index}))
+    assert {name: r.scans for name, r in results.items()} == {"cvtnet": 18, "scancontext": 18}
+    cvtnet = read_table(tmp_path / "index" / "cvtnet" / "descriptors")
+    assert cvtnet.schema.field("descriptor").type.list_size == 768
+    context = read_table(tmp_path / "index" / "scancontext" / "descriptors")
+    assert context.schema.field("descriptor").type.list_size == 1200
