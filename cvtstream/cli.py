@@ -452,6 +452,81 @@ def run(
     raise typer.Exit(max((r.exit_code for r in results.values()), default=0))
 
 
+class SearchMethod(str, Enum):
+    auto = "auto"
+    exact = "exact"
+    ivf = "ivf"
+    hnsw = "hnsw"
+
+
+class EvalProtocol(str, Enum):
+    nclt = "nclt"
+    oxford = "oxford"
+    kitti = "kitti"
+
+
+@app.command()
+def match(
+    index_dir: Annotated[Path, typer.Option("--index", help="Descriptor index folder.")],
+    out: Annotated[Path, typer.Option("--out", help="Folder for matches/.")],
+    query: Annotated[list[str], typer.Option(help="Query session (repeat for several).")],
+    db: Annotated[list[str] | None, typer.Option(help="Database session (repeatable).")] = None,
+    top_k: Annotated[int, typer.Option(help="Results per query.")] = 20,
+    method: Annotated[SearchMethod, typer.Option(help="FAISS search.")] = SearchMethod.auto,
+    loop: Annotated[bool, typer.Option(help="Loop closure inside each query session.")] = False,
+    exclude_frames: Annotated[
+        int | None, typer.Option(help="Loop closure: skip the last N scans (default 100).")
+    ] = None,
+    exclude_seconds: Annotated[
+        float | None, typer.Option(help="Loop closure: skip the last S seconds.")
+    ] = None,
+    radius: Annotated[float, typer.Option(help="is_true: within this many metres.")] = 15.0,
+) -> None:
+    """Find each query scan's nearest database scans (FAISS, squared L2) into Parquet."""
+    from cvtstream.retrieval import search, write_matches
+    from cvtstream.store.index_dir import IndexDir
+
+    frames = exclude_frames if exclude_frames is not None or exclude_seconds else 100
+    found = search(
+        index_dir,
+        queries=query,
+        db=db or [],
+        k=top_k,
+        method=method.value,
+        loop=loop,
+        exclude_frames=frames,
+        exclude_seconds=exclude_seconds,
+        radius_m=radius,
+    )
+    identity = IndexDir(index_dir).identity()
+    paths = write_matches(out, found, {"index": {"path": str(index_dir), "identity": identity}})
+    for name, m in found.items():
+        recall = m.metadata["search"]["recall_vs_exact"]
+        note = f", recall vs exact {recall:.3f}" if recall is not None else ""
+        console.print(
+            f"{name}: {m.table.num_rows} matches against {', '.join(m.metadata['db_sessions'])} "
+            f"({m.metadata['search']['method']}{note})"
+        )
+    console.print(f"matches: {Path(out) / 'matches'}/ ({len(paths)} parts)")
+
+
+@app.command()
+def report(
+    index_dir: Annotated[Path, typer.Option("--index", help="Descriptor index folder.")],
+    matches_dir: Annotated[Path, typer.Option("--matches", help="Folder holding matches/.")],
+    out: Annotated[Path, typer.Option("--out", help="Folder for report.json and report.md.")],
+    radius: Annotated[float | None, typer.Option(help="True match within (m).")] = None,
+    protocol: Annotated[EvalProtocol, typer.Option(help="Default radius.")] = EvalProtocol.nclt,
+) -> None:
+    """Recall@N, Recall@1%, and for loop closure PR, F1max and AUC, per session pair."""
+    from cvtstream.evaluation.report import build_report, render_markdown, write_report
+
+    built = build_report(index_dir, matches_dir, radius=radius, protocol=protocol.value)
+    json_path, md_path = write_report(built, out)
+    console.print(render_markdown(built))
+    console.print(f"report: {json_path}, {md_path}")
+
+
 class ExportFormat(str, Enum):
     torchscript = "torchscript"
     onnx = "onnx"

@@ -1,0 +1,1 @@
+"""Evaluation: place-recognition metrics from matches and poses, and the reports built on them."""

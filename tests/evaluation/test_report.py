@@ -1,0 +1,93 @@
+"""Reports over every session pair of a match run."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cvtstream.errors import ConfigError, SourceError
+from cvtstream.evaluation.report import build_report, write_report
+from cvtstream.indexing.worker import IndexSpec
+from cvtstream.pipeline import index_logs
+from cvtstream.retrieval import load_sessions, search, write_matches
+
+
+@pytest.fixture(scope="module")
+def matched(tmp_path_factory: pytest.TempPathFactory, small_fleet: Path) -> tuple[Path, Path]:
+    root = tmp_path_factory.mktemp("report")
+    index = root / "idx"
+    assert index_logs([small_fleet], index, IndexSpec(descriptor="scancontext")).exit_code == 0
+    cross = search(index, queries=["01-reverse", "02-lane"], db=["00-base"], k=25)
+    loop = search(index, queries=["00-base"], loop=True, k=5, exclude_frames=10)
+    write_matches(root / "m", {**cross, **loop}, {})
+    return index, root / "m"
+
+
+def test_pairs_total_and_matrix(matched: tuple[Path, Path]) -> None:
+    index, matches = matched
+    report = build_report(index, matches, radius=15.0)
+    pairs = {(p["db"], p["query"]): p for p in report["pairs"]}
+    assert set(pairs) == {("00-base", "01-reverse"), ("00-base", "02-lane"), ("00-base", "00-base")}
+    lane = pairs[("00-base", "02-lane")]
+    assert lane["mode"] == "cross" and lane["queries"] == 30 and lane["with_true_match"] == 30
+    assert len(lane["recall_at_n"]) == 25 and lane["ar1"] == lane["recall_at_n"][0]
+    assert all(a <= b for a, b in zip(lane["recall_at_n"], lane["recall_at_n"][1:], strict=False))
+    assert lane["recall_at_1pct"] == {"value": lane["ar1"], "k": 1}  # 30 scans: k = 1
+    loop = pairs[("00-base", "00-base")]
+    assert loop["mode"] == "loop" and loop["ar20"] is None  # top-5 only
+    assert loop["with_true_match"] == 19  # scans 11..29 have a scan > 10 frames older nearby
+    assert 0.0 <= loop["pr"]["auc"] <= 1.0 and loop["pr"]["thresholds"] == sorted(
+        loop["pr"]["thresholds"]
+    )
+    total = report["total"]
+    assert total["queries"] == 90 and total["pairs"] == 3
+    matrix = report["ar1_matrix"]
+    assert matrix["db"] == ["00-base"] and matrix["query"] == ["00-base", "01-reverse", "02-lane"]
+    assert matrix["values"][0][2] == lane["ar1"]
+
+
+def test_recall_is_checked_against_a_direct_computation(matched: tuple[Path, Path]) -> None:
+    index, matches = matched
+    report = build_report(index, matches, radius=8.0)
+    pair = next(p for p in report["pairs"] if p["query"] == "01-reverse")
+    base, rev = load_sessions(index, ["00-base", "01-reverse"])
+    d2 = ((rev.descriptors[:, None] - base.descriptors[None]) ** 2).sum(axis=2)
+    top1 = np.argmin(d2, axis=1)
+    geo = np.linalg.norm(rev.position[:, None] - base.position[None], axis=2)
+    has = (geo <= 8.0).any(axis=1)
+    expected = (geo[np.arange(len(rev)), top1] <= 8.0)[has].mean()
+    assert pair["with_true_match"] == int(has.sum())
+    assert pair["ar1"] == pytest.approx(expected)
+
+
+def test_files_and_errors(matched: tuple[Path, Path], tmp_path: Path) -> None:
+    index, matches = matched
+    json_path, md_path = write_report(build_report(index, matches, protocol="oxford"), tmp_path)
+    data = json.loads(json_path.read_text())
+    assert data["radius_m"] == 25.0 and data["protocol"] == "oxford"
+    text = md_path.read_text()
+    assert "| 00-base | 02-lane | cross | 30 |" in text and "AR@1 %" in text
+    with pytest.raises(ConfigError, match="protocol"):
+        build_report(index, matches, protocol="mars")  # type: ignore[arg-type]
+    with pytest.raises(SourceError):
+        build_report(index, tmp_path / "nothing")
+
+
+def test_match_and_report_on_the_command_line(matched: tuple[Path, Path], tmp_path: Path) -> None:
+    index, _ = matched
+    run = [sys.executable, "-m", "cvtstream"]
+    m = subprocess.run([*run, "match", "--index", str(index), "--out", str(tmp_path),
+                        "--query", "02-lane", "--db", "00-base", "--top-k", "5"],
+                       capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert m.returncode == 0, m.stderr
+    assert "02-lane: 150 matches against 00-base (exact)" in m.stdout
+    r = subprocess.run([*run, "report", "--index", str(index), "--matches", str(tmp_path),
+                        "--out", str(tmp_path / "r")], capture_output=True, text=True,
+                       timeout=300)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "r" / "report.json").exists() and "| 00-base | 02-lane |" in r.stdout
