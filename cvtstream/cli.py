@@ -449,6 +449,15 @@ def run(
         )
     for name, result in results.items():
         _print_index_result(name, result)
+    if config.match is not None:
+        console.print(f"matches: {config.match.out}/<model>/matches/")
+    if config.report is not None:
+        console.print((config.report.out / "report.md").read_text())
+        out = config.report.out
+        console.print(
+            f"[bold green]report:[/] {out / 'report.md'} "
+            f"(each model's: {out}/<model>/report.md, report.json)"
+        )
     raise typer.Exit(max((r.exit_code for r in results.values()), default=0))
 
 

@@ -281,6 +281,29 @@ class IndexStage(Settings):
         return models
 
 
+class MatchStage(Settings):
+    """Which sessions to match against which, per model (``out/<model>/matches/``)."""
+
+    what: ClassVar[str] = "match stage"
+
+    out: Path
+    db: list[str] = Field(min_length=1)
+    queries: list[str] = Field(min_length=1)
+    top_k: int = Field(default=25, ge=1, le=1000)
+    method: Literal["auto", "exact", "ivf", "hnsw"] = "auto"
+    radius: float = Field(default=15.0, gt=0)
+
+
+class ReportStage(Settings):
+    """Where the reports go: ``out/<model>/report.{json,md}`` and ``out/report.md`` side by side."""
+
+    what: ClassVar[str] = "report stage"
+
+    out: Path
+    radius: float | None = Field(default=None, gt=0)
+    protocol: Literal["nclt", "oxford", "kitti"] = "nclt"
+
+
 class PipelineConfig(Settings):
     """A whole job, as ``pipelines/*.yaml`` declare it."""
 
@@ -288,6 +311,8 @@ class PipelineConfig(Settings):
 
     synth: SynthStage | None = None
     index: IndexStage
+    match: MatchStage | None = None
+    report: ReportStage | None = None
 
 
 def load_pipeline(path: str | Path) -> PipelineConfig:
@@ -337,4 +362,34 @@ def run_pipeline(
             split_bytes=stage_i.split_mb * 2**20,
             events=events(name) if events is not None else None,
         )
+    if config.match is not None:
+        _match_and_report(config, list(stage_i.models))
     return results
+
+
+def _match_and_report(config: PipelineConfig, models: list[str]) -> None:
+    """Match (and report) with every model's index, then one report of all models side by side."""
+    from cvtstream.evaluation.report import build_report, side_by_side, write_report
+    from cvtstream.retrieval import search, write_matches
+
+    match = config.match
+    assert match is not None
+    reports = {}
+    for name in models:
+        index_dir = config.index.out / name
+        found = search(
+            index_dir, queries=match.queries, db=match.db, k=match.top_k, method=match.method,
+            radius_m=match.radius,
+        )  # fmt: skip
+        write_matches(match.out / name, found, {"index": {"path": str(index_dir)}})
+        if config.report is not None:
+            rep = config.report
+            reports[name] = build_report(
+                index_dir, match.out / name, radius=rep.radius, protocol=rep.protocol
+            )
+            write_report(reports[name], rep.out / name)
+    if config.report is not None:
+        from cvtstream.atomic import write_text_atomic
+
+        config.report.out.mkdir(parents=True, exist_ok=True)
+        write_text_atomic(config.report.out / "report.md", side_by_side(reports))

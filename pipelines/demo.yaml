@@ -23,3 +23,13 @@ index:
       precision: auto
     scancontext:
       descriptor: scancontext
+
+match:                     # each later session against the first, with each model
+  out: demo-output/matches
+  db: [00-base]
+  queries: [01-reverse, 02-lane]
+  top_k: 25
+
+report:                    # demo-output/report/report.md: the models side by side
+  out: demo-output/report
+  protocol: nclt           # true match within 15 m

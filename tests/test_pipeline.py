@@ -213,8 +213,19 @@ def test_the_demo_pipeline_simulates_then_indexes_with_both_models(tmp_path: Pat
     index = config.index.model_copy(
         update={"sources": [str(tmp_path / "fleet")], "out": tmp_path / "index"}
     )
-    results = run_pipeline(config.model_copy(update={"synth": synth, "index": index}))
+    assert config.match is not None and config.report is not None
+    match = config.match.model_copy(update={"out": tmp_path / "matches"})
+    report = config.report.model_copy(update={"out": tmp_path / "report"})
+    results = run_pipeline(
+        config.model_copy(update={"synth": synth, "index": index, "match": match,
+                                  "report": report})
+    )  # fmt: skip
     assert {name: r.scans for name, r in results.items()} == {"cvtnet": 18, "scancontext": 18}
+    side = (tmp_path / "report" / "report.md").read_text()
+    assert "| 00-base | 01-reverse |" in side and "| db | query | cvtnet | scancontext |" in side
+    for model in ("cvtnet", "scancontext"):
+        assert (tmp_path / "report" / model / "report.json").exists()
+        assert (tmp_path / "matches" / model / "matches").is_dir()
     cvtnet = read_table(tmp_path / "index" / "cvtnet" / "descriptors")
     assert cvtnet.schema.field("descriptor").type.list_size == 768
     context = read_table(tmp_path / "index" / "scancontext" / "descriptors")

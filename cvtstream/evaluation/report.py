@@ -244,6 +244,41 @@ def render_markdown(report: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def side_by_side(reports: dict[str, dict[str, Any]]) -> str:
+    """One table comparing models (one report each) on the same session pairs."""
+    names = list(reports)
+    lines = [
+        "# Place recognition: models side by side",
+        "",
+        "AR@1 / AR@5 / AR@20 % per (database, query) session pair; recall counts only queries "
+        "with a true match in the database. Each model's full report: `<model>/report.md`.",
+        "",
+        "| db | query | " + " | ".join(names) + " |",
+        "|---|---" + "|---" * len(names) + "|",
+    ]
+    keys: list[tuple[str, str]] = []
+    for rep in reports.values():
+        for p in rep["pairs"]:
+            if (p["db"], p["query"]) not in keys:
+                keys.append((p["db"], p["query"]))
+    for db, query in keys:
+        cells = []
+        for name in names:
+            pair = next(
+                (p for p in reports[name]["pairs"] if (p["db"], p["query"]) == (db, query)), None
+            )
+            cells.append(
+                "–" if pair is None
+                else f"{_pct(pair['ar1'])} / {_pct(pair['ar5'])} / {_pct(pair['ar20'])}"
+            )  # fmt: skip
+        lines.append(f"| {db} | {query} | " + " | ".join(cells) + " |")
+    totals = [_pct(reports[n]["total"].get("ar1")) for n in names]
+    lines.append("| **all pairs, AR@1** | | " + " | ".join(totals) + " |")
+    radius = {r["radius_m"] for r in reports.values()}
+    lines += ["", f"True match within {', '.join(f'{x:g}' for x in sorted(radius))} m."]
+    return "\n".join(lines) + "\n"
+
+
 def write_report(report: dict[str, Any], out: str | Path) -> tuple[Path, Path]:
     folder = Path(out)
     folder.mkdir(parents=True, exist_ok=True)
