@@ -27,7 +27,6 @@ from cvtstream.indexing.plan import DEFAULT_SPLIT_BYTES, Unit, plan_units
 from cvtstream.indexing.worker import DescriptorJob, IndexSpec, UnitOutput
 from cvtstream.store.index_dir import IndexDir
 from cvtstream.store.parquet import PartWriter
-from cvtstream.store.schema import table_schema
 from cvtstream.synth.fleet import FleetConfig
 
 __all__ = [
@@ -171,7 +170,7 @@ def index_logs(
         todo = [u for u in plan.units if not _is_done(index, u)]
         result.already_done = len(plan.units) - len(todo)
         metadata = job.metadata()
-        schema = table_schema("descriptors", dim=job.model.dim)
+        schema = job.schema
         in_process = engine.kind == "local" and (engine.workers or 1) == 1
         local_job = job if in_process else None  # workers load their own; free this one
         del job

@@ -27,13 +27,14 @@ import numpy.typing as npt
 import pyarrow as pa
 
 from cvtstream.errors import ConfigError, SourceError
-from cvtstream.store.parquet import read_table
+from cvtstream.store.parquet import part_metadata, read_table
 
 __all__ = [
     "EXACT_LIMIT",
     "Matches",
     "Method",
     "SessionScans",
+    "estimate_yaw",
     "load_sessions",
     "loop_candidates",
     "read_matches",
@@ -55,6 +56,7 @@ class SessionScans:
     stamp_ns: npt.NDArray[np.int64]
     position: npt.NDArray[np.float64]
     descriptors: npt.NDArray[np.float32]
+    signatures: npt.NDArray[np.uint8] | None = None  # [N, rows, columns] yaw signatures
 
     def __len__(self) -> int:
         return int(self.seq.shape[0])
@@ -101,6 +103,13 @@ def load_sessions(
             [table.column(c).to_numpy(zero_copy_only=False).astype(np.float64) for c in "xyz"],
             axis=1,
         )
+        signatures = None
+        if "yaw_signature" in table.column_names:
+            shape = part_metadata(parts[name][0]).get("yaw_signature", {})
+            rows = int(shape.get("rows", 0))
+            sig = table.column("yaw_signature").combine_chunks().flatten().to_numpy()
+            if rows and sig.size:
+                signatures = sig.reshape(len(table), rows, -1)
         out.append(
             SessionScans(
                 session=name,
@@ -108,6 +117,7 @@ def load_sessions(
                 stamp_ns=table.column("stamp_ns").to_numpy().astype(np.int64),
                 position=position,
                 descriptors=np.ascontiguousarray(flat.reshape(-1, dim), dtype=np.float32),
+                signatures=signatures,
             )
         )
     return out
@@ -336,6 +346,27 @@ def _key(catalog: _Catalog, faiss_id: int) -> tuple[str, int]:
     raise KeyError(faiss_id)
 
 
+def estimate_yaw(query: npt.ArrayLike, candidates: npt.ArrayLike) -> npt.NDArray[np.float64]:
+    """Yaw of the query relative to each candidate, degrees in (-180, 180].
+
+    Both are polar max-height grids (rows: range bins, columns: azimuth bins
+    counter-clockwise). A sensor turned by +theta sees at column a what it saw at a + theta,
+    so the shift maximising the circular cross-correlation (summed over rows, each row
+    centred) is the relative yaw; computed with an FFT along the columns. This is Scan
+    Context's column-shift alignment, applied to whichever grid the index keeps.
+    """
+    q = np.asarray(query, dtype=np.float64)
+    c = np.asarray(candidates, dtype=np.float64)
+    q = q - q.mean(axis=-1, keepdims=True)
+    c = c - c.mean(axis=-1, keepdims=True)
+    columns = q.shape[-1]
+    corr = np.fft.irfft(np.conj(np.fft.rfft(q))[None] * np.fft.rfft(c), n=columns).sum(axis=-2)
+    shift = np.argmax(corr, axis=-1).astype(np.float64)
+    yaw = shift * 360.0 / columns
+    out: npt.NDArray[np.float64] = np.where(yaw > 180.0, yaw - 360.0, yaw)
+    return out
+
+
 def _rows(
     q: SessionScans,
     found: list[tuple[int, npt.NDArray[np.int64], npt.NDArray[np.float32]]],
@@ -350,6 +381,13 @@ def _rows(
     cols: dict[str, list[Any]] = {f.name: [] for f in table_schema("matches")}
     for i, ids, dists in found:
         rank = 0
+        hits = [_key(catalog, x) for x in ids.tolist() if x >= 0]
+        yaws: list[float | None] = [None] * len(hits)
+        if q.signatures is not None and hits:
+            sigs = [by_name[n].signatures for n, _ in hits]
+            if all(s is not None and s.shape[1:] == q.signatures.shape[1:] for s in sigs):
+                stack = np.stack([s[r] for s, (_, r) in zip(sigs, hits, strict=True)])  # type: ignore[index]
+                yaws = [float(v) for v in estimate_yaw(q.signatures[i], stack)]
         for faiss_id, d in zip(ids.tolist(), dists.tolist(), strict=True):
             if faiss_id < 0:
                 continue
@@ -365,7 +403,7 @@ def _rows(
             cols["db_stamp_ns"].append(int(dbs.stamp_ns[row]))
             cols["rank"].append(rank)
             cols["distance"].append(float(d))
-            cols["yaw_deg"].append(None)
+            cols["yaw_deg"].append(yaws[rank])
             cols["geo_distance_m"].append(gap if known else None)
             cols["is_true"].append(gap <= radius_m if known else None)
             rank += 1

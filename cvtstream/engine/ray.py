@@ -60,12 +60,16 @@ def _tag(table: pa.Table, unit: Unit, info: dict[str, Any] | None) -> pa.Table:
 
 def _marker(unit: Unit, info: dict[str, Any], job: DescriptorJob) -> pa.Table:
     """A one-row table carrying a unit's report (its ``seq`` is -1; the driver drops it)."""
-    schema = table_schema("descriptors", dim=job.model.dim)
+    schema = job.schema
     row: dict[str, Any] = {f.name: [None] for f in schema}
     row.update(session=[unit.session], log=[unit.log], topic=[unit.topic or ""], seq=[-1],
                stamp_ns=[0], log_time_ns=[0], frame_id=[""], num_points=[0])  # fmt: skip
     row["descriptor"] = pa.FixedSizeListArray.from_arrays(
         pa.array([0.0] * job.model.dim, pa.float32()), job.model.dim
+    )
+    width = schema.field("yaw_signature").type.list_size
+    row["yaw_signature"] = pa.FixedSizeListArray.from_arrays(
+        pa.array([0] * width, pa.uint8()), width
     )
     return _tag(pa.Table.from_pydict(row, schema=schema), unit, info)
 
@@ -154,17 +158,14 @@ def _collect(
                 on_failure(unit, info["failure"])
             elif sum(p.num_rows for p in parts) == info["rows"]:
                 del waiting[unit_id]
-                table = (
-                    pa.concat_tables(parts)
-                    if parts
-                    else table_schema("descriptors", dim=_dim(block)).empty_table()
-                )
+                table = pa.concat_tables(parts) if parts else _schema(block).empty_table()
                 on_output(UnitOutput(unit, table, info["report"]))
     for unit_id, (unit, _, _) in waiting.items():
         if unit is not None:
             on_failure(unit, f"{unit.log}: the Ray engine lost part of unit {unit_id}")
 
 
-def _dim(block: pa.Table) -> int:
-    size: int = block.schema.field("descriptor").type.list_size
-    return size
+def _schema(block: pa.Table) -> pa.Schema:
+    """The descriptor table's schema, sized as the block's lists are."""
+    size = {f: block.schema.field(f).type.list_size for f in ("descriptor", "yaw_signature")}
+    return table_schema("descriptors", dim=size["descriptor"], signature=size["yaw_signature"])

@@ -68,14 +68,36 @@ class IndexSpec(Settings):
         return preset(self.preset)
 
 
+SIGNATURE_ROWS = 8
+SIGNATURE_STEP_M = 0.05
+
+
+def _quantize(heights: np.ndarray) -> np.ndarray:
+    """Heights above the ground to uint8 steps of 5 cm (0 to 12.75 m)."""
+    return np.clip(np.round(heights / SIGNATURE_STEP_M), 0, 255).astype(np.uint8)
+
+
 @dataclass
 class DescriptorJob:
-    """A loaded model and the projection that feeds it (made once per worker)."""
+    """A loaded model and the projection that feeds it (made once per worker), and the yaw
+    signature kept beside each descriptor: a polar max-height grid, ``SIGNATURE_ROWS`` range
+    bins by ``signature_columns`` azimuth bins counter-clockwise, to estimate relative yaw
+    between matched scans (see :func:`cvtstream.retrieval.estimate_yaw`)."""
 
     spec: IndexSpec
     model: PlaceModel
     images: Callable[[list[np.ndarray]], np.ndarray]
     projection: dict[str, Any]
+    signatures: Callable[[list[np.ndarray], np.ndarray], np.ndarray]
+    signature_columns: int
+
+    @property
+    def schema(self) -> pa.Schema:
+        return table_schema(
+            "descriptors",
+            dim=self.model.dim,
+            signature=SIGNATURE_ROWS * self.signature_columns,
+        )
 
     @classmethod
     def load(cls, spec: IndexSpec) -> DescriptorJob:
@@ -87,7 +109,11 @@ class DescriptorJob:
             def contexts(clouds: list[np.ndarray]) -> np.ndarray:
                 return np.stack([scan_context(points, **settings) for points in clouds])  # type: ignore[arg-type]
 
-            return cls(spec, ScanContextModel(), contexts, {"scan_context": settings})
+            def polar(clouds: list[np.ndarray], _: np.ndarray) -> np.ndarray:
+                grids = [scan_context(p, rings=SIGNATURE_ROWS, sectors=360) for p in clouds]
+                return _quantize(np.stack(grids).reshape(len(clouds), -1))
+
+            return cls(spec, ScanContextModel(), contexts, {"scan_context": settings}, polar, 360)
         from cvtstream.models.embedder import load_model
 
         config = spec.projection()
@@ -103,7 +129,19 @@ class DescriptorJob:
         def riv_bev(clouds: list[np.ndarray]) -> np.ndarray:
             return project_batch(clouds, config)
 
-        return cls(spec, model, riv_bev, {"preset": spec.preset, **config.model_dump()})
+        def from_bev(_: list[np.ndarray], images: np.ndarray) -> np.ndarray:
+            # The bird's-eye view is a max-height grid already (rows: range, columns:
+            # azimuth clockwise); pool its rows, turn its columns counter-clockwise.
+            first = config.riv_channels
+            bev = images[:, first] if config.include_all_layers else images[:, first:].max(1)
+            rows = bev.shape[1] // SIGNATURE_ROWS * SIGNATURE_ROWS
+            pooled = bev[:, :rows].reshape(len(bev), SIGNATURE_ROWS, -1, bev.shape[2]).max(2)
+            return _quantize(pooled[:, :, ::-1]).reshape(len(bev), -1)
+
+        return cls(
+            spec, model, riv_bev, {"preset": spec.preset, **config.model_dump()}, from_bev,
+            config.width,
+        )  # fmt: skip
 
     def identity(self) -> dict[str, Any]:
         """What must be equal for two runs' descriptors to share a table."""
@@ -123,6 +161,12 @@ class DescriptorJob:
             "tool_version": __version__,
             "descriptor": self.model.metadata,
             "projection": self.projection,
+            "yaw_signature": {
+                "rows": SIGNATURE_ROWS,
+                "columns": self.signature_columns,
+                "step_m": SIGNATURE_STEP_M,
+                "columns_start_deg": -180.0 if self.spec.descriptor == "cvtnet" else 0.0,
+            },
         }
 
 
@@ -217,7 +261,13 @@ def _batches(scans: Iterator[Scan], size: int, images: Callable[..., np.ndarray]
                 out.get(timeout=0.1)
 
 
-def _rows(unit: Unit, scans: list[Scan], descriptors: np.ndarray, schema: pa.Schema) -> pa.Table:
+def _rows(
+    unit: Unit,
+    scans: list[Scan],
+    descriptors: np.ndarray,
+    signatures: np.ndarray,
+    schema: pa.Schema,
+) -> pa.Table:
     n = len(scans)
     pose = np.full((n, 7), np.nan)
     has = np.zeros(n, dtype=bool)
@@ -241,6 +291,9 @@ def _rows(unit: Unit, scans: list[Scan], descriptors: np.ndarray, schema: pa.Sch
     dim = descriptors.shape[1]
     flat = pa.array(np.ascontiguousarray(descriptors, dtype=np.float32).reshape(-1))
     columns["descriptor"] = pa.FixedSizeListArray.from_arrays(flat, dim)
+    columns["yaw_signature"] = pa.FixedSizeListArray.from_arrays(
+        pa.array(np.ascontiguousarray(signatures).reshape(-1)), signatures.shape[1]
+    )
     return pa.Table.from_pydict(columns, schema=schema)
 
 
@@ -258,10 +311,11 @@ def embed_unit(
         poses=spec.poses,
         world_frame=spec.world_frame,
     )
-    schema = table_schema("descriptors", dim=job.model.dim)
+    schema = job.schema
     tables = []
     for n, (scans, images) in enumerate(_batches(iter(reader), spec.batch_size, job.images)):
-        tables.append(_rows(unit, scans, job.model.embed(images), schema))
+        signatures = job.signatures([s.points for s in scans], images)
+        tables.append(_rows(unit, scans, job.model.embed(images), signatures, schema))
         del images
         if progress is not None:
             progress(len(scans))

@@ -26,6 +26,7 @@ _TYPES: dict[str, pa.DataType] = {
     "float32": pa.float32(),
     "float64": pa.float64(),
     "bool": pa.bool_(),
+    "uint8": pa.uint8(),
 }
 
 
@@ -43,17 +44,28 @@ def schema_document(table: str, version: int = SCHEMA_VERSION) -> dict[str, Any]
     return doc
 
 
-def table_schema(table: str, *, dim: int | None = None, version: int = SCHEMA_VERSION) -> pa.Schema:
-    """The Arrow schema of ``table``; ``dim`` sizes fixed-size list fields sized "dim"."""
+def table_schema(
+    table: str,
+    *,
+    dim: int | None = None,
+    signature: int | None = None,
+    version: int = SCHEMA_VERSION,
+) -> pa.Schema:
+    """The Arrow schema of ``table``; ``dim`` and ``signature`` size the fixed-size list
+    fields whose size the file names so."""
+    sizes = {"dim": dim, "signature": signature}
     fields = []
     for spec in schema_document(table, version)["fields"]:
         kind = spec["type"]
         if kind.startswith("fixed_size_list<") and kind.endswith(">"):
             size = spec["size"]
-            if size == "dim":
-                if dim is None or dim < 1:
-                    raise ConfigError(f"{table}.{spec['name']} needs a positive dim, got {dim}")
-                size = dim
+            if size in sizes:
+                value_of = sizes[size]
+                if value_of is None or value_of < 1:
+                    raise ConfigError(
+                        f"{table}.{spec['name']} needs a positive {size}, got {value_of}"
+                    )
+                size = value_of
             value = _TYPES[kind[len("fixed_size_list<") : -1]]
             arrow: pa.DataType = pa.list_(pa.field("item", value, nullable=False), int(size))
         else:

@@ -38,7 +38,7 @@ def test_identity_is_claimed_once_and_a_different_one_refused(tmp_path: Path) ->
 
 
 def test_killed_runs_leave_only_temporaries_and_the_next_run_sweeps_them(tmp_path: Path) -> None:
-    schema = table_schema("descriptors", dim=2)
+    schema = table_schema("descriptors", dim=2, signature=3)
     with IndexDir(tmp_path) as index:
         part = index.part_path("s", "u1")
         writer = PartWriter(part, schema, {"unit": "u1"})
@@ -49,11 +49,12 @@ def test_killed_runs_leave_only_temporaries_and_the_next_run_sweeps_them(tmp_pat
 
 
 def test_a_part_file_appears_whole_with_its_metadata(tmp_path: Path) -> None:
-    schema = table_schema("descriptors", dim=2)
+    schema = table_schema("descriptors", dim=2, signature=3)
     rows = {f.name: [None] for f in schema}
     rows.update(session=["s"], log=["l"], topic=["t"], seq=[0], stamp_ns=[1], log_time_ns=[1],
                 frame_id=["f"], num_points=[1])  # fmt: skip
     rows["descriptor"] = pa.FixedSizeListArray.from_arrays(pa.array([1.0, 0.0], pa.float32()), 2)
+    rows["yaw_signature"] = pa.FixedSizeListArray.from_arrays(pa.array([1, 2, 3], pa.uint8()), 3)
     table = pa.Table.from_pydict(rows, schema=schema)
     with IndexDir(tmp_path) as index:
         path = index.part_path("s", "u")
