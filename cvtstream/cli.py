@@ -455,8 +455,8 @@ def run(
         console.print((config.report.out / "report.md").read_text())
         out = config.report.out
         console.print(
-            f"[bold green]report:[/] {out / 'report.md'} "
-            f"(each model's: {out}/<model>/report.md, report.json)"
+            f"[bold green]report:[/] {out / 'report.html'} and {out / 'report.md'} "
+            f"(each model's: {out}/<model>/report.html, report.md, report.json)"
         )
     raise typer.Exit(max((r.exit_code for r in results.values()), default=0))
 
@@ -533,7 +533,7 @@ def report(
     built = build_report(index_dir, matches_dir, radius=radius, protocol=protocol.value)
     json_path, md_path = write_report(built, out)
     console.print(render_markdown(built))
-    console.print(f"report: {json_path}, {md_path}")
+    console.print(f"report: {json_path}, {md_path}, {md_path.with_suffix('.html')}")
 
 
 class ExportFormat(str, Enum):

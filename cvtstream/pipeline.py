@@ -386,9 +386,11 @@ def _match_and_report(config: PipelineConfig, models: list[str]) -> None:
             reports[name] = build_report(
                 index_dir, match.out / name, radius=rep.radius, protocol=rep.protocol
             )
-            write_report(reports[name], rep.out / name)
+            write_report(reports[name], rep.out / name, name)
     if config.report is not None:
         from cvtstream.atomic import write_text_atomic
+        from cvtstream.evaluation.html import write_html
 
         config.report.out.mkdir(parents=True, exist_ok=True)
         write_text_atomic(config.report.out / "report.md", side_by_side(reports))
+        write_html(reports, config.report.out / "report.html")

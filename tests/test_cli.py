@@ -126,7 +126,7 @@ def test_make_demo_s_pipeline_runs_and_a_second_run_resumes(tmp_path: Path) -> N
         table = ds.dataset(tmp_path / "demo-output" / "index" / model / "descriptors").to_table()
         assert table.num_rows == 120 and table.schema.field("descriptor").type.list_size == dim
         assert f"{model}: demo-output/index/{model}" in result.stdout
-    assert "report: demo-output/report/report.md" in result.stdout
+    assert "report: demo-output/report/report.html" in result.stdout
     assert (tmp_path / "demo-output" / "report" / "cvtnet" / "report.json").exists()
     again = _run("run", pipeline, cwd=tmp_path)
     assert again.returncode == 0 and "writing the simulated fleet" not in again.stdout

@@ -103,6 +103,21 @@ def _pair_metrics(
             "recall": pr.recall.tolist(),
         }
     out["_hits"], out["_has"] = hits, has
+    rows_xy = {int(seq): i for i, seq in enumerate(q.seq)}
+    db_row = {int(seq): j for j, seq in enumerate(db.seq)}
+    top = rows["rank"] == 0
+    frm, to = [], []
+    for seq, dseq in zip(rows["query_seq"][top], rows["db_seq"][top], strict=True):
+        frm.append(q.position[rows_xy[int(seq)], :2].tolist())
+        to.append(db.position[db_row[int(dseq)], :2].tolist())
+    out["_plot"] = {
+        "db_xy": db.position[:, :2].tolist(),
+        "query_xy": q.position[:, :2].tolist(),
+        "top1_from": frm,
+        "top1_to": to,
+        "top1_true": top1_true[searched].tolist(),
+        "top1_distance": top1_d[searched].tolist(),
+    }
     return out
 
 
@@ -128,7 +143,7 @@ def build_report(
         set(table.column("query_session").to_pylist()) | set(table.column("db_session").to_pylist())
     )
     scans = {s.session: s for s in load_sessions(index_dir, sessions)}
-    pairs, pooled_hits, pooled_has = [], [], []
+    pairs, pooled_hits, pooled_has, plots = [], [], [], []
     for qname in sorted(metas):
         meta = metas[qname]
         loop = meta["mode"] == "loop"
@@ -145,6 +160,7 @@ def build_report(
                 "distance": sub.column("distance").to_numpy(),
                 "geo_distance_m": sub.column("geo_distance_m").to_numpy(zero_copy_only=False)
                 .astype(np.float64),
+                "db_seq": sub.column("db_seq").to_numpy(),
             }  # fmt: skip
             metrics = _pair_metrics(
                 scans[qname], scans[dname], cols, radius, loop,
@@ -152,6 +168,7 @@ def build_report(
             )  # fmt: skip
             pooled_hits.append(metrics.pop("_hits"))
             pooled_has.append(metrics.pop("_has"))
+            plots.append(metrics.pop("_plot"))
             pairs.append(
                 {"db": dname, "query": qname, "mode": meta["mode"], "search": meta["search"],
                  **metrics}
@@ -193,6 +210,7 @@ def build_report(
         "total": total,
         "ar1_matrix": {"db": dbs, "query": queries, "values": values},
         "fields": REPORT_FIELDS,
+        "_plots": plots,  # for the HTML report; not written to report.json
     }
 
 
@@ -279,10 +297,15 @@ def side_by_side(reports: dict[str, dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_report(report: dict[str, Any], out: str | Path) -> tuple[Path, Path]:
+def write_report(report: dict[str, Any], out: str | Path, name: str = "model") -> tuple[Path, Path]:
+    """``report.json``, ``report.md`` and the self-contained ``report.html`` into ``out``."""
+    from cvtstream.evaluation.html import write_html
+
     folder = Path(out)
     folder.mkdir(parents=True, exist_ok=True)
     json_path, md_path = folder / "report.json", folder / "report.md"
-    write_text_atomic(json_path, json.dumps(report, indent=1))
+    numbers = {k: v for k, v in report.items() if not k.startswith("_")}
+    write_text_atomic(json_path, json.dumps(numbers, indent=1))
     write_text_atomic(md_path, render_markdown(report))
+    write_html({name: report}, folder / "report.html")
     return json_path, md_path
