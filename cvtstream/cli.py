@@ -526,11 +526,26 @@ def report(
     out: Annotated[Path, typer.Option("--out", help="Folder for report.json and report.md.")],
     radius: Annotated[float | None, typer.Option(help="True match within (m).")] = None,
     protocol: Annotated[EvalProtocol, typer.Option(help="Default radius.")] = EvalProtocol.nclt,
+    rotate_queries: Annotated[
+        str | None,
+        typer.Option(help="Yaw study: Recall@1 with queries turned by start:stop:step degrees."),
+    ] = None,
 ) -> None:
     """Recall@N, Recall@1%, and for loop closure PR, F1max and AUC, per session pair."""
     from cvtstream.evaluation.report import build_report, render_markdown, write_report
 
     built = build_report(index_dir, matches_dir, radius=radius, protocol=protocol.value)
+    if rotate_queries is not None:
+        from cvtstream.studies import parse_angles, rotation_study
+
+        angles = parse_angles(rotate_queries)
+        for pair in built["pairs"]:
+            if pair["mode"] == "cross":
+                console.print(f"yaw study: {pair['db']} <- {pair['query']} at {len(angles)} angles")
+                pair["rotation"] = rotation_study(
+                    index_dir, db=pair["db"], query=pair["query"], angles=angles,
+                    radius=built["radius_m"],
+                )  # fmt: skip
     json_path, md_path = write_report(built, out)
     console.print(render_markdown(built))
     console.print(f"report: {json_path}, {md_path}, {md_path.with_suffix('.html')}")

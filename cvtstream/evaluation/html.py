@@ -83,6 +83,22 @@ def _pr_plot(reports: dict[str, dict[str, Any]]) -> str | None:
     return _png(fig)
 
 
+def _rotation_plot(turned: list[tuple[str, dict[str, Any]]]) -> str:
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    for model, pair in turned:
+        rot = pair["rotation"]
+        values = [np.nan if v is None else 100 * v for v in rot["recall_at_1"]]
+        ax.plot(rot["angles_deg"], values, marker="o",
+                label=f"{model}: {pair['db']} → {pair['query']}")  # fmt: skip
+    ax.set(xlabel="query turned by (degrees)", ylabel="Recall@1 (%)", ylim=(0, 101),
+           title="Yaw study: Recall@1 under query rotation")  # fmt: skip
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    return _png(fig)
+
+
 def _matrix_plot(model: str, rep: dict[str, Any]) -> str | None:
     import matplotlib.pyplot as plt
 
@@ -172,6 +188,9 @@ def render_html(reports: dict[str, dict[str, Any]]) -> str:
     pr_plot = _pr_plot(reports)
     if pr_plot:
         parts += ["<h2>Loop closure</h2>", pr_plot]
+    turned = [(m, p) for m, r in reports.items() for p in r["pairs"] if p.get("rotation")]
+    if turned:
+        parts += ["<h2>Recall@1 with the queries turned</h2>", _rotation_plot(turned)]
     parts.append("<h2>AR@1 over all session pairs</h2>")
     for model, rep in reports.items():
         matrix = _matrix_plot(model, rep)

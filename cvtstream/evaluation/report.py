@@ -38,6 +38,8 @@ REPORT_FIELDS = {
     "total": "the same over every pair's queries pooled",
     "ar1_matrix": "{db: [...], query: [...], values: [[AR@1 or null]]} over all pairs",
     "search": "how the matches were searched (method, k, recall against exact search)",
+    "pairs[].rotation": "with --rotate-queries: {angles_deg, recall_at_1} (queries re-embedded "
+    "turned by each angle)",
 }
 
 
@@ -252,6 +254,15 @@ def render_markdown(report: dict[str, Any]) -> str:
             f"| **all pairs** | | | {t['queries']} | {t['with_true_match']} | {_pct(t['ar1'])} "
             f"| {_pct(t['ar5'])} | {_pct(t['ar20'])} | | | |"
         )
+    turned = [p for p in report["pairs"] if p.get("rotation")]
+    if turned:
+        angles = turned[0]["rotation"]["angles_deg"]
+        lines += ["", "Recall@1 % with every query scan turned (the yaw study)", ""]
+        lines.append("| db | query | " + " | ".join(f"{a:g}°" for a in angles) + " |")
+        lines.append("|---|---" + "|---" * len(angles) + "|")
+        for p in turned:
+            cells = " | ".join(_pct(v) for v in p["rotation"]["recall_at_1"])
+            lines.append(f"| {p['db']} | {p['query']} | {cells} |")
     m = report["ar1_matrix"]
     if m["db"]:
         lines += ["", "AR@1 % (rows: database, columns: query)", ""]

@@ -1,0 +1,133 @@
+"""Studies that need the scans again, not only the tables: Recall@1 under query rotation.
+
+The paper's yaw study (Section IV-E): every query scan is turned by an angle about the sensor's
+vertical axis, projected and embedded again with the index's own model and projection, and
+matched against the database; Recall@1 per angle shows whether the descriptor is
+yaw-invariant. The scans are read back from the logs the index names, streaming, one batch
+at a time.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cvtstream.errors import ConfigError
+from cvtstream.evaluation.metrics import has_true_match
+from cvtstream.indexing.worker import DescriptorJob, IndexSpec
+from cvtstream.retrieval import load_sessions
+from cvtstream.sources.scans import read_scans
+from cvtstream.store.parquet import part_metadata, read_table
+
+__all__ = ["parse_angles", "rotation_study"]
+
+
+def parse_angles(text: str) -> list[float]:
+    """``start:stop:step`` degrees (stop excluded), as ``0:360:30``; or a comma list."""
+    try:
+        if ":" in text:
+            start, stop, step = (float(v) for v in text.split(":"))
+            if step <= 0 or stop <= start:
+                raise ValueError
+            return [float(a) for a in np.arange(start, stop, step)]
+        return [float(v) for v in text.split(",")]
+    except ValueError:
+        raise ConfigError(f"angles must be start:stop:step or a comma list, not {text!r}") from None
+
+
+def _spec_from_index(index_dir: Path) -> IndexSpec:
+    part = next((index_dir / "descriptors").rglob("part-*.parquet"), None)
+    if part is None:
+        raise ConfigError(f"{index_dir}: no descriptors to take the model from")
+    meta = part_metadata(part)
+    descriptor = meta["descriptor"]
+    if descriptor["model"] == "scancontext":
+        return IndexSpec(descriptor="scancontext")
+    weights = descriptor.get("weights")
+    return IndexSpec(
+        descriptor="cvtnet",
+        weights=Path(weights) if weights else None,
+        preset=meta["projection"]["preset"],
+        precision=descriptor.get("precision", "auto"),
+        bev_head=descriptor.get("bev_head"),
+    )
+
+
+def _turn(points: np.ndarray, degrees: float) -> np.ndarray:
+    """The cloud the sensor would have measured turned by ``degrees`` (counter-clockwise)."""
+    a = math.radians(degrees)
+    c, s = math.cos(a), math.sin(a)
+    out = points.copy()
+    x, y = points[:, 0].astype(np.float64), points[:, 1].astype(np.float64)
+    out[:, 0] = c * x + s * y
+    out[:, 1] = -s * x + c * y
+    return out
+
+
+def _top1_hits(
+    job: DescriptorJob,
+    index: Any,
+    pending: list[tuple[int, np.ndarray]],
+    db_xyz: np.ndarray,
+    query_xyz: np.ndarray,
+    radius: float,
+    hits: np.ndarray,
+) -> None:
+    """Embed a batch of (query row, turned cloud) and mark whose top-1 is a true match."""
+    desc = job.model.embed(job.images([cloud for _, cloud in pending]))
+    _, ids = index.search(np.ascontiguousarray(desc, dtype=np.float32), 1)
+    for (i, _), j in zip(pending, ids[:, 0], strict=True):
+        gap = float(np.linalg.norm(db_xyz[j] - query_xyz[i]))
+        hits[i] = bool(np.isfinite(gap) and gap <= radius)
+
+
+def rotation_study(
+    index_dir: str | Path,
+    *,
+    db: str,
+    query: str,
+    angles: Sequence[float],
+    radius: float,
+    batch: int = 8,
+) -> dict[str, Any]:
+    """Recall@1 of ``query`` against ``db`` with every query scan turned by each angle."""
+    root = Path(index_dir)
+    job = DescriptorJob.load(_spec_from_index(root))
+    base, q = load_sessions(root, [db, query])
+    import faiss  # exact search, as the released evaluation
+
+    index = faiss.IndexFlatL2(base.descriptors.shape[1])
+    index.add(base.descriptors)
+    has = has_true_match(q.position, base.position, radius)
+    table = read_table(root / "descriptors" / f"session={query}")
+    table = table.sort_by(
+        [
+            ("stamp_ns", "ascending"),
+            ("log", "ascending"),
+            ("topic", "ascending"),
+            ("seq", "ascending"),
+        ]
+    )  # fmt: skip (as loaded)
+    keys = list(zip(*(table.column(c).to_pylist() for c in ("log", "topic", "seq")), strict=True))
+    row_of = {key: i for i, key in enumerate(keys)}
+    logs = sorted({log for log, _, _ in keys})
+    recall = []
+    for angle in angles:
+        hits = np.zeros(len(q), dtype=bool)
+        pending: list[tuple[int, np.ndarray]] = []
+        for scan in read_scans(logs, session=query, poses="none"):
+            row = row_of.get((scan.log, scan.topic, scan.seq))
+            if row is None:
+                continue
+            pending.append((row, _turn(scan.points, angle)))
+            if len(pending) == batch:
+                _top1_hits(job, index, pending, base.position, q.position, radius, hits)
+                pending = []
+        if pending:
+            _top1_hits(job, index, pending, base.position, q.position, radius, hits)
+        recall.append(float(hits[has].mean()) if has.any() else None)
+    return {"angles_deg": [float(a) for a in angles], "recall_at_1": recall}

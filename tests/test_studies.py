@@ -1,0 +1,45 @@
+"""The yaw study: queries turned, re-embedded with the index's own model, matched again."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from cvtstream.errors import ConfigError
+from cvtstream.evaluation.report import build_report
+from cvtstream.indexing.worker import IndexSpec
+from cvtstream.pipeline import index_logs
+from cvtstream.retrieval import search, write_matches
+from cvtstream.studies import parse_angles, rotation_study
+
+
+def test_angles_parse_as_ranges_or_lists() -> None:
+    assert parse_angles("0:360:90") == [0.0, 90.0, 180.0, 270.0]
+    assert parse_angles("0,45,90") == [0.0, 45.0, 90.0]
+    with pytest.raises(ConfigError, match="start:stop:step"):
+        parse_angles("0:360:-30")
+
+
+def test_scan_context_is_not_yaw_invariant_and_agrees_with_the_report(
+    tmp_path: Path, small_fleet: Path
+) -> None:
+    index = tmp_path / "ctx"
+    assert index_logs([small_fleet], index, IndexSpec(descriptor="scancontext")).exit_code == 0
+    write_matches(tmp_path / "m", search(index, queries=["01-reverse"], db=["00-base"], k=5), {})
+    ar1 = build_report(index, tmp_path / "m")["pairs"][0]["ar1"]
+    study = rotation_study(index, db="00-base", query="01-reverse", angles=[0, 180], radius=15.0)
+    assert study["recall_at_1"][0] == pytest.approx(ar1)  # unturned: the matches' own AR@1
+    assert study["recall_at_1"][1] > study["recall_at_1"][0]  # turned back, the reverse matches
+
+
+def test_cvtnet_is_yaw_invariant_for_whole_columns(tmp_path: Path, small_fleet: Path) -> None:
+    index = tmp_path / "cvt"
+    spec = IndexSpec(descriptor="cvtnet", preset="vlp16", precision="fp32", batch_size=8)
+    logs = [small_fleet / "00-base.mcap", small_fleet / "02-lane.mcap"]
+    assert index_logs(logs, index, spec).exit_code == 0
+    # 90 and 270 degrees are whole columns of the 900-column views: the same descriptors.
+    study = rotation_study(index, db="00-base", query="02-lane", angles=[0, 90, 270],
+                           radius=15.0)  # fmt: skip
+    first = study["recall_at_1"][0]
+    assert first is not None and all(v == pytest.approx(first) for v in study["recall_at_1"])
