@@ -521,34 +521,72 @@ def match(
 
 @app.command()
 def report(
-    index_dir: Annotated[Path, typer.Option("--index", help="Descriptor index folder.")],
-    matches_dir: Annotated[Path, typer.Option("--matches", help="Folder holding matches/.")],
-    out: Annotated[Path, typer.Option("--out", help="Folder for report.json and report.md.")],
+    index_dir: Annotated[
+        list[Path], typer.Option("--index", help="Descriptor index (repeat: side by side).")
+    ],
+    matches_dir: Annotated[
+        list[Path], typer.Option("--matches", help="Its matches folder (one per --index).")
+    ],
+    out: Annotated[Path, typer.Option("--out", help="Folder for report.json, .md and .html.")],
     radius: Annotated[float | None, typer.Option(help="True match within (m).")] = None,
     protocol: Annotated[EvalProtocol, typer.Option(help="Default radius.")] = EvalProtocol.nclt,
+    logg3d: Annotated[
+        bool, typer.Option(help="Loop closure by LoGG3D-Net's 3 m / 20 m rule.")
+    ] = False,
     rotate_queries: Annotated[
         str | None,
         typer.Option(help="Yaw study: Recall@1 with queries turned by start:stop:step degrees."),
     ] = None,
 ) -> None:
-    """Recall@N, Recall@1%, and for loop closure PR, F1max and AUC, per session pair."""
-    from cvtstream.evaluation.report import build_report, render_markdown, write_report
+    """Recall@N, Recall@1%, and for loop closure PR, F1max and AUC, per session pair.
 
-    built = build_report(index_dir, matches_dir, radius=radius, protocol=protocol.value)
-    if rotate_queries is not None:
-        from cvtstream.studies import parse_angles, rotation_study
+    Several ``--index``/``--matches`` pairs (CVTNet, Scan Context, other weights) make one
+    report with the models side by side, and each model's own beside it.
+    """
+    from cvtstream.atomic import write_text_atomic
+    from cvtstream.evaluation.html import write_html
+    from cvtstream.evaluation.report import (
+        build_report,
+        render_markdown,
+        side_by_side,
+        write_report,
+    )
 
-        angles = parse_angles(rotate_queries)
-        for pair in built["pairs"]:
-            if pair["mode"] == "cross":
-                console.print(f"yaw study: {pair['db']} <- {pair['query']} at {len(angles)} angles")
-                pair["rotation"] = rotation_study(
-                    index_dir, db=pair["db"], query=pair["query"], angles=angles,
-                    radius=built["radius_m"],
-                )  # fmt: skip
-    json_path, md_path = write_report(built, out)
-    console.print(render_markdown(built))
-    console.print(f"report: {json_path}, {md_path}, {md_path.with_suffix('.html')}")
+    if len(index_dir) != len(matches_dir):
+        raise InvalidArgumentError("give one --matches folder for each --index")
+    names = [p.name for p in index_dir]
+    if len(set(names)) != len(names):
+        names = [f"{p.name}-{i}" for i, p in enumerate(index_dir)]
+    reports = {}
+    for name, index_path, matches_path in zip(names, index_dir, matches_dir, strict=True):
+        built = build_report(
+            index_path, matches_path, radius=radius, protocol=protocol.value, logg3d=logg3d
+        )
+        if rotate_queries is not None:
+            from cvtstream.studies import parse_angles, rotation_study
+
+            angles = parse_angles(rotate_queries)
+            for pair in built["pairs"]:
+                if pair["mode"] == "cross":
+                    console.print(f"yaw study ({name}): {pair['db']} <- {pair['query']}")
+                    pair["rotation"] = rotation_study(
+                        index_path, db=pair["db"], query=pair["query"], angles=angles,
+                        radius=built["radius_m"],
+                    )  # fmt: skip
+        reports[name] = built
+    if len(reports) == 1:
+        (built,) = reports.values()
+        json_path, md_path = write_report(built, out, names[0])
+        console.print(render_markdown(built))
+        console.print(f"report: {md_path.with_suffix('.html')}, {md_path}, {json_path}")
+        return
+    for name, built in reports.items():
+        write_report(built, out / name, name)
+    text = side_by_side(reports)
+    write_text_atomic(out / "report.md", text)
+    write_html(reports, out / "report.html")
+    console.print(text)
+    console.print(f"report: {out / 'report.html'}, {out / 'report.md'} (each model's in {out}/)")
 
 
 class ExportFormat(str, Enum):

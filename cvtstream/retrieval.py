@@ -277,7 +277,7 @@ def search(
     out: dict[str, Matches] = {}
     for qname in queries:
         q = loaded[qname]
-        pairs = [qname] if loop else list(db)
+        pairs = [qname] if loop else [d for d in db if d != qname]  # a session never its own db
         tables, recall_hits, recall_total = [], 0, 0
         sample = set(np.linspace(0, len(q) - 1, min(RECALL_SAMPLE, len(q))).astype(int).tolist())
         start, _ = catalog.range(qname)

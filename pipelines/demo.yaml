@@ -24,10 +24,10 @@ index:
     scancontext:
       descriptor: scancontext
 
-match:                     # each later session against the first, with each model
+match:                     # every session against every other, with each model
   out: demo-output/matches
-  db: [00-base]
-  queries: [01-reverse, 02-lane]
+  db: [00-base, 01-reverse, 02-lane]
+  queries: [00-base, 01-reverse, 02-lane]
   top_k: 25
 
 report:                    # demo-output/report/report.md: the models side by side

@@ -27,6 +27,8 @@ __all__ = ["PROTOCOL_RADIUS", "REPORT_FIELDS", "build_report", "write_report"]
 Protocol = Literal["nclt", "oxford", "kitti"]
 PROTOCOL_RADIUS: dict[str, float] = {"nclt": 15.0, "oxford": 25.0, "kitti": 15.0}
 N_MAX = 25
+LOGG3D_TRUE_M = 3.0
+LOGG3D_FALSE_M = 20.0
 
 REPORT_FIELDS = {
     "radius_m": "true-match radius (3-D, metres)",
@@ -52,6 +54,7 @@ def _pair_metrics(
     exclude_frames: int | None,
     exclude_seconds: float | None,
     k: int,
+    logg3d: bool = False,
 ) -> dict[str, Any]:
     """Metrics of one pair from its match rows (already filtered to the pair)."""
     from cvtstream.retrieval import loop_candidates
@@ -60,6 +63,7 @@ def _pair_metrics(
     hits = np.zeros((n, k), dtype=bool)
     top1_d = np.full(n, np.inf)
     top1_true = np.zeros(n, dtype=bool)
+    top1_geo = np.full(n, np.inf)
     searched = np.zeros(n, dtype=bool)
     index_of = {int(s): i for i, s in enumerate(q.seq)}  # seq -> row (time order)
     for seq, rank, dist, geo in zip(
@@ -72,6 +76,7 @@ def _pair_metrics(
             hits[i, rank] = true
         if rank == 0:
             top1_d[i], top1_true[i] = dist, true
+            top1_geo[i] = geo if np.isfinite(geo) else np.inf
     if loop:
         allowed = np.zeros((n, len(db)), dtype=bool)
         for i in range(n):
@@ -95,8 +100,16 @@ def _pair_metrics(
         "recall_at_1pct": {"value": one_pct, "k": k1},
     }
     if loop:
-        pr = pr_curve(top1_d[searched], top1_true[searched], has[searched])
+        if logg3d:
+            # LoGG3D-Net's rule: a top-1 within 3 m is right, beyond 20 m wrong, and queries
+            # whose top-1 lies between are left out; loops are those within 3 m.
+            near = has_true_match(q.position, db.position, LOGG3D_TRUE_M, allowed)
+            keep = searched & ((top1_geo <= LOGG3D_TRUE_M) | (top1_geo > LOGG3D_FALSE_M))
+            pr = pr_curve(top1_d[keep], top1_geo[keep] <= LOGG3D_TRUE_M, near[keep])
+        else:
+            pr = pr_curve(top1_d[searched], top1_true[searched], has[searched])
         out["pr"] = {
+            "rule": "logg3d 3 m / 20 m" if logg3d else f"within {radius:g} m",
             "f1_max": pr.f1_max,
             "threshold": pr.f1_threshold,
             "auc": pr.auc,
@@ -129,8 +142,10 @@ def build_report(
     *,
     radius: float | None = None,
     protocol: Protocol = "nclt",
+    logg3d: bool = False,
 ) -> dict[str, Any]:
-    """Every number of the report, as ``report.json`` holds it."""
+    """Every number of the report, as ``report.json`` holds it. ``logg3d`` judges loop
+    closure by LoGG3D-Net's 3 m / 20 m rule instead of the radius."""
     if protocol not in PROTOCOL_RADIUS:
         raise ConfigError(f"protocol must be one of {sorted(PROTOCOL_RADIUS)}, not {protocol!r}")
     radius = PROTOCOL_RADIUS[protocol] if radius is None else float(radius)
@@ -166,7 +181,7 @@ def build_report(
             }  # fmt: skip
             metrics = _pair_metrics(
                 scans[qname], scans[dname], cols, radius, loop,
-                meta.get("exclude_frames"), meta.get("exclude_seconds"), k,
+                meta.get("exclude_frames"), meta.get("exclude_seconds"), k, logg3d,
             )  # fmt: skip
             pooled_hits.append(metrics.pop("_hits"))
             pooled_has.append(metrics.pop("_has"))

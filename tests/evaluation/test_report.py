@@ -91,3 +91,38 @@ def test_match_and_report_on_the_command_line(matched: tuple[Path, Path], tmp_pa
                        timeout=300)  # fmt: skip
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "r" / "report.json").exists() and "| 00-base | 02-lane |" in r.stdout
+
+
+def test_the_logg3d_rule_leaves_out_top1s_between_3_and_20_m(matched: tuple[Path, Path]) -> None:
+    index, matches = matched
+    plain = build_report(index, matches, radius=15.0)
+    rule = build_report(index, matches, radius=15.0, logg3d=True)
+    loop_plain = next(p for p in plain["pairs"] if p["mode"] == "loop")
+    loop_rule = next(p for p in rule["pairs"] if p["mode"] == "loop")
+    assert loop_rule["pr"]["rule"] == "logg3d 3 m / 20 m"
+    assert loop_plain["pr"]["rule"] == "within 15 m"
+    assert loop_rule["recall_at_n"] == loop_plain["recall_at_n"]  # Recall@N keeps the radius
+    # Scans 1 m apart, top-1s more than 10 scans back: none within 3 m, so every top-1
+    # is either left out (3-20 m) or false (beyond 20 m); no recall, no true positive.
+    assert max(loop_rule["pr"]["recall"], default=0.0) == 0.0
+
+
+def test_several_indexes_make_one_report_side_by_side(
+    matched: tuple[Path, Path], tmp_path: Path, small_fleet: Path
+) -> None:
+    index, matches = matched
+    other = tmp_path / "ctx2"
+    spec = IndexSpec(descriptor="scancontext")
+    assert index_logs([small_fleet / "00-base.mcap", small_fleet / "02-lane.mcap"], other,
+                      spec).exit_code == 0  # fmt: skip
+    write_matches(tmp_path / "m2", search(other, queries=["02-lane"], db=["00-base"], k=5), {})
+    run = [sys.executable, "-m", "cvtstream", "report", "--index", str(index), "--matches",
+           str(matches), "--index", str(other), "--matches", str(tmp_path / "m2"), "--out",
+           str(tmp_path / "r")]  # fmt: skip
+    done = subprocess.run(run, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    text = (tmp_path / "r" / "report.md").read_text()
+    assert f"| db | query | {index.name} | ctx2 |" in text
+    assert "| 00-base | 01-reverse |" in text and "–" in text  # ctx2 has no reverse session
+    assert (tmp_path / "r" / "report.html").exists()
+    assert (tmp_path / "r" / "ctx2" / "report.json").exists()
