@@ -8,9 +8,11 @@ from __future__ import annotations
 import contextlib
 import os
 import tempfile
+from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from pathlib import Path
-from typing import IO
+from types import TracebackType
+from typing import IO, TypeVar
 
 from cvtstream.errors import SourceError
 
@@ -22,6 +24,36 @@ def _fsync_dir(folder: Path) -> None:
             os.fsync(fd)
         finally:
             os.close(fd)
+
+
+W = TypeVar("W", bound="CommitOnExit")
+
+
+class CommitOnExit(ABC):
+    """A writer used in ``with``: :meth:`close` (commit) when the block ends normally,
+    :meth:`abort` (leave nothing) when it raises."""
+
+    @abstractmethod
+    def close(self) -> None:
+        """Finish and make the output visible."""
+
+    @abstractmethod
+    def abort(self) -> None:
+        """Drop what was written."""
+
+    def __enter__(self: W) -> W:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
 
 
 class AtomicFile:

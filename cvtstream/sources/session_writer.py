@@ -8,7 +8,6 @@ name, so a killed conversion cannot leave a truncated log that later looks valid
 from __future__ import annotations
 
 from pathlib import Path
-from types import TracebackType
 from typing import IO, Any
 
 import numpy as np
@@ -16,7 +15,7 @@ from mcap.records import Schema
 from mcap.writer import CompressionType
 from mcap_ros2.writer import Writer as Ros2Writer
 
-from cvtstream.atomic import AtomicFile
+from cvtstream.atomic import AtomicFile, CommitOnExit
 from cvtstream.errors import InvalidArgumentError
 from cvtstream.sources.poses import matrix_to_quat
 from cvtstream.sources.ros2_msgdefs import MSGDEFS
@@ -119,7 +118,7 @@ def _check_pose(pose: np.ndarray) -> np.ndarray:
     return m
 
 
-class SessionWriter:
+class SessionWriter(CommitOnExit):
     """Writes one ROS 2 session log as a recorder would: PointCloud2, ground-truth PoseStamped, /tf.
 
     Crash-safe: writes to a temporary file beside the target, fsyncs, renames on close; on error
@@ -261,17 +260,3 @@ class SessionWriter:
         """Drop everything written so far; the target path is left as it was."""
         self._closed = True
         self._out.abort()
-
-    def __enter__(self) -> SessionWriter:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        if exc_type is None:
-            self.close()
-        else:
-            self.abort()

@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from types import TracebackType
 from typing import Any
 
 import pyarrow as pa
 import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 
-from cvtstream.atomic import AtomicFile
+from cvtstream.atomic import AtomicFile, CommitOnExit
 from cvtstream.errors import SourceError
 
 __all__ = ["METADATA_KEY", "PartWriter", "part_metadata", "read_table"]
@@ -19,7 +18,7 @@ __all__ = ["METADATA_KEY", "PartWriter", "part_metadata", "read_table"]
 METADATA_KEY = b"cvtstream"
 
 
-class PartWriter:
+class PartWriter(CommitOnExit):
     """Writes one part file: row groups as they come, zstd, metadata under ``b"cvtstream"``.
 
     The file is written beside its final name and renamed on :meth:`close` (after fsync); a
@@ -56,20 +55,6 @@ class PartWriter:
             self._writer.close()
         finally:
             self._out.abort()
-
-    def __enter__(self) -> PartWriter:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        if exc_type is None:
-            self.close()
-        else:
-            self.abort()
 
 
 def part_metadata(path: str | Path) -> dict[str, Any]:

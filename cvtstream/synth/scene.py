@@ -14,6 +14,7 @@ The ground is the plane z = 0. Arrays, not objects, because a sweep tests tens o
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from dataclasses import dataclass, fields
 from typing import TypeVar
 
@@ -31,7 +32,7 @@ def _empty(n: int = 0) -> F64:
 
 
 @dataclass(frozen=True)
-class _Primitives:
+class _Primitives(ABC):
     """Common columns: plan centre, bounding radius in plan, vertical extent, reflectivity."""
 
     cx: F64
@@ -49,9 +50,9 @@ class _Primitives:
         return type(self)(**{f.name: getattr(self, f.name)[idx] for f in fields(self)})
 
     @property
+    @abstractmethod
     def radius(self) -> F64:
         """Radius of a vertical cylinder around the centre that holds the whole primitive."""
-        raise NotImplementedError
 
     @classmethod
     def concat(cls: type[P], parts: list[P]) -> P:
