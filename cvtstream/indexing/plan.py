@@ -145,7 +145,7 @@ def _log_units(
         topics: list[str | None] = [topic]
     else:
         topics = list(found) if found is not None else [None]
-    print_ = fingerprint(path)
+    digest = fingerprint(path)
     splits = _splits(mcap.chunk_spans(), split_bytes)
     units = []
     for t in topics:
@@ -164,7 +164,7 @@ def _log_units(
                     part=k,
                     parts=len(splits),
                     expected_scans=expected,
-                    fingerprint=print_,
+                    fingerprint=digest,
                 )
             )
     return units
