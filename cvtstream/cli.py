@@ -589,6 +589,56 @@ def report(
     console.print(f"report: {out / 'report.html'}, {out / 'report.md'} (each model's in {out}/)")
 
 
+@app.command()
+def train(
+    sessions: Annotated[list[Path], typer.Option("--sessions", help="Training logs (repeat).")],
+    out: Annotated[Path, typer.Option("--out", help="Checkpoint to write (*.pth.tar).")],
+    val: Annotated[
+        list[Path] | None, typer.Option(help="Validation logs (Recall@1 picks the best).")
+    ] = None,
+    epochs: Annotated[int, typer.Option(help="Epochs (a run resumes from OUT.last).")] = 10,
+    preset: Annotated[str, typer.Option(help="Projection preset.")] = "official-nclt",
+    weights: Annotated[Path | None, typer.Option(help="Start from these weights.")] = None,
+    labels: Annotated[str, typer.Option(help="distance | overlap")] = "distance",
+    anchors_every: Annotated[int, typer.Option(help="Every N-th scan is an anchor.")] = 5,
+    max_steps: Annotated[int | None, typer.Option(help="Tuples per epoch at most.")] = None,
+    lr: Annotated[float, typer.Option(help="Adam learning rate.")] = 5e-6,
+    precision: Annotated[str, typer.Option(help="auto | fp32 | bf16 (autocast)")] = "auto",
+    bev_head: Annotated[str, typer.Option(help="released | corrected")] = "released",
+) -> None:
+    """Train CVTNet on your logs: labels from their poses, the paper's loss, released format."""
+    from rich.progress import Progress
+
+    from cvtstream.training.trainer import TrainConfig
+    from cvtstream.training.trainer import train as run_training
+
+    options: dict[str, Any] = {
+        "sessions": sessions, "out": out, "val": val or [], "epochs": epochs, "preset": preset,
+        "weights": weights, "labels": labels, "anchors_every": anchors_every,
+        "max_steps": max_steps, "lr": lr, "precision": precision, "bev_head": bev_head,
+    }  # fmt: skip
+    config = TrainConfig(**options)  # strings checked there, with one-line errors
+    with Progress(console=err_console) as bar:
+        task = bar.add_task("training", total=None)
+
+        def step(done: int, total: int, loss: float) -> None:
+            bar.update(task, completed=done, total=total, description=f"loss {loss:.3f}")
+
+        def epoch(record: dict[str, Any]) -> None:
+            recall = record["recall_at_1"]
+            shown = "-" if recall is None else f"{100 * recall:.1f} %"
+            console.print(
+                f"epoch {record['epoch']}: loss {record['loss']:.4f}, Recall@1 {shown}, "
+                f"lr {record['lr']:.2e}, {record['seconds']:.0f} s"
+            )
+
+        result = run_training(config, on_step=step, on_epoch=epoch)
+    best = "-" if result.best_recall is None else f"{100 * result.best_recall:.1f} %"
+    console.print(
+        f"best: epoch {result.best_epoch} (Recall@1 {best}) -> {out}; latest -> {out}.last"
+    )
+
+
 class ExportFormat(str, Enum):
     torchscript = "torchscript"
     onnx = "onnx"

@@ -1,0 +1,102 @@
+"""Training data: every scan's projection, cached once in a float16 file read by memory map.
+
+Projecting is the costly part of reading a scan, and training visits each scan many times, so
+the projections are written once, streaming, to ``<cache>.f16`` (10 x 32 x 900 float16 per
+scan, 576 KB) with positions and times beside them in ``<cache>.json``; training then reads
+the tuples it needs from the memory map, so memory stays bounded however long the sessions
+are.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+
+from cvtstream.atomic import AtomicFile, write_text_atomic
+from cvtstream.errors import ConfigError
+from cvtstream.projection import ProjectionConfig, project_batch
+from cvtstream.sources.scans import read_scans
+
+__all__ = ["ScanCache", "build_cache"]
+
+
+@dataclass
+class ScanCache:
+    """Projections [N, C, H, W] float16 (memory-mapped), sensor positions, sessions, stamps."""
+
+    images: np.memmap
+    position: npt.NDArray[np.float64]
+    session: npt.NDArray[np.str_]
+    stamp_ns: npt.NDArray[np.int64]
+
+    def __len__(self) -> int:
+        return int(self.position.shape[0])
+
+    def batch(self, rows: Sequence[int]) -> npt.NDArray[np.float32]:
+        return np.asarray(self.images[np.asarray(rows)], dtype=np.float32)
+
+
+def build_cache(
+    sources: Sequence[str | Path], path: str | Path, config: ProjectionConfig, batch: int = 16
+) -> ScanCache:
+    """Project every scan with a pose of ``sources`` into ``path`` (reused when it matches)."""
+    base = Path(path)
+    meta_path = base.with_name(base.name + ".json")
+    data_path = base.with_name(base.name + ".f16")
+    key = {"sources": [str(Path(s).resolve()) for s in sources], "projection": config.model_dump()}
+    key = json.loads(json.dumps(key))
+    if meta_path.exists() and data_path.exists():
+        meta = json.loads(meta_path.read_text())
+        if meta.get("key") == key:
+            return _open(meta, data_path, config)
+    positions, sessions, stamps = [], [], []
+    out = AtomicFile(data_path)
+    try:
+        pending: list[np.ndarray] = []
+
+        def flush() -> None:
+            out.file.write(project_batch(pending, config).astype(np.float16).tobytes())
+            pending.clear()
+
+        for scan in read_scans(sources):
+            if scan.pose is None:
+                continue  # no pose, no label
+            pending.append(scan.points)
+            positions.append(scan.pose[:3, 3])
+            sessions.append(scan.session)
+            stamps.append(scan.stamp_ns)
+            if len(pending) == batch:
+                flush()
+        if pending:
+            flush()
+        out.commit()
+    except BaseException:
+        out.abort()
+        raise
+    if not positions:
+        raise ConfigError("no scans with a pose in the training sessions: nothing to learn from")
+    meta = {
+        "key": key,
+        "count": len(positions),
+        "position": np.asarray(positions).tolist(),
+        "session": sessions,
+        "stamp_ns": stamps,
+    }
+    write_text_atomic(meta_path, json.dumps(meta))
+    return _open(meta, data_path, config)
+
+
+def _open(meta: dict[str, object], data_path: Path, config: ProjectionConfig) -> ScanCache:
+    count = int(meta["count"])  # type: ignore[call-overload]
+    images = np.memmap(data_path, dtype=np.float16, mode="r", shape=(count, *config.shape))
+    return ScanCache(
+        images=images,
+        position=np.asarray(meta["position"], dtype=np.float64).reshape(count, 3),
+        session=np.asarray(meta["session"]),
+        stamp_ns=np.asarray(meta["stamp_ns"], dtype=np.int64),
+    )

@@ -1,0 +1,195 @@
+"""Training CVTNet: the paper's loss and schedule, released-format checkpoints, resumable.
+
+One step is one tuple, as released: the query, its positives and its negatives in one batch
+of 13. Loss (margin 0.5 on squared distances): the hardest positive against each negative,
+hinges summed. Adam (lr 5e-6), the learning rate times 0.9 every 5 epochs. After every epoch
+Recall@1 on the validation sessions (against the training scans) decides which checkpoint is
+the best; ``OUT`` holds the best, ``OUT.last`` the latest with its optimiser, from which a
+run resumes. bf16 autocast where the CPU does bf16 natively; a CUDA GPU when there is one.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar, Literal
+
+import numpy as np
+import torch
+from pydantic import Field
+
+from cvtstream.config import Settings
+from cvtstream.errors import ConfigError
+from cvtstream.models.checkpoints import read_checkpoint, save_checkpoint
+from cvtstream.models.cvtnet import CVTNet
+from cvtstream.models.embedder import build_network, resolve_precision
+from cvtstream.projection import preset
+from cvtstream.training.data import ScanCache, build_cache
+from cvtstream.training.tuples import TupleSampler
+
+__all__ = ["TrainConfig", "TrainResult", "train", "tuple_loss"]
+
+
+class TrainConfig(Settings):
+    """What ``cvtstream train`` does."""
+
+    what: ClassVar[str] = "training config"
+
+    sessions: list[Path] = Field(min_length=1)
+    out: Path
+    val: list[Path] = Field(default_factory=list)
+    epochs: int = Field(default=10, ge=1, le=10_000)
+    preset: str = "official-nclt"
+    weights: Path | None = None
+    bev_head: Literal["released", "corrected"] = "released"
+    labels: Literal["distance", "overlap"] = "distance"
+    positive_m: float = Field(default=10.0, gt=0)
+    negative_m: float = Field(default=25.0, gt=0)
+    positives: int = Field(default=6, ge=1)
+    negatives: int = Field(default=6, ge=1)
+    anchors_every: int = Field(default=5, ge=1)
+    max_steps: int | None = Field(default=None, ge=1, description="per epoch")
+    margin: float = Field(default=0.5, gt=0)
+    lr: float = Field(default=5e-6, gt=0)
+    lr_step_epochs: int = Field(default=5, ge=1)
+    lr_gamma: float = Field(default=0.9, gt=0, le=1)
+    precision: Literal["auto", "fp32", "bf16"] = "auto"
+    val_radius_m: float = Field(default=15.0, gt=0)
+    seed: int = 0
+
+
+def tuple_loss(
+    query: torch.Tensor, positives: torch.Tensor, negatives: torch.Tensor, margin: float = 0.5
+) -> torch.Tensor:
+    """The paper's loss: sum over negatives of max(0, margin + d(q, p*) - d(q, n)), with
+    squared L2 distances and p* the hardest (farthest) positive."""
+    d_pos = ((positives - query) ** 2).sum(dim=-1).max()
+    d_neg = ((negatives - query) ** 2).sum(dim=-1)
+    return torch.clamp(margin + d_pos - d_neg, min=0.0).sum()
+
+
+@dataclass
+class TrainResult:
+    best_recall: float | None
+    best_epoch: int | None
+    epochs_run: int
+    history: list[dict[str, Any]] = field(default_factory=list)
+
+
+def _recall_at_1(net: CVTNet, db: ScanCache, queries: ScanCache, radius: float) -> float | None:
+    """Recall@1 of the validation scans against the training scans (queries with a true
+    match within ``radius`` only)."""
+
+    def embed(cache: ScanCache) -> np.ndarray:
+        out = []
+        with torch.no_grad():
+            for start in range(0, len(cache), 16):
+                rows = range(start, min(start + 16, len(cache)))
+                out.append(net(torch.from_numpy(cache.batch(list(rows)))).float().numpy())
+        return np.concatenate(out)
+
+    net.eval()
+    a, b = embed(db), embed(queries)
+    d2 = (b**2).sum(1)[:, None] - 2 * b @ a.T + (a**2).sum(1)[None]
+    top1 = np.argmin(d2, axis=1)
+    geo = np.linalg.norm(queries.position[:, None] - db.position[None], axis=2)
+    has = (geo <= radius).any(axis=1)
+    if not has.any():
+        return None
+    return float((geo[np.arange(len(top1)), top1] <= radius)[has].mean())
+
+
+def train(
+    config: TrainConfig,
+    *,
+    on_step: Callable[[int, int, float], None] | None = None,
+    on_epoch: Callable[[dict[str, Any]], None] | None = None,
+) -> TrainResult:
+    """Train (or resume training) per ``config``; returns the validation history."""
+    torch.manual_seed(config.seed)
+    projection = preset(config.preset)
+    out = config.out
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cache = build_cache(config.sessions, out.with_name(out.name + ".train-cache"), projection)
+    val = (
+        build_cache(config.val, out.with_name(out.name + ".val-cache"), projection)
+        if config.val
+        else None
+    )
+    last = out.with_name(out.name + ".last")
+    start_epoch = 0
+    opt_state: dict[str, Any] | None = None
+    best: list[Any] = [None, None]  # recall, epoch
+    if last.exists():
+        ckpt = read_checkpoint(last)
+        net, _ = build_network(last)
+        start_epoch = ckpt.epoch or 0
+        opt_state = torch.load(last, map_location="cpu", weights_only=True).get("optimizer")
+        if opt_state:
+            best = list(opt_state.pop("cvtstream_best", best))
+    else:
+        net, _ = build_network(config.weights, bev_head=config.bev_head)
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    net.to(device)
+    optimizer = torch.optim.Adam(net.parameters(), lr=config.lr)
+    if opt_state:
+        optimizer.load_state_dict(opt_state)
+    sampler = TupleSampler(
+        cache, config.positives, config.negatives, config.positive_m, config.negative_m,
+        config.labels, config.seed,
+    )  # fmt: skip
+    anchors = sampler.anchors(config.anchors_every)
+    if not anchors:
+        raise ConfigError(
+            f"no scan has another within {config.positive_m} m: the sessions give no positives"
+        )
+    bf16 = device.type == "cpu" and resolve_precision(config.precision) == "bf16"
+    result = TrainResult(best_recall=best[0], best_epoch=best[1], epochs_run=0)
+    rng = np.random.default_rng(config.seed + start_epoch)
+    for epoch in range(start_epoch, config.epochs):
+        for group in optimizer.param_groups:  # StepLR, computed: exact on resume too
+            group["lr"] = config.lr * config.lr_gamma ** (epoch // config.lr_step_epochs)
+        net.train()
+        order = rng.permutation(anchors)[: config.max_steps]
+        losses = []
+        clock = time.perf_counter()
+        for step, anchor in enumerate(order.tolist()):
+            q, pos, neg = sampler.tuple(anchor)
+            rows = [q, *pos, *neg]
+            images = torch.from_numpy(cache.batch(rows)).to(device)
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                desc = net(images).float()
+            loss = tuple_loss(desc[0], desc[1 : 1 + len(pos)], desc[1 + len(pos) :], config.margin)
+            optimizer.zero_grad()
+            loss.backward()  # type: ignore[no-untyped-call]
+            optimizer.step()
+            losses.append(float(loss.detach()))
+            if on_step is not None:
+                on_step(step + 1, len(order), float(np.mean(losses)))
+        recall = _recall_at_1(net, cache, val, config.val_radius_m) if val is not None else None
+        record = {
+            "epoch": epoch + 1,
+            "loss": float(np.mean(losses)) if losses else math.nan,
+            "recall_at_1": recall,
+            "lr": optimizer.param_groups[0]["lr"],
+            "seconds": time.perf_counter() - clock,
+        }
+        improved = recall is not None and (
+            result.best_recall is None or recall > result.best_recall
+        )
+        if improved or (val is None):
+            result.best_recall, result.best_epoch = recall, epoch + 1
+            save_checkpoint(net.cpu(), out, epoch=epoch + 1)
+            net.to(device)
+        state = optimizer.state_dict()
+        state["cvtstream_best"] = [result.best_recall, result.best_epoch]
+        save_checkpoint(net.cpu(), last, epoch=epoch + 1, optimizer=state)
+        net.to(device)
+        result.history.append(record)
+        result.epochs_run += 1
+        if on_epoch is not None:
+            on_epoch(record)
+    return result

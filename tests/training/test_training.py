@@ -1,0 +1,105 @@
+"""Training: the loss by hand, tuples from poses, a short run that checkpoints and resumes."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from cvtstream.errors import ConfigError
+from cvtstream.models import load_model
+from cvtstream.projection import preset
+from cvtstream.training.data import build_cache
+from cvtstream.training.trainer import TrainConfig, train, tuple_loss
+from cvtstream.training.tuples import TupleSampler, overlap
+
+
+def test_the_loss_is_the_paper_s() -> None:
+    q = torch.tensor([0.0, 0.0])
+    pos = torch.tensor([[1.0, 0.0], [0.0, 2.0]])  # squared distances 1 and 4: the hardest is 4
+    neg = torch.tensor([[2.0, 0.0], [3.0, 0.0], [0.0, 0.5]])  # 4, 9, 0.25
+    # sum over negatives of max(0, 0.5 + 4 - d_neg): 0.5 + 0 + 4.25
+    assert float(tuple_loss(q, pos, neg, margin=0.5)) == pytest.approx(4.75)
+
+
+def test_overlap_counts_pixels_whose_ranges_agree() -> None:
+    a = np.array([[5.0, 10.0, -1.0, 20.0]])
+    b = np.array([[5.5, 12.0, 3.0, 20.1]])
+    assert overlap(a, b) == pytest.approx(2 / 3)  # the empty pixel (-1) does not count
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory: pytest.TempPathFactory, small_fleet: Path):  # type: ignore[no-untyped-def]
+    out = tmp_path_factory.mktemp("cache") / "c"
+    return build_cache([small_fleet / "00-base.mcap"], out, preset("vlp16"))
+
+
+def test_the_cache_holds_every_scan_and_is_reused(cache, tmp_path: Path, small_fleet: Path) -> None:  # type: ignore[no-untyped-def]
+    assert len(cache) == 30 and cache.images.shape == (30, 10, 32, 900)
+    assert cache.images.dtype == np.float16
+    assert np.isfinite(cache.position).all() and set(cache.session.tolist()) == {"00-base"}
+
+
+@pytest.mark.parametrize("labels", ["distance", "overlap"])
+def test_tuples_hold_positives_near_and_negatives_far(cache, labels: str) -> None:  # type: ignore[no-untyped-def]
+    sampler = TupleSampler(cache, positive_m=5.0, negative_m=20.0, labels=labels)  # type: ignore[arg-type]
+    anchors = sampler.anchors(every=3)
+    assert anchors
+    for i in anchors:
+        q, pos, neg = sampler.tuple(i)
+
+        def gap(j: int, q: int = q) -> float:
+            return float(np.linalg.norm(cache.position[j] - cache.position[q]))
+
+        far = int((np.linalg.norm(cache.position - cache.position[q], axis=1) > 20.0).sum())
+        assert q == i and i not in pos and 1 <= len(pos) <= 6 and len(neg) == min(6, far)
+        assert len(set(neg)) == len(neg) and all(gap(j) > 20.0 for j in neg)
+        if labels == "distance":
+            assert all(gap(j) <= 5.0 for j in pos)
+
+
+def test_a_short_run_checkpoints_in_the_released_format_and_resumes(
+    tmp_path: Path, small_fleet: Path
+) -> None:
+    out = tmp_path / "model.pth.tar"
+    config = TrainConfig(
+        sessions=[small_fleet / "00-base.mcap"], val=[small_fleet / "02-lane.mcap"], out=out,
+        epochs=1, preset="vlp16", anchors_every=10, max_steps=2, precision="fp32",
+    )  # fmt: skip
+    first = train(config)
+    assert first.epochs_run == 1 and first.best_epoch == 1
+    assert first.best_recall is not None and 0.0 <= first.best_recall <= 1.0
+    model = load_model(out, precision="fp32")  # the released strict load accepts it
+    assert model.metadata["epoch"] == 1 and not model.random_init
+    payload = torch.load(out.with_name(out.name + ".last"), weights_only=True)
+    assert set(payload) >= {"epoch", "state_dict", "optimizer"}
+    before = {k: v.clone() for k, v in payload["state_dict"].items()}
+    again = train(config.model_copy(update={"epochs": 2}))
+    assert again.epochs_run == 1 and again.history[0]["epoch"] == 2  # resumed, not restarted
+    after = torch.load(out.with_name(out.name + ".last"), weights_only=True)["state_dict"]
+    assert any(not torch.equal(before[k], after[k]) for k in before)  # it learned something
+
+
+def test_no_positives_is_a_clear_error(tmp_path: Path, small_fleet: Path) -> None:
+    config = TrainConfig(sessions=[small_fleet / "00-base.mcap"], out=tmp_path / "m.pth.tar",
+                         preset="vlp16", positive_m=0.01, epochs=1)  # fmt: skip
+    with pytest.raises(ConfigError, match=r"no scan has another within 0\.01 m"):
+        train(config)
+
+
+def test_train_on_the_command_line(tmp_path: Path, small_fleet: Path) -> None:
+    out = tmp_path / "cli.pth.tar"
+    log = str(small_fleet / "00-base.mcap")
+    run = [sys.executable, "-m", "cvtstream", "train", "--sessions", log, "--out", str(out)]
+    run += ["--epochs", "1", "--preset", "vlp16", "--anchors-every", "15", "--max-steps", "1"]
+    run += ["--precision", "fp32"]
+    done = subprocess.run(run, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    assert "epoch 1: loss" in done.stdout and out.exists()
+    bad_run = [*run[:4], "--sessions", "x.mcap", "--out", str(out), "--labels", "vibes"]
+    bad = subprocess.run(bad_run, capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "labels" in bad.stderr
