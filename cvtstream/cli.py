@@ -446,6 +446,11 @@ def run(
             config,
             events=lambda name: _index_events(name, bar),
             on_synth=lambda stage: console.print(f"writing the simulated fleet to {stage.out} ..."),
+            on_train=lambda stage: console.print(
+                f"training CVTNet for {stage.epochs} epoch(s) into {stage.out} "
+                "(resumes, or skips when done) ..."
+            ),
+            train_hooks={"on_epoch": _print_epoch},
         )
     for name, result in results.items():
         _print_index_result(name, result)
@@ -589,6 +594,15 @@ def report(
     console.print(f"report: {out / 'report.html'}, {out / 'report.md'} (each model's in {out}/)")
 
 
+def _print_epoch(record: dict[str, Any]) -> None:
+    recall = record["recall_at_1"]
+    shown = "-" if recall is None else f"{100 * recall:.1f} %"
+    console.print(
+        f"epoch {record['epoch']}: loss {record['loss']:.4f}, Recall@1 {shown}, "
+        f"lr {record['lr']:.2e}, {record['seconds']:.0f} s"
+    )
+
+
 @app.command()
 def train(
     sessions: Annotated[list[Path], typer.Option("--sessions", help="Training logs (repeat).")],
@@ -624,15 +638,7 @@ def train(
         def step(done: int, total: int, loss: float) -> None:
             bar.update(task, completed=done, total=total, description=f"loss {loss:.3f}")
 
-        def epoch(record: dict[str, Any]) -> None:
-            recall = record["recall_at_1"]
-            shown = "-" if recall is None else f"{100 * recall:.1f} %"
-            console.print(
-                f"epoch {record['epoch']}: loss {record['loss']:.4f}, Recall@1 {shown}, "
-                f"lr {record['lr']:.2e}, {record['seconds']:.0f} s"
-            )
-
-        result = run_training(config, on_step=step, on_epoch=epoch)
+        result = run_training(config, on_step=step, on_epoch=_print_epoch)
     best = "-" if result.best_recall is None else f"{100 * result.best_recall:.1f} %"
     console.print(
         f"best: epoch {result.best_epoch} (Recall@1 {best}) -> {out}; latest -> {out}.last"

@@ -28,6 +28,7 @@ from cvtstream.indexing.worker import DescriptorJob, IndexSpec, UnitOutput
 from cvtstream.store.index_dir import IndexDir
 from cvtstream.store.parquet import PartWriter
 from cvtstream.synth.fleet import FleetConfig
+from cvtstream.training.trainer import TrainConfig
 
 __all__ = [
     "EngineSettings",
@@ -303,12 +304,21 @@ class ReportStage(Settings):
     protocol: Literal["nclt", "oxford", "kitti"] = "nclt"
 
 
+class TrainStage(TrainConfig):
+    """Train CVTNet first (skipped when its checkpoint has all its epochs) and index with it."""
+
+    what: ClassVar[str] = "train stage"
+
+    for_models: list[str] = Field(default_factory=lambda: ["cvtnet"], min_length=1)
+
+
 class PipelineConfig(Settings):
     """A whole job, as ``pipelines/*.yaml`` declare it."""
 
     what: ClassVar[str] = "pipeline"
 
     synth: SynthStage | None = None
+    train: TrainStage | None = None
     index: IndexStage
     match: MatchStage | None = None
     report: ReportStage | None = None
@@ -336,6 +346,8 @@ def run_pipeline(
     *,
     events: Callable[[str], IndexEvents] | None = None,
     on_synth: Callable[[SynthStage], None] | None = None,
+    on_train: Callable[[TrainStage], None] | None = None,
+    train_hooks: dict[str, Any] | None = None,
 ) -> dict[str, IndexResult]:
     """Run the stages in order; ``events(model name)`` gives each index its progress hooks."""
     if config.synth is not None:
@@ -349,8 +361,21 @@ def run_pipeline(
             fleet = FleetConfig(**stage.model_dump(exclude={"out"}))
             write_fleet(stage.out, fleet)
     stage_i = config.index
+    models = dict(stage_i.models)
+    if config.train is not None:
+        from cvtstream.training.trainer import train
+
+        stage_t = config.train
+        unknown = [m for m in stage_t.for_models if m not in models]
+        if unknown:
+            raise ConfigError(f"train.for_models names no index model: {', '.join(unknown)}")
+        if on_train is not None:
+            on_train(stage_t)
+        train(TrainConfig(**stage_t.model_dump(exclude={"for_models"})), **(train_hooks or {}))
+        for name in stage_t.for_models:
+            models[name] = models[name].model_copy(update={"weights": stage_t.out})
     results = {}
-    for name, spec in stage_i.models.items():
+    for name, spec in models.items():
         results[name] = index_logs(
             stage_i.sources,
             stage_i.out / name,
@@ -362,7 +387,7 @@ def run_pipeline(
             events=events(name) if events is not None else None,
         )
     if config.match is not None:
-        _match_and_report(config, list(stage_i.models))
+        _match_and_report(config, list(models))
     return results
 
 

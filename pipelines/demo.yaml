@@ -1,13 +1,23 @@
-# The demo job (`make demo`): simulate a small fleet, then index it with CVTNet and with the
-# Scan Context baseline, side by side. Relative paths are relative to where you run from.
+# The demo job (`make demo`): simulate a small fleet, train CVTNet briefly on its first
+# session, index every session with it and with the Scan Context baseline, match every session
+# against every other and write the report. Relative paths are relative to where you run.
 #
 #   cvtstream run pipelines/demo.yaml
 synth:
   out: demo-output/fleet
   sessions: 3            # 00-base, 01-reverse (driven back the other way), 02-lane
-  scans_per_session: 40
+  scans_per_session: 120
   sensor: vlp16
   seed: 7
+
+train:                     # brief: a demonstration of the workflow, not a converged model
+  out: demo-output/model/cvtnet.pth.tar
+  sessions: [demo-output/fleet/00-base.mcap]
+  val: [demo-output/fleet/02-lane.mcap]
+  preset: vlp16
+  epochs: 1
+  anchors_every: 3
+  for_models: [cvtnet]     # the index's cvtnet model uses the trained checkpoint
 
 index:
   sources: [demo-output/fleet]
@@ -19,7 +29,7 @@ index:
     cvtnet:
       descriptor: cvtnet
       preset: vlp16         # the demo sensor's projection
-      weights: null         # no weights: a random model, labelled as such in the metadata
+      weights: null         # replaced by the train stage's checkpoint
       precision: auto
     scancontext:
       descriptor: scancontext

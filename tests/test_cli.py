@@ -115,21 +115,33 @@ def test_unknown_command_is_a_usage_error() -> None:
 
 @pytest.mark.slow
 def test_make_demo_s_pipeline_runs_and_a_second_run_resumes(tmp_path: Path) -> None:
-    pipeline = Path(__file__).resolve().parents[1] / "pipelines" / "demo.yaml"
+    """The demo pipeline as `make demo` runs it, shrunk (12 scans a session, 2 training steps)."""
+    import yaml
+
+    demo = Path(__file__).resolve().parents[1] / "pipelines" / "demo.yaml"
+    config = yaml.safe_load(demo.read_text())
+    config["synth"]["scans_per_session"] = 12
+    config["train"]["max_steps"] = 2
+    pipeline = tmp_path / "demo.yaml"
+    pipeline.write_text(yaml.safe_dump(config))
     result = _run("run", pipeline, cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     assert "writing the simulated fleet" in result.stdout
-    assert "random" in result.stderr.lower()  # the untrained model says what it is
+    assert "training CVTNet" in result.stdout and "epoch 1: loss" in result.stdout
+    assert "random" in result.stderr.lower()  # the starting model says what it is
     import pyarrow.dataset as ds
 
     for model, dim in (("cvtnet", 768), ("scancontext", 1200)):
         table = ds.dataset(tmp_path / "demo-output" / "index" / model / "descriptors").to_table()
-        assert table.num_rows == 120 and table.schema.field("descriptor").type.list_size == dim
+        assert table.num_rows == 36 and table.schema.field("descriptor").type.list_size == dim
         assert f"{model}: demo-output/index/{model}" in result.stdout
+    cvt = json.loads((tmp_path / "demo-output" / "index" / "cvtnet" / "index.json").read_text())
+    assert cvt["descriptor"]["weights_sha256"]  # indexed with the trained checkpoint
     assert "report: demo-output/report/report.html" in result.stdout
     assert (tmp_path / "demo-output" / "report" / "cvtnet" / "report.json").exists()
     again = _run("run", pipeline, cwd=tmp_path)
     assert again.returncode == 0 and "writing the simulated fleet" not in again.stdout
+    assert "epoch 1: loss" not in again.stdout  # training is done: nothing more to train
     assert again.stdout.count("3 already done") == 2
 
 

@@ -213,13 +213,19 @@ def test_the_demo_pipeline_simulates_then_indexes_with_both_models(tmp_path: Pat
     index = config.index.model_copy(
         update={"sources": [str(tmp_path / "fleet")], "out": tmp_path / "index"}
     )
-    assert config.match is not None and config.report is not None
+    assert config.match is not None and config.report is not None and config.train is not None
     match = config.match.model_copy(update={"out": tmp_path / "matches"})
     report = config.report.model_copy(update={"out": tmp_path / "report"})
+    train = config.train.model_copy(
+        update={"out": tmp_path / "model.pth.tar", "max_steps": 1,
+                "sessions": [tmp_path / "fleet" / "00-base.mcap"],
+                "val": [tmp_path / "fleet" / "02-lane.mcap"]}
+    )  # fmt: skip
     results = run_pipeline(
         config.model_copy(update={"synth": synth, "index": index, "match": match,
-                                  "report": report})
+                                  "report": report, "train": train})
     )  # fmt: skip
+    assert (tmp_path / "model.pth.tar").exists()
     assert {name: r.scans for name, r in results.items()} == {"cvtnet": 18, "scancontext": 18}
     side = (tmp_path / "report" / "report.md").read_text()
     assert "| 00-base | 01-reverse |" in side and "| db | query | cvtnet | scancontext |" in side
