@@ -103,3 +103,18 @@ def test_train_on_the_command_line(tmp_path: Path, small_fleet: Path) -> None:
     bad_run = [*run[:4], "--sessions", "x.mcap", "--out", str(out), "--labels", "vibes"]
     bad = subprocess.run(bad_run, capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "labels" in bad.stderr
+
+
+def test_training_runs_on_the_real_kitti_sessions(tmp_path: Path) -> None:
+    from tests.conftest import shared_path
+
+    a = shared_path("data", "real", "kitti00_sessionA_first_pass.mcap")
+    b = shared_path("data", "real", "kitti00_sessionB_revisit.mcap")
+    out = tmp_path / "kitti.pth.tar"
+    config = TrainConfig(sessions=[a], val=[b], out=out, epochs=1, preset="hdl64e",
+                         anchors_every=1, max_steps=1, precision="fp32")  # fmt: skip
+    result = train(config)
+    # Session A's frames 0/5, 94/95 and 198/199 are each other's positives; B's one scan
+    # (frame 4501) has frame 52 within 15 m.
+    assert result.epochs_run == 1 and result.history[0]["recall_at_1"] in (0.0, 1.0)
+    assert load_model(out, precision="fp32").metadata["epoch"] == 1
