@@ -266,8 +266,13 @@ def search(
         raise ConfigError("cross-session matching needs --db sessions (or --loop)")
     root = Path(index_dir)
     wanted = list(dict.fromkeys([*queries, *([] if loop else db)]))
-    loaded = {s.session: s for s in load_sessions(root, wanted)}
     every = load_sessions(root)  # the FAISS index holds every session of the folder
+    loaded = {s.session: s for s in every}
+    missing = [name for name in wanted if name not in loaded]
+    if missing:
+        raise ConfigError(
+            f"{root}: no session {', '.join(missing)} (sessions: {', '.join(loaded) or 'none'})"
+        )
     total = sum(len(s) for s in every)
     chosen = _resolve(method, total)
     index, catalog = _open_index(root, every, chosen)
@@ -305,7 +310,7 @@ def search(
                     recall_hits += len(truth & got)
                     recall_total += len(truth)
                 found.append((i, ids[0], dist[0]))
-            tables.append(_rows(q, found, catalog, loaded, every, radius_m))
+            tables.append(_rows(q, found, catalog, loaded, radius_m))
         meta = {
             "search": {
                 "method": chosen,
@@ -371,13 +376,11 @@ def _rows(
     q: SessionScans,
     found: list[tuple[int, npt.NDArray[np.int64], npt.NDArray[np.float32]]],
     catalog: _Catalog,
-    loaded: dict[str, SessionScans],
-    every: list[SessionScans],
+    by_name: dict[str, SessionScans],
     radius_m: float,
 ) -> pa.Table:
     from cvtstream.store.schema import table_schema
 
-    by_name = {s.session: s for s in every} | loaded
     cols: dict[str, list[Any]] = {f.name: [] for f in table_schema("matches")}
     for i, ids, dists in found:
         rank = 0

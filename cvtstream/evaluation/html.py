@@ -68,10 +68,8 @@ def _pr_plot(reports: dict[str, dict[str, Any]]) -> str | None:
     for model, pair in pairs:
         pr = pair["pr"]
         line = ax.plot(pr["recall"], pr["precision"], label=f"{model}: {pair['query']}")[0]
-        f1 = np.array(pr["precision"]) * np.array(pr["recall"])
-        if len(f1):
-            p = np.array(pr["precision"])
-            r = np.array(pr["recall"])
+        p, r = np.array(pr["precision"]), np.array(pr["recall"])
+        if len(p):
             best = int(np.argmax(np.where(p + r > 0, 2 * p * r / np.maximum(p + r, 1e-12), 0)))
             ax.plot(r[best], p[best], "o", color=line.get_color())
             ax.annotate(f"F1max {pr['f1_max']:.2f} @ {pr['threshold']:.3g}", (r[best], p[best]),
