@@ -127,6 +127,15 @@ def _map_plot(model: str, pair: dict[str, Any], plot: dict[str, Any]) -> str:
         ax.plot([a[0], b[0]], [a[1], b[1]], "-", lw=0.6, color="tab:green" if true else "tab:red")
     ax.plot([], [], color="tab:green", label="top-1 true")
     ax.plot([], [], color="tab:red", label="top-1 false")
+    # A square window around both tracks: a straight route in equal aspect is otherwise a
+    # sliver too thin to read.
+    both = np.vstack([db, q])
+    finite = both[np.isfinite(both).all(axis=1)]
+    if len(finite):
+        low, high = finite.min(axis=0), finite.max(axis=0)
+        centre, half = (low + high) / 2, max(float((high - low).max()) * 0.55, 10.0)
+        ax.set_xlim(centre[0] - half, centre[0] + half)
+        ax.set_ylim(centre[1] - half, centre[1] + half)
     ax.set(aspect="equal", title=f"{model}: {pair['db']} → {pair['query']}", xlabel="x (m)",
            ylabel="y (m)")  # fmt: skip
     ax.legend(fontsize=7)
