@@ -30,6 +30,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scans", type=int, default=300)
     parser.add_argument("--epochs", type=int, default=2)
     parser.add_argument("--anchors-every", type=int, default=3)
+    parser.add_argument("--lr", type=float, default=1e-4, help="Adam rate (paper: 5e-6)")
     parser.add_argument("--angles", default="0:360:60")
     parser.add_argument("--seed", type=int, default=11)
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "out" / "quality")
@@ -55,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
     model = out / "model" / "cvtnet.pth.tar"
     trained = train(
         TrainConfig(sessions=[base], val=[lane], out=model, epochs=args.epochs,
-                    preset="vlp16", anchors_every=args.anchors_every),
+                    preset="vlp16", anchors_every=args.anchors_every, lr=args.lr),
         on_epoch=lambda r: print("epoch", r),
     )  # fmt: skip
     train_s = time.perf_counter() - clock
@@ -82,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
         f"Measured {info['date_utc']} UTC on `{info['cpu_model']}`, {info['cores']} cores, "
         f"torch {info['torch']}, cvtstream `{info['git_head']}`. Fleet: 3 simulated VLP-16 "
         f"sessions x {args.scans} scans (seed {args.seed}); CVTNet trained on 00-base for "
-        f"{args.epochs} epoch(s) (every {args.anchors_every}rd scan an anchor, "
+        f"{args.epochs} epoch(s) at lr {args.lr:g} (every {args.anchors_every}rd scan an anchor, "
         f"{train_s / 60:.0f} min); best epoch {trained.best_epoch}, validation Recall@1 "
         f"{trained.best_recall}. True match within 15 m.",
         "",

@@ -6,6 +6,7 @@ A crash at any moment leaves either the old file or the new one, never half of o
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import tempfile
 from abc import ABC, abstractmethod
@@ -14,7 +15,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import IO, TypeVar
 
-from cvtstream.errors import SourceError
+from cvtstream.errors import OutputError
 
 
 def _fsync_dir(folder: Path) -> None:
@@ -27,6 +28,18 @@ def _fsync_dir(folder: Path) -> None:
 
 
 W = TypeVar("W", bound="CommitOnExit")
+
+_FULL = {errno.ENOSPC, errno.EFBIG, errno.EDQUOT}
+
+
+def output_error(path: Path, exc: OSError) -> OutputError:
+    """The one-line error for a failed write, saying that nothing partial was left."""
+    why = exc.strerror or str(exc)
+    if exc.filename and Path(exc.filename) != path:  # a folder on the way, say which
+        why = f"{exc.filename}: {why}"
+    if exc.errno in _FULL:
+        why += " (disk full or over a file size limit)"
+    return OutputError(path, f"cannot write: {why}; nothing partial was left, a re-run continues")
 
 
 class CommitOnExit(ABC):
@@ -67,7 +80,7 @@ class AtomicFile:
                 prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent
             )
         except OSError as exc:
-            raise SourceError(self.path, f"cannot create output file: {exc.strerror}") from exc
+            raise output_error(self.path, exc) from exc
         self.temp_path = Path(tmp)
         self.file: IO[bytes] = os.fdopen(fd, "wb")
         self.done = False
@@ -80,6 +93,9 @@ class AtomicFile:
             self.file.close()
             os.chmod(self.temp_path, 0o644)  # mkstemp's 0600 is too strict for shared logs
             os.replace(self.temp_path, self.path)
+        except OSError as exc:
+            self.abort()
+            raise output_error(self.path, exc) from exc
         except BaseException:
             self.abort()
             raise
@@ -100,6 +116,9 @@ def atomic_file(path: str | Path) -> Iterator[IO[bytes]]:
     out = AtomicFile(path)
     try:
         yield out.file
+    except OSError as exc:
+        out.abort()
+        raise output_error(out.path, exc) from exc
     except BaseException:
         out.abort()
         raise

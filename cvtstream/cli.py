@@ -359,7 +359,7 @@ def _progress_bar() -> Any:
 
 def _print_index_result(name: str, result: Any) -> None:
     table = Table(
-        "log", "session", "scans", "skipped", "no pose", "damage", title=f"{name}: {result.out}",
+        "log", "session", "scans", "skipped", "no pose", "problems", title=f"{name}: {result.out}",
         box=None, pad_edge=False,
     )  # fmt: skip
     for summary in sorted(result.logs.values(), key=lambda s: (s.session, s.log)):
@@ -370,7 +370,7 @@ def _print_index_result(name: str, result: Any) -> None:
             str(summary.scans),
             skipped,
             str(summary.without_pose),
-            "; ".join(summary.damage) or "-",
+            str(len(summary.damage)) if summary.damage else "-",  # each is listed below
         )
     console.print(table)
     rate = result.rows_written / result.seconds if result.seconds else 0.0

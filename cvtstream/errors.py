@@ -18,16 +18,27 @@ class InvalidArgumentError(CvtstreamError, ValueError):
     """A library call got a value it cannot use (a wrong array shape, an unknown name)."""
 
 
-class SourceError(CvtstreamError):
-    """An input (log, pose file, dataset folder) cannot be used as it is.
-
-    ``path`` names the file, so a message always says which input is wrong.
-    """
+class FileError(CvtstreamError):
+    """An error about one file: ``path`` names it, so the message always says which."""
 
     def __init__(self, path: object, reason: str) -> None:
         self.path = str(path)
         self.reason = reason
         super().__init__(f"{self.path}: {reason}")
+
+    def __reduce__(self) -> tuple[type, tuple[str, str]]:  # crosses process boundaries whole
+        return (type(self), (self.path, self.reason))
+
+
+class SourceError(FileError):
+    """An input (log, pose file, dataset folder) cannot be used as it is."""
+
+
+class OutputError(FileError):
+    """An output cannot be written (disk full, a file size limit, no permission).
+
+    Nothing partial is left under the output's name, so a later run continues.
+    """
 
 
 class NotMcapError(SourceError):
@@ -53,13 +64,8 @@ class ModelError(CvtstreamError):
     """A model cannot be built or run as asked (unknown precision, wrong input shape)."""
 
 
-class CheckpointError(ModelError):
+class CheckpointError(ModelError, FileError):
     """A weights file is missing, damaged, unsafe or does not fit the model.
 
     The message names the file and, for a mismatch, the keys that differ.
     """
-
-    def __init__(self, path: object, reason: str) -> None:
-        self.path = str(path)
-        self.reason = reason
-        super().__init__(f"{self.path}: {reason}")

@@ -3,10 +3,17 @@ written session back, and the ROS 1 PointCloud2 definition the ROS 1 tests gener
 
 from __future__ import annotations
 
+import os
+import pickle
+import shutil
+import struct
 import subprocess
 import sys
+import tempfile
+import zlib
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import pytest
@@ -93,3 +100,66 @@ def reference_io() -> dict[str, Any]:
     """``names``, ``inputs`` [5, 10, 32, 900] and the released model's ``descriptors`` [5, 768]."""
     with np.load(shared_path("reference", "cvtnet_reference_io.npz")) as data:
         return {k: data[k] for k in data.files}
+
+
+NOBODY = 65534
+T = TypeVar("T")
+
+
+@pytest.fixture
+def world_tmp() -> Iterator[Path]:
+    """A folder that the unprivileged child of :func:`unprivileged` can use (pytest's own
+    temporary folders are 0700)."""
+    path = Path(tempfile.mkdtemp(prefix="cvtstream-test-"))
+    path.chmod(0o777)
+    yield path
+    for folder in path.rglob("*"):  # give back what a test locked, so it can be removed
+        if folder.is_dir() and not folder.is_symlink():
+            folder.chmod(0o755)
+    shutil.rmtree(path, ignore_errors=True)
+
+
+def unprivileged(fn: Callable[[], T]) -> T:
+    """``fn()`` run as a user that folder permissions apply to.
+
+    Root reads every folder whatever its mode, so a permission test run as root proves
+    nothing: then ``fn`` runs in a forked child that has dropped to ``nobody``, and its result
+    (or exception) comes back pickled.
+    """
+    if os.geteuid() != 0:
+        return fn()
+    read, write = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: never returns into pytest
+        code = 0
+        try:
+            os.close(read)
+            os.setgid(NOBODY)
+            os.setuid(NOBODY)
+            try:
+                payload = pickle.dumps((True, fn()))
+            except BaseException as exc:
+                payload = pickle.dumps((False, exc))
+            with os.fdopen(write, "wb") as out:
+                out.write(payload)
+        except BaseException:
+            code = 1
+        os._exit(code)
+    os.close(write)
+    with os.fdopen(read, "rb") as pipe:
+        data = pipe.read()
+    _, status = os.waitpid(pid, 0)
+    assert os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0 and data, "child failed"
+    ok, value = pickle.loads(data)
+    if not ok:
+        raise value
+    return value  # type: ignore[no-any-return]
+
+
+def recompute_summary_crc(data: bytearray) -> None:
+    """Make an edited summary's CRC right again, as a buggy writer would produce it."""
+    footer = len(data) - 8 - 29  # end magic, footer record
+    summary_start = struct.unpack_from("<Q", data, footer + 9)[0]
+    crc = zlib.crc32(bytes(data[summary_start:footer]))
+    crc = zlib.crc32(bytes(data[footer : footer + 25]), crc)
+    struct.pack_into("<I", data, footer + 25, crc)

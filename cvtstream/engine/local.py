@@ -87,17 +87,21 @@ def run_local(
                     return
                 pending[pool.submit(_work, unit)] = unit
 
-        top_up()
-        while pending:
-            done, _ = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
-            _drain(ticks, progress)
-            for future in done:
-                unit = pending.pop(future)
-                try:
-                    on_output(future.result())
-                except UnitFailure as exc:
-                    on_failure(unit, str(exc))
+        try:
             top_up()
+            while pending:
+                done, _ = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+                _drain(ticks, progress)
+                for future in done:
+                    unit = pending.pop(future)
+                    try:
+                        on_output(future.result())
+                    except UnitFailure as exc:
+                        on_failure(unit, str(exc))
+                top_up()
+        except BaseException:  # a failed write (a full disk) or ^C: start nothing more
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
         _drain(ticks, progress)
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import glob
+import os
 import re
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -42,6 +43,23 @@ def _split_index(path: Path) -> tuple[str, int]:
     return (str(path.with_suffix("")), -1)
 
 
+def _walk(folder: Path) -> tuple[list[Path], list[SourceError]]:
+    """``*.mcap`` files under ``folder``, and one error per folder that cannot be listed
+    (``Path.rglob`` passes over those in silence, which would lose their logs unreported)."""
+    unreadable: list[SourceError] = []
+
+    def report(exc: OSError) -> None:
+        unreadable.append(SourceError(exc.filename, f"cannot list folder: {exc.strerror}"))
+
+    files = [
+        Path(root) / name
+        for root, _dirs, names in os.walk(folder, onerror=report)
+        for name in names
+        if name.endswith(".mcap") and (Path(root) / name).is_file()
+    ]
+    return files, unreadable
+
+
 def expand_paths(paths: Iterable[str | Path]) -> tuple[list[LogFile], list[SourceError]]:
     """Logs named by files, folders (searched recursively for ``*.mcap``) and globs.
 
@@ -57,8 +75,9 @@ def expand_paths(paths: Iterable[str | Path]) -> tuple[list[LogFile], list[Sourc
             if not files:
                 problems.append(SourceError(text, "pattern matches no file"))
         elif Path(text).is_dir():
-            files = [p for p in Path(text).rglob("*.mcap") if p.is_file()]
-            if not files:
+            files, unreadable = _walk(Path(text))
+            problems.extend(unreadable)
+            if not files and not unreadable:
                 problems.append(SourceError(text, "folder holds no .mcap file"))
         elif Path(text).exists():
             files = [Path(text)]

@@ -41,6 +41,10 @@ _RECORD_HEADER = struct.Struct("<BQ")
 _MESSAGE_HEADER = struct.Struct("<HIQQ")
 _CHUNK_FIXED = struct.Struct("<QQQI")
 _FOOTER_LEN = 9 + 20  # opcode, length, summary_start, summary_offset_start, summary_crc
+_COMPRESSIONS = (b"", b"zstd", b"lz4")
+#: Bytes a chunk header needs for :meth:`McapLog._is_chunk_header`: record header, fixed
+#: fields, name length, the longest name, records length.
+_CHUNK_PROBE = 9 + 28 + 4 + 8 + 8
 
 #: Records larger than this are refused rather than allocated (a damaged length field can
 #: claim anything up to 2**64). Raise it for logs with bigger chunks or attachments.
@@ -176,6 +180,10 @@ class McapLog:
         self.summary_problem: str | None = None
         #: Set when a summary exists but cannot be trusted: that is damage, not a choice.
         self.summary_damage: Damage | None = None
+        #: Chunks whose record header is damaged but whose summary entry (CRC-checked) is
+        #: sound: they are read by the summary's bounds, and reported.
+        self.header_damage: list[Damage] = []
+        self._summary_verified = False
         self._footer_missing = False
         self._load_summary()
         self.mode = "indexed" if self._indexable() else "stream"
@@ -217,6 +225,7 @@ class McapLog:
             if crc != summary_crc:
                 self._summary_damaged(summary_start, "summary CRC mismatch; summary ignored")
                 return
+            self._summary_verified = True
         summary = Summary()
         try:
             for offset, opcode, body in _iter_records(section, summary_start):
@@ -250,6 +259,9 @@ class McapLog:
                 )
                 return False
         # A summary that lies about chunk offsets is caught here, before anything is yielded.
+        # A few chunks whose own header is damaged do not discredit a CRC-checked summary:
+        # those chunks are read by the summary's bounds (their body has its own CRC).
+        mismatched: list[Damage] = []
         with self.path.open("rb") as f:
             for index in summary.chunk_indexes:
                 start, length = index.chunk_start_offset, index.chunk_length
@@ -259,13 +271,25 @@ class McapLog:
                     )
                     return False
                 f.seek(start)
-                head = f.read(9)
-                opcode, body_len = _RECORD_HEADER.unpack(head)
+                opcode, body_len = _RECORD_HEADER.unpack(f.read(9))
                 if opcode != OP_CHUNK or body_len + 9 != length:
-                    self._summary_damaged(
-                        start, "summary's chunk index does not point at a chunk; summary ignored"
+                    mismatched.append(
+                        Damage(
+                            start,
+                            f"Chunk record header damaged ({opcode_name(opcode)}, length "
+                            f"{body_len}); read by the summary's chunk index",
+                            stopped=False,
+                        )
                     )
-                    return False
+        if mismatched and not (
+            self._summary_verified and 2 * len(mismatched) < len(summary.chunk_indexes)
+        ):
+            self._summary_damaged(
+                mismatched[0].offset,
+                "summary's chunk index does not point at a chunk; summary ignored",
+            )
+            return False
+        self.header_damage = sorted(mismatched, key=lambda d: d.offset)
         return True
 
     def topics(self) -> dict[int, Channel]:
@@ -324,6 +348,8 @@ class McapLog:
         messages sorted by log time.
         """
         self.damage = [self.summary_damage] if self.summary_damage else []
+        if self.mode == "indexed":
+            self.damage.extend(self.header_damage)
         wanted = set(topics) if topics is not None else None
         source = (
             self._indexed(wanted, start_ns, end_ns) if self.mode == "indexed" else self._stream()
@@ -420,44 +446,94 @@ class McapLog:
                     self._report(exc.offset, exc.reason, stopped=False)
 
     def _framed_records(self, f: IO[bytes]) -> Iterator[tuple[int, int, memoryview]]:
-        """Records of the data section; stops (and reports) where the framing breaks."""
+        """Records of the data section. Where the framing breaks (a corrupt length, garbage)
+        it skips ahead to the next record that is verifiably a chunk; it stops, and reports,
+        only when there is none."""
         offset = len(MAGIC)
         while True:
             head = f.read(9)
+            body = b""
             if not head:
                 self._report(offset, "ends without a DataEnd or Footer (truncated)", stopped=True)
                 return
+            problem = None
             if len(head) < 9:
-                self._report(
-                    offset, f"truncated: {len(head)} stray bytes, not a record", stopped=True
-                )
-                return
-            opcode, length = _RECORD_HEADER.unpack(head)
-            remaining = self.size - offset - 9
-            if opcode == 0:
-                self._report(offset, "invalid opcode 0x00 (garbage or corruption)", stopped=True)
-                return
-            if length > remaining:
+                problem = f"truncated: {len(head)} stray bytes, not a record"
+            else:
+                opcode, length = _RECORD_HEADER.unpack(head)
+                remaining = self.size - offset - 9
+                if opcode == 0:
+                    problem = "invalid opcode 0x00 (garbage or corruption)"
+                elif length > remaining:
+                    problem = (
+                        f"{opcode_name(opcode)} record claims {length} bytes but only "
+                        f"{remaining} remain (truncated or corrupt length)"
+                    )
+                elif length > self.max_record_bytes:
+                    problem = (
+                        f"{opcode_name(opcode)} record of {length} bytes exceeds the limit of "
+                        f"{self.max_record_bytes}"
+                    )
+                else:
+                    body = f.read(length)
+                    if opcode == OP_CHUNK and not self._is_chunk_header(
+                        head + body[: _CHUNK_PROBE - 9], 0, offset
+                    ):
+                        problem = "Chunk record's lengths disagree (corrupt length field)"
+            if problem is not None:
+                resume = self._next_chunk(f, offset + 1)
+                if resume is None:
+                    self._report(offset, problem, stopped=True)
+                    return
                 self._report(
                     offset,
-                    f"{opcode_name(opcode)} record claims {length} bytes but only {remaining} "
-                    "remain (truncated or corrupt length)",
-                    stopped=True,
+                    f"{problem}; {resume - offset} bytes skipped to the next chunk at "
+                    f"byte {resume}",
+                    stopped=False,
                 )
-                return
-            if length > self.max_record_bytes:
-                self._report(
-                    offset,
-                    f"{opcode_name(opcode)} record of {length} bytes exceeds the limit of "
-                    f"{self.max_record_bytes}",
-                    stopped=True,
-                )
-                return
-            body = f.read(length)
+                offset = resume
+                f.seek(offset)
+                continue
             yield offset, opcode, memoryview(body)
             if opcode in (OP_DATA_END, OP_FOOTER):
                 return
             offset += 9 + length
+
+    def _next_chunk(self, f: IO[bytes], start: int) -> int | None:
+        """Offset of the first record at or after ``start`` that is certainly a chunk header
+        (its lengths agree with each other to the byte), or None. Reads in bounded windows."""
+        window, overlap = 1 << 20, _CHUNK_PROBE
+        pos = start
+        while pos < self.size:
+            f.seek(pos)
+            buf = f.read(window + overlap)
+            at = buf.find(b"\x06")
+            while 0 <= at < window:
+                if self._is_chunk_header(buf, at, pos + at):
+                    return pos + at
+                at = buf.find(b"\x06", at + 1)
+            pos += window
+        return None
+
+    def _is_chunk_header(self, buf: bytes, at: int, offset: int) -> bool:
+        """Whether ``buf[at:]`` starts a chunk record whose lengths agree to the byte."""
+        fixed = at + 9
+        if fixed + _CHUNK_FIXED.size + 4 > len(buf) or buf[at] != OP_CHUNK:
+            return False
+        (length,) = struct.unpack_from("<Q", buf, at + 1)
+        if length > min(self.size - offset - 9, self.max_record_bytes):
+            return False
+        uncompressed_size = _CHUNK_FIXED.unpack_from(buf, fixed)[2]
+        (name_len,) = struct.unpack_from("<I", buf, fixed + _CHUNK_FIXED.size)
+        name_at = fixed + _CHUNK_FIXED.size + 4
+        if name_len > 8 or uncompressed_size > self.max_record_bytes:
+            return False
+        if name_at + name_len + 8 > len(buf) or buf[name_at : name_at + name_len] not in (
+            _COMPRESSIONS
+        ):
+            return False
+        (records_len,) = struct.unpack_from("<Q", buf, name_at + name_len)
+        return bool(records_len == length - _CHUNK_FIXED.size - 4 - name_len - 8)
 
     def _chunk_messages(
         self,
@@ -563,7 +639,11 @@ def _decompress_chunk(body: bytes | memoryview, offset: int, limit: int) -> byte
         elif compression == "lz4":
             import lz4.frame
 
-            data = lz4.frame.decompress(bytes(compressed))
+            # Bounded like zstd: a frame that expands past the stated size is damage.
+            lz4_stream = lz4.frame.LZ4FrameDecompressor()
+            data = lz4_stream.decompress(bytes(compressed), max_length=uncompressed_size + 1)
+            if not lz4_stream.eof:
+                raise _Damaged(offset, "Chunk's lz4 frame is cut off or longer than stated")
         else:
             raise _Damaged(offset, f"Chunk uses unsupported compression {compression!r}")
     except _Damaged:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 from pathlib import Path
 from typing import Any
@@ -10,7 +11,7 @@ import pyarrow as pa
 import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 
-from cvtstream.atomic import AtomicFile, CommitOnExit
+from cvtstream.atomic import AtomicFile, CommitOnExit, output_error
 from cvtstream.errors import SourceError
 
 __all__ = ["METADATA_KEY", "PartWriter", "part_metadata", "read_table"]
@@ -39,22 +40,31 @@ class PartWriter(CommitOnExit):
     def write(self, table: pa.Table) -> None:
         """Append ``table`` as one row group, cast to the part's schema (engines that move
         tables between processes, Ray's among them, may loosen nullability on the way)."""
-        self._writer.write_table(table.cast(self.schema))
+        try:
+            self._writer.write_table(table.cast(self.schema))
+        except OSError as exc:
+            self.abort()
+            raise output_error(self.path, exc) from exc
         self.rows += table.num_rows
 
     def close(self) -> None:
         try:
             self._writer.close()
+        except OSError as exc:
+            self._out.abort()
+            raise output_error(self.path, exc) from exc
         except BaseException:
             self._out.abort()
             raise
         self._out.commit()
 
     def abort(self) -> None:
-        try:
+        """Leave nothing; a failing footer write (the disk that is full) does not matter."""
+        if self._out.done:
+            return
+        with contextlib.suppress(OSError):
             self._writer.close()
-        finally:
-            self._out.abort()
+        self._out.abort()
 
 
 def part_metadata(path: str | Path) -> dict[str, Any]:

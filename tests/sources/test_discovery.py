@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from cvtstream.sources.discovery import expand_paths, session_name
+from tests.conftest import unprivileged
 
 
 def _touch(path: Path) -> Path:
@@ -70,3 +71,31 @@ def test_arguments_keep_their_order(tmp_path: Path) -> None:
     a = _touch(tmp_path / "a.mcap")
     logs, _ = expand_paths([b, a])
     assert [log.path for log in logs] == [b, a]
+
+
+def test_a_folder_that_cannot_be_listed_is_reported_not_passed_over(world_tmp: Path) -> None:
+    root = world_tmp
+    (root / "a.mcap").write_bytes(b"x")
+    locked = root / "locked"
+    locked.mkdir()
+    (locked / "b.mcap").write_bytes(b"x")
+    locked.chmod(0o000)
+    try:
+        logs, problems = unprivileged(lambda: expand_paths([root]))
+    finally:
+        locked.chmod(0o755)
+    assert [log.path.name for log in logs] == ["a.mcap"]
+    assert [str(p) for p in problems] == [f"{locked}: cannot list folder: Permission denied"]
+
+
+def test_a_top_folder_that_cannot_be_listed_is_not_called_empty(world_tmp: Path) -> None:
+    root = world_tmp / "fleet"
+    root.mkdir()
+    (root / "a.mcap").write_bytes(b"x")
+    root.chmod(0o000)
+    try:
+        logs, problems = unprivileged(lambda: expand_paths([root]))
+    finally:
+        root.chmod(0o755)
+    assert logs == []
+    assert [str(p) for p in problems] == [f"{root}: cannot list folder: Permission denied"]

@@ -8,11 +8,12 @@ import struct
 from pathlib import Path
 
 import pytest
+from mcap.records import ChunkIndex
 from mcap.writer import CompressionType, Writer
 
 from cvtstream.errors import NotMcapError
 from cvtstream.sources.mcap_log import MAGIC, McapLog
-from tests.conftest import DATA, shared_path
+from tests.conftest import DATA, recompute_summary_crc, shared_path
 
 CONFORMANCE = sorted((DATA / "mcap-conformance").glob("*/*.mcap"))
 
@@ -138,6 +139,98 @@ def test_flipped_bytes_in_a_chunk_lose_only_that_chunk(tmp_path: Path) -> None:
     assert got == sorted(got)
     # every other chunk survives: the loss is at most the victim's share of messages
     assert 50 - len(got) <= 50 // len(chunks) + 2
+
+
+def _chunks(path: Path) -> list[ChunkIndex]:
+    log = McapLog(path)
+    assert log.summary is not None
+    return sorted(log.summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+
+
+def _without_summary(data: bytearray) -> bytearray:
+    """The same log with its footer saying "no summary": readers must stream it."""
+    footer = len(data) - len(MAGIC) - 20
+    data[footer : footer + 20] = bytes(20)
+    return data
+
+
+@pytest.mark.parametrize("field", ["opcode", "length"])
+def test_damaged_chunk_header_is_read_by_a_crc_checked_summary(tmp_path: Path, field: str) -> None:
+    path = tmp_path / "full.mcap"
+    _write_log(path)
+    victim = _chunks(path)[3]
+    data = bytearray(path.read_bytes())
+    at = victim.chunk_start_offset + (0 if field == "opcode" else 4)
+    data[at] ^= 0x10  # one flipped bit
+    bad = tmp_path / "header.mcap"
+    bad.write_bytes(bytes(data))
+    log = McapLog(bad)
+    assert log.mode == "indexed"
+    assert _indices(log) == list(range(50))  # the body has its own CRC: nothing is lost
+    assert [(d.offset, d.stopped) for d in log.damage] == [(victim.chunk_start_offset, False)]
+    assert "header damaged" in log.damage[0].reason
+
+
+def test_summary_with_a_valid_crc_but_wrong_offsets_is_not_trusted(tmp_path: Path) -> None:
+    path = tmp_path / "full.mcap"
+    _write_log(path)
+    data = bytearray(path.read_bytes())
+    for chunk in _chunks(path):  # every chunk index 1 byte off, CRC recomputed: a buggy writer
+        needle = struct.pack("<QQ", chunk.chunk_start_offset, chunk.chunk_length)
+        at = bytes(data).rfind(needle)
+        data[at : at + 8] = struct.pack("<Q", chunk.chunk_start_offset + 1)
+    recompute_summary_crc(data)
+    liar = tmp_path / "liar.mcap"
+    liar.write_bytes(bytes(data))
+    log = McapLog(liar)
+    assert log.mode == "stream"
+    assert _indices(log) == list(range(50))
+    assert len(log.damage) == 1 and "summary" in log.damage[0].reason
+
+
+@pytest.mark.parametrize("claim", [1 << 40, 1 << 62, 7])
+def test_corrupt_record_length_without_summary_skips_to_the_next_chunk(
+    tmp_path: Path, claim: int
+) -> None:
+    path = tmp_path / "full.mcap"
+    _write_log(path)
+    chunks = _chunks(path)
+    victim = chunks[3]
+    data = _without_summary(bytearray(path.read_bytes()))
+    struct.pack_into("<Q", data, victim.chunk_start_offset + 1, claim)
+    bad = tmp_path / "length.mcap"
+    bad.write_bytes(bytes(data))
+    log = McapLog(bad)
+    assert log.mode == "stream"
+    got = _indices(log)
+    lost = {
+        i for i in range(50) if victim.message_start_time <= i * 1000 <= victim.message_end_time
+    }
+    assert got == [i for i in range(50) if i not in lost]  # only the victim chunk is lost
+    assert [(d.offset, d.stopped) for d in log.damage] == [(victim.chunk_start_offset, False)]
+    assert f"next chunk at byte {chunks[4].chunk_start_offset}" in log.damage[0].reason
+
+
+def test_lz4_chunk_that_expands_past_its_stated_size_is_damage(tmp_path: Path) -> None:
+    path = tmp_path / "lz4.mcap"
+    with path.open("wb") as f:
+        writer = Writer(f, chunk_size=1 << 20, compression=CompressionType.LZ4)
+        writer.start()
+        schema = writer.register_schema("test/Blob", "jsonschema", b"{}")
+        channel = writer.register_channel("/blob", "json", schema)
+        for i in range(5):
+            writer.add_message(channel, log_time=i, data=b'{"i": %d}' % i, publish_time=i)
+        writer.finish()
+    (chunk,) = _chunks(path)
+    data = bytearray(path.read_bytes())
+    # Lower the stated uncompressed size (and drop its CRC): the frame now holds more.
+    fixed = chunk.chunk_start_offset + 9
+    struct.pack_into("<QI", data, fixed + 16, chunk.uncompressed_size - 10, 0)
+    bad = tmp_path / "bomb.mcap"
+    bad.write_bytes(bytes(_without_summary(data)))
+    log = McapLog(bad)
+    assert list(log.messages()) == []
+    assert any("lz4 frame" in d.reason for d in log.damage)
 
 
 def test_garbage_after_the_data_is_reported(tmp_path: Path) -> None:

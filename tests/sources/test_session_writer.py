@@ -14,7 +14,7 @@ from hypothesis.extra import numpy as hnp
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
-from cvtstream.errors import InvalidArgumentError, SourceError
+from cvtstream.errors import InvalidArgumentError, OutputError
 from cvtstream.sources.poses import quat_to_matrix
 from cvtstream.sources.ros2_msgdefs import MSGDEFS
 from cvtstream.sources.session_writer import SessionWriter, cloud_bytes
@@ -190,7 +190,9 @@ def test_failed_rename_removes_temp_file(tmp_path: Path, monkeypatch: pytest.Mon
     w = SessionWriter(out)
     w.write_scan(1, np.zeros((10, 3), np.float32))
     monkeypatch.setattr(os, "replace", fail)
-    with pytest.raises(OSError, match="No space"):
+    with pytest.raises(
+        OutputError, match=r"s\.mcap: cannot write: No space left on device \(disk full"
+    ):
         w.close()
     assert list(tmp_path.iterdir()) == []
 
@@ -215,10 +217,10 @@ def test_missing_output_folders_are_created(tmp_path: Path) -> None:
     assert out.is_file()
 
 
-def test_unwritable_output_is_a_source_error(tmp_path: Path) -> None:
+def test_unwritable_output_is_an_output_error(tmp_path: Path) -> None:
     blocker = tmp_path / "file"
     blocker.write_text("")
-    with pytest.raises(SourceError, match="cannot create output file"):
+    with pytest.raises(OutputError, match=r"s\.mcap: cannot write: \S+/file: File exists"):
         SessionWriter(blocker / "s.mcap")  # a file where the folder should be
 
 
