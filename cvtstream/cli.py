@@ -623,7 +623,7 @@ def train(
     """Train CVTNet on your logs: labels from their poses, the paper's loss, released format."""
     from rich.progress import Progress
 
-    from cvtstream.training.trainer import TrainConfig
+    from cvtstream.training.trainer import TrainConfig, check_inputs
     from cvtstream.training.trainer import train as run_training
 
     options: dict[str, Any] = {
@@ -632,6 +632,7 @@ def train(
         "max_steps": max_steps, "lr": lr, "precision": precision, "bev_head": bev_head,
     }  # fmt: skip
     config = TrainConfig(**options)  # strings checked there, with one-line errors
+    check_inputs(config)
     with Progress(console=err_console) as bar:
         task = bar.add_task("training", total=None)
 
@@ -673,13 +674,22 @@ def export(
 def main() -> None:
     """Console entry point: library errors become one line; exit 2 for usage, 1 for inputs."""
     try:
-        app()
+        code = app(standalone_mode=False)
+    except typer.Abort:  # ^C at a prompt
+        sys.exit(130)
+    except typer.TyperException as exc:  # usage errors: click's boxed report as one line
+        ctx = getattr(exc, "ctx", None)
+        where = ctx.command_path if ctx is not None else "cvtstream"
+        if exc.format_message():  # empty when the help was shown instead (no arguments)
+            err_console.print(f"[red]error:[/] {exc.format_message()} (see {where} --help)")
+        sys.exit(getattr(exc, "exit_code", 2))
     except (ConfigError, InvalidArgumentError) as exc:
         err_console.print(f"[red]error:[/] {exc}")
         sys.exit(2)
     except CvtstreamError as exc:
         err_console.print(f"[red]error:[/] {exc}")
         sys.exit(1)
+    sys.exit(code if isinstance(code, int) else 0)
 
 
 if __name__ == "__main__":

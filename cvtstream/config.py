@@ -18,7 +18,7 @@ from pydantic import BaseModel, ConfigDict, ValidationError
 
 from cvtstream.errors import ConfigError
 
-__all__ = ["Settings", "describe", "load_presets", "pick"]
+__all__ = ["Settings", "describe", "load_presets", "load_yaml", "pick"]
 
 
 def describe(exc: ValidationError) -> str:
@@ -26,7 +26,8 @@ def describe(exc: ValidationError) -> str:
     parts = []
     for err in exc.errors():
         where = ".".join(str(p) for p in err["loc"])
-        parts.append(f"{where}: {err['msg']}" if where else str(err["msg"]))
+        msg = str(err["msg"]).removeprefix("Value error, ")  # our validators say it all
+        parts.append(f"{where}: {msg}" if where else msg)
     return "; ".join(parts)
 
 
@@ -57,11 +58,32 @@ S = TypeVar("S", bound=Settings)
 _DEPTH: contextvars.ContextVar[int] = contextvars.ContextVar("settings_depth", default=0)
 
 
+class _StrictLoader(yaml.SafeLoader):
+    """YAML's safe loader, except that a key given twice is an error: PyYAML keeps the last
+    silently, so a repeated section would quietly replace the first."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+        seen: set[Any] = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)  # type: ignore[no-untyped-call]
+            if key in seen:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"key {key!r} is given twice", key_node.start_mark
+                )
+            seen.add(key)
+        return super().construct_mapping(node, deep=deep)
+
+
+def load_yaml(text: str) -> Any:
+    """Safe YAML (no objects constructed) that refuses duplicate keys; raises yaml.YAMLError."""
+    return yaml.load(text, Loader=_StrictLoader)  # a SafeLoader: no objects constructed
+
+
 @functools.cache
 def _read(filename: str) -> Any:
     text = importlib.resources.files("cvtstream").joinpath("presets", filename).read_text("utf-8")
     try:
-        return yaml.safe_load(text)
+        return load_yaml(text)
     except yaml.YAMLError as exc:
         raise ConfigError(f"presets/{filename}: not valid YAML: {exc}") from exc
 

@@ -9,6 +9,7 @@ per model (``OUT/<model name>/``), so CVTNet and Scan Context can be indexed sid
 from __future__ import annotations
 
 import os
+import re
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable
@@ -19,9 +20,9 @@ from typing import Any, ClassVar, Literal
 
 import pyarrow as pa
 import yaml
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 
-from cvtstream.config import Settings
+from cvtstream.config import Settings, load_yaml
 from cvtstream.errors import ConfigError
 from cvtstream.indexing.plan import DEFAULT_SPLIT_BYTES, Unit, plan_units
 from cvtstream.indexing.worker import DescriptorJob, IndexSpec, UnitOutput
@@ -41,6 +42,7 @@ __all__ = [
 ]
 
 ROW_GROUP = 4096
+_GLOB = re.compile(r"[*?\[]")
 
 
 class EngineSettings(Settings):
@@ -323,12 +325,29 @@ class PipelineConfig(Settings):
     match: MatchStage | None = None
     report: ReportStage | None = None
 
+    @model_validator(mode="after")
+    def _inputs_exist(self) -> PipelineConfig:
+        """Inputs are there before anything runs, unless the synth stage makes them."""
+        made = self.synth.out if self.synth is not None else None
+        inputs = [("index.sources", Path(s)) for s in self.index.sources if not _GLOB.search(s)]
+        if self.train is not None:
+            inputs += [("train.sessions", p) for p in self.train.sessions]
+            inputs += [("train.val", p) for p in self.train.val]
+            if self.train.weights is not None:
+                inputs.append(("train.weights", self.train.weights))
+        for where, path in inputs:
+            if made is not None and (path == made or made in path.parents):
+                continue
+            if not path.exists():
+                raise ValueError(f"{where}: {path} does not exist")
+        return self
+
 
 def load_pipeline(path: str | Path) -> PipelineConfig:
     """Parse and validate a pipeline file; every problem is a ConfigError naming the file."""
     file = Path(path)
     try:
-        data = yaml.safe_load(file.read_text("utf-8"))
+        data = load_yaml(file.read_text("utf-8"))
     except OSError as exc:
         raise ConfigError(f"{file}: cannot read: {exc.strerror or exc}") from exc
     except yaml.YAMLError as exc:

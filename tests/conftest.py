@@ -6,11 +6,9 @@ from __future__ import annotations
 import os
 import pickle
 import shutil
-import struct
 import subprocess
 import sys
 import tempfile
-import zlib
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, TypeVar
@@ -156,10 +154,10 @@ def unprivileged(fn: Callable[[], T]) -> T:
     return value  # type: ignore[no-any-return]
 
 
-def recompute_summary_crc(data: bytearray) -> None:
-    """Make an edited summary's CRC right again, as a buggy writer would produce it."""
-    footer = len(data) - 8 - 29  # end magic, footer record
-    summary_start = struct.unpack_from("<Q", data, footer + 9)[0]
-    crc = zlib.crc32(bytes(data[summary_start:footer]))
-    crc = zlib.crc32(bytes(data[footer : footer + 25]), crc)
-    struct.pack_into("<I", data, footer + 25, crc)
+@pytest.fixture
+def bounded() -> Iterator[None]:
+    """Fuzz examples run with the address space capped (see tests/faults.py)."""
+    from tests.faults import bounded_memory
+
+    with bounded_memory():
+        yield

@@ -210,3 +210,28 @@ def test_export_torchscript_runs_like_the_eager_model(tmp_path: Path) -> None:
     want = model.embed(images)
     assert got.shape == (2, 768)
     np.testing.assert_allclose(got, want, atol=1e-4)
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["index", ".", "--out", "o", "--split-mb", "abc"], "Invalid value for '--split-mb'"),
+        (["index", ".", "--out", "o", "--batch-size", "0"], "batch_size: Input should be greater"),
+        (["index", ".", "--out", "o", "--precision", "fp8"], "precision: Input should be 'auto'"),
+        (["index", ".", "--out", "o", "--engine", "spark"], "Invalid value for '--engine'"),
+        (["index", ".", "--out", "o", "--frobnicate"], "No such option: --frobnicate"),
+        (["match", "--index", "i", "--out", "m"], "Missing option '--query'"),
+        (["train", "--sessions", "gone.mcap", "--out", "c.pth"], "do not exist: gone.mcap"),
+        (["run", "gone.yaml"], "gone.yaml: cannot read: No such file or directory"),
+        (["synth", "--out", "s", "--sessions", "0"], "sessions: Input should be greater"),
+        (["frobnicate"], "No such command 'frobnicate'"),
+    ],
+)
+def test_bad_values_are_one_line_usage_errors(
+    tmp_path: Path, args: list[str], message: str
+) -> None:
+    result = _run(*args, cwd=tmp_path)
+    assert result.returncode == 2, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], lines
+    assert not list(tmp_path.iterdir())  # refused before anything was written

@@ -206,6 +206,57 @@ def test_shipped_pipelines_validate(tmp_path: Path) -> None:
         load_pipeline(bad)
 
 
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        (
+            "index: {sources: [x], out: y, split_mb: many}",
+            r"index\.split_mb: Input should be a "
+            "valid integer",
+        ),
+        ("index: {sources: [GONE], out: y}", r"index\.sources: GONE does not exist$"),
+        (
+            "index: {sources: [x], out: y}\ntrain: {sessions: [GONE], out: m}",
+            r"train\.sessions: GONE does not exist$",
+        ),
+        (
+            "index: {sources: [x], out: y}\nmatch: {out: m, db: [a], queries: b, top_k: 0}",
+            r"match\.queries: Input should be a valid list; match\.top_k: Input should be greater",
+        ),
+        (
+            "index: {sources: [x], out: y}\nreport: {out: r, protocol: oxfrd}",
+            r"report\.protocol: Input should be 'nclt', 'oxford' or 'kitti'",
+        ),
+        (
+            "synth: {out: f, sessions: 2}\nindex: {sources: [x], out: y}\nsynth: {out: g}",
+            "not valid YAML",
+        ),  # a repeated section is an error, not a silent override
+        ("- index", "a pipeline is a mapping"),
+    ],
+)
+def test_pipeline_mistakes_are_one_line_errors_naming_the_field(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, text: str, message: str
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "x").mkdir()
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(text + "\n")
+    with pytest.raises(ConfigError, match=message) as info:
+        load_pipeline(bad)
+    assert str(info.value).startswith(f"{bad}: ") and "\n" not in str(info.value)
+
+
+def test_inputs_the_synth_stage_will_write_need_not_exist_yet(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    ok = tmp_path / "ok.yaml"
+    ok.write_text("synth: {out: fleet, sessions: 1}\ntrain: {sessions: [fleet/00-base.mcap], "
+                  "out: m}\nindex: {sources: [fleet, 'more/*.mcap'], out: y}\n")  # fmt: skip
+    config = load_pipeline(ok)
+    assert config.train is not None and config.train.sessions == [Path("fleet/00-base.mcap")]
+
+
 def test_the_demo_pipeline_simulates_then_indexes_with_both_models(tmp_path: Path) -> None:
     config = load_pipeline(REPO / "pipelines" / "demo.yaml")
     assert config.synth is not None

@@ -8,16 +8,13 @@ half-written is ever left in the index.
 from __future__ import annotations
 
 import os
-import random
 import re
 import resource
 import shutil
 import signal
-import struct
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import pyarrow as pa
@@ -26,9 +23,9 @@ import pytest
 
 from cvtstream.indexing.worker import IndexSpec
 from cvtstream.pipeline import IndexResult, index_logs
-from cvtstream.sources.mcap_log import MAGIC, McapLog
 from cvtstream.store.parquet import read_table
-from tests.conftest import recompute_summary_crc, unprivileged
+from tests.conftest import unprivileged
+from tests.faults import damaged_copies
 
 CONTEXT = IndexSpec(descriptor="scancontext")
 TOPIC = "/velodyne_points"
@@ -42,64 +39,6 @@ def _session(table: pa.Table, name: str) -> pa.Table:
     return table.filter(pc.equal(table.column("session"), name))
 
 
-@dataclass
-class Chunk:
-    start: int
-    end: int  # one past the record
-    scans: int
-
-
-def _chunks(path: Path) -> list[Chunk]:
-    log = McapLog(path)
-    spans = log.chunk_spans()
-    assert log.summary is not None and spans is not None
-    lengths = {c.chunk_start_offset: c.chunk_length for c in log.summary.chunk_indexes}
-    return [Chunk(s.offset, s.offset + lengths[s.offset], s.messages.get(TOPIC, 0)) for s in spans]
-
-
-def _no_summary(data: bytearray) -> bytearray:
-    footer = len(data) - len(MAGIC) - 20
-    data[footer : footer + 20] = bytes(20)
-    return data
-
-
-def _damage(source: Path, logs: Path, seed: int) -> dict[str, tuple[int, int | None]]:
-    """Damaged copies of ``source`` in ``logs``: name -> (scans that must survive, the byte
-    offset the report must name, or None where any offset is right)."""
-    data = source.read_bytes()
-    chunks = _chunks(source)
-    rng = random.Random(seed)
-    expect: dict[str, tuple[int, int | None]] = {}
-    for k in range(3):  # copies cut short at random offsets
-        cut = rng.randrange(len(data) // 10, len(data) - 1)
-        (logs / f"cut{k}.mcap").write_bytes(data[:cut])
-        expect[f"cut{k}"] = (sum(c.scans for c in chunks if c.end <= cut), None)
-    flipped = bytearray(data)  # flipped bits inside one chunk's compressed data (CRC on)
-    victim = chunks[1]
-    for i in rng.sample(range(victim.start + 100, victim.end - 100), 8):
-        flipped[i] ^= 1 << rng.randrange(8)
-    (logs / "flip-data.mcap").write_bytes(bytes(flipped))
-    expect["flip-data"] = (sum(c.scans for c in chunks) - victim.scans, victim.start)
-    header = bytearray(data)  # one flipped bit in a chunk's record header: the summary helps
-    header[chunks[2].start] ^= 0x10
-    (logs / "flip-header.mcap").write_bytes(bytes(header))
-    expect["flip-header"] = (sum(c.scans for c in chunks), chunks[2].start)
-    length = _no_summary(bytearray(data))  # a corrupt record length, and no summary to help
-    struct.pack_into("<Q", length, chunks[2].start + 1, 1 << 60)
-    (logs / "bad-length.mcap").write_bytes(bytes(length))
-    expect["bad-length"] = (sum(c.scans for c in chunks) - chunks[2].scans, chunks[2].start)
-    liar = bytearray(data)  # a summary whose chunk offsets are wrong, CRC recomputed
-    summary_start = struct.unpack_from("<Q", liar, len(liar) - len(MAGIC) - 20)[0]
-    for c in chunks:
-        needle = struct.pack("<QQ", c.start, c.end - c.start)
-        at = bytes(liar).rfind(needle, summary_start)
-        struct.pack_into("<Q", liar, at, c.start + 7)
-    recompute_summary_crc(liar)
-    (logs / "liar.mcap").write_bytes(bytes(liar))
-    expect["liar"] = (sum(c.scans for c in chunks), None)
-    return expect
-
-
 def _report_lines(result: IndexResult, name: str) -> list[str]:
     return [line for line in [*result.failed, *result.damaged] if f"/{name}.mcap" in line]
 
@@ -111,7 +50,7 @@ def test_damaged_logs_lose_only_their_damage_and_each_problem_is_reported_once(
     logs = tmp_path / "logs"
     logs.mkdir()
     shutil.copy(small_fleet / "01-reverse.mcap", logs / "intact.mcap")
-    expect = _damage(small_fleet / "00-base.mcap", logs, seed)
+    expect = damaged_copies(small_fleet / "00-base.mcap", logs, seed)
     (logs / "empty.mcap").write_bytes(b"")
     (logs / "notes.mcap").write_text("not a log\n")
     clean = tmp_path / "clean"

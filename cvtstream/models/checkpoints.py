@@ -71,11 +71,15 @@ def _torch_load(data: bytes, path: Path) -> Any:
                 "or objects), and cvtstream only loads weights with weights_only=True; re-save "
                 "its state_dict with torch.save to use it",
             ) from exc
-        raise CheckpointError(path, f"not a torch checkpoint ({exc})") from exc
+        raise CheckpointError(path, f"not a torch checkpoint ({_one_line(exc)})") from exc
     except Exception as exc:  # torch raises RuntimeError, EOFError, ValueError... for bad files
         raise CheckpointError(
-            path, f"not a readable torch checkpoint (truncated or another format): {exc}"
+            path, f"not a readable torch checkpoint (truncated or another format): {_one_line(exc)}"
         ) from exc
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__  # torch's own messages wrap
 
 
 def _extract_state_dict(obj: Any, path: Path) -> dict[str, Tensor]:

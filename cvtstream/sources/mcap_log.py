@@ -354,6 +354,7 @@ class McapLog:
         source = (
             self._indexed(wanted, start_ns, end_ns) if self.mode == "indexed" else self._stream()
         )
+        self._orphans: tuple[int, int | None] = (0, None)
         for msg in source:
             if wanted is not None and msg.channel.topic not in wanted:
                 continue
@@ -362,9 +363,23 @@ class McapLog:
             if end_ns is not None and msg.log_time >= end_ns:
                 continue
             yield msg
+        count, first = self._orphans
+        if first is not None:
+            self._report(
+                first,
+                f"{count} messages from here on are on channels never defined (their Channel "
+                "records were in damaged or missing data); skipped",
+                stopped=False,
+            )
 
     def _report(self, offset: int, reason: str, *, stopped: bool) -> None:
         self.damage.append(Damage(offset, reason, stopped))
+
+    def _orphan(self, offset: int) -> None:
+        """A message on a channel never defined (its Channel record was in damaged data):
+        counted, and reported once when reading ends."""
+        count, first = self._orphans
+        self._orphans = (count + 1, offset if first is None else first)
 
     def _indexed(
         self, wanted: set[str] | None, start_ns: int | None, end_ns: int | None
@@ -427,7 +442,7 @@ class McapLog:
                         if msg is not None:
                             yield msg
                         else:
-                            self._report(offset, "message on an unknown channel", stopped=False)
+                            self._orphan(offset)
                     elif opcode == OP_CHUNK:
                         yield from sorted(
                             self._chunk_messages(body, offset, schemas, channels),
@@ -546,7 +561,7 @@ class McapLog:
         try:
             records = _decompress_chunk(body, offset, self.max_record_bytes)
             out: list[LogMessage] = []
-            for inner_offset, opcode, inner in _iter_records(records, 0):
+            for _, opcode, inner in _iter_records(records, 0):
                 where = offset  # inner offsets are relative to the decompressed records
                 if opcode == OP_SCHEMA:
                     schema = _parse(Schema, inner, where)
@@ -557,10 +572,9 @@ class McapLog:
                 elif opcode == OP_MESSAGE:
                     msg = _message(inner, where, schemas, channels)
                     if msg is None:
-                        raise _Damaged(
-                            offset, f"chunk message at +{inner_offset} on an unknown channel"
-                        )
-                    out.append(msg)
+                        self._orphan(offset)
+                    else:
+                        out.append(msg)
             return out
         except _Damaged as exc:
             self._report(exc.offset, exc.reason, stopped=False)
@@ -626,28 +640,15 @@ def _decompress_chunk(body: bytes | memoryview, offset: int, limit: int) -> byte
     if uncompressed_size > limit:
         raise _Damaged(offset, f"Chunk claims {uncompressed_size} uncompressed bytes (over limit)")
     compressed = view[pos : pos + records_len]
+    if compression not in ("", "zstd", "lz4"):
+        raise _Damaged(offset, f"Chunk uses unsupported compression {compression!r}")
     data: bytes | memoryview
     try:
-        if compression == "":
-            data = compressed
-        elif compression == "zstd":
-            import zstandard
-
-            data = zstandard.ZstdDecompressor().decompress(
-                compressed, max_output_size=uncompressed_size
-            )
-        elif compression == "lz4":
-            import lz4.frame
-
-            # Bounded like zstd: a frame that expands past the stated size is damage.
-            lz4_stream = lz4.frame.LZ4FrameDecompressor()
-            data = lz4_stream.decompress(bytes(compressed), max_length=uncompressed_size + 1)
-            if not lz4_stream.eof:
-                raise _Damaged(offset, "Chunk's lz4 frame is cut off or longer than stated")
-        else:
-            raise _Damaged(offset, f"Chunk uses unsupported compression {compression!r}")
-    except _Damaged:
-        raise
+        data = (
+            compressed
+            if compression == ""
+            else _inflate(compression, compressed, uncompressed_size)
+        )
     except Exception as exc:
         raise _Damaged(offset, f"Chunk does not decompress ({compression}: {exc})") from exc
     if len(data) != uncompressed_size:
@@ -657,3 +658,41 @@ def _decompress_chunk(body: bytes | memoryview, offset: int, limit: int) -> byte
     if uncompressed_crc != 0 and _crc32(data) != uncompressed_crc:
         raise _Damaged(offset, "Chunk CRC mismatch (corrupt data)")
     return data
+
+
+#: A stated size up to this (or up to this many times the compressed size) is allocated at
+#: once; beyond it the output grows piece by piece, so a damaged size field costs at most
+#: what the data really holds.
+_ONE_SHOT_BYTES = 64 << 20
+_ONE_SHOT_RATIO = 64
+_PIECE = 8 << 20
+
+
+def _inflate(compression: str, compressed: memoryview, size: int) -> bytes:
+    """Decompress to at most ``size + 1`` bytes (one more shows a frame longer than stated)."""
+    one_shot = size <= max(_ONE_SHOT_BYTES, _ONE_SHOT_RATIO * len(compressed))
+    stream: Any
+    if compression == "zstd":
+        import zstandard
+
+        if one_shot:
+            return zstandard.ZstdDecompressor().decompress(compressed, max_output_size=size)
+        stream = zstandard.ZstdDecompressor().stream_reader(bytes(compressed))
+    else:
+        import lz4.frame
+
+        if one_shot:
+            out: bytes = lz4.frame.LZ4FrameDecompressor().decompress(
+                bytes(compressed), max_length=size + 1
+            )
+            return out
+        stream = lz4.frame.LZ4FrameFile(io.BytesIO(bytes(compressed)))
+    pieces, total = [], 0
+    with stream:
+        while total <= size:
+            piece = stream.read(min(_PIECE, size + 1 - total))
+            if not piece:
+                break
+            pieces.append(piece)
+            total += len(piece)
+    return b"".join(pieces)

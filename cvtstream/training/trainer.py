@@ -30,7 +30,7 @@ from cvtstream.projection import preset
 from cvtstream.training.data import ScanCache, build_cache
 from cvtstream.training.tuples import TupleSampler
 
-__all__ = ["TrainConfig", "TrainResult", "train", "tuple_loss"]
+__all__ = ["TrainConfig", "TrainResult", "check_inputs", "train", "tuple_loss"]
 
 
 class TrainConfig(Settings):
@@ -102,6 +102,14 @@ def _recall_at_1(net: CVTNet, db: ScanCache, queries: ScanCache, radius: float) 
     return float((geo[np.arange(len(top1)), top1] <= radius)[has].mean())
 
 
+def check_inputs(config: TrainConfig) -> None:
+    """Refuse sessions that are not there before minutes of caching, not after. (Not a
+    validator: a pipeline's train stage may name logs its synth stage has yet to write.)"""
+    missing = [str(p) for p in [*config.sessions, *config.val] if not Path(p).exists()]
+    if missing:
+        raise ConfigError(f"training sessions that do not exist: {', '.join(missing)}")
+
+
 def train(
     config: TrainConfig,
     *,
@@ -109,6 +117,7 @@ def train(
     on_epoch: Callable[[dict[str, Any]], None] | None = None,
 ) -> TrainResult:
     """Train (or resume training) per ``config``; returns the validation history."""
+    check_inputs(config)
     torch.manual_seed(config.seed)
     projection = preset(config.preset)
     out = config.out

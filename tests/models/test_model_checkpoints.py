@@ -8,6 +8,8 @@ from pathlib import Path
 
 import pytest
 import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from cvtstream.errors import CheckpointError, ModelError
 from cvtstream.models.checkpoints import (
@@ -16,6 +18,7 @@ from cvtstream.models.checkpoints import (
     save_checkpoint,
 )
 from cvtstream.models.cvtnet import CVTNet, prepare_for_inference
+from tests.faults import EXAMPLES, Mutation, mutate, mutations, one_example
 
 
 @pytest.fixture(scope="module")
@@ -151,3 +154,37 @@ def test_64_row_checkpoint_is_recognised(tmp_path: Path) -> None:
     with pytest.raises(CheckpointError, match=r"unexpected keys: featureExtracter_RI\.conv0"):
         # a 32-row model does not take 64-row weights (conv0 is extra, conv1 differs)
         load_weights(CVTNet(), ckpt)
+
+
+@pytest.fixture(scope="module")
+def saved_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> bytes:
+    torch.manual_seed(0)
+    path = save_checkpoint(CVTNet(), tmp_path_factory.mktemp("ckpt") / "c.pth.tar", epoch=3)
+    return path.read_bytes()
+
+
+@settings(
+    max_examples=max(20, EXAMPLES // 10),
+    deadline=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
+)
+@given(region=st.sampled_from(["zip header", "zip directory", "anywhere"]), changes=mutations)
+def test_mutated_checkpoints_load_or_say_what_is_wrong(
+    saved_checkpoint: bytes, bounded: None, tmp_path: Path, region: str, changes: list[Mutation]
+) -> None:
+    """A damaged file from elsewhere loads (its tensors may differ) or is a CheckpointError
+    naming the file; nothing else escapes, nothing hangs, nothing huge is allocated."""
+    data = saved_checkpoint
+    if region == "zip header":
+        data = mutate(data[:4096], changes) + data[4096:]
+    elif region == "zip directory":
+        data = data[:-8192] + mutate(data[-8192:], changes)
+    else:
+        data = mutate(data, changes)
+    path = tmp_path / "mutated.pth.tar"
+    path.write_bytes(data)
+    with one_example("checkpoint"):
+        try:
+            load_weights(CVTNet(), read_checkpoint(path))
+        except CheckpointError as exc:
+            assert str(exc).startswith(f"{path}: ") and "\n" not in str(exc).strip()

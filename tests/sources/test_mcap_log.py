@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import struct
+import tracemalloc
 from pathlib import Path
 
 import pytest
@@ -13,7 +14,8 @@ from mcap.writer import CompressionType, Writer
 
 from cvtstream.errors import NotMcapError
 from cvtstream.sources.mcap_log import MAGIC, McapLog
-from tests.conftest import DATA, recompute_summary_crc, shared_path
+from tests.conftest import DATA, shared_path
+from tests.faults import no_summary, recompute_summary_crc
 
 CONFORMANCE = sorted((DATA / "mcap-conformance").glob("*/*.mcap"))
 
@@ -56,9 +58,16 @@ def test_indexed_conformance_files_come_in_log_time_order() -> None:
     assert indexed > 50  # the suite has many indexed variants; the fast path must be used
 
 
-def _write_log(path: Path, n: int = 50, *, chunk_size: int = 4096, payload: int = 300) -> None:
+def _write_log(
+    path: Path,
+    n: int = 50,
+    *,
+    chunk_size: int = 4096,
+    payload: int = 300,
+    compression: CompressionType = CompressionType.ZSTD,
+) -> None:
     with path.open("wb") as f:
-        writer = Writer(f, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        writer = Writer(f, chunk_size=chunk_size, compression=compression)
         writer.start()
         schema = writer.register_schema("test/Blob", "jsonschema", b"{}")
         channel = writer.register_channel("/blob", "json", schema)
@@ -147,13 +156,6 @@ def _chunks(path: Path) -> list[ChunkIndex]:
     return sorted(log.summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
 
 
-def _without_summary(data: bytearray) -> bytearray:
-    """The same log with its footer saying "no summary": readers must stream it."""
-    footer = len(data) - len(MAGIC) - 20
-    data[footer : footer + 20] = bytes(20)
-    return data
-
-
 @pytest.mark.parametrize("field", ["opcode", "length"])
 def test_damaged_chunk_header_is_read_by_a_crc_checked_summary(tmp_path: Path, field: str) -> None:
     path = tmp_path / "full.mcap"
@@ -196,7 +198,7 @@ def test_corrupt_record_length_without_summary_skips_to_the_next_chunk(
     _write_log(path)
     chunks = _chunks(path)
     victim = chunks[3]
-    data = _without_summary(bytearray(path.read_bytes()))
+    data = no_summary(bytearray(path.read_bytes()))
     struct.pack_into("<Q", data, victim.chunk_start_offset + 1, claim)
     bad = tmp_path / "length.mcap"
     bad.write_bytes(bytes(data))
@@ -209,6 +211,22 @@ def test_corrupt_record_length_without_summary_skips_to_the_next_chunk(
     assert got == [i for i in range(50) if i not in lost]  # only the victim chunk is lost
     assert [(d.offset, d.stopped) for d in log.damage] == [(victim.chunk_start_offset, False)]
     assert f"next chunk at byte {chunks[4].chunk_start_offset}" in log.damage[0].reason
+
+
+def test_losing_the_chunk_that_defines_the_channels_is_reported_once_more(
+    tmp_path: Path,
+) -> None:
+    path = tmp_path / "full.mcap"
+    _write_log(path)
+    first, second = _chunks(path)[:2]
+    data = no_summary(bytearray(path.read_bytes()))
+    struct.pack_into("<Q", data, first.chunk_start_offset + 1, 1 << 60)
+    bad = tmp_path / "orphans.mcap"
+    bad.write_bytes(bytes(data))
+    log = McapLog(bad)
+    assert list(log.messages()) == []  # without their Channel records nothing can be decoded
+    assert [d.offset for d in log.damage] == [first.chunk_start_offset, second.chunk_start_offset]
+    assert "messages from here on are on channels never defined" in log.damage[1].reason
 
 
 def test_lz4_chunk_that_expands_past_its_stated_size_is_damage(tmp_path: Path) -> None:
@@ -227,10 +245,37 @@ def test_lz4_chunk_that_expands_past_its_stated_size_is_damage(tmp_path: Path) -
     fixed = chunk.chunk_start_offset + 9
     struct.pack_into("<QI", data, fixed + 16, chunk.uncompressed_size - 10, 0)
     bad = tmp_path / "bomb.mcap"
-    bad.write_bytes(bytes(_without_summary(data)))
+    bad.write_bytes(bytes(no_summary(data)))
     log = McapLog(bad)
     assert list(log.messages()) == []
-    assert any("lz4 frame" in d.reason for d in log.damage)
+    assert [d.reason for d in log.damage] == [
+        f"Chunk decompressed to {chunk.uncompressed_size - 9} bytes, header says "
+        f"{chunk.uncompressed_size - 10}"
+    ]
+
+
+@pytest.mark.parametrize("compression", [CompressionType.ZSTD, CompressionType.LZ4])
+def test_a_chunk_claiming_far_more_than_it_holds_costs_only_what_it_holds(
+    tmp_path: Path, compression: CompressionType
+) -> None:
+    path = tmp_path / "claims.mcap"
+    _write_log(path, n=5, compression=compression)
+    chunk = _chunks(path)[0]
+    data = bytearray(path.read_bytes())
+    # State 2 GiB - 1 uncompressed (within the record limit), CRC off, no summary to check it.
+    struct.pack_into("<QI", data, chunk.chunk_start_offset + 9 + 16, (1 << 31) - 1, 0)
+    bad = tmp_path / "liar.mcap"
+    bad.write_bytes(bytes(no_summary(data)))
+    log = McapLog(bad)
+    tracemalloc.start()
+    try:
+        got = list(log.messages())
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 32 << 20  # what the chunk holds, not what it claims
+    assert len(got) < 5
+    assert any("header says 2147483647" in d.reason for d in log.damage)
 
 
 def test_garbage_after_the_data_is_reported(tmp_path: Path) -> None:
