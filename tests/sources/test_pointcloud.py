@@ -34,6 +34,7 @@ from cvtstream.sources.pointcloud import (
     layout_from_pointcloud2,
 )
 from tests.conftest import ROS1_POINTCLOUD2, shared_path
+from tests.faults import EXAMPLES
 
 INT8, UINT8, INT16, UINT16, INT32, UINT32, FLOAT32, FLOAT64 = range(1, 9)
 SIZES = {1: 1, 2: 1, 3: 2, 4: 2, 5: 4, 6: 4, 7: 4, 8: 8}
@@ -529,7 +530,7 @@ def valid_clouds(draw: st.DrawFn) -> tuple[bytes, CloudLayout, np.ndarray]:
     return data, layout, ref
 
 
-@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(valid_clouds())
 def test_property_valid_layouts_round_trip(cloud: tuple[bytes, CloudLayout, np.ndarray]) -> None:
     data, layout, ref = cloud
@@ -629,7 +630,7 @@ def garbage_clouds(draw: st.DrawFn) -> tuple[Any, CloudLayout]:
     return draw(st.binary(max_size=400)), layout
 
 
-@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(garbage_clouds())
 def test_property_garbage_only_raises_layout_error(case: tuple[Any, CloudLayout]) -> None:
     data, layout = case
