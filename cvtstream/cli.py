@@ -324,6 +324,9 @@ def _index_events(label: str, bar: Any) -> Any:
 
     def advance(n: int) -> None:
         if "task" in state:
+            task = next(t for t in bar.tasks if t.id == state["task"])
+            if task.total is not None and task.completed + n > task.total:
+                bar.update(state["task"], total=task.completed + n)  # logs without a summary
             bar.advance(state["task"], n)
 
     return IndexEvents(planned=planned, advance=advance)
@@ -382,10 +385,15 @@ def _print_index_result(name: str, result: Any) -> None:
     console.print(f"descriptors: {result.out / 'descriptors'}/session=*/part-*.parquet")
     for line in result.empty:
         console.print(f"[yellow]nothing to index:[/] {line}")
+    skipped = [p for s in result.logs.values() for p in s.problems]
+    if skipped:
+        console.print("[yellow]messages skipped (the first of each log):[/]")
+        for line in skipped:
+            console.print(f"  {line}", markup=False, highlight=False, soft_wrap=True)
     if result.failed or result.damaged:
         console.print("[red]inputs that failed or are damaged:[/]")
-        for line in [*result.failed, *result.damaged]:
-            console.print(f"  {line}")
+        for line in [*result.failed, *result.damaged]:  # one line each, never wrapped
+            console.print(f"  {line}", markup=False, highlight=False, soft_wrap=True)
 
 
 @app.command()

@@ -73,6 +73,7 @@ class LogSummary:
     skipped: Counter[str] = field(default_factory=Counter)
     without_pose: int = 0
     damage: list[str] = field(default_factory=list)
+    problems: list[str] = field(default_factory=list)  # messages skipped, the first few
 
 
 @dataclass
@@ -243,6 +244,7 @@ def index_logs(
             summary.skipped.update(report.get("skipped", {}))
             summary.without_pose += sum(report.get("without_pose", {}).values())
             summary.damage.extend(d for d in report.get("damage", []) if d not in summary.damage)
+            summary.problems.extend(report.get("problems", []))
             if report.get("error"):
                 result.failed.append(f"{meta['log']}: {report['error']}")
     result.seconds = time.perf_counter() - clock

@@ -79,6 +79,17 @@ def test_damaged_logs_lose_only_their_damage_and_each_problem_is_reported_once(
     assert [len(_report_lines(result, n)) for n in ("empty", "notes")] == [1, 1]
     assert any("empty file" in line for line in _report_lines(result, "empty"))
     assert any("not an MCAP file" in line for line in _report_lines(result, "notes"))
+    # The command line says the same, each problem on one line, once (not also as it happens).
+    proc = subprocess.run(
+        [sys.executable, "-m", "cvtstream", "index", str(logs), "--out", str(tmp_path / "cli"),
+         "--descriptor", "scancontext"],
+        capture_output=True, text=True, timeout=300, check=False,
+    )  # fmt: skip
+    assert proc.returncode == 1
+    said = (proc.stdout + proc.stderr).splitlines()
+    for name in [*expect, "empty", "notes"]:
+        mine = [line for line in said if f"/{name}.mcap: " in line]
+        assert len(mine) == 1 and mine[0].strip() in _report_lines(result, name), (name, mine)
 
 
 def test_an_unreadable_folder_is_reported_and_the_rest_is_indexed(

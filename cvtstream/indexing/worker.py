@@ -310,6 +310,7 @@ def embed_unit(
         end_ns=unit.end_ns,
         poses=spec.poses,
         world_frame=spec.world_frame,
+        quiet=True,  # the run lists every problem once, at its end
     )
     schema = job.schema
     tables = []

@@ -73,12 +73,15 @@ class LogReport:
     without_pose: Counter[str] = field(default_factory=Counter)
     pose_sources: Counter[str] = field(default_factory=Counter)
     error: str | None = None
+    #: Also log each problem as it is found (off where the caller lists them at the end).
+    echo: bool = True
 
     def problem(self, category: str, message: str) -> None:
         self.skipped[category] += 1
         if len(self.problems) < _MAX_PROBLEMS_KEPT:
             self.problems.append(message)
-        log.warning(message)
+        if self.echo:
+            log.warning(message)
 
     @property
     def ok(self) -> bool:
@@ -150,7 +153,8 @@ class _LogScans:
             mcap = McapLog(path)
         except CvtstreamError as exc:
             self.report.error = str(exc).removeprefix(f"{path}: ")
-            log.error(str(exc))
+            if self.report.echo:
+                log.error(str(exc))
             return
         self.report.mode = mcap.mode
         if self.tracker is not None and mcap.mode == "indexed" and not _has_pose_channel(mcap):
@@ -175,7 +179,7 @@ class _LogScans:
             yield from self._drain(final=True)
         finally:
             self.report.damage = list(mcap.damage)
-            for damage in mcap.damage:
+            for damage in mcap.damage if self.report.echo else []:
                 log.warning("%s: %s", path, damage)
             worlds = {s.split("->")[0] for s in self.report.pose_sources if s.startswith("tf:")}
             if len(worlds) > 1:
@@ -292,7 +296,8 @@ class ScanReader(Iterator[Scan]):
     ``"navsatfix:/name"``, ``"none"``, or a pose file (KITTI, TUM, CSV) whose times are shifted
     by ``pose_time_offset_ns``. ``world_frame`` fixes the tf frame poses are expressed in
     (default: the root of the tf tree). A log that cannot be read is reported in ``report``
-    and skipped: the rest is still read.
+    and skipped: the rest is still read. Problems are also logged as they are found, unless
+    ``quiet`` (for callers that list ``report`` at the end, as indexing does).
     """
 
     def __init__(
@@ -307,10 +312,12 @@ class ScanReader(Iterator[Scan]):
         pose_time_offset_ns: int = 0,
         world_frame: str | None = None,
         max_pending: int = 16,
+        quiet: bool = False,
     ) -> None:
         logs, missing = expand_paths(paths if not isinstance(paths, str | Path) else [paths])
         self.report = ReadReport(missing=[str(e) for e in missing])
-        for error in missing:
+        self._quiet = quiet
+        for error in missing if not quiet else []:
             log.error(str(error))
         pose_spec: str | PoseFile
         if isinstance(poses, PoseFile):
@@ -341,7 +348,9 @@ class ScanReader(Iterator[Scan]):
         for logfile in logs:
             if session is not None:
                 logfile = LogFile(logfile.path, session)
-            report = LogReport(path=str(logfile.path), session=logfile.session)
+            report = LogReport(
+                path=str(logfile.path), session=logfile.session, echo=not self._quiet
+            )
             self.report.logs.append(report)
             yield from _LogScans(
                 logfile,
