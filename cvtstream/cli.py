@@ -385,10 +385,10 @@ def _print_index_result(name: str, result: Any) -> None:
     console.print(f"descriptors: {result.out / 'descriptors'}/session=*/part-*.parquet")
     for line in result.empty:
         console.print(f"[yellow]nothing to index:[/] {line}")
-    skipped = [p for s in result.logs.values() for p in s.problems]
-    if skipped:
+    messages = [p for s in result.logs.values() for p in s.problems]
+    if messages:
         console.print("[yellow]messages skipped (the first of each log):[/]")
-        for line in skipped:
+        for line in messages:
             console.print(f"  {line}", markup=False, highlight=False, soft_wrap=True)
     if result.failed or result.damaged:
         console.print("[red]inputs that failed or are damaged:[/]")
