@@ -16,7 +16,6 @@ exact search is measured on a sample of queries and returned with the matches.
 from __future__ import annotations
 
 import json
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,7 +25,8 @@ import numpy as np
 import numpy.typing as npt
 import pyarrow as pa
 
-from cvtstream.errors import ConfigError, SourceError
+from cvtstream.atomic import AtomicFile, write_text_atomic
+from cvtstream.errors import ConfigError, OutputError, SourceError
 from cvtstream.store.parquet import part_metadata, read_table
 
 __all__ = [
@@ -201,17 +201,16 @@ def _open_index(index_dir: Path, sessions: list[SessionScans], method: str) -> t
                  "parts": _fingerprint(parts[s.session])}
             )  # fmt: skip
             index.add(s.descriptors)
-        folder.mkdir(parents=True, exist_ok=True)
-        tmp = folder / f".{method}.faiss.tmp"
-        faiss.write_index(index, str(tmp))
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-        tmp_meta = folder / f".{method}.json.tmp"
-        tmp_meta.write_text(
-            json.dumps({"method": method, "dim": dim, "sessions": catalog.sessions})
+        out = AtomicFile(path)  # faiss writes the temporary by name; commit fsyncs, renames
+        try:
+            faiss.write_index(index, str(out.temp_path))
+        except Exception as exc:  # faiss reports a full disk as a RuntimeError
+            out.abort()
+            raise OutputError(path, f"cannot write the search index: {exc}") from exc
+        out.commit()
+        write_text_atomic(
+            meta_path, json.dumps({"method": method, "dim": dim, "sessions": catalog.sessions})
         )
-        os.replace(tmp_meta, meta_path)
     if method == "hnsw":
         index.hnsw.efSearch = 128
     elif method == "ivf":
