@@ -122,7 +122,8 @@ def unprivileged(fn: Callable[[], T]) -> T:
 
     Root reads every folder whatever its mode, so a permission test run as root proves
     nothing: then ``fn`` runs in a forked child that has dropped to ``nobody``, and its result
-    (or exception) comes back pickled.
+    (or exception) comes back pickled. Import what ``fn`` needs first: ``nobody`` may not
+    be able to read the interpreter's own files.
     """
     if os.geteuid() != 0:
         return fn()

@@ -102,6 +102,9 @@ def test_an_unreadable_folder_is_reported_and_the_rest_is_indexed(
     shutil.copy(small_fleet / "01-reverse.mcap", logs / "secret.mcap")
     (logs / "secret.mcap").chmod(0o000)
     (logs / "locked").chmod(0o000)
+    # Once as ourselves first: the unprivileged child may not read the interpreter's own
+    # files, so whatever the run imports on first use must be imported already.
+    index_logs([logs / "02-lane.mcap"], world_tmp / "warm-up", CONTEXT)
     out = world_tmp / "idx"
     result = unprivileged(lambda: index_logs([logs], out, CONTEXT))
     assert result.exit_code == 1
