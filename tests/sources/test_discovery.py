@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+
 from cvtstream.sources.discovery import expand_paths, session_name
 from tests.conftest import unprivileged
 
@@ -73,29 +75,18 @@ def test_arguments_keep_their_order(tmp_path: Path) -> None:
     assert [log.path for log in logs] == [b, a]
 
 
-def test_a_folder_that_cannot_be_listed_is_reported_not_passed_over(world_tmp: Path) -> None:
-    root = world_tmp
-    (root / "a.mcap").write_bytes(b"x")
-    locked = root / "locked"
-    locked.mkdir()
-    (locked / "b.mcap").write_bytes(b"x")
-    locked.chmod(0o000)
+@pytest.mark.parametrize("locked", ["fleet/locked", "fleet"])
+def test_a_folder_that_cannot_be_listed_is_reported_not_passed_over(
+    world_tmp: Path, locked: str
+) -> None:
+    """Not silently skipped (as ``rglob`` does), and a locked top folder is not "empty"."""
+    root, folder = world_tmp / "fleet", world_tmp / locked
+    _touch(root / "a.mcap")
+    _touch(root / "locked" / "b.mcap")
+    folder.chmod(0o000)
     try:
         logs, problems = unprivileged(lambda: expand_paths([root]))
     finally:
-        locked.chmod(0o755)
-    assert [log.path.name for log in logs] == ["a.mcap"]
-    assert [str(p) for p in problems] == [f"{locked}: cannot list folder: Permission denied"]
-
-
-def test_a_top_folder_that_cannot_be_listed_is_not_called_empty(world_tmp: Path) -> None:
-    root = world_tmp / "fleet"
-    root.mkdir()
-    (root / "a.mcap").write_bytes(b"x")
-    root.chmod(0o000)
-    try:
-        logs, problems = unprivileged(lambda: expand_paths([root]))
-    finally:
-        root.chmod(0o755)
-    assert logs == []
-    assert [str(p) for p in problems] == [f"{root}: cannot list folder: Permission denied"]
+        folder.chmod(0o755)
+    assert [log.path.name for log in logs] == ([] if folder == root else ["a.mcap"])
+    assert [str(p) for p in problems] == [f"{folder}: cannot list folder: Permission denied"]
