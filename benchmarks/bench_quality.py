@@ -30,7 +30,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scans", type=int, default=300)
     parser.add_argument("--epochs", type=int, default=2)
     parser.add_argument("--anchors-every", type=int, default=3)
-    parser.add_argument("--lr", type=float, default=1e-4, help="Adam rate (paper: 5e-6)")
+    parser.add_argument("--lr", type=float, default=5e-5, help="Adam rate (paper: 5e-6)")
     parser.add_argument("--angles", default="0:360:60")
     parser.add_argument("--seed", type=int, default=11)
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "out" / "quality")
