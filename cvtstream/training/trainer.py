@@ -102,6 +102,26 @@ def _recall_at_1(net: CVTNet, db: ScanCache, queries: ScanCache, radius: float) 
     return float((geo[np.arange(len(top1)), top1] <= radius)[has].mean())
 
 
+def _resumable_settings(config: TrainConfig) -> dict[str, Any]:
+    """What must not change between a run and its resumption (everything but the epochs)."""
+    settings = config.model_dump(mode="json", exclude={"epochs", "out"})
+    for key in ("sessions", "val"):
+        settings[key] = [str(Path(p).resolve()) for p in settings[key]]
+    if settings["weights"] is not None:
+        settings["weights"] = str(Path(settings["weights"]).resolve())
+    return settings
+
+
+def _check_same_settings(last: Path, before: dict[str, Any], now: dict[str, Any]) -> None:
+    changed = sorted(k for k in before.keys() | now.keys() if before.get(k) != now.get(k))
+    if changed:
+        what = "; ".join(f"{k}: {before.get(k)!r} then, {now.get(k)!r} now" for k in changed)
+        raise ConfigError(
+            f"{last}: cannot resume, it was trained with other settings ({what}); use the "
+            "same settings, or another --out to start afresh"
+        )
+
+
 def check_inputs(config: TrainConfig) -> None:
     """Refuse sessions that are not there before minutes of caching, not after. (Not a
     validator: a pipeline's train stage may name logs its synth stage has yet to write.)"""
@@ -122,16 +142,11 @@ def train(
     projection = preset(config.preset)
     out = config.out
     out.parent.mkdir(parents=True, exist_ok=True)
-    cache = build_cache(config.sessions, out.with_name(out.name + ".train-cache"), projection)
-    val = (
-        build_cache(config.val, out.with_name(out.name + ".val-cache"), projection)
-        if config.val
-        else None
-    )
     last = out.with_name(out.name + ".last")
     start_epoch = 0
     opt_state: dict[str, Any] | None = None
     best: list[Any] = [None, None]  # recall, epoch
+    settings = _resumable_settings(config)
     if last.exists():
         ckpt = read_checkpoint(last)
         net, _ = build_network(last)
@@ -139,8 +154,15 @@ def train(
         opt_state = torch.load(last, map_location="cpu", weights_only=True).get("optimizer")
         if opt_state:
             best = list(opt_state.pop("cvtstream_best", best))
+            _check_same_settings(last, opt_state.pop("cvtstream_settings", settings), settings)
     else:
         net, _ = build_network(config.weights, bev_head=config.bev_head)
+    cache = build_cache(config.sessions, out.with_name(out.name + ".train-cache"), projection)
+    val = (
+        build_cache(config.val, out.with_name(out.name + ".val-cache"), projection)
+        if config.val
+        else None
+    )
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     net.to(device)
     optimizer = torch.optim.Adam(net.parameters(), lr=config.lr)
@@ -195,6 +217,7 @@ def train(
             net.to(device)
         state = optimizer.state_dict()
         state["cvtstream_best"] = [result.best_recall, result.best_epoch]
+        state["cvtstream_settings"] = settings
         save_checkpoint(net.cpu(), last, epoch=epoch + 1, optimizer=state)
         net.to(device)
         result.history.append(record)

@@ -82,6 +82,8 @@ def test_a_short_run_checkpoints_in_the_released_format_and_resumes(
     assert again.epochs_run == 1 and again.history[0]["epoch"] == 2  # resumed, not restarted
     after = torch.load(out.with_name(out.name + ".last"), weights_only=True)["state_dict"]
     assert any(not torch.equal(before[k], after[k]) for k in before)  # it learned something
+    with pytest.raises(ConfigError, match=r"cannot resume, .*\(lr: 5e-06 then, 0\.001 now\)"):
+        train(config.model_copy(update={"epochs": 3, "lr": 1e-3}))  # not silently mixed
 
 
 def test_no_positives_is_a_clear_error(tmp_path: Path, small_fleet: Path) -> None:
