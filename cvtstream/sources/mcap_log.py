@@ -184,6 +184,7 @@ class McapLog:
         #: sound: they are read by the summary's bounds, and reported.
         self.header_damage: list[Damage] = []
         self._summary_verified = False
+        self._orphans: tuple[int, int | None] = (0, None)  # messages on unknown channels
         self._footer_missing = False
         self._load_summary()
         self.mode = "indexed" if self._indexable() else "stream"
@@ -354,7 +355,7 @@ class McapLog:
         source = (
             self._indexed(wanted, start_ns, end_ns) if self.mode == "indexed" else self._stream()
         )
-        self._orphans: tuple[int, int | None] = (0, None)
+        self._orphans = (0, None)
         for msg in source:
             if wanted is not None and msg.channel.topic not in wanted:
                 continue
