@@ -9,7 +9,6 @@ per model (``OUT/<model name>/``), so CVTNet and Scan Context can be indexed sid
 from __future__ import annotations
 
 import os
-import re
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable
@@ -26,6 +25,7 @@ from cvtstream.config import Settings, load_yaml
 from cvtstream.errors import ConfigError
 from cvtstream.indexing.plan import DEFAULT_SPLIT_BYTES, Unit, plan_units
 from cvtstream.indexing.worker import DescriptorJob, IndexSpec, UnitOutput
+from cvtstream.sources.discovery import is_glob
 from cvtstream.store.index_dir import IndexDir
 from cvtstream.store.parquet import PartWriter
 from cvtstream.synth.fleet import FleetConfig
@@ -42,7 +42,6 @@ __all__ = [
 ]
 
 ROW_GROUP = 4096
-_GLOB = re.compile(r"[*?\[]")
 
 
 class EngineSettings(Settings):
@@ -331,7 +330,7 @@ class PipelineConfig(Settings):
     def _inputs_exist(self) -> PipelineConfig:
         """Inputs are there before anything runs, unless the synth stage makes them."""
         made = self.synth.out if self.synth is not None else None
-        inputs = [("index.sources", Path(s)) for s in self.index.sources if not _GLOB.search(s)]
+        inputs = [("index.sources", Path(s)) for s in self.index.sources if not is_glob(s)]
         if self.train is not None:
             inputs += [("train.sessions", p) for p in self.train.sessions]
             inputs += [("train.val", p) for p in self.train.val]

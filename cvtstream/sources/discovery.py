@@ -43,6 +43,11 @@ def _split_index(path: Path) -> tuple[str, int]:
     return (str(path.with_suffix("")), -1)
 
 
+def is_glob(text: str) -> bool:
+    """Whether a source argument is a pattern (``*``, ``?`` or ``[``) rather than a path."""
+    return bool(_GLOB_CHARS.search(text))
+
+
 def _walk(folder: Path) -> tuple[list[Path], list[SourceError]]:
     """``*.mcap`` files under ``folder``, and one error per folder that cannot be listed
     (``Path.rglob`` passes over those in silence, which would lose their logs unreported)."""
@@ -70,7 +75,7 @@ def expand_paths(paths: Iterable[str | Path]) -> tuple[list[LogFile], list[Sourc
     problems: list[SourceError] = []
     for raw in [paths] if isinstance(paths, str | Path) else paths:
         text = str(raw)
-        if _GLOB_CHARS.search(text) and not Path(text).exists():
+        if is_glob(text) and not Path(text).exists():
             files = [Path(m) for m in glob.glob(text, recursive=True) if Path(m).is_file()]
             if not files:
                 problems.append(SourceError(text, "pattern matches no file"))
