@@ -458,27 +458,33 @@ def run(
                 f"training CVTNet for {stage.epochs} epoch(s) into {stage.out} "
                 "(resumes, or skips when done) ..."
             ),
+            on_match=lambda name: console.print(f"matching with {name} ..."),
             train_hooks={"on_epoch": _print_epoch},
         )
-    for name, result in results.items():
+    for name, result in results.index.items():
         _print_index_result(name, result)
-    if config.match is not None:
-        console.print(f"matches: {config.match.out}/<model>/matches/")
+    for name, matched in results.matches.items():
+        console.print(f"[bold]{name}[/]")
+        _print_match_result(matched)
     if config.report is not None:
-        console.print((config.report.out / "report.md").read_text())
         out = config.report.out
+        console.print((out / "report.md").read_text())
+        several = f" (each model's: {out}/<model>/)" if len(results.reports) > 1 else ""
         console.print(
-            f"[bold green]report:[/] {out / 'report.html'} and {out / 'report.md'} "
-            f"(each model's: {out}/<model>/report.html, report.md, report.json)"
+            f"[bold green]report:[/] {out / 'report.html'} and {out / 'report.md'}{several}"
         )
-    raise typer.Exit(max((r.exit_code for r in results.values()), default=0))
+    raise typer.Exit(max((r.exit_code for r in results.index.values()), default=0))
 
 
 class SearchMethod(str, Enum):
     auto = "auto"
     exact = "exact"
-    ivf = "ivf"
-    hnsw = "hnsw"
+    ivfpq = "ivfpq"
+
+
+class Against(str, Enum):
+    each = "each"
+    all_others = "all-others"
 
 
 class EvalProtocol(str, Enum):
@@ -487,13 +493,51 @@ class EvalProtocol(str, Enum):
     kitti = "kitti"
 
 
+def _part_printer() -> Any:
+    """One line per query session searched, for the first few."""
+    shown = [0]
+
+    def show(done: Any) -> None:
+        shown[0] += 1
+        dbs = done.task.dbs
+        named = ", ".join(dbs) if len(dbs) <= 5 else f"{len(dbs)} sessions"
+        if shown[0] <= 20:
+            console.print(f"{done.task.query}: {done.table.num_rows} matches against {named} "
+                          f"({done.method})")  # fmt: skip
+
+    return show
+
+
+def _print_match_result(result: Any) -> None:
+    recall = result.recall
+    note = ""
+    if recall.get("recall_sample"):
+        note = (f"; against exact search on {recall['recall_sample']} sampled queries: "
+                f"Recall@1 {recall['recall_at_1_vs_exact']:.3f}, top-k overlap "
+                f"{recall['recall_vs_exact']:.3f}")  # fmt: skip
+    nodes = f" on {len(result.nodes)} Ray nodes" if result.nodes else ""
+    console.print(
+        f"{len(result.queries)} query sessions: {result.searched} searched now{nodes} "
+        f"({result.rows} matches), {result.already_done} already done; {result.method}{note}; "
+        f"{result.seconds:.1f} s"
+    )
+    console.print(f"matches: {result.out / 'matches'}/query_session=*/part-0.parquet")
+
+
 @app.command()
 def match(
     index_dir: Annotated[Path, typer.Option("--index", help="Descriptor index folder.")],
-    out: Annotated[Path, typer.Option("--out", help="Folder for matches/.")],
-    query: Annotated[list[str], typer.Option(help="Query session (repeat for several).")],
-    db: Annotated[list[str] | None, typer.Option(help="Database session (repeatable).")] = None,
-    top_k: Annotated[int, typer.Option(help="Results per query.")] = 20,
+    out: Annotated[Path, typer.Option("--out", help="Folder for matches/ and match.json.")],
+    query: Annotated[list[str], typer.Option(help="Query sessions: names or globs (repeat).")],
+    db: Annotated[
+        list[str] | None,
+        typer.Option(help="Database sessions: names or globs (repeat; all-others: default all)."),
+    ] = None,
+    against: Annotated[
+        Against,
+        typer.Option(help="each: every database on its own; all-others: all of them together."),
+    ] = Against.each,
+    top_k: Annotated[int, typer.Option(help="Results per query (per database with each).")] = 20,
     method: Annotated[SearchMethod, typer.Option(help="FAISS search.")] = SearchMethod.auto,
     loop: Annotated[bool, typer.Option(help="Loop closure inside each query session.")] = False,
     exclude_frames: Annotated[
@@ -503,33 +547,42 @@ def match(
         float | None, typer.Option(help="Loop closure: skip the last S seconds.")
     ] = None,
     radius: Annotated[float, typer.Option(help="is_true: within this many metres.")] = 15.0,
+    yaw_top: Annotated[int, typer.Option(help="Ranks given a relative yaw estimate.")] = 1,
+    exact_limit_gb: Annotated[
+        float, typer.Option(help="Refuse exact search holding more descriptors than this.")
+    ] = 2.0,
+    nprobe: Annotated[int, typer.Option(help="ivfpq: cells visited per query.")] = 16,
+    candidates: Annotated[int, typer.Option(help="ivfpq: codes re-ranked exactly.")] = 400,
+    engine: Annotated[Engine, typer.Option(help="local | ray")] = Engine.local,
+    workers: Annotated[int | None, typer.Option(help="Ray actors (default: one a node).")] = None,
+    ray_address: Annotated[str | None, typer.Option(help="Existing Ray cluster.")] = None,
 ) -> None:
-    """Find each query scan's nearest database scans (FAISS, squared L2) into Parquet."""
-    from cvtstream.retrieval import search, write_matches
-    from cvtstream.store.index_dir import IndexDir
+    """Find each query scan's nearest database scans (FAISS, squared L2) into Parquet.
 
-    frames = exclude_frames if exclude_frames is not None or exclude_seconds else 100
-    found = search(
-        index_dir,
-        queries=query,
-        db=db or [],
-        k=top_k,
-        method=method.value,
-        loop=loop,
-        exclude_frames=frames,
-        exclude_seconds=exclude_seconds,
-        radius_m=radius,
-    )
-    identity = IndexDir(index_dir).identity()
-    paths = write_matches(out, found, {"index": {"path": str(index_dir), "identity": identity}})
-    for name, m in found.items():
-        recall = m.metadata["search"]["recall_vs_exact"]
-        note = f", recall vs exact {recall:.3f}" if recall is not None else ""
-        console.print(
-            f"{name}: {m.table.num_rows} matches against {', '.join(m.metadata['db_sessions'])} "
-            f"({m.metadata['search']['method']}{note})"
-        )
-    console.print(f"matches: {Path(out) / 'matches'}/ ({len(paths)} parts)")
+    Resumable: a re-run with the same settings skips the query sessions already written.
+    """
+    from rich.progress import Progress
+
+    from cvtstream.pipeline import EngineSettings, MatchStage, match_index
+    from cvtstream.retrieval import IvfPqSettings
+
+    stage = MatchStage(
+        out=out, queries=query, db=db or [], against=against.value, top_k=top_k,
+        method=method.value, loop=loop, exclude_frames=exclude_frames,
+        exclude_seconds=exclude_seconds, radius=radius, yaw_top=yaw_top,
+        exact_limit_gb=exact_limit_gb, ivfpq=IvfPqSettings(nprobe=nprobe, candidates=candidates),
+        engine=EngineSettings(kind=engine.value, workers=workers, address=ray_address),
+    )  # fmt: skip
+    show = _part_printer()
+
+    def done(part: Any) -> None:
+        show(part)
+        bar.advance(task, 1)
+
+    with Progress(console=err_console, transient=True) as bar:
+        task = bar.add_task("matching", total=None)
+        result = match_index(index_dir, stage, on_part=done)
+    _print_match_result(result)
 
 
 @app.command()
@@ -551,54 +604,29 @@ def report(
         typer.Option(help="Yaw study: Recall@1 with queries turned by start:stop:step degrees."),
     ] = None,
 ) -> None:
-    """Recall@N, Recall@1%, and for loop closure PR, F1max and AUC, per session pair.
+    """Recall@N, Recall@1%, PR, F1max and AUC per session pair, per session and pooled.
 
     Several ``--index``/``--matches`` pairs (CVTNet, Scan Context, other weights) make one
     report with the models side by side, and each model's own beside it.
     """
-    from cvtstream.atomic import write_text_atomic
-    from cvtstream.evaluation.html import write_html
-    from cvtstream.evaluation.report import (
-        build_report,
-        render_markdown,
-        side_by_side,
-        write_report,
-    )
+    from cvtstream.evaluation.report import render_markdown, side_by_side
+    from cvtstream.pipeline import ReportStage, report_models
 
     if len(index_dir) != len(matches_dir):
         raise InvalidArgumentError("give one --matches folder for each --index")
     names = [p.name for p in index_dir]
     if len(set(names)) != len(names):
         names = [f"{p.name}-{i}" for i, p in enumerate(index_dir)]
-    reports = {}
-    for name, index_path, matches_path in zip(names, index_dir, matches_dir, strict=True):
-        built = build_report(
-            index_path, matches_path, radius=radius, protocol=protocol.value, logg3d=logg3d
-        )
-        if rotate_queries is not None:
-            from cvtstream.studies import parse_angles, rotation_study
-
-            angles = parse_angles(rotate_queries)
-            for pair in built["pairs"]:
-                if pair["mode"] == "cross":
-                    console.print(f"yaw study ({name}): {pair['db']} <- {pair['query']}")
-                    pair["rotation"] = rotation_study(
-                        index_path, db=pair["db"], query=pair["query"], angles=angles,
-                        radius=built["radius_m"],
-                    )  # fmt: skip
-        reports[name] = built
+    stage = ReportStage(out=out, radius=radius, protocol=protocol.value, logg3d=logg3d,
+                        rotate_queries=rotate_queries)  # fmt: skip
+    models = dict(zip(names, zip(index_dir, matches_dir, strict=True), strict=True))
+    reports = report_models(models, stage, on_study=lambda name, pair: console.print(
+        f"yaw study ({name}): {pair['db']} <- {pair['query']}"))  # fmt: skip
     if len(reports) == 1:
-        (built,) = reports.values()
-        json_path, md_path = write_report(built, out, names[0])
-        console.print(render_markdown(built))
-        console.print(f"report: {md_path.with_suffix('.html')}, {md_path}, {json_path}")
+        console.print(render_markdown(next(iter(reports.values()))))
+        console.print(f"report: {out / 'report.html'}, {out / 'report.md'}, {out / 'report.json'}")
         return
-    for name, built in reports.items():
-        write_report(built, out / name, name)
-    text = side_by_side(reports)
-    write_text_atomic(out / "report.md", text)
-    write_html(reports, out / "report.html")
-    console.print(text)
+    console.print(side_by_side(reports))
     console.print(f"report: {out / 'report.html'}, {out / 'report.md'} (each model's in {out}/)")
 
 

@@ -17,11 +17,13 @@ from typing import Any
 import numpy as np
 
 from cvtstream.errors import ConfigError
-from cvtstream.evaluation.metrics import has_true_match
+from cvtstream.evaluation.ground_truth import SpatialIndex
 from cvtstream.indexing.worker import DescriptorJob, IndexSpec
 from cvtstream.retrieval import load_sessions
 from cvtstream.sources.scans import read_scans
-from cvtstream.store.parquet import part_metadata, read_table
+from cvtstream.store.descriptors import read_session
+from cvtstream.store.index_dir import IndexDir
+from cvtstream.store.parquet import part_metadata
 
 __all__ = ["parse_angles", "rotation_study"]
 
@@ -40,7 +42,7 @@ def parse_angles(text: str) -> list[float]:
 
 
 def _spec_from_index(index_dir: Path) -> IndexSpec:
-    part = next((index_dir / "descriptors").rglob("part-*.parquet"), None)
+    part = next(iter(IndexDir(index_dir).descriptors.rglob("part-*.parquet")), None)
     if part is None:
         raise ConfigError(f"{index_dir}: no descriptors to take the model from")
     meta = part_metadata(part)
@@ -102,16 +104,8 @@ def rotation_study(
 
     index = faiss.IndexFlatL2(base.descriptors.shape[1])
     index.add(base.descriptors)
-    has = has_true_match(q.position, base.position, radius)
-    table = read_table(root / "descriptors" / f"session={query}")
-    table = table.sort_by(
-        [
-            ("stamp_ns", "ascending"),
-            ("log", "ascending"),
-            ("topic", "ascending"),
-            ("seq", "ascending"),
-        ]
-    )  # fmt: skip (as loaded)
+    has = SpatialIndex(base.position).any_within(q.position, radius)
+    table = read_session(IndexDir(root).sessions()[query], ["log", "topic", "seq"])  # as loaded
     keys = list(zip(*(table.column(c).to_pylist() for c in ("log", "topic", "seq")), strict=True))
     row_of = {key: i for i, key in enumerate(keys)}
     logs = sorted({log for log, _, _ in keys})

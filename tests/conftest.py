@@ -162,3 +162,26 @@ def bounded() -> Iterator[None]:
 
     with bounded_memory():
         yield
+
+
+@pytest.fixture(scope="session")
+def context_index(tmp_path_factory: pytest.TempPathFactory, small_fleet: Path) -> Path:
+    """The small fleet indexed with Scan Context (read-only: tests that write copy it)."""
+    from cvtstream.indexing.worker import IndexSpec
+    from cvtstream.pipeline import index_logs
+
+    out = tmp_path_factory.mktemp("ctx") / "idx"
+    assert index_logs([small_fleet], out, IndexSpec(descriptor="scancontext")).exit_code == 0
+    return out
+
+
+@pytest.fixture(scope="session")
+def cvtnet_index(tmp_path_factory: pytest.TempPathFactory, small_fleet: Path) -> Path:
+    """The small fleet indexed with random-weight CVTNet at fp32 (read-only)."""
+    from cvtstream.indexing.worker import IndexSpec
+    from cvtstream.pipeline import index_logs
+
+    out = tmp_path_factory.mktemp("cvt") / "idx"
+    spec = IndexSpec(descriptor="cvtnet", preset="vlp16", precision="fp32", batch_size=8)
+    assert index_logs([small_fleet], out, spec).exit_code == 0
+    return out

@@ -142,7 +142,8 @@ def test_make_demo_s_pipeline_runs_and_a_second_run_resumes(tmp_path: Path) -> N
     again = _run("run", pipeline, cwd=tmp_path)
     assert again.returncode == 0 and "writing the simulated fleet" not in again.stdout
     assert "epoch 1: loss" not in again.stdout  # training is done: nothing more to train
-    assert again.stdout.count("3 already done") == 2
+    assert again.stdout.count("0 indexed now") == 2  # both indexes: every unit already done
+    assert again.stdout.count("0 searched now") == 2  # both models' matches: already written
 
 
 def test_index_usage_errors_exit_2_with_one_line(tmp_path: Path) -> None:

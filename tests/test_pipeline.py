@@ -277,7 +277,8 @@ def test_the_demo_pipeline_simulates_then_indexes_with_both_models(tmp_path: Pat
                                   "report": report, "train": train})
     )  # fmt: skip
     assert (tmp_path / "model.pth.tar").exists()
-    assert {name: r.scans for name, r in results.items()} == {"cvtnet": 18, "scancontext": 18}
+    assert {name: r.scans for name, r in results.index.items()} == {"cvtnet": 18, "scancontext": 18}
+    assert set(results.matches) == set(results.reports) == {"cvtnet", "scancontext"}
     side = (tmp_path / "report" / "report.md").read_text()
     assert "| 00-base | 01-reverse |" in side and "| db | query | cvtnet | scancontext |" in side
     for model in ("cvtnet", "scancontext"):

@@ -1,17 +1,24 @@
-"""The Ray engine: the same units on Ray Data, for when one machine is not enough.
+"""The Ray engine: the same work on a Ray cluster, for when one machine is not enough.
+
+Indexing:
 
 Units become a dataset (one row each, one block each, so they spread over the cluster);
 ``map_batches`` runs them on an actor pool of :class:`_UnitIndexer` (each actor loads the model
 once) and returns pyarrow tables, so the descriptor column stays ``fixed_size_list`` all the
 way; the driver writes them, one writer, as the local engine does. The pool is sized to leave
-a CPU free for Ray's read tasks (an actor pool that takes every CPU hangs: ray#44687). The
-output folder must be one every node can reach (the driver writes, workers only read logs).
+a CPU free for Ray's read tasks (an actor pool that takes every CPU hangs: ray#44687).
+
+Matching: query sessions go to a pool of :class:`_QueryMatcher` actors spread over the nodes;
+each opens the memory-mapped search index once and returns each query session's matches
+table; the driver writes them. The index folder must be one every node can reach (the driver
+writes, workers read logs and the search index).
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
 import pyarrow as pa
@@ -23,7 +30,7 @@ from cvtstream.indexing.plan import Unit
 from cvtstream.indexing.worker import DescriptorJob, IndexSpec, UnitOutput
 from cvtstream.store.schema import table_schema
 
-__all__ = ["run_ray"]
+__all__ = ["run_ray", "run_ray_matching"]
 
 _UNIT = "_unit"
 _INFO = "_info"  # JSON on the first row of each unit: the report, the row count or the failure
@@ -86,27 +93,13 @@ def run_ray(
     num_cpus: int | None = None,
 ) -> None:
     """Do ``units`` on Ray: a local cluster (``num_cpus``) or the one at ``address``."""
-    try:
-        import ray
-        import ray.data
-    except ImportError as exc:
-        raise ConfigError(
-            "the ray engine needs Ray: pip install 'cvtstream[ray]' (or use --engine local)"
-        ) from exc
     todo = list(units)
     if not todo:
         return
-    started = not ray.is_initialized()
-    if started:
-        ray.init(
-            address=address,
-            num_cpus=None if address else num_cpus,
-            include_dashboard=False,
-            log_to_driver=False,
-            configure_logging=False,
-            runtime_env={"env_vars": {"PYTHONWARNINGS": "ignore"}},
-        )
-    try:
+    with _cluster(address, num_cpus):
+        import ray
+        import ray.data
+
         cpus = int(ray.cluster_resources().get("CPU", 1))
         pool = max(1, min(workers or cpus - 1, len(todo), max(cpus - 1, 1)))
         per_actor = max(1, (cpus - 1) // pool) if cpus > 1 else 1
@@ -124,9 +117,6 @@ def run_ray(
             num_cpus=per_actor,
         )
         _collect(data, on_output, on_failure, progress)
-    finally:
-        if started:
-            ray.shutdown()
 
 
 def _collect(
@@ -169,3 +159,89 @@ def _schema(block: pa.Table) -> pa.Schema:
     """The descriptor table's schema, sized as the block's lists are."""
     size = {f: block.schema.field(f).type.list_size for f in ("descriptor", "yaw_signature")}
     return table_schema("descriptors", dim=size["descriptor"], signature=size["yaw_signature"])
+
+
+@contextlib.contextmanager
+def _cluster(address: str | None, num_cpus: int | None) -> Iterator[None]:
+    """Connected to the cluster at ``address``, or a local one of ``num_cpus`` CPUs."""
+    try:
+        import ray
+    except ImportError as exc:
+        raise ConfigError(
+            "the ray engine needs Ray: pip install 'cvtstream[ray]' (or use --engine local)"
+        ) from exc
+    started = not ray.is_initialized()
+    if started:
+        ray.init(
+            address=address,
+            num_cpus=None if address else num_cpus,
+            include_dashboard=False,
+            log_to_driver=False,
+            configure_logging=False,
+            runtime_env={"env_vars": {"PYTHONWARNINGS": "ignore"}},
+        )
+    try:
+        yield
+    finally:
+        if started:
+            ray.shutdown()
+
+
+class _QueryMatcher:
+    """A Ray actor: opens the search index once, matches one query session per call."""
+
+    def __init__(self, index_dir: str, settings: dict[str, Any], method: str) -> None:
+        from cvtstream.retrieval import FleetIndex, MatchSettings
+
+        self.fleet = FleetIndex.open(index_dir, update=False)
+        self.settings = MatchSettings(**settings)
+        self.method = method
+        self.index = self.fleet.ivfpq(self.settings.ivfpq) if method == "ivfpq" else None
+
+    def run(self, task: Any, sample: Any) -> tuple[Any, str]:
+        import ray
+
+        from cvtstream.retrieval import run_task
+
+        result = run_task(self.fleet, task, self.settings, self.method, self.index, sample)
+        return result, ray.get_runtime_context().get_node_id()
+
+
+def run_ray_matching(
+    index_dir: str,
+    settings: Any,
+    method: str,
+    tasks: Iterable[Any],
+    samples: dict[str, Any],
+    *,
+    on_result: Callable[[Any], None],
+    workers: int | None = None,
+    address: str | None = None,
+    num_cpus: int | None = None,
+) -> set[str]:
+    """Match ``tasks`` (query sessions) on Ray actors spread over the nodes; hands each
+    :class:`~cvtstream.retrieval.TaskResult` to ``on_result``; the nodes that did work."""
+    todo = list(tasks)
+    if not todo:
+        return set()
+    from cvtstream.retrieval import MatchSettings
+
+    fields = settings.model_dump(mode="json", include=set(MatchSettings.model_fields))
+    with _cluster(address, num_cpus):
+        import ray
+        from ray.util import ActorPool
+
+        nodes = [n for n in ray.nodes() if n.get("Alive")]  # type: ignore[no-untyped-call]
+        count = max(1, min(workers or len(nodes), len(todo)))
+        actor = ray.remote(num_cpus=1, scheduling_strategy="SPREAD")(_QueryMatcher)
+        pool = ActorPool([
+            actor.remote(str(index_dir), fields, method)
+            for _ in range(count)
+        ])  # fmt: skip
+        seen: set[str] = set()
+        for result, node in pool.map_unordered(
+            lambda a, t: a.run.remote(t, samples.get(t.query)), todo
+        ):
+            seen.add(node)
+            on_result(result)
+        return seen

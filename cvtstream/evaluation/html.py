@@ -1,9 +1,10 @@
 """The self-contained HTML report: every table and plot in one file, images embedded.
 
-Plots (matplotlib, Agg, PNG as base64): Recall@N curves of every pair, PR curves of loop
-closure pairs with their F1max point, the AR@1 matrix, a trajectory map per pair with each
-query's top-1 drawn as a line (green true, red false), and the distance histograms of true
-and false top-1 matches. Several models (one report each) go side by side in one page.
+Plots (matplotlib, Agg, PNG as base64): Recall@N and PR curves (with the F1max point) of every
+model's pooled pairs, and of each pair while there are few; the AR@1 matrix as a heat map; the
+distance histograms of true and false top-1 matches; and for the worst and best pairs a
+trajectory map with each query's top-1 drawn as a line (green true, red false). Several
+models (one report each) go side by side in one page, whose size stays flat with the fleet.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from cvtstream.atomic import write_text_atomic
+from cvtstream.evaluation.report import plotted_pairs
 
 __all__ = ["render_html", "write_html"]
 
@@ -43,39 +45,58 @@ def _pct(value: float | None) -> str:
     return "–" if value is None else f"{100 * value:.1f}"
 
 
+FEW = 12  # pairs drawn one by one in the Recall@N and PR plots at most
+LISTED = 60  # pairs and sessions listed one by one; beyond, the worst and best
+LABELLED = 30  # sessions a side up to which the AR@1 matrix names and numbers its cells
+
+
 def _recall_plot(reports: dict[str, dict[str, Any]]) -> str:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4))
     for model, rep in reports.items():
-        for pair in rep["pairs"]:
-            curve = [np.nan if v is None else 100 * v for v in pair["recall_at_n"]]
-            ax.plot(range(1, len(curve) + 1), curve, marker=".",
-                    label=f"{model}: {pair['db']} → {pair['query']}")  # fmt: skip
+        total = rep["total"].get("recall_at_n")
+        if total:
+            curve = [np.nan if v is None else 100 * v for v in total]
+            ax.plot(range(1, len(curve) + 1), curve, lw=2.5, label=f"{model}: all pairs")
+        if len(rep["pairs"]) <= FEW:
+            for pair in rep["pairs"]:
+                curve = [np.nan if v is None else 100 * v for v in pair["recall_at_n"]]
+                ax.plot(range(1, len(curve) + 1), curve, marker=".", lw=1,
+                        label=f"{model}: {pair['db']} → {pair['query']}")  # fmt: skip
     ax.set(xlabel="N", ylabel="Recall@N (%)", ylim=(0, 101), title="Recall@N")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="lower right")
     return _png(fig)
 
 
+def _pr_line(ax: Any, pr: dict[str, Any], label: str, lw: float) -> None:
+    line = ax.plot(pr["recall"], pr["precision"], lw=lw, label=label)[0]
+    p, r = np.array(pr["precision"]), np.array(pr["recall"])
+    if len(p):
+        best = int(np.argmax(np.where(p + r > 0, 2 * p * r / np.maximum(p + r, 1e-12), 0)))
+        ax.plot(r[best], p[best], "o", color=line.get_color())
+        ax.annotate(f"F1max {pr['f1_max']:.2f} @ {pr['threshold']:.3g}", (r[best], p[best]),
+                    fontsize=7, xytext=(4, -10), textcoords="offset points")  # fmt: skip
+
+
 def _pr_plot(reports: dict[str, dict[str, Any]]) -> str | None:
     import matplotlib.pyplot as plt
 
-    pairs = [(m, p) for m, r in reports.items() for p in r["pairs"] if p.get("pr")]
-    if not pairs:
+    pooled = [(m, r["total"]["pr"]) for m, r in reports.items()
+              if r["total"].get("pr") and r["total"].get("with_true_match")]  # fmt: skip
+    if not pooled:
         return None
     fig, ax = plt.subplots(figsize=(6, 4))
-    for model, pair in pairs:
-        pr = pair["pr"]
-        line = ax.plot(pr["recall"], pr["precision"], label=f"{model}: {pair['query']}")[0]
-        p, r = np.array(pr["precision"]), np.array(pr["recall"])
-        if len(p):
-            best = int(np.argmax(np.where(p + r > 0, 2 * p * r / np.maximum(p + r, 1e-12), 0)))
-            ax.plot(r[best], p[best], "o", color=line.get_color())
-            ax.annotate(f"F1max {pr['f1_max']:.2f} @ {pr['threshold']:.3g}", (r[best], p[best]),
-                        fontsize=7, xytext=(4, -10), textcoords="offset points")  # fmt: skip
+    for model, pr in pooled:
+        _pr_line(ax, pr, f"{model}: all pairs", 2.5)
+        pairs = reports[model]["pairs"]
+        if 1 < len(pairs) <= FEW:
+            for pair in pairs:
+                if pair["with_true_match"]:
+                    _pr_line(ax, pair["pr"], f"{model}: {pair['db']} → {pair['query']}", 1)
     ax.set(xlabel="recall", ylabel="precision", xlim=(0, 1.02), ylim=(0, 1.02),
-           title="Loop closure: precision and recall over every top-1 distance")  # fmt: skip
+           title="Precision and recall over every top-1 distance")  # fmt: skip
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     return _png(fig)
@@ -98,20 +119,27 @@ def _rotation_plot(turned: list[tuple[str, dict[str, Any]]]) -> str:
 
 
 def _matrix_plot(model: str, rep: dict[str, Any]) -> str | None:
+    """The AR@1 matrix as a heat map; cells are numbered and named while they are readable."""
     import matplotlib.pyplot as plt
 
     m = rep["ar1_matrix"]
     if not m["db"]:
         return None
     values = np.array([[np.nan if v is None else 100 * v for v in row] for row in m["values"]])
-    fig, ax = plt.subplots(figsize=(1.6 + 1.1 * len(m["query"]), 1.2 + 0.6 * len(m["db"])))
-    image = ax.imshow(values, vmin=0, vmax=100, cmap="viridis")
-    ax.set_xticks(range(len(m["query"])), m["query"], rotation=30, ha="right", fontsize=8)
-    ax.set_yticks(range(len(m["db"])), m["db"], fontsize=8)
-    for (i, j), v in np.ndenumerate(values):
-        if np.isfinite(v):
-            ax.text(j, i, f"{v:.0f}", ha="center", va="center", color="w" if v < 60 else "k")
-    ax.set(title=f"{model}: AR@1 (%)", xlabel="query", ylabel="database")
+    rows, cols = values.shape
+    small = max(rows, cols) <= LABELLED
+    size = (1.6 + 1.1 * cols, 1.2 + 0.6 * rows) if small else (9, 8)
+    fig, ax = plt.subplots(figsize=size)
+    image = ax.imshow(values, vmin=0, vmax=100, cmap="viridis", aspect="auto",
+                      interpolation="nearest")  # fmt: skip
+    if small:
+        ax.set_xticks(range(cols), m["query"], rotation=30, ha="right", fontsize=8)
+        ax.set_yticks(range(rows), m["db"], fontsize=8)
+        for (i, j), v in np.ndenumerate(values):
+            if np.isfinite(v):
+                ax.text(j, i, f"{v:.0f}", ha="center", va="center", color="w" if v < 60 else "k")
+    ax.set(title=f"{model}: AR@1 (%), {rows} databases x {cols} queries", xlabel="query",
+           ylabel="database")  # fmt: skip
     fig.colorbar(image, ax=ax, fraction=0.05)
     return _png(fig)
 
@@ -120,8 +148,9 @@ def _map_plot(model: str, pair: dict[str, Any], plot: dict[str, Any]) -> str:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 5))
-    db, q = np.asarray(plot["db_xy"]), np.asarray(plot["query_xy"])
-    ax.plot(db[:, 0], db[:, 1], "-", color="0.6", lw=2, label=f"database {pair['db']}")
+    db, q = np.asarray(plot["db_xy"]).reshape(-1, 2), np.asarray(plot["query_xy"]).reshape(-1, 2)
+    style = "-" if plot.get("connect", True) else "."
+    ax.plot(db[:, 0], db[:, 1], style, color="0.6", lw=2, ms=1, label=f"database {pair['db']}")
     ax.plot(q[:, 0], q[:, 1], "-", color="tab:blue", lw=1, label=f"query {pair['query']}")
     for a, b, true in zip(plot["top1_from"], plot["top1_to"], plot["top1_true"], strict=True):
         ax.plot([a[0], b[0]], [a[1], b[1]], "-", lw=0.6, color="tab:green" if true else "tab:red")
@@ -142,24 +171,125 @@ def _map_plot(model: str, pair: dict[str, Any], plot: dict[str, Any]) -> str:
     return _png(fig)
 
 
-def _histogram(model: str, pair: dict[str, Any], plot: dict[str, Any]) -> str:
+def _histogram(title: str, edges: list[float], true: list[int], false: list[int]) -> str:
     import matplotlib.pyplot as plt
 
-    d = np.asarray(plot["top1_distance"], dtype=float)
-    t = np.asarray(plot["top1_true"], dtype=bool)
     fig, ax = plt.subplots(figsize=(6, 3))
-    bins = np.linspace(0, max(float(d.max()) if d.size else 1.0, 1e-6), 30).tolist()
-    ax.hist(d[t], bins=bins, alpha=0.6, label=f"true ({int(t.sum())})", color="tab:green")
-    ax.hist(d[~t], bins=bins, alpha=0.6, label=f"false ({int((~t).sum())})", color="tab:red")
-    ax.set(xlabel="descriptor distance of the top-1 (squared L2)", ylabel="queries",
-           title=f"{model}: {pair['db']} → {pair['query']}")  # fmt: skip
+    e = np.asarray(edges)
+    width = np.diff(e)
+    ax.bar(e[:-1], true, width=width, align="edge", alpha=0.6, color="tab:green",
+           label=f"true ({int(np.sum(true))})")  # fmt: skip
+    ax.bar(e[:-1], false, width=width, align="edge", alpha=0.6, color="tab:red",
+           label=f"false ({int(np.sum(false))})")  # fmt: skip
+    ax.set(xlabel="descriptor distance of the top-1 (squared L2)", ylabel="queries", title=title)
     ax.legend(fontsize=7)
     return _png(fig)
 
 
+def _pair_histogram(model: str, pair: dict[str, Any], plot: dict[str, Any]) -> str:
+    d = np.asarray(plot["top1_distance"], dtype=float)
+    t = np.asarray(plot["top1_true"], dtype=bool)
+    edges = np.linspace(0, max(float(d.max()) if d.size else 1.0, 1e-6), 30)
+    return _histogram(f"{model}: {pair['db']} → {pair['query']}", edges.tolist(),
+                      np.histogram(d[t], edges)[0].tolist(),
+                      np.histogram(d[~t], edges)[0].tolist())  # fmt: skip
+
+
+def _cells(values: list[Any]) -> str:
+    return "".join(f"<td>{v}</td>" for v in values)
+
+
+def _f1(pr: dict[str, Any] | None, with_true_match: int) -> tuple[str, str]:
+    if not pr or not with_true_match:
+        return "–", "–"  # no ground truth: no F1
+    return f"{pr['f1_max']:.3f}", f"{pr['auc']:.3f}"
+
+
+def _pairs_table(reports: dict[str, dict[str, Any]]) -> list[str]:
+    esc = html.escape
+    out = [
+        "<table><tr><th>model</th><th>db</th><th>query</th><th>mode</th><th>queries</th>"
+        "<th>with a true match</th><th>AR@1 %</th><th>AR@5 %</th><th>AR@20 %</th>"
+        "<th>Recall@1% (k)</th><th>F1max</th><th>AUC</th></tr>"
+    ]
+    notes = []
+    for model, rep in reports.items():
+        pairs = rep["pairs"]
+        shown = range(len(pairs)) if len(pairs) <= LISTED else plotted_pairs(pairs)
+        for i in shown:
+            p = pairs[i]
+            one = p["recall_at_1pct"]
+            f1, auc = _f1(p.get("pr"), p["with_true_match"])
+            out.append("<tr>" + _cells([
+                esc(model), esc(p["db"]), esc(p["query"]), p["mode"], p["queries"],
+                p["with_true_match"], _pct(p["ar1"]), _pct(p["ar5"]), _pct(p["ar20"]),
+                f"{_pct(one['value'])} ({one['k']})", f1, auc]) + "</tr>")  # fmt: skip
+        t = rep["total"]
+        if t.get("queries"):
+            f1, auc = _f1(t.get("pr"), t["with_true_match"])
+            out.append(
+                "<tr><th>"
+                + esc(model)
+                + "</th>"
+                + _cells(
+                    [
+                        "<b>all pairs</b>",
+                        f"{t['pairs']} pairs",
+                        "",
+                        t["queries"],
+                        t["with_true_match"],
+                        _pct(t["ar1"]),
+                        _pct(t["ar5"]),
+                        _pct(t["ar20"]),
+                        "",
+                        f1,
+                        auc,
+                    ]
+                )
+                + "</tr>"
+            )
+        if len(pairs) > LISTED:
+            notes.append(f"{esc(model)}: the worst and best of {len(pairs)} pairs are listed; "
+                         "report.json holds every one.")  # fmt: skip
+    out.append("</table>")
+    out += [f"<p class='note'>{n}</p>" for n in notes]
+    return out
+
+
+def _sessions_table(reports: dict[str, dict[str, Any]]) -> list[str]:
+    """Each query session against all its databases together."""
+    esc = html.escape
+    out = [
+        "<h2>Sessions</h2><p class='note'>Each query session against all its databases "
+        "together (for separate searches, their top-k merged).</p>",
+        "<table><tr><th>model</th><th>query</th><th>mode</th><th>databases</th>"
+        "<th>queries</th><th>with a true match</th><th>AR@1 %</th><th>AR@5 %</th>"
+        "<th>AR@20 %</th><th>F1max</th><th>AUC</th></tr>",
+    ]
+    notes = []
+    for model, rep in reports.items():
+        sessions = rep.get("sessions", [])
+        order = sorted(range(len(sessions)), key=lambda i: (sessions[i]["ar1"] or 0.0, i))
+        shown = order if len(order) <= LISTED else order[: LISTED // 2] + order[-LISTED // 2 :]
+        for i in sorted(shown):
+            s = sessions[i]
+            f1, auc = _f1(s.get("pr"), s["with_true_match"])
+            out.append("<tr>" + _cells([
+                esc(model), esc(s["session"]), s["mode"], s["databases"], s["queries"],
+                s["with_true_match"], _pct(s["ar1"]), _pct(s["ar5"]), _pct(s["ar20"]), f1,
+                auc]) + "</tr>")  # fmt: skip
+        if len(sessions) > LISTED:
+            notes.append(f"{esc(model)}: the {LISTED // 2} worst and best of {len(sessions)} "
+                         "sessions by AR@1; report.json holds every one.")  # fmt: skip
+    out.append("</table>")
+    out += [f"<p class='note'>{n}</p>" for n in notes]
+    return out
+
+
 def render_html(reports: dict[str, dict[str, Any]]) -> str:
     """One page for one or more models' reports (each as :func:`build_report` returns it,
-    with its plot data)."""
+    with its plot data). Its size does not grow with the fleet: pairs and sessions beyond a
+    screenful are listed worst and best only, and only those pairs get maps."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -172,41 +302,39 @@ def render_html(reports: dict[str, dict[str, Any]]) -> str:
         "<h1>Place recognition report</h1>",
         f"<p class='note'>True match within {first['radius_m']:g} m (protocol "
         f"{esc(first['protocol'])}). Recall counts only queries with a true match in the "
-        "database. Models: " + ", ".join(esc(m) for m in reports) + ".</p>",
-        "<h2>Summary</h2><table><tr><th>model</th><th>db</th><th>query</th><th>mode</th>"
-        "<th>queries</th><th>with a true match</th><th>AR@1 %</th><th>AR@5 %</th>"
-        "<th>AR@20 %</th><th>Recall@1% (k)</th><th>F1max</th><th>AUC</th></tr>",
+        "database. A top-1 is accepted below a distance threshold and is a true positive when "
+        "it lies within the radius (PR, F1max, AUC). Models: "
+        + ", ".join(esc(m) for m in reports)
+        + ".</p>",
+        "<h2>Summary</h2>",
+        *_pairs_table(reports),
+        *_sessions_table(reports),
+        "<h2>Recall@N</h2>",
+        _recall_plot(reports),
     ]
-    for model, rep in reports.items():
-        for p in rep["pairs"]:
-            pr = p.get("pr")
-            one = p["recall_at_1pct"]
-            f1 = f"{pr['f1_max']:.3f}" if pr else "–"
-            auc = f"{pr['auc']:.3f}" if pr else "–"
-            parts.append(
-                f"<tr><td>{esc(model)}</td><td>{esc(p['db'])}</td><td>{esc(p['query'])}</td>"
-                f"<td>{p['mode']}</td><td>{p['queries']}</td><td>{p['with_true_match']}</td>"
-                f"<td>{_pct(p['ar1'])}</td><td>{_pct(p['ar5'])}</td><td>{_pct(p['ar20'])}</td>"
-                f"<td>{_pct(one['value'])} ({one['k']})</td>"
-                f"<td>{f1}</td><td>{auc}</td></tr>"
-            )
-    parts.append("</table>")
-    parts += ["<h2>Recall@N</h2>", _recall_plot(reports)]
     pr_plot = _pr_plot(reports)
     if pr_plot:
-        parts += ["<h2>Loop closure</h2>", pr_plot]
+        parts += ["<h2>Precision and recall</h2>", pr_plot]
     turned = [(m, p) for m, r in reports.items() for p in r["pairs"] if p.get("rotation")]
     if turned:
         parts += ["<h2>Recall@1 with the queries turned</h2>", _rotation_plot(turned)]
-    parts.append("<h2>AR@1 over all session pairs</h2>")
+    matrices = [m for m in (_matrix_plot(name, rep) for name, rep in reports.items()) if m]
+    if matrices:
+        parts += ["<h2>AR@1 over all session pairs</h2>", *matrices]
+    parts.append("<h2>Top-1 distances</h2>")
     for model, rep in reports.items():
-        matrix = _matrix_plot(model, rep)
-        if matrix:
-            parts.append(matrix)
+        h = rep.get("_pooled")
+        if h:
+            parts.append(_histogram(f"{model}: all pairs", h["edges"], h["true"], h["false"]))
     parts.append("<h2>Trajectories and top-1 matches</h2>")
     for model, rep in reports.items():
-        for pair, plot in zip(rep["pairs"], rep.get("_plots", []), strict=False):
-            parts += [_map_plot(model, pair, plot), _histogram(model, pair, plot)]
+        plots = rep.get("_plots", {})
+        if len(rep["pairs"]) > len(plots):
+            parts.append(f"<p class='note'>{esc(model)}: the worst and the best pairs by AR@1."
+                         "</p>")  # fmt: skip
+        for i in sorted(plots):
+            pair = rep["pairs"][i]
+            parts += [_map_plot(model, pair, plots[i]), _pair_histogram(model, pair, plots[i])]
     parts.append("</body></html>")
     return "\n".join(parts)
 

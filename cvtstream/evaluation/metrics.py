@@ -1,8 +1,8 @@
 """Place-recognition metrics, as the protocols of the literature define them.
 
-Ground truth comes from the poses: a database scan is a true match for a query when their
-sensor positions are within ``radius`` metres (3-D). Everything here takes plain arrays, so
-each metric can be checked by hand.
+Ground truth comes from the poses (:mod:`.ground_truth`): a database scan is a true match for
+a query when their sensor positions are within ``radius`` metres (3-D). Everything here takes
+plain arrays, so each metric can be checked by hand.
 
 * :func:`recall_at_n` (NCLT / Oxford protocols): of the queries that have at least one true
   match in the database, the share whose top-N holds one. A query without any true match is
@@ -24,26 +24,9 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["PRCurve", "has_true_match", "pr_curve", "recall_at_n", "recall_at_one_percent"]
+__all__ = ["PRCurve", "pr_curve", "recall_at_n", "recall_at_one_percent"]
 
 F64 = npt.NDArray[np.float64]
-
-
-def has_true_match(
-    query_xyz: F64, db_xyz: F64, radius: float, allowed: npt.NDArray[np.bool_] | None = None
-) -> npt.NDArray[np.bool_]:
-    """[Q] whether each query has any database scan within ``radius`` (``allowed`` [Q, D]
-    restricts the database per query, as loop closure's exclusion window does)."""
-    q = np.asarray(query_xyz, dtype=np.float64)
-    d = np.asarray(db_xyz, dtype=np.float64)
-    out = np.zeros(len(q), dtype=bool)
-    for start in range(0, len(q), 1024):  # bounded memory for big databases
-        gap = np.linalg.norm(q[start : start + 1024, None, :] - d[None, :, :], axis=2)
-        near = gap <= radius
-        if allowed is not None:
-            near &= allowed[start : start + 1024]
-        out[start : start + 1024] = near.any(axis=1)
-    return out
 
 
 def recall_at_n(

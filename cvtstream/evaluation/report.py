@@ -1,26 +1,33 @@
-"""Evaluation reports: every (database, query) session pair of a match run, and the total.
+"""Evaluation reports: every (database, query) session pair of a match run, each query session
+against its databases together, and the whole run pooled.
 
-Reads only Parquet (the descriptor table for positions and times, the matches table) and
-writes ``report.json`` (every number; its layout is described in :data:`REPORT_FIELDS`) and
-``report.md`` (the tables a review shows). Ground truth is recomputed here from the poses
-with the report's radius, so one match run can be judged at several radii.
+Reads only Parquet: the descriptor table for positions and times (keys and positions only,
+one session at a time), and the matches one query session's part at a time, so a report over
+a thousand sessions holds one part's rows and every scan's position, nothing more. Ground truth
+is recomputed here from the poses with the report's radius (a k-d tree per database), so one
+match run can be judged at several radii. Writes ``report.json`` (every number, every pair;
+its layout is :data:`REPORT_FIELDS`), ``report.md`` and the HTML page.
 """
 
 from __future__ import annotations
 
 import json
-import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-import pyarrow.compute as pc
+import numpy.typing as npt
+import pyarrow as pa
 
 from cvtstream.atomic import write_text_atomic
-from cvtstream.errors import ConfigError, SourceError
-from cvtstream.evaluation.metrics import has_true_match, pr_curve, recall_at_n
-from cvtstream.retrieval import SessionScans, load_sessions, read_matches
-from cvtstream.store.parquet import part_metadata
+from cvtstream.errors import ConfigError
+from cvtstream.evaluation.ground_truth import SpatialIndex
+from cvtstream.evaluation.metrics import PRCurve, pr_curve
+from cvtstream.retrieval import iter_parts, loop_limits
+from cvtstream.store.descriptors import KEY_COLUMNS, SessionRows, read_session, session_rows
+from cvtstream.store.index_dir import IndexDir
 
 __all__ = ["PROTOCOL_RADIUS", "REPORT_FIELDS", "build_report", "write_report"]
 
@@ -29,110 +36,278 @@ PROTOCOL_RADIUS: dict[str, float] = {"nclt": 15.0, "oxford": 25.0, "kitti": 15.0
 N_MAX = 25
 LOGG3D_TRUE_M = 3.0
 LOGG3D_FALSE_M = 20.0
+CURVE_POINTS = 100  # PR points kept per pair in report.json (the F1max point always)
+PLOTTED = 2  # per model: the worst and the best pairs get maps and histograms
+BACKGROUND_POINTS = 20_000  # database scans drawn behind an all-others map at most
+ALL_OTHERS = "(all others)"
+PART_COLUMNS = ["query_seq", "db_session", "db_seq", "rank", "distance", "geo_distance_m"]
 
 REPORT_FIELDS = {
     "radius_m": "true-match radius (3-D, metres)",
     "protocol": "nclt | oxford | kitti: sets the default radius",
-    "pairs[]": "one per (db, query) session pair: db, query, mode (cross | loop), queries, "
-    "with_true_match, recall_at_n (Recall@1..25, null past the matches' top-k), ar1, ar5, ar20, "
-    "recall_at_1pct {value, k}, and for loop closure pr {f1_max, threshold, auc, thresholds, "
-    "precision, recall}",
-    "total": "the same over every pair's queries pooled",
-    "ar1_matrix": "{db: [...], query: [...], values: [[AR@1 or null]]} over all pairs",
+    "pairs[]": "one per (db, query) pair searched: db (a session, or '(all others)'), query, "
+    "mode (cross | all-others | loop), databases (sessions searched), queries, searched, "
+    "with_true_match, recall_at_n (Recall@1..25, null past the matches' top-k), ar1, ar5, "
+    "ar20, recall_at_1pct {value, k}, pr {rule, f1_max, threshold, auc, thresholds, precision, "
+    "recall} (a top-1 accepted below the threshold is a true positive within the radius; "
+    "curves thinned to about 100 points)",
+    "sessions[]": "each query session against all its databases together (cross: their "
+    "top-k merged): session, mode, databases, queries, with_true_match, ar1, ar5, ar20, "
+    "pr {f1_max, threshold, auc}",
+    "total": "every pair's queries pooled: queries, with_true_match, recall_at_n, ar1, ar5, "
+    "ar20, mean_ar1_over_pairs, pr",
+    "ar1_matrix": "{db: [...], query: [...], values: [[AR@1 or null]]} over session pairs "
+    "(loop closure on the diagonal)",
     "search": "how the matches were searched (method, k, recall against exact search)",
     "pairs[].rotation": "with --rotate-queries: {angles_deg, recall_at_1} (queries re-embedded "
     "turned by each angle)",
 }
 
+Bool = npt.NDArray[np.bool_]
+F64 = npt.NDArray[np.float64]
 
-def _pair_metrics(
-    q: SessionScans,
-    db: SessionScans,
-    rows: dict[str, np.ndarray],
+
+@dataclass
+class _Group:
+    """One search's results for a query session, as arrays over its query rows."""
+
+    hits: Bool  # [Q, k]: rank r of query q is a true match
+    searched: Bool  # [Q]: the query has a result
+    top1_d: F64
+    top1_true: Bool
+    top1_geo: F64
+    distance: F64  # [Q, k], inf where none
+    geo: F64  # [Q, k], NaN where none or unknown
+
+
+def _group(
+    n: int, qrow: npt.NDArray[np.int64], rank: npt.NDArray[Any], dist: F64, geo: F64, k: int,
     radius: float,
-    loop: bool,
-    exclude_frames: int | None,
-    exclude_seconds: float | None,
-    k: int,
-    logg3d: bool = False,
-) -> dict[str, Any]:
-    """Metrics of one pair from its match rows (already filtered to the pair)."""
-    from cvtstream.retrieval import loop_candidates
-
-    n = len(q)
+) -> _Group:  # fmt: skip
+    true = np.isfinite(geo) & (geo <= radius)
     hits = np.zeros((n, k), dtype=bool)
-    top1_d = np.full(n, np.inf)
-    top1_true = np.zeros(n, dtype=bool)
-    top1_geo = np.full(n, np.inf)
+    inside = rank < k
+    hits[qrow[inside], rank[inside]] = true[inside]
     searched = np.zeros(n, dtype=bool)
-    index_of = {int(s): i for i, s in enumerate(q.seq)}  # seq -> row (time order)
-    for seq, rank, dist, geo in zip(
-        rows["query_seq"], rows["rank"], rows["distance"], rows["geo_distance_m"], strict=True
-    ):
-        i = index_of[int(seq)]
-        searched[i] = True
-        true = bool(np.isfinite(geo) and geo <= radius)
-        if rank < k:
-            hits[i, rank] = true
-        if rank == 0:
-            top1_d[i], top1_true[i] = dist, true
-            top1_geo[i] = geo if np.isfinite(geo) else np.inf
-    if loop:
-        allowed = np.zeros((n, len(db)), dtype=bool)
-        for i in range(n):
-            allowed[i, : loop_candidates(q, i, exclude_frames, exclude_seconds)] = True
+    searched[qrow] = True
+    top = rank == 0
+    top1_d = np.full(n, np.inf)
+    top1_d[qrow[top]] = dist[top]
+    top1_true = np.zeros(n, dtype=bool)
+    top1_true[qrow[top]] = true[top]
+    top1_geo = np.full(n, np.inf)
+    top1_geo[qrow[top]] = np.where(np.isfinite(geo[top]), geo[top], np.inf)
+    dense_d = np.full((n, k), np.inf)
+    dense_d[qrow[inside], rank[inside]] = dist[inside]
+    dense_g = np.full((n, k), np.nan)
+    dense_g[qrow[inside], rank[inside]] = geo[inside]
+    return _Group(hits, searched, top1_d, top1_true, top1_geo, dense_d, dense_g)
+
+
+def _merged(groups: list[_Group], k: int, radius: float) -> _Group:
+    """Separate searches of one query session as one ranked list per query (their top-k
+    merged by distance): the query session against all its databases together."""
+    dist = np.hstack([g.distance for g in groups])
+    geo = np.hstack([g.geo for g in groups])
+    order = np.argsort(dist, axis=1, kind="stable")[:, :k]
+    dist, geo = np.take_along_axis(dist, order, 1), np.take_along_axis(geo, order, 1)
+    qrow, rank = np.nonzero(np.isfinite(dist))
+    return _group(len(dist), qrow, rank, dist[qrow, rank], geo[qrow, rank], k, radius)
+
+
+def _curve(hits: Bool, has: Bool, k: int) -> list[float | None]:
+    """Recall@1..N_MAX over the queries with a true match (None past k or without any)."""
+    if not has.any():
+        return [None] * N_MAX
+    found = np.cumsum(hits[has], axis=1) > 0
+    values = found.mean(axis=0)
+    return [float(values[i]) if i < min(k, hits.shape[1]) else None for i in range(N_MAX)]
+
+
+def _thin(curve: PRCurve, points: int = CURVE_POINTS) -> dict[str, list[float]]:
+    """About ``points`` of the curve, evenly by index, the F1max point kept."""
+    n = len(curve.thresholds)
+    keep = np.arange(n)
+    if n > points:
+        f1 = 2 * curve.precision * curve.recall / np.maximum(curve.precision + curve.recall, 1e-12)
+        keep = np.union1d(np.linspace(0, n - 1, points).astype(int), [int(np.argmax(f1))])
+    return {
+        "thresholds": curve.thresholds[keep].tolist(),
+        "precision": curve.precision[keep].tolist(),
+        "recall": curve.recall[keep].tolist(),
+    }
+
+
+def _pr(g: _Group, has: Bool, logg3d: bool, near3: Bool | None) -> dict[str, Any]:
+    if logg3d and near3 is not None:
+        # LoGG3D-Net's rule: a top-1 within 3 m is right, beyond 20 m wrong, and queries
+        # whose top-1 lies between are left out; loops are those within 3 m.
+        keep = g.searched & ((g.top1_geo <= LOGG3D_TRUE_M) | (g.top1_geo > LOGG3D_FALSE_M))
+        curve = pr_curve(g.top1_d[keep], g.top1_geo[keep] <= LOGG3D_TRUE_M, near3[keep])
+        rule = "logg3d 3 m / 20 m"
     else:
-        allowed = None
-    has = has_true_match(q.position, db.position, radius, allowed)
-    has &= np.isfinite(q.position).all(axis=1)
-    curve = recall_at_n(hits, has, N_MAX)
-    curve_list = [None if (i >= k or math.isnan(v)) else float(v) for i, v in enumerate(curve)]
-    k1 = max(round(len(db) / 100), 1)
-    one_pct = None if k1 > k else curve_list[k1 - 1]
-    out: dict[str, Any] = {
-        "queries": int(n),
-        "searched": int(searched.sum()),
+        s = g.searched
+        curve = pr_curve(g.top1_d[s], g.top1_true[s], has[s])
+        rule = None
+    return {"rule": rule, "f1_max": curve.f1_max, "threshold": curve.f1_threshold,
+            "auc": curve.auc, **_thin(curve)}  # fmt: skip
+
+
+def _summary(g: _Group, has: Bool, k: int, db_size: int) -> dict[str, Any]:
+    curve = _curve(g.hits, has, k)
+    k1 = max(round(db_size / 100), 1)
+    return {
+        "queries": len(has),
+        "searched": int(g.searched.sum()),
         "with_true_match": int(has.sum()),
-        "recall_at_n": curve_list,
-        "ar1": curve_list[0],
-        "ar5": curve_list[4] if k >= 5 else None,
-        "ar20": curve_list[19] if k >= 20 else None,
-        "recall_at_1pct": {"value": one_pct, "k": k1},
+        "recall_at_n": curve,
+        "ar1": curve[0],
+        "ar5": curve[4],
+        "ar20": curve[19],
+        "recall_at_1pct": {"value": None if k1 > k else curve[k1 - 1], "k": k1},
     }
-    if loop:
-        if logg3d:
-            # LoGG3D-Net's rule: a top-1 within 3 m is right, beyond 20 m wrong, and queries
-            # whose top-1 lies between are left out; loops are those within 3 m.
-            near = has_true_match(q.position, db.position, LOGG3D_TRUE_M, allowed)
-            keep = searched & ((top1_geo <= LOGG3D_TRUE_M) | (top1_geo > LOGG3D_FALSE_M))
-            pr = pr_curve(top1_d[keep], top1_geo[keep] <= LOGG3D_TRUE_M, near[keep])
-        else:
-            pr = pr_curve(top1_d[searched], top1_true[searched], has[searched])
-        out["pr"] = {
-            "rule": "logg3d 3 m / 20 m" if logg3d else f"within {radius:g} m",
-            "f1_max": pr.f1_max,
-            "threshold": pr.f1_threshold,
-            "auc": pr.auc,
-            "thresholds": pr.thresholds.tolist(),
-            "precision": pr.precision.tolist(),
-            "recall": pr.recall.tolist(),
-        }
-    out["_hits"], out["_has"] = hits, has
-    rows_xy = {int(seq): i for i, seq in enumerate(q.seq)}
-    db_row = {int(seq): j for j, seq in enumerate(db.seq)}
-    top = rows["rank"] == 0
-    frm, to = [], []
-    for seq, dseq in zip(rows["query_seq"][top], rows["db_seq"][top], strict=True):
-        frm.append(q.position[rows_xy[int(seq)], :2].tolist())
-        to.append(db.position[db_row[int(dseq)], :2].tolist())
-    out["_plot"] = {
-        "db_xy": db.position[:, :2].tolist(),
-        "query_xy": q.position[:, :2].tolist(),
-        "top1_from": frm,
-        "top1_to": to,
-        "top1_true": top1_true[searched].tolist(),
-        "top1_distance": top1_d[searched].tolist(),
+
+
+@dataclass
+class _Pooled:
+    """Every pair's queries together: recall counts, and top-1s for one PR curve."""
+
+    found: npt.NDArray[np.int64] = field(default_factory=lambda: np.zeros(N_MAX, np.int64))
+    valid: int = 0
+    queries: int = 0
+    kmin: int = N_MAX
+    top1_d: list[F64] = field(default_factory=list)
+    top1_true: list[Bool] = field(default_factory=list)
+    has: list[Bool] = field(default_factory=list)
+
+    def add(self, g: _Group, has: Bool, k: int) -> None:
+        width = np.zeros((int(has.sum()), N_MAX), dtype=bool)
+        width[:, : min(k, N_MAX)] = g.hits[has][:, :N_MAX]
+        self.found += (np.cumsum(width, axis=1) > 0).sum(axis=0)
+        self.valid += int(has.sum())
+        self.queries += len(has)
+        self.kmin = min(self.kmin, k)
+        s = g.searched
+        self.top1_d.append(g.top1_d[s].astype(np.float32))
+        self.top1_true.append(g.top1_true[s])
+        self.has.append(has[s])
+
+    def histogram(self, bins: int = 40) -> dict[str, Any]:
+        """Top-1 distances of true and false top-1s, counted in common bins."""
+        if not self.top1_d:
+            return {}
+        d, t = np.concatenate(self.top1_d), np.concatenate(self.top1_true)
+        finite = np.isfinite(d)
+        d, t = d[finite], t[finite]
+        edges = np.linspace(0.0, max(float(d.max()) if d.size else 1.0, 1e-6), bins + 1)
+        return {"edges": edges.tolist(), "true": np.histogram(d[t], edges)[0].tolist(),
+                "false": np.histogram(d[~t], edges)[0].tolist()}  # fmt: skip
+
+    def numbers(self, pairs: list[dict[str, Any]]) -> dict[str, Any]:
+        out: dict[str, Any] = {"pairs": len(pairs)}
+        if not pairs:
+            return out
+        curve = [
+            float(self.found[i] / self.valid) if self.valid and i < self.kmin else None
+            for i in range(N_MAX)
+        ]
+        pr = pr_curve(np.concatenate(self.top1_d), np.concatenate(self.top1_true),
+                      np.concatenate(self.has))  # fmt: skip
+        out.update(
+            queries=self.queries,
+            with_true_match=self.valid,
+            recall_at_n=curve,
+            ar1=curve[0],
+            ar5=curve[4],
+            ar20=curve[19],
+            mean_ar1_over_pairs=_mean([p["ar1"] for p in pairs]),
+            pr={"f1_max": pr.f1_max, "threshold": pr.f1_threshold, "auc": pr.auc, **_thin(pr)},
+        )
+        return out
+
+
+class _Fleet:
+    """Keys and positions of every session the matches name, and k-d trees over them."""
+
+    def __init__(self, index_dir: Path) -> None:
+        self.parts = IndexDir(index_dir).sessions()
+        self.index_dir = index_dir
+        self._rows: dict[str, SessionRows] = {}
+        self._trees: dict[str, SpatialIndex] = {}
+        self._all: tuple[list[str], npt.NDArray[np.int64], SpatialIndex] | None = None
+
+    def rows(self, name: str) -> SessionRows:
+        if name not in self._rows:
+            if name not in self.parts:
+                raise ConfigError(f"{self.index_dir}: no session {name} (the matches name it; "
+                                  "were they made from another index?)")  # fmt: skip
+            self._rows[name] = session_rows(name, read_session(self.parts[name], KEY_COLUMNS))
+        return self._rows[name]
+
+    def tree(self, name: str) -> SpatialIndex:
+        if name not in self._trees:
+            self._trees[name] = SpatialIndex(self.rows(name).position)
+        return self._trees[name]
+
+    def everyone(self) -> tuple[list[str], npt.NDArray[np.int64], SpatialIndex]:
+        """Every session: names, the session of each point, one tree over all of them."""
+        if self._all is None:
+            names = list(self.parts)
+            rows = [self.rows(n) for n in names]
+            owner = np.concatenate([np.full(len(r), i, np.int64) for i, r in enumerate(rows)])
+            tree = SpatialIndex(np.concatenate([r.position for r in rows]))
+            self._all = (names, owner, tree)
+        return self._all
+
+
+def _has_true_match(
+    fleet: _Fleet, q: SessionRows, mode: str, dbs: Sequence[str], radius: float,
+    limits: npt.NDArray[np.int64] | None,
+) -> Bool:  # fmt: skip
+    if mode == "loop":
+        assert limits is not None
+        return fleet.tree(q.session).any_within(
+            q.position, radius, lambda rows, cand: cand < limits[rows][:, None]
+        )
+    if mode == "all-others":
+        names, owner, tree = fleet.everyone()
+        allowed = np.isin(np.array(names), list(dbs))
+        allowed[names.index(q.session)] = False
+        return tree.any_within(q.position, radius, lambda _, cand: allowed[owner[cand]])
+    (db,) = dbs
+    return fleet.tree(db).any_within(q.position, radius)
+
+
+def _columns(table: pa.Table) -> dict[str, Any]:
+    """A part's rows as arrays; ``db_code`` indexes ``db_names``."""
+    db = table.column("db_session").combine_chunks().dictionary_encode()
+    return {
+        "query_seq": table.column("query_seq").to_numpy(),
+        "rank": table.column("rank").to_numpy(),
+        "distance": table.column("distance").to_numpy().astype(np.float64),
+        "geo": table.column("geo_distance_m").to_numpy(zero_copy_only=False).astype(np.float64),
+        "db_seq": table.column("db_seq").to_numpy(),
+        "db_code": db.indices.to_numpy(zero_copy_only=False),
+        "db_names": db.dictionary.to_pylist(),
     }
+
+
+def _searches(
+    meta: dict[str, Any], c: dict[str, Any]
+) -> list[tuple[str, list[str], dict[str, Any]]]:
+    """(label, databases, rows) of each search the part holds."""
+    mode, dbs = meta["mode"], list(meta["db_sessions"])
+    if mode != "cross":
+        return [(dbs[0] if mode == "loop" else ALL_OTHERS, dbs, c)]
+    order = np.argsort(c["db_code"], kind="stable")
+    bounds = np.searchsorted(c["db_code"][order], np.arange(len(c["db_names"]) + 1))
+    code = {name: i for i, name in enumerate(c["db_names"])}
+    out = []
+    for d in dbs:
+        i = code.get(d)
+        idx = order[bounds[i] : bounds[i + 1]] if i is not None else order[:0]
+        out.append((d, [d], {key: (v[idx] if isinstance(v, np.ndarray) else v)
+                             for key, v in c.items()}))  # fmt: skip
     return out
 
 
@@ -151,84 +326,125 @@ def build_report(
     radius = PROTOCOL_RADIUS[protocol] if radius is None else float(radius)
     if not radius > 0:
         raise ConfigError(f"radius must be positive, got {radius}")
-    table = read_matches(matches_dir)
-    parts = sorted(Path(matches_dir, "matches").rglob("part-*.parquet"))
-    if not parts:
-        raise SourceError(Path(matches_dir), "no matches found (run cvtstream match first)")
-    metas = {m["query_session"]: m for m in (part_metadata(p) for p in parts)}
-    sessions = sorted(
-        set(table.column("query_session").to_pylist()) | set(table.column("db_session").to_pylist())
-    )
-    scans = {s.session: s for s in load_sessions(index_dir, sessions)}
-    pairs, pooled_hits, pooled_has, plots = [], [], [], []
-    for qname in sorted(metas):
-        meta = metas[qname]
-        loop = meta["mode"] == "loop"
-        k = int(meta["search"]["k"])
-        for dname in meta["db_sessions"]:
-            mask = pc.and_(
-                pc.equal(table.column("query_session"), qname),
-                pc.equal(table.column("db_session"), dname),
-            )
-            sub = table.filter(mask)
-            cols = {
-                "query_seq": sub.column("query_seq").to_numpy(),
-                "rank": sub.column("rank").to_numpy(),
-                "distance": sub.column("distance").to_numpy(),
-                "geo_distance_m": sub.column("geo_distance_m").to_numpy(zero_copy_only=False)
-                .astype(np.float64),
-                "db_seq": sub.column("db_seq").to_numpy(),
-            }  # fmt: skip
-            metrics = _pair_metrics(
-                scans[qname], scans[dname], cols, radius, loop,
-                meta.get("exclude_frames"), meta.get("exclude_seconds"), k, logg3d,
-            )  # fmt: skip
-            pooled_hits.append(metrics.pop("_hits"))
-            pooled_has.append(metrics.pop("_has"))
-            plots.append(metrics.pop("_plot"))
+    fleet = _Fleet(Path(index_dir))
+    run_file = Path(matches_dir) / "match.json"
+    run = json.loads(run_file.read_text()) if run_file.is_file() else {}
+    pairs: list[dict[str, Any]] = []
+    sessions: list[dict[str, Any]] = []
+    pooled = _Pooled()
+    search = None
+    for meta, table in iter_parts(matches_dir, columns=PART_COLUMNS):
+        search = search or meta.get("search")
+        qname, mode, k = meta["query_session"], meta["mode"], int(meta["search"]["k"])
+        q = fleet.rows(qname)
+        limits = None
+        if mode == "loop":
+            limits = loop_limits(q.stamp_ns, meta.get("exclude_frames"),
+                                 meta.get("exclude_seconds"))  # fmt: skip
+        any_has = np.zeros(len(q), dtype=bool)
+        groups = []
+        for label, dbs, c in _searches(meta, _columns(table)):
+            g = _group(len(q), q.rows_of(c["query_seq"]), c["rank"], c["distance"],
+                       c["geo"], k, radius)  # fmt: skip
+            has = _has_true_match(fleet, q, mode, dbs, radius, limits)
+            any_has |= has
+            near3 = None
+            if logg3d and mode == "loop":
+                near3 = _has_true_match(fleet, q, mode, dbs, LOGG3D_TRUE_M, limits)
+            size = len(q) if mode == "loop" else sum(len(fleet.rows(d)) for d in dbs)
+            pr = _pr(g, has, logg3d and mode == "loop", near3)
+            pr["rule"] = pr["rule"] or f"within {radius:g} m"
             pairs.append(
-                {"db": dname, "query": qname, "mode": meta["mode"], "search": meta["search"],
-                 **metrics}
-            )  # fmt: skip
-    total: dict[str, Any] = {"pairs": len(pairs)}
-    if pairs:
-        width = max(h.shape[1] for h in pooled_hits)
-        hits = np.zeros((sum(len(h) for h in pooled_hits), width), dtype=bool)
-        row = 0
-        for h in pooled_hits:
-            hits[row : row + len(h), : h.shape[1]] = h
-            row += len(h)
-        has = np.concatenate(pooled_has)
-        curve = recall_at_n(hits, has, N_MAX)
-        kmin = min(h.shape[1] for h in pooled_hits)
-        listed = [None if (i >= kmin or math.isnan(v)) else float(v) for i, v in enumerate(curve)]
-        total.update(
-            queries=len(has),
-            with_true_match=int(has.sum()),
-            recall_at_n=listed,
-            ar1=listed[0],
-            ar5=listed[4] if kmin >= 5 else None,
-            ar20=listed[19] if kmin >= 20 else None,
-            mean_ar1_over_pairs=_mean([p["ar1"] for p in pairs]),
-        )
-    dbs = sorted({p["db"] for p in pairs})
-    queries = sorted({p["query"] for p in pairs})
-    values = [[None for _ in queries] for _ in dbs]
-    for p in pairs:
-        values[dbs.index(p["db"])][queries.index(p["query"])] = p["ar1"]
-    first = next(iter(metas.values())) if metas else {}
-    return {
+                {
+                    "db": label,
+                    "query": qname,
+                    "mode": mode,
+                    "databases": len(dbs),
+                    "search": meta["search"],
+                    **_summary(g, has, k, size),
+                    "pr": pr,
+                }
+            )
+            pooled.add(g, has, k)
+            groups.append(g)
+        g = _merged(groups, k, radius) if len(groups) > 1 else groups[0]
+        databases = len(meta["db_sessions"])
+        summary = _summary(g, any_has, k, sum(len(fleet.rows(d)) for d in meta["db_sessions"]))
+        whole = pr_curve(g.top1_d[g.searched], g.top1_true[g.searched], any_has[g.searched])
+        sessions.append({"session": qname, "mode": mode, "databases": databases,
+                         **{key: summary[key] for key in ("queries", "with_true_match", "ar1",
+                                                          "ar5", "ar20")},
+                         "pr": {"f1_max": whole.f1_max, "threshold": whole.f1_threshold,
+                                "auc": whole.auc}})  # fmt: skip
+    cross = [p for p in pairs if p["mode"] != "all-others"]  # loop closure: the diagonal
+    dbs = sorted({p["db"] for p in cross})
+    queries = sorted({p["query"] for p in cross})
+    values: list[list[float | None]] = [[None for _ in queries] for _ in dbs]
+    at_db, at_q = {d: i for i, d in enumerate(dbs)}, {q: j for j, q in enumerate(queries)}
+    for p in cross:
+        values[at_db[p["db"]]][at_q[p["query"]]] = p["ar1"]
+    report = {
         "radius_m": radius,
         "protocol": protocol,
         "index": str(index_dir),
         "matches": str(matches_dir),
-        "search": first.get("search"),
+        "search": {**(search or {}), **run.get("recall", {})} if search else None,
         "pairs": pairs,
-        "total": total,
+        "sessions": sessions,
+        "total": pooled.numbers(pairs),
         "ar1_matrix": {"db": dbs, "query": queries, "values": values},
         "fields": REPORT_FIELDS,
-        "_plots": plots,  # for the HTML report; not written to report.json
     }
+    report["_pooled"] = pooled.histogram()
+    report["_plots"] = _plots(fleet, matches_dir, pairs, radius)
+    return report
+
+
+def plotted_pairs(pairs: list[dict[str, Any]]) -> list[int]:
+    """Which pairs get maps and histograms: all of a few, else the worst and the best."""
+    if len(pairs) <= 2 * PLOTTED:
+        return list(range(len(pairs)))
+    ranked = sorted((i for i, p in enumerate(pairs) if p["ar1"] is not None),
+                    key=lambda i: (pairs[i]["ar1"], i))  # fmt: skip
+    return sorted(set(ranked[:PLOTTED]) | set(ranked[-PLOTTED:]))
+
+
+def _plots(
+    fleet: _Fleet, matches_dir: str | Path, pairs: list[dict[str, Any]], radius: float
+) -> dict[int, dict[str, Any]]:
+    """Map and histogram data of the plotted pairs (their parts read a second time)."""
+    chosen = plotted_pairs(pairs)
+    wanted = {(pairs[i]["query"], pairs[i]["db"]): i for i in chosen}
+    out: dict[int, dict[str, Any]] = {}
+    for meta, table in iter_parts(matches_dir, only={q for q, _ in wanted}, columns=PART_COLUMNS):
+        for label, dbs, c in _searches(meta, _columns(table)):
+            i = wanted.get((meta["query_session"], label))
+            if i is None:
+                continue
+            q = fleet.rows(meta["query_session"])
+            top = c["rank"] == 0
+            qxy = q.position[q.rows_of(c["query_seq"][top]), :2]
+            to = np.full((int(top.sum()), 2), np.nan)
+            for code, name in enumerate(c["db_names"]):
+                mine = c["db_code"][top] == code
+                if mine.any():
+                    r = fleet.rows(name)
+                    to[mine] = r.position[r.rows_of(c["db_seq"][top][mine]), :2]
+            db_names = [d for d in dbs if d != q.session] or [q.session]
+            track = np.concatenate([fleet.rows(n).position[:, :2] for n in db_names])
+            if len(track) > BACKGROUND_POINTS:
+                track = track[np.linspace(0, len(track) - 1, BACKGROUND_POINTS).astype(int)]
+            geo = c["geo"][top]
+            out[i] = {
+                "db_xy": track.tolist(),
+                "query_xy": q.position[:, :2].tolist(),
+                "top1_from": qxy.tolist(),
+                "top1_to": to.tolist(),
+                "top1_true": (np.isfinite(geo) & (geo <= radius)).tolist(),
+                "top1_distance": c["distance"][top].tolist(),
+                "connect": len(db_names) == 1,
+            }
+    return out
 
 
 def _mean(values: list[float | None]) -> float | None:
@@ -240,21 +456,30 @@ def _pct(value: float | None) -> str:
     return "–" if value is None else f"{100 * value:.1f}"
 
 
+MARKDOWN_PAIRS = 200  # pairs listed in report.md; report.json has every one
+
+
 def render_markdown(report: dict[str, Any]) -> str:
+    search = report["search"] or {}
+    recall = search.get("recall_vs_exact")
+    note = f", recall against exact {recall:.3f}" if recall is not None else ""
     lines = [
         "# Place recognition report",
         "",
         f"Index `{report['index']}`, matches `{report['matches']}`; true match within "
         f"{report['radius_m']:g} m (protocol {report['protocol']}); search "
-        f"{(report['search'] or {}).get('method')} top-{(report['search'] or {}).get('k')}.",
-        "Recall counts only queries with a true match in the database.",
+        f"{search.get('method')} top-{search.get('k')}{note}.",
+        "Recall counts only queries with a true match in the database. A top-1 is accepted "
+        "below a distance threshold and is a true positive within the radius (PR, F1max, AUC).",
         "",
         "| db | query | mode | queries | with a true match | AR@1 % | AR@5 % | AR@20 % "
         "| Recall@1% (k) | F1max (threshold) | AUC |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for p in report["pairs"]:
-        pr = p.get("pr")
+    pairs = report["pairs"]
+    shown = pairs if len(pairs) <= MARKDOWN_PAIRS else [pairs[i] for i in plotted_pairs(pairs)]
+    for p in shown:
+        pr = p["pr"] if p["with_true_match"] else None  # no ground truth: no F1
         f1 = f"{pr['f1_max']:.3f} ({pr['threshold']:.3g})" if pr else "–"
         auc = f"{pr['auc']:.3f}" if pr else "–"
         one = p["recall_at_1pct"]
@@ -263,13 +488,20 @@ def render_markdown(report: dict[str, Any]) -> str:
             f"| {_pct(p['ar1'])} | {_pct(p['ar5'])} | {_pct(p['ar20'])} "
             f"| {_pct(one['value'])} ({one['k']}) | {f1} | {auc} |"
         )
+    if len(shown) < len(pairs):
+        lines.append(
+            f"| ({len(pairs) - len(shown)} more pairs in report.json) | | | | | | | | | | |"
+        )
     t = report["total"]
     if t.get("queries"):
+        pr = t["pr"] if t["with_true_match"] else None
+        f1 = f"{pr['f1_max']:.3f} ({pr['threshold']:.3g})" if pr else "–"
+        auc = f"{pr['auc']:.3f}" if pr else "–"
         lines.append(
             f"| **all pairs** | | | {t['queries']} | {t['with_true_match']} | {_pct(t['ar1'])} "
-            f"| {_pct(t['ar5'])} | {_pct(t['ar20'])} | | | |"
+            f"| {_pct(t['ar5'])} | {_pct(t['ar20'])} | | {f1} | {auc} |"
         )
-    turned = [p for p in report["pairs"] if p.get("rotation")]
+    turned = [p for p in pairs if p.get("rotation")]
     if turned:
         angles = turned[0]["rotation"]["angles_deg"]
         lines += ["", "Recall@1 % with every query scan turned (the yaw study)", ""]
@@ -279,7 +511,7 @@ def render_markdown(report: dict[str, Any]) -> str:
             cells = " | ".join(_pct(v) for v in p["rotation"]["recall_at_1"])
             lines.append(f"| {p['db']} | {p['query']} | {cells} |")
     m = report["ar1_matrix"]
-    if m["db"]:
+    if m["db"] and len(m["query"]) <= 30:
         lines += ["", "AR@1 % (rows: database, columns: query)", ""]
         lines.append("| db \\ query | " + " | ".join(m["query"]) + " |")
         lines.append("|---" * (len(m["query"]) + 1) + "|")
@@ -300,24 +532,25 @@ def side_by_side(reports: dict[str, dict[str, Any]]) -> str:
         "| db | query | " + " | ".join(names) + " |",
         "|---|---" + "|---" * len(names) + "|",
     ]
-    keys: list[tuple[str, str]] = []
-    for rep in reports.values():
-        for p in rep["pairs"]:
-            if (p["db"], p["query"]) not in keys:
-                keys.append((p["db"], p["query"]))
-    for db, query in keys:
+    index = {name: {(p["db"], p["query"]): p for p in r["pairs"]} for name, r in reports.items()}
+    keys = list(dict.fromkeys(key for name in names for key in index[name]))
+    for db, query in keys[:MARKDOWN_PAIRS]:
         cells = []
         for name in names:
-            pair = next(
-                (p for p in reports[name]["pairs"] if (p["db"], p["query"]) == (db, query)), None
-            )
+            pair = index[name].get((db, query))
             cells.append(
                 "–" if pair is None
                 else f"{_pct(pair['ar1'])} / {_pct(pair['ar5'])} / {_pct(pair['ar20'])}"
             )  # fmt: skip
         lines.append(f"| {db} | {query} | " + " | ".join(cells) + " |")
+    if len(keys) > MARKDOWN_PAIRS:
+        lines.append(f"| ({len(keys) - MARKDOWN_PAIRS} more pairs in each report.json) | |"
+                     + " |" * len(names))  # fmt: skip
     totals = [_pct(reports[n]["total"].get("ar1")) for n in names]
     lines.append("| **all pairs, AR@1** | | " + " | ".join(totals) + " |")
+    f1 = [f"{r['total']['pr']['f1_max']:.3f}" if r["total"].get("pr") else "–"
+          for r in reports.values()]  # fmt: skip
+    lines.append("| **all pairs, F1max** | | " + " | ".join(f1) + " |")
     radius = {r["radius_m"] for r in reports.values()}
     lines += ["", f"True match within {', '.join(f'{x:g}' for x in sorted(radius))} m."]
     return "\n".join(lines) + "\n"

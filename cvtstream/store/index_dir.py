@@ -5,6 +5,7 @@ Layout::
     OUT/index.json                              identity: schema, descriptor model, projection
     OUT/descriptors/session=NAME/part-UNIT.parquet
     OUT/manifest/UNIT.json                      one per finished unit of work
+    OUT/search/                                 the search index built from the table
     OUT/.lock                                   held while a run writes
 
 Exactly-once without a database: a unit's rows go into one part file named by the unit, so
@@ -40,6 +41,7 @@ class IndexDir:
         self.root = Path(root)
         self.descriptors = self.root / "descriptors"
         self.manifest = self.root / "manifest"
+        self.search = self.root / "search"
         self._lock: IO[str] | None = None
 
     # -------------------------------------------------------------------- lock
@@ -80,7 +82,7 @@ class IndexDir:
 
     def _sweep_temporaries(self) -> None:
         """Remove what killed runs left half-written (only ever under a name starting '.')."""
-        for folder in (self.descriptors, self.manifest):
+        for folder in (self.descriptors, self.manifest, self.search):
             if folder.is_dir():
                 for stale in folder.rglob(".*.tmp"):
                     with contextlib.suppress(OSError):
@@ -150,6 +152,17 @@ class IndexDir:
 
     def part_path(self, session: str, unit: str) -> Path:
         return self.descriptors / f"session={session}" / f"part-{unit}.parquet"
+
+    def sessions(self) -> dict[str, list[Path]]:
+        """Each session's finished part files, by session name (in name order)."""
+        if not self.descriptors.is_dir():
+            raise SourceError(self.root, "not a descriptor index (no descriptors/ folder)")
+        out: dict[str, list[Path]] = {}
+        for folder in sorted(self.descriptors.glob("session=*")):
+            parts = sorted(p for p in folder.glob("*.parquet") if not p.name.startswith((".", "_")))
+            if parts:
+                out[folder.name.removeprefix("session=")] = parts
+        return out
 
 
 def _leaves(value: Any, prefix: str = "") -> dict[str, Any]:

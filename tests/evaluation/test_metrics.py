@@ -7,7 +7,6 @@ import pytest
 from sklearn.metrics import auc, precision_recall_curve
 
 from cvtstream.evaluation.metrics import (
-    has_true_match,
     pr_curve,
     recall_at_n,
     recall_at_one_percent,
@@ -35,15 +34,6 @@ def test_recall_at_one_percent_uses_a_hundredth_of_the_database() -> None:
     has = np.array([True, True])
     assert recall_at_one_percent(hits, has, db_size=320) == (0.5, 3)
     assert recall_at_one_percent(hits, has, db_size=40) == (0.0, 1)  # at least 1
-
-
-def test_true_matches_come_from_positions_and_the_allowed_database() -> None:
-    q = np.array([[0.0, 0.0, 0.0], [100.0, 0.0, 0.0]])
-    d = np.array([[3.0, 4.0, 0.0], [100.0, 20.0, 0.0]])
-    assert has_true_match(q, d, 5.0).tolist() == [True, False]
-    assert has_true_match(q, d, 20.0).tolist() == [True, True]
-    allowed = np.array([[False, True], [True, True]])
-    assert has_true_match(q, d, 5.0, allowed).tolist() == [False, False]
 
 
 def test_pr_curve_by_hand() -> None:

@@ -1,0 +1,195 @@
+"""Pipelines declared in YAML (``pipelines/*.yaml``): a whole job's stages, validated first.
+
+``run_pipeline`` runs them in order: an optional simulated fleet, optional training, one index
+per model (``OUT/<model name>/``, so CVTNet and Scan Context are indexed side by side), then
+matches per model and one report of the models side by side. Every stage is the same
+function and the same typed settings the command line uses.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar
+
+import yaml
+from pydantic import Field, field_validator, model_validator
+
+from cvtstream.config import Settings, load_yaml
+from cvtstream.errors import ConfigError
+from cvtstream.indexing.plan import DEFAULT_SPLIT_BYTES
+from cvtstream.indexing.worker import IndexSpec
+from cvtstream.pipeline.index import (
+    EngineSettings,
+    IndexEvents,
+    IndexResult,
+    check_session,
+    index_logs,
+)
+from cvtstream.pipeline.match import MatchResult, MatchStage, match_index
+from cvtstream.pipeline.report import ReportStage, report_models
+from cvtstream.sources.discovery import is_glob
+from cvtstream.synth.fleet import FleetConfig
+from cvtstream.training.trainer import TrainConfig
+
+__all__ = ["PipelineConfig", "PipelineResult", "load_pipeline", "run_pipeline"]
+
+
+class SynthStage(FleetConfig):
+    """A simulated fleet to write first (skipped when its logs are already there)."""
+
+    what: ClassVar[str] = "synth stage"
+
+    out: Path
+
+
+class IndexStage(Settings):
+    """Which logs, how to name their sessions, which models, where, on what engine."""
+
+    what: ClassVar[str] = "index stage"
+
+    sources: list[str] = Field(min_length=1)
+    out: Path
+    session: str | None = None
+    topic: str | None = None
+    split_mb: int = Field(default=DEFAULT_SPLIT_BYTES // 2**20, ge=1)
+    engine: EngineSettings = EngineSettings()
+    models: dict[str, IndexSpec] = Field(default_factory=lambda: {"cvtnet": IndexSpec()})
+
+    @field_validator("models")
+    @classmethod
+    def _names(cls, models: dict[str, IndexSpec]) -> dict[str, IndexSpec]:
+        for name in models:
+            check_session(name)  # a folder name, same rules
+        if not models:
+            raise ValueError("at least one model")
+        return models
+
+
+class TrainStage(TrainConfig):
+    """Train CVTNet first (skipped when its checkpoint has all its epochs) and index with it."""
+
+    what: ClassVar[str] = "train stage"
+
+    for_models: list[str] = Field(default_factory=lambda: ["cvtnet"], min_length=1)
+
+
+class PipelineConfig(Settings):
+    """A whole job, as ``pipelines/*.yaml`` declare it."""
+
+    what: ClassVar[str] = "pipeline"
+
+    synth: SynthStage | None = None
+    train: TrainStage | None = None
+    index: IndexStage
+    match: MatchStage | None = None
+    report: ReportStage | None = None
+
+    @model_validator(mode="after")
+    def _report_needs_matches(self) -> PipelineConfig:
+        if self.report is not None and self.match is None:
+            raise ValueError("report: a report judges matches; add a match stage")
+        return self
+
+    @model_validator(mode="after")
+    def _inputs_exist(self) -> PipelineConfig:
+        """Inputs are there before anything runs, unless the synth stage makes them."""
+        made = self.synth.out if self.synth is not None else None
+        inputs = [("index.sources", Path(s)) for s in self.index.sources if not is_glob(s)]
+        if self.train is not None:
+            inputs += [("train.sessions", p) for p in self.train.sessions]
+            inputs += [("train.val", p) for p in self.train.val]
+            if self.train.weights is not None:
+                inputs.append(("train.weights", self.train.weights))
+        for where, path in inputs:
+            if made is not None and (path == made or made in path.parents):
+                continue
+            if not path.exists():
+                raise ValueError(f"{where}: {path} does not exist")
+        return self
+
+
+def load_pipeline(path: str | Path) -> PipelineConfig:
+    """Parse and validate a pipeline file; every problem is a ConfigError naming the file."""
+    file = Path(path)
+    try:
+        data = load_yaml(file.read_text("utf-8"))
+    except OSError as exc:
+        raise ConfigError(f"{file}: cannot read: {exc.strerror or exc}") from exc
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{file}: not valid YAML: {exc}".replace("\n", " ")) from exc
+    if not isinstance(data, dict):
+        raise ConfigError(f"{file}: a pipeline is a mapping with an 'index' section")
+    try:
+        return PipelineConfig(**data)
+    except ConfigError as exc:
+        raise ConfigError(f"{file}: {exc}") from exc
+
+
+@dataclass
+class PipelineResult:
+    """What each stage did, by model."""
+
+    index: dict[str, IndexResult] = field(default_factory=dict)
+    matches: dict[str, MatchResult] = field(default_factory=dict)
+    reports: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+
+def run_pipeline(
+    config: PipelineConfig,
+    *,
+    events: Callable[[str], IndexEvents] | None = None,
+    on_synth: Callable[[SynthStage], None] | None = None,
+    on_train: Callable[[TrainStage], None] | None = None,
+    on_match: Callable[[str], None] | None = None,
+    train_hooks: dict[str, Any] | None = None,
+) -> PipelineResult:
+    """Run the stages in order; ``events(model name)`` gives each index its progress hooks."""
+    if config.synth is not None:
+        stage = config.synth
+        have = sorted(stage.out.glob("*.mcap")) if stage.out.is_dir() else []
+        if len(have) < stage.sessions:
+            if on_synth is not None:
+                on_synth(stage)
+            from cvtstream.synth.fleet import write_fleet
+
+            fleet = FleetConfig(**stage.model_dump(exclude={"out"}))
+            write_fleet(stage.out, fleet)
+    stage_i = config.index
+    models = dict(stage_i.models)
+    if config.train is not None:
+        from cvtstream.training.trainer import train
+
+        stage_t = config.train
+        unknown = [m for m in stage_t.for_models if m not in models]
+        if unknown:
+            raise ConfigError(f"train.for_models names no index model: {', '.join(unknown)}")
+        if on_train is not None:
+            on_train(stage_t)
+        train(TrainConfig(**stage_t.model_dump(exclude={"for_models"})), **(train_hooks or {}))
+        for name in stage_t.for_models:
+            models[name] = models[name].model_copy(update={"weights": stage_t.out})
+    results = PipelineResult()
+    for name, spec in models.items():
+        results.index[name] = index_logs(
+            stage_i.sources,
+            stage_i.out / name,
+            spec,
+            topic=stage_i.topic,
+            session=stage_i.session,
+            engine=stage_i.engine,
+            split_bytes=stage_i.split_mb * 2**20,
+            events=events(name) if events is not None else None,
+        )
+    if config.match is None:
+        return results
+    for name in models:
+        if on_match is not None:
+            on_match(name)
+        matching = config.match.model_copy(update={"out": config.match.out / name})
+        results.matches[name] = match_index(stage_i.out / name, matching)
+    if config.report is not None:
+        pairs = {name: (stage_i.out / name, config.match.out / name) for name in models}
+        results.reports = report_models(pairs, config.report)
+    return results

@@ -1,0 +1,166 @@
+"""The match job: every query session's matches, streamed to Parquet, here or on a Ray cluster.
+
+What ``cvtstream match`` and a pipeline's ``match:`` stage run. The search index is brought up
+to date first; then each query session is searched on its own (locally, or by actors spread
+over a Ray cluster's nodes) and its part written whole by this process as it comes back, so
+memory holds one query session's matches at a time. Resumable: a query session whose part was
+made with the same settings from the same search index is not searched again, so a run that
+was killed and run again ends with exactly a clean run's output. ``OUT/match.json`` records
+the run: settings, method, and the recall of the compressed index against exact search.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, ClassVar
+
+from cvtstream.atomic import write_text_atomic
+from cvtstream.errors import CvtstreamError
+from cvtstream.pipeline.index import EngineSettings
+from cvtstream.retrieval import (
+    MatchSettings,
+    Prepared,
+    QueryTask,
+    RecallSample,
+    TaskResult,
+    part_path,
+    prepare,
+    run_task,
+    write_part,
+)
+from cvtstream.store.index_dir import IndexDir
+from cvtstream.store.parquet import part_metadata
+
+__all__ = ["MatchResult", "MatchStage", "match_index"]
+
+
+class MatchStage(MatchSettings):
+    """A match run: what to match (:class:`MatchSettings`), where to write it, on what engine."""
+
+    what: ClassVar[str] = "match stage"
+
+    out: Path
+    engine: EngineSettings = EngineSettings()
+
+
+@dataclass
+class MatchResult:
+    """What a match run did."""
+
+    out: Path
+    method: str
+    queries: list[QueryTask]
+    searched: int = 0
+    already_done: int = 0
+    rows: int = 0
+    recall: dict[str, Any] = field(default_factory=dict)
+    nodes: set[str] = field(default_factory=set)
+    seconds: float = 0.0
+
+
+def _run_key(run: Prepared, task: QueryTask) -> str:
+    """Everything a query session's part depends on, hashed."""
+    settings = run.settings.model_dump(mode="json", exclude={"queries", "db"})
+    catalog = run.fleet.catalog
+    basis = {
+        "settings": {k: v for k, v in settings.items() if k not in ("out", "engine")},
+        "task": [task.query, list(task.dbs)],
+        "method": run.method,
+        "index": [
+            catalog["generation"],
+            catalog["rows"],
+            catalog["sessions"],
+            (catalog.get("ivfpq") or {}).get("file"),
+        ],
+        "sample": len(run.sample.get(task.query, ())),
+    }
+    return hashlib.sha256(json.dumps(basis, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _finished(out: Path, task: QueryTask, key: str) -> RecallSample | None:
+    """The recall counts of a part this run would write again, or None."""
+    path = part_path(out, task.query)
+    if not path.is_file():
+        return None
+    try:
+        meta = part_metadata(path)
+    except (CvtstreamError, OSError, ValueError):
+        return None
+    if meta.get("run_key") != key:
+        return None
+    return RecallSample(**meta.get("search", {}).get("recall_counts", {}))
+
+
+def match_index(
+    index_dir: str | Path,
+    stage: MatchStage,
+    *,
+    on_part: Callable[[TaskResult], None] | None = None,
+) -> MatchResult:
+    """Match ``stage``'s query sessions of ``index_dir`` into ``stage.out``."""
+    clock = time.perf_counter()
+    root = Path(index_dir)
+    run = prepare(root, stage)
+    out = Path(stage.out)
+    for stale in (out / "matches").glob("query_session=*/.*.tmp"):  # what a kill left
+        stale.unlink(missing_ok=True)
+    result = MatchResult(out=out, method=run.method, queries=run.tasks)
+    index_meta = {"path": str(root), "identity": IndexDir(root).identity()}
+    recall = RecallSample()
+    keys = {t.query: _run_key(run, t) for t in run.tasks}
+    todo = []
+    for task in run.tasks:
+        done = _finished(out, task, keys[task.query])
+        if done is None:
+            todo.append(task)
+        else:
+            recall.merge(done)
+            result.already_done += 1
+
+    def write(done: TaskResult) -> None:
+        meta = run.metadata(done.task, done.recall)
+        meta["search"]["recall_counts"] = vars(done.recall)
+        meta.update(index=index_meta, run_key=keys[done.task.query])
+        write_part(out, done.task.query, done.table, meta)
+        recall.merge(done.recall)
+        result.searched += 1
+        result.rows += done.table.num_rows
+        if on_part is not None:
+            on_part(done)
+
+    engine = stage.engine
+    if engine.kind == "ray":
+        from cvtstream.engine.ray import run_ray_matching
+
+        result.nodes = run_ray_matching(
+            str(root), stage, run.method, todo, run.sample, on_result=write,
+            workers=engine.workers, address=engine.address, num_cpus=engine.num_cpus,
+        )  # fmt: skip
+    else:
+        for task in todo:
+            write(run_task(run.fleet, task, stage, run.method, run.index,
+                           run.sample.get(task.query)))  # fmt: skip
+    result.recall = recall.as_dict() if run.method != "exact" else {}
+    summary = {
+        "settings": stage.model_dump(mode="json", exclude={"out", "engine"}),
+        "method": run.method,
+        "index": index_meta,
+        "search_index": {
+            "rows": run.fleet.size,
+            "sessions": len(run.fleet.sessions),
+            "ivfpq": run.fleet.catalog.get("ivfpq"),
+        },
+        "queries": [t.query for t in run.tasks],
+        "recall": result.recall,
+        "finished_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(out / "match.json", json.dumps(summary, indent=1))
+    result.seconds = time.perf_counter() - clock
+    return result

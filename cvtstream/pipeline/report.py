@@ -1,0 +1,78 @@
+"""The report job: one or several models' matches judged and written, side by side.
+
+What ``cvtstream report`` and a pipeline's ``report:`` stage run. One model's report goes into
+``out`` (``report.json``, ``report.md``, ``report.html``); several models' each go into
+``out/<model>/`` and ``out/report.md`` and ``out/report.html`` put them side by side.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, ClassVar, Literal
+
+from pydantic import Field, field_validator
+
+from cvtstream.atomic import write_text_atomic
+from cvtstream.config import Settings
+from cvtstream.evaluation.html import write_html
+from cvtstream.evaluation.report import build_report, side_by_side, write_report
+
+__all__ = ["ReportStage", "report_models"]
+
+
+class ReportStage(Settings):
+    """Where the report goes and how matches are judged."""
+
+    what: ClassVar[str] = "report stage"
+
+    out: Path
+    radius: float | None = Field(default=None, gt=0)
+    protocol: Literal["nclt", "oxford", "kitti"] = "nclt"
+    logg3d: bool = False
+    rotate_queries: str | None = Field(default=None, description="yaw study: start:stop:step")
+
+    @field_validator("rotate_queries")
+    @classmethod
+    def _angles(cls, text: str | None) -> str | None:
+        if text is not None:
+            from cvtstream.studies import parse_angles
+
+            parse_angles(text)
+        return text
+
+
+def report_models(
+    models: dict[str, tuple[Path, Path]],
+    stage: ReportStage,
+    *,
+    on_study: Callable[[str, dict[str, Any]], None] | None = None,
+) -> dict[str, dict[str, Any]]:
+    """Build and write the report of each model's (index folder, matches folder)."""
+    reports = {}
+    for name, (index_dir, matches_dir) in models.items():
+        built = build_report(index_dir, matches_dir, radius=stage.radius,
+                             protocol=stage.protocol, logg3d=stage.logg3d)  # fmt: skip
+        if stage.rotate_queries is not None:
+            from cvtstream.studies import parse_angles, rotation_study
+
+            angles = parse_angles(stage.rotate_queries)
+            for pair in built["pairs"]:
+                if pair["mode"] == "cross":
+                    if on_study is not None:
+                        on_study(name, pair)
+                    pair["rotation"] = rotation_study(
+                        index_dir, db=pair["db"], query=pair["query"], angles=angles,
+                        radius=built["radius_m"],
+                    )  # fmt: skip
+        reports[name] = built
+    if len(reports) == 1:
+        ((name, built),) = reports.items()
+        write_report(built, stage.out, name)
+        return reports
+    for name, built in reports.items():
+        write_report(built, stage.out / name, name)
+    stage.out.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(stage.out / "report.md", side_by_side(reports))
+    write_html(reports, stage.out / "report.html")
+    return reports

@@ -1,0 +1,59 @@
+"""The matches table on disk: one part per query session, written whole or not at all.
+
+``OUT/matches/query_session=NAME/part-0.parquet`` holds the query session's rows (columns of
+``schemas/matches-v1.json``) and, in its metadata, how they were searched. ``OUT/match.json``
+says what the last run did as a whole (settings, method, recall against exact search).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from cvtstream.errors import SourceError
+from cvtstream.store.parquet import PartWriter, part_metadata, read_table
+from cvtstream.store.schema import SCHEMA_VERSION, table_schema
+
+__all__ = ["iter_parts", "part_path", "read_matches", "write_part"]
+
+ROW_GROUP = 1 << 17
+
+
+def part_path(out: str | Path, query: str) -> Path:
+    return Path(out) / "matches" / f"query_session={query}" / "part-0.parquet"
+
+
+def write_part(out: str | Path, query: str, table: pa.Table, metadata: dict[str, Any]) -> Path:
+    """One query session's matches (replacing an earlier run's), fsynced and renamed."""
+    path = part_path(out, query)
+    meta = {"schema": {"table": "matches", "version": SCHEMA_VERSION}, **metadata}
+    with PartWriter(path, table_schema("matches"), meta) as writer:
+        for batch in table.to_batches(max_chunksize=ROW_GROUP):
+            writer.write(pa.Table.from_batches([batch], schema=table.schema))
+    return path
+
+
+def iter_parts(
+    folder: str | Path, only: set[str] | None = None, columns: list[str] | None = None
+) -> Iterator[tuple[dict[str, Any], pa.Table]]:
+    """Each query session's (metadata, rows), one at a time (those in ``only`` when given;
+    ``columns`` only): readers stay bounded however many sessions there are."""
+    root = Path(folder) / "matches"
+    parts = sorted(p for p in root.glob("query_session=*/*.parquet")
+                   if not p.name.startswith((".", "_")))  # fmt: skip
+    if not parts:
+        raise SourceError(Path(folder), "no matches found (run cvtstream match first)")
+    for path in parts:
+        if only is not None and path.parent.name.removeprefix("query_session=") not in only:
+            continue
+        schema = table_schema("matches")
+        yield part_metadata(path), pq.read_table(path, schema=schema, columns=columns)
+
+
+def read_matches(folder: str | Path) -> pa.Table:
+    """Every query session's matches as one table (small runs; reports stream the parts)."""
+    return read_table(Path(folder) / "matches", table_schema("matches"))

@@ -1,0 +1,376 @@
+"""Matching sessions: which query sessions search which database rows, and the matches table.
+
+Three questions, one per mode:
+
+* ``each`` (cross-session): every query session against each database session on its own,
+  so every (database, query) pair has its own top-k; a session is never its own database.
+* ``all-others``: each query scan's top-k over every other database session together ("has
+  any other drive been here?"), without searching session pairs one by one.
+* ``loop``: each session against its own past, scans older than the exclusion window only.
+
+Every search is one FAISS call per query session and database range (loop closure: per block
+of queries whose windows differ by little, fetching enough candidates to drop what a query's
+window excludes, so the result is exactly the per-query one). The matches table is built
+with array operations from the search result.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Literal
+
+import numpy as np
+import numpy.typing as npt
+import pyarrow as pa
+from pydantic import Field, model_validator
+
+from cvtstream.config import Settings
+from cvtstream.errors import ConfigError
+from cvtstream.retrieval import knn
+from cvtstream.retrieval.fleet_index import FleetIndex
+from cvtstream.retrieval.ivfpq import IvfPqSettings
+from cvtstream.retrieval.yaw import match_yaw, spectra
+from cvtstream.store.schema import table_schema
+
+__all__ = [
+    "EXACT_LIMIT",
+    "MatchSettings",
+    "QueryTask",
+    "RecallSample",
+    "TaskResult",
+    "loop_limits",
+    "plan",
+    "resolve_method",
+    "run_task",
+    "sample_rows",
+]
+
+EXACT_LIMIT = 200_000  # rows one search may cover before ``auto`` takes the compressed index
+RECALL_SAMPLE = 1000  # queries whose approximate top-k is checked against exact search
+RECALL_TASKS = 10  # query sessions the sample is drawn from (exact search costs a pass each)
+LOOP_ROOM = 64  # loop closure: how much the windows of one block of queries may differ
+LOOP_BLOCK = 1024  # loop closure: queries per search at most
+
+Mode = Literal["cross", "all-others", "loop"]
+
+
+class MatchSettings(Settings):
+    """What to match against what, and how; ``queries`` and ``db`` take names or globs."""
+
+    what: ClassVar[str] = "match settings"
+
+    queries: list[str] = Field(min_length=1)
+    db: list[str] = Field(default_factory=list)
+    against: Literal["each", "all-others"] = "each"
+    loop: bool = False
+    top_k: int = Field(default=20, ge=1, le=1000)
+    method: Literal["auto", "exact", "ivfpq"] = "auto"
+    exclude_frames: int | None = Field(default=None, ge=0)
+    exclude_seconds: float | None = Field(default=None, ge=0)
+    radius: float = Field(default=15.0, gt=0)
+    yaw_top: int = Field(default=1, ge=0, le=1000, description="ranks given a yaw estimate")
+    exact_limit_gb: float = Field(default=2.0, gt=0, description="exact search's memory cap")
+    ivfpq: IvfPqSettings = IvfPqSettings()
+
+    @model_validator(mode="before")
+    @classmethod
+    def _window(cls, data: Any) -> Any:
+        """Loop closure excludes the last 100 scans unless a window is given."""
+        window = ("exclude_frames", "exclude_seconds")
+        if isinstance(data, dict) and data.get("loop") and all(data.get(k) is None for k in window):
+            data = {**data, "exclude_frames": 100}
+        return data
+
+    @model_validator(mode="after")
+    def _consistent(self) -> MatchSettings:
+        if self.loop and self.against == "all-others":
+            raise ValueError("loop closure searches a session's own past; it cannot be "
+                             "combined with against: all-others")  # fmt: skip
+        if not self.loop and self.against == "each" and not self.db:
+            raise ValueError("cross-session matching needs --db sessions (or --loop, or "
+                             "--against all-others)")  # fmt: skip
+        return self
+
+    @property
+    def mode(self) -> Mode:
+        return "loop" if self.loop else "all-others" if self.against == "all-others" else "cross"
+
+
+@dataclass(frozen=True)
+class QueryTask:
+    """One query session and its databases: searched one by one (cross), together
+    (all-others), or its own past (loop)."""
+
+    query: str
+    dbs: tuple[str, ...]
+
+
+def select(known: Sequence[str], patterns: Sequence[str], where: str) -> list[str]:
+    """The sessions named by ``patterns`` (names or globs), in the index's order."""
+    chosen: set[str] = set()
+    for pattern in patterns:
+        hits = [n for n in known if fnmatch.fnmatchcase(n, pattern)]
+        if not hits:
+            raise ConfigError(f"{where}: no session {pattern} (sessions: "
+                              f"{', '.join(known) or 'none'})")  # fmt: skip
+        chosen.update(hits)
+    return [n for n in known if n in chosen]
+
+
+def plan(fleet: FleetIndex, settings: MatchSettings) -> list[QueryTask]:
+    """The query sessions to search, each with its databases."""
+    where = str(fleet.index_dir)
+    queries = select(fleet.names, settings.queries, where)
+    if settings.loop:
+        return [QueryTask(q, (q,)) for q in queries]
+    dbs = select(fleet.names, settings.db, where) if settings.db else fleet.names
+    tasks = []
+    for q in queries:
+        others = tuple(d for d in dbs if d != q)
+        if not others:
+            raise ConfigError(f"query session {q} has no database session but itself (a "
+                              "session is never its own database; --loop matches it against "
+                              "its own past)")  # fmt: skip
+        tasks.append(QueryTask(q, others))
+    return tasks
+
+
+def _largest_search(fleet: FleetIndex, tasks: Sequence[QueryTask], mode: Mode) -> int:
+    """The most database rows any one search covers."""
+    sizes = [
+        sum(fleet.session(d).count for d in t.dbs) if mode == "all-others"
+        else max(fleet.session(d).count for d in t.dbs)
+        for t in tasks
+    ]  # fmt: skip
+    return max(sizes, default=0)
+
+
+def resolve_method(
+    fleet: FleetIndex, tasks: Sequence[QueryTask], settings: MatchSettings
+) -> Literal["exact", "ivfpq"]:
+    """``auto``: exact up to ``EXACT_LIMIT`` rows per search, the compressed index above.
+    ``exact`` is refused where it would hold more descriptors than ``exact_limit_gb``."""
+    rows = _largest_search(fleet, tasks, settings.mode)
+    if settings.method == "auto":
+        return "exact" if rows <= EXACT_LIMIT else "ivfpq"
+    if settings.method == "exact":
+        need = rows * fleet.dim * 4 / 2**30
+        if need > settings.exact_limit_gb:
+            raise ConfigError(
+                f"exact search over {rows:,} scans would hold {need:.1f} GiB of descriptors in "
+                f"memory, over the exact limit of {settings.exact_limit_gb:g} GiB: use --method "
+                "ivfpq (or auto), or raise --exact-limit-gb"
+            )
+    return settings.method
+
+
+def loop_limits(
+    stamp_ns: npt.NDArray[np.int64], frames: int | None, seconds: float | None
+) -> npt.NDArray[np.int64]:
+    """How many of a session's first scans each of its scans may match in loop closure: those
+    more than ``frames`` scans and/or ``seconds`` older (both when both are given)."""
+    i = np.arange(len(stamp_ns), dtype=np.int64)
+    n = i if frames is None else np.maximum(i - frames, 0)
+    if seconds is not None:
+        older = np.searchsorted(stamp_ns, stamp_ns - int(seconds * 1e9), side="left")
+        n = np.minimum(n, np.minimum(older, i))
+    return n.astype(np.int64)
+
+
+@dataclass
+class RecallSample:
+    """Approximate against exact search on sampled queries: top-k overlap and top-1 agreement."""
+
+    queries: int = 0
+    top1_same: int = 0
+    topk_found: int = 0
+    topk_total: int = 0
+
+    def add(self, approx: knn.Found, truth: knn.Found) -> None:
+        for got, want in zip(approx.ids, truth.ids, strict=True):
+            want_set = {int(x) for x in want if x >= 0}
+            if not want_set:
+                continue
+            self.queries += 1
+            self.top1_same += int(got[0] == want[0])
+            self.topk_found += len(want_set & {int(x) for x in got if x >= 0})
+            self.topk_total += len(want_set)
+
+    def merge(self, other: RecallSample) -> None:
+        self.queries += other.queries
+        self.top1_same += other.top1_same
+        self.topk_found += other.topk_found
+        self.topk_total += other.topk_total
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "recall_sample": self.queries,
+            "recall_at_1_vs_exact": self.top1_same / self.queries if self.queries else None,
+            "recall_vs_exact": self.topk_found / self.topk_total if self.topk_total else None,
+        }
+
+
+@dataclass
+class TaskResult:
+    """One query session's matches, and its part of the recall sample."""
+
+    task: QueryTask
+    table: pa.Table
+    method: str
+    recall: RecallSample = field(default_factory=RecallSample)
+
+
+def sample_rows(fleet: FleetIndex, tasks: Sequence[QueryTask]) -> dict[str, npt.NDArray[np.int64]]:
+    """Query rows (within their session) checked against exact search: up to
+    ``RECALL_SAMPLE`` rows, evenly over up to ``RECALL_TASKS`` query sessions evenly chosen."""
+    if not tasks:
+        return {}
+    picks = np.unique(np.linspace(0, len(tasks) - 1, min(len(tasks), RECALL_TASKS)).astype(int))
+    per = max(1, RECALL_SAMPLE // len(picks))
+    out = {}
+    for i in picks.tolist():
+        n = fleet.session(tasks[i].query).count
+        out[tasks[i].query] = np.unique(np.linspace(0, n - 1, min(n, per)).astype(np.int64))
+    return out
+
+
+def _search(
+    fleet: FleetIndex,
+    method: str,
+    index: Any,
+    settings: MatchSettings,
+    queries: npt.NDArray[np.float32],
+    ranges: Sequence[tuple[int, int]],
+    limit: npt.NDArray[np.int64] | None = None,
+) -> knn.Found:
+    if method == "exact":
+        return knn.exact(fleet, queries, settings.top_k, ranges, limit)
+    p = settings.ivfpq
+    return knn.compressed(fleet, index, queries, settings.top_k, ranges, nprobe=p.nprobe,
+                          candidates=p.candidates, limit=limit)  # fmt: skip
+
+
+def _loop_groups(
+    fleet: FleetIndex,
+    method: str,
+    index: Any,
+    settings: MatchSettings,
+    task: QueryTask,
+    queries: npt.NDArray[np.float32],
+) -> knn.Found:
+    """Loop closure: blocks of queries whose windows differ by at most ``LOOP_ROOM`` rows."""
+    q = fleet.session(task.query)
+    limits = loop_limits(np.asarray(fleet.rows["stamp_ns"][q.start : q.stop]),
+                         settings.exclude_frames, settings.exclude_seconds)  # fmt: skip
+    k = settings.top_k
+    out = knn.Found(np.full((q.count, k), np.inf, np.float32), np.full((q.count, k), -1, np.int64))
+    todo = np.flatnonzero(limits > 0)
+    while todo.size:
+        block = todo[:LOOP_BLOCK]
+        block = block[limits[block] - limits[block[0]] <= LOOP_ROOM]
+        top = q.start + int(limits[block].max())
+        found = _search(fleet, method, index, settings, queries[block], [(q.start, top)],
+                        limit=q.start + limits[block])  # fmt: skip
+        out.distance[block], out.ids[block] = found.distance, found.ids
+        todo = todo[len(block) :]
+    return out
+
+
+def _exact_of_sample(
+    fleet: FleetIndex,
+    settings: MatchSettings,
+    task: QueryTask,
+    queries: npt.NDArray[np.float32],
+    rows: npt.NDArray[np.int64],
+    ranges: Sequence[tuple[int, int]],
+) -> knn.Found:
+    """Exact search for the sampled query rows (one by one in loop closure: their windows
+    differ too much to share a search)."""
+    k = settings.top_k
+    if not settings.loop:
+        return knn.exact(fleet, queries[rows], k, ranges)
+    q = fleet.session(task.query)
+    limits = loop_limits(np.asarray(fleet.rows["stamp_ns"][q.start : q.stop]),
+                         settings.exclude_frames, settings.exclude_seconds)[rows]  # fmt: skip
+    each = [knn.exact(fleet, queries[r : r + 1], k, [(q.start, q.start + int(n))])
+            for r, n in zip(rows.tolist(), limits.tolist(), strict=True)]  # fmt: skip
+    return knn.Found(np.vstack([f.distance for f in each]), np.vstack([f.ids for f in each]))
+
+
+def run_task(
+    fleet: FleetIndex,
+    task: QueryTask,
+    settings: MatchSettings,
+    method: str,
+    index: Any = None,
+    sample: npt.NDArray[np.int64] | None = None,
+) -> TaskResult:
+    """Search one query session; ``sample`` rows are also searched exactly (recall)."""
+    q = fleet.session(task.query)
+    queries = np.ascontiguousarray(fleet.descriptors[q.start : q.stop])
+    recall = RecallSample()
+    groups: list[tuple[str, knn.Found]] = []
+    if settings.mode == "loop":
+        groups.append((task.query, _loop_groups(fleet, method, index, settings, task, queries)))
+        searches = [(task.query, [(q.start, q.stop)])]
+    elif settings.mode == "all-others":
+        ranges = fleet.ranges(task.dbs)
+        groups.append(("", _search(fleet, method, index, settings, queries, ranges)))
+        searches = [("", ranges)]
+    else:
+        searches = [(d, fleet.ranges([d])) for d in task.dbs]
+        for name, ranges in searches:
+            groups.append((name, _search(fleet, method, index, settings, queries, ranges)))
+    if method != "exact" and sample is not None and len(sample):
+        for (_, ranges), (_, found) in zip(searches, groups, strict=True):
+            truth = _exact_of_sample(fleet, settings, task, queries, sample, ranges)
+            recall.add(knn.Found(found.distance[sample], found.ids[sample]), truth)
+    query_spectra = None
+    if fleet.signatures is not None and settings.yaw_top:
+        query_spectra = spectra(fleet.signatures[q.start : q.stop])
+    table = pa.concat_tables(
+        [_table(fleet, task.query, found, settings, query_spectra) for _, found in groups]
+    )
+    fleet.release()
+    return TaskResult(task, table, method, recall)
+
+
+def _table(
+    fleet: FleetIndex,
+    query: str,
+    found: knn.Found,
+    settings: MatchSettings,
+    query_spectra: npt.NDArray[np.complex64] | None,
+) -> pa.Table:
+    """The matches table of one search: a row per (query scan, rank) found; the first
+    ``yaw_top`` ranks with their relative yaw (``query_spectra``: the query scans')."""
+    q = fleet.session(query)
+    qi, rank = np.nonzero(found.ids >= 0)  # row-major: query by query, rank by rank
+    ids = found.ids[qi, rank]
+    qrows = fleet.rows[q.start + qi]
+    drows = fleet.rows[ids]
+    gap = np.linalg.norm(drows["xyz"] - qrows["xyz"], axis=1)
+    known = np.isfinite(gap)
+    yaw = np.full(len(ids), np.nan, dtype=np.float32)
+    if query_spectra is not None and fleet.signatures is not None:
+        top = min(settings.yaw_top, found.ids.shape[1])
+        per = match_yaw(query_spectra, fleet.signatures, found.ids[:, :top])
+        wanted = rank < top
+        yaw[wanted] = per[qi[wanted], rank[wanted]]
+    names = pa.array(fleet.names, pa.string())
+    columns = {
+        "query_session": pa.array([query] * len(ids), pa.string()),
+        "query_seq": pa.array(qrows["seq"]),
+        "query_stamp_ns": pa.array(qrows["stamp_ns"]),
+        "db_session": names.take(pa.array(fleet.session_of(ids))),
+        "db_seq": pa.array(drows["seq"]),
+        "db_stamp_ns": pa.array(drows["stamp_ns"]),
+        "rank": pa.array(rank.astype(np.int32)),
+        "distance": pa.array(found.distance[qi, rank].astype(np.float32)),
+        "yaw_deg": pa.array(yaw, mask=np.isnan(yaw)),
+        "geo_distance_m": pa.array(gap, mask=~known),
+        "is_true": pa.array(gap <= settings.radius, mask=~known),
+    }
+    return pa.Table.from_pydict(columns, schema=table_schema("matches"))

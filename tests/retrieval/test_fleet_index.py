@@ -1,0 +1,106 @@
+"""The search index beside the table: it grows by appending, rebuilds when a session changes,
+cuts off what a killed update left, grows its compressed index without training again, and
+never races an index run."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cvtstream.retrieval import FleetIndex, IvfPqSettings, load_sessions, search
+from cvtstream.store.index_dir import IndexDir, IndexLockedError
+
+
+def _index_without(index: Path, tmp_path: Path, *held: str) -> tuple[Path, Path]:
+    dst = tmp_path / "idx"
+    shutil.copytree(index, dst, ignore=shutil.ignore_patterns("search", ".lock"))
+    away = tmp_path / "held"
+    away.mkdir()
+    for name in held:
+        shutil.move(dst / "descriptors" / f"session={name}", away / name)
+    return dst, away
+
+
+def _catalog(index: Path) -> dict[str, object]:
+    value: dict[str, object] = json.loads((index / "search" / "catalog.json").read_text())
+    return value
+
+
+def test_new_sessions_are_appended_and_rows_hold_the_table(
+    context_index: Path, tmp_path: Path
+) -> None:
+    index, away = _index_without(context_index, tmp_path, "02-lane")
+    first = FleetIndex.open(index)
+    assert first.names == ["00-base", "01-reverse"] and first.size == 60
+    shutil.move(away / "02-lane", index / "descriptors" / "session=02-lane")
+    grown = FleetIndex.open(index)
+    assert [(s.name, s.start, s.count) for s in grown.sessions] == [
+        ("00-base", 0, 30), ("01-reverse", 30, 30), ("02-lane", 60, 30)
+    ]  # fmt: skip
+    assert _catalog(index)["generation"] == 1  # appended, not rebuilt
+    for scans in load_sessions(index):
+        rows = grown.session(scans.session)
+        np.testing.assert_array_equal(grown.descriptors[rows.start : rows.stop], scans.descriptors)
+        np.testing.assert_array_equal(grown.rows["seq"][rows.start : rows.stop], scans.seq)
+        np.testing.assert_array_equal(grown.rows["xyz"][rows.start : rows.stop], scans.position)
+        assert grown.signatures is not None and scans.signatures is not None
+        np.testing.assert_array_equal(grown.signatures[rows.start : rows.stop], scans.signatures)
+    assert not grown.descriptors.flags.writeable  # memory-mapped, read-only
+
+
+def test_a_changed_session_makes_a_new_generation(context_index: Path, tmp_path: Path) -> None:
+    index, _ = _index_without(context_index, tmp_path)
+    FleetIndex.open(index)
+    part = next((index / "descriptors" / "session=01-reverse").glob("*.parquet"))
+    os.utime(part, ns=(1, 1))  # re-indexed, as far as the fingerprint can tell
+    rebuilt = FleetIndex.open(index)
+    catalog = _catalog(index)
+    assert catalog["generation"] == 2 and rebuilt.size == 90
+    files = sorted(p.name for p in (index / "search").iterdir())
+    assert files == ["catalog.json", "descriptors-2.f32", "rows-2.bin", "signatures-2.u8"]
+
+
+def test_what_a_killed_update_left_is_cut_off(context_index: Path, tmp_path: Path) -> None:
+    index, away = _index_without(context_index, tmp_path, "02-lane")
+    FleetIndex.open(index)
+    rows = index / "search" / "rows-1.bin"
+    with rows.open("ab") as f:
+        f.write(b"\xff" * 1000)  # an append that never reached the catalog
+    shutil.move(away / "02-lane", index / "descriptors" / "session=02-lane")
+    grown = FleetIndex.open(index)
+    assert rows.stat().st_size == 90 * 40
+    assert (grown.rows["seq"][60:] == np.arange(30)).all()
+
+
+def test_the_compressed_index_grows_without_training_again(
+    context_index: Path, tmp_path: Path
+) -> None:
+    index, away = _index_without(context_index, tmp_path, "02-lane")
+    first = FleetIndex.open(index)
+    assert first.ivfpq(IvfPqSettings()).ntotal == 60
+    trained = _catalog(index)["ivfpq"]
+    shutil.move(away / "02-lane", index / "descriptors" / "session=02-lane")
+    grown = FleetIndex.open(index)
+    entry = grown.catalog["ivfpq"]
+    assert entry["rows"] == 90 and entry["serial"] == trained["serial"] + 1
+    assert (entry["trained_utc"], entry["trained_rows"]) == (
+        trained["trained_utc"], trained["trained_rows"]
+    )  # fmt: skip
+    assert grown.ivfpq(IvfPqSettings()).ntotal == 90
+    assert sorted(p.name for p in (index / "search").glob("ivfpq-*")) == [entry["file"]]
+    found = search(index, queries=["02-lane"], db=["00-base"], k=3, method="ivfpq")
+    assert found["02-lane"].metadata["search"]["recall_vs_exact"] >= 0.8
+
+
+def test_an_update_waits_for_no_index_run(context_index: Path, tmp_path: Path) -> None:
+    index, _ = _index_without(context_index, tmp_path)
+    with IndexDir(index), pytest.raises(IndexLockedError, match="another run is writing"):
+        FleetIndex.open(index)
+    FleetIndex.open(index)  # once the run is over
+    with IndexDir(index):
+        assert FleetIndex.open(index).size == 90  # up to date: nothing to write, no lock needed

@@ -1,0 +1,208 @@
+"""Matching: batched FAISS search gives the per-query path's very matches, loop closure keeps
+its window, all-others is the merge of every database, globs and usage errors."""
+
+from __future__ import annotations
+
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pytest
+
+from benchmarks.per_query_search import per_query_search
+from cvtstream.errors import ConfigError
+from cvtstream.indexing.worker import IndexSpec
+from cvtstream.pipeline import index_logs
+from cvtstream.retrieval import load_sessions, read_matches, search, write_matches
+from tests.conftest import shared_path
+
+CONTEXT = IndexSpec(descriptor="scancontext")
+
+
+def _copy_index(index: Path, tmp_path: Path) -> Path:
+    dst = tmp_path / "idx"
+    shutil.copytree(index, dst, ignore=shutil.ignore_patterns("search", ".lock"))
+    return dst
+
+
+MATCH_KEYS = ["query_session", "query_seq", "db_session", "db_seq", "rank", "distance"]
+
+
+def _same_matches(batched: pa.Table, reference: pa.Table) -> None:
+    """The same rows in the same order, distances bit for bit."""
+    assert batched.num_rows == reference.num_rows > 0
+    for column in MATCH_KEYS:
+        assert batched.column(column).to_pylist() == reference.column(column).to_pylist(), column
+
+
+@pytest.mark.parametrize("model", ["scancontext", "cvtnet"])
+@pytest.mark.parametrize(
+    "case",
+    [
+        {"queries": ["01-reverse", "02-lane"], "db": ["00-base", "02-lane"], "k": 20},
+        {"queries": ["00-base", "02-lane"], "loop": True, "k": 5, "exclude_frames": 3},
+        {"queries": ["01-reverse"], "loop": True, "k": 4, "exclude_frames": None,
+         "exclude_seconds": 0.75},
+        {"queries": ["00-base"], "loop": True, "k": 3, "exclude_frames": 2,
+         "exclude_seconds": 1.0},
+    ],
+    ids=["cross", "loop-frames", "loop-seconds", "loop-both"],
+)  # fmt: skip
+def test_exact_search_gives_the_per_query_path_s_very_matches(
+    model: str, case: dict[str, object], context_index: Path, cvtnet_index: Path, tmp_path: Path
+) -> None:
+    index = _copy_index(context_index if model == "scancontext" else cvtnet_index, tmp_path)
+    reference = per_query_search(index, **case)  # type: ignore[arg-type]
+    batched = search(index, method="exact", yaw_top=int(case["k"]), **case)  # type: ignore[arg-type]
+    assert set(batched) == set(reference)
+    for name, table in reference.items():
+        _same_matches(batched[name].table, table)
+        yaw_new = np.array(batched[name].table.column("yaw_deg").to_pylist(), dtype=float)
+        yaw_old = np.array(table.column("yaw_deg").to_pylist(), dtype=float)
+        np.testing.assert_array_equal(yaw_new, yaw_old)  # float32 FFT, same column shift
+
+
+def test_all_others_is_the_merge_of_every_database_searched_alone(
+    cvtnet_index: Path, tmp_path: Path
+) -> None:
+    index = _copy_index(cvtnet_index, tmp_path)
+    k = 6
+    together = search(index, queries=["01-reverse"], against="all-others", k=k, method="exact")
+    alone = search(index, queries=["01-reverse"], db=["00-base", "02-lane"], k=k, method="exact")
+    rows = alone["01-reverse"].table.to_pylist()
+    merged = []
+    for seq in sorted({r["query_seq"] for r in rows}):
+        mine = sorted((r for r in rows if r["query_seq"] == seq),
+                      key=lambda r: (r["distance"], r["db_session"], r["db_seq"]))  # fmt: skip
+        merged += [(seq, r["db_session"], r["db_seq"], r["distance"]) for r in mine[:k]]
+    got = together["01-reverse"].table
+    assert set(got.column("db_session").to_pylist()) == {"00-base", "02-lane"}
+    ranked = list(
+        zip(
+            *(got.column(c).to_pylist() for c in ("query_seq", "db_session", "db_seq", "distance")),
+            strict=True,
+        )
+    )
+    assert sorted(ranked) == sorted(merged)
+    assert together["01-reverse"].metadata["mode"] == "all-others"
+
+
+def test_globs_name_sessions_and_a_session_is_never_its_own_database(
+    context_index: Path, tmp_path: Path
+) -> None:
+    index = _copy_index(context_index, tmp_path)
+    found = search(index, queries=["0*"], db=["0*"], k=2)
+    assert set(found) == {"00-base", "01-reverse", "02-lane"}
+    for name, m in found.items():
+        assert name not in m.table.column("db_session").to_pylist()
+        assert m.metadata["db_sessions"] == [s for s in found if s != name]
+    with pytest.raises(
+        ConfigError, match=r"no session x\* \(sessions: 00-base, 01-reverse, 02-lane\)"
+    ):
+        search(index, queries=["x*"], db=["00-base"])
+    with pytest.raises(ConfigError, match="has no database session but itself"):
+        search(index, queries=["00-base"], db=["00-base"])
+
+
+def test_exact_matches_are_the_brute_force_nearest(context_index: Path, tmp_path: Path) -> None:
+    index = _copy_index(context_index, tmp_path)
+    found = search(index, queries=["01-reverse"], db=["00-base"], k=5, method="exact")
+    table = found["01-reverse"].table
+    base, rev = load_sessions(index, ["00-base", "01-reverse"])
+    d2 = ((rev.descriptors[:, None, :] - base.descriptors[None]) ** 2).sum(axis=2)
+    expected = np.argsort(d2, axis=1, kind="stable")[:, :5]
+    got = table.column("db_seq").to_numpy().reshape(len(rev), 5)
+    np.testing.assert_array_equal(got, base.seq[expected])
+    np.testing.assert_allclose(
+        table.column("distance").to_numpy().reshape(len(rev), 5),
+        np.take_along_axis(d2, expected, axis=1),
+        rtol=1e-4,
+    )
+    assert table.column("rank").to_pylist()[:5] == [0, 1, 2, 3, 4]
+    geo = table.column("geo_distance_m").to_numpy()
+    assert np.isfinite(geo).all()
+    np.testing.assert_array_equal(table.column("is_true").to_numpy(), geo <= 15.0)
+    assert found["01-reverse"].metadata["search"]["recall_vs_exact"] is None
+
+
+def test_loop_closure_only_looks_at_scans_older_than_the_window(
+    context_index: Path, tmp_path: Path
+) -> None:
+    index = _copy_index(context_index, tmp_path)
+    found = search(index, queries=["00-base"], loop=True, k=3, exclude_frames=10)
+    table = found["00-base"].table
+    assert set(table.column("db_session").to_pylist()) == {"00-base"}
+    q = table.column("query_seq").to_numpy()
+    d = table.column("db_seq").to_numpy()
+    # As the KITTI protocol: query i searches frames 0 .. i - window - 1.
+    assert (d <= q - 11).all() and q.min() == 11
+    by_seconds = search(index, queries=["00-base"], loop=True, k=3, exclude_frames=None,
+                        exclude_seconds=2.0)["00-base"].table  # fmt: skip
+    qs = by_seconds.column("query_stamp_ns").to_numpy()
+    ds = by_seconds.column("db_stamp_ns").to_numpy()
+    assert (ds < qs - 2_000_000_000).all()
+
+
+@pytest.mark.parametrize("against", ["each", "all-others"])
+def test_the_compressed_index_reports_its_recall_against_exact(
+    context_index: Path, tmp_path: Path, against: str
+) -> None:
+    index = _copy_index(context_index, tmp_path)
+    found = search(index, queries=["02-lane"], db=["00-base", "01-reverse"], against=against,
+                   k=5, method="ivfpq")  # fmt: skip
+    meta = found["02-lane"].metadata["search"]
+    assert meta["method"] == "ivfpq" and meta["factory"].startswith("IVF")
+    assert 0.8 <= meta["recall_vs_exact"] <= 1.0 and 0.8 <= meta["recall_at_1_vs_exact"] <= 1.0
+    assert meta["recall_sample"] == 30 * (2 if against == "each" else 1)  # per database searched
+
+
+def test_matches_round_trip_through_parquet(context_index: Path, tmp_path: Path) -> None:
+    index = _copy_index(context_index, tmp_path)
+    found = search(index, queries=["01-reverse", "02-lane"], db=["00-base"], k=4, yaw_top=2)
+    write_matches(tmp_path / "m", found, {"index": {"path": str(index)}})
+    table = read_matches(tmp_path / "m")
+    assert table.num_rows == 2 * 30 * 4
+    assert sorted(set(table.column("query_session").to_pylist())) == ["01-reverse", "02-lane"]
+    ranks = np.array(table.column("rank").to_pylist())
+    yaw = table.column("yaw_deg").to_pylist()
+    assert all(y is not None for y, r in zip(yaw, ranks, strict=True) if r < 2)  # yaw_top ranks
+    assert all(y is None for y, r in zip(yaw, ranks, strict=True) if r >= 2)
+
+
+def test_usage_errors_are_config_errors(context_index: Path, tmp_path: Path) -> None:
+    index = _copy_index(context_index, tmp_path)
+    with pytest.raises(ConfigError, match="needs --db"):
+        search(index, queries=["00-base"])
+    with pytest.raises(ConfigError, match="no session nope"):
+        search(index, queries=["nope"], db=["00-base"])
+    with pytest.raises(ConfigError, match="top_k"):
+        search(index, queries=["00-base"], db=["02-lane"], k=0)
+    with pytest.raises(ConfigError, match="cannot be combined"):
+        search(index, queries=["00-base"], loop=True, against="all-others")
+    with pytest.raises(ConfigError, match=r"would hold 0\.0 GiB .* over the exact limit"):
+        from cvtstream.retrieval import MatchSettings, prepare
+
+        prepare(index, MatchSettings(queries=["00-base"], against="all-others",
+                                     method="exact", exact_limit_gb=1e-6))  # fmt: skip
+
+
+def test_kitti_frame_4501_finds_frame_52_and_the_08_reverse_pair_matches(tmp_path: Path) -> None:
+    real = shared_path("data", "real")
+    out = tmp_path / "kitti"
+    names = ["kitti00_sessionA_first_pass", "kitti00_sessionB_revisit", "kitti08_sessionA",
+             "kitti08_sessionB_reverse_revisit"]  # fmt: skip
+    logs = [real / f"{n}.mcap" for n in names]
+    assert index_logs(logs, out, CONTEXT).exit_code == 0
+    found = search(out, queries=["kitti00_sessionB_revisit"], db=["kitti00_sessionA_first_pass"],
+                   k=1)["kitti00_sessionB_revisit"].table.to_pylist()  # fmt: skip
+    (top,) = found
+    assert top["db_seq"] == 3  # session A's fourth scan is KITTI 00 frame 52
+    assert top["is_true"] and top["geo_distance_m"] == pytest.approx(3.0, abs=0.2)
+    pair = search(out, queries=["kitti08_sessionB_reverse_revisit"], db=["kitti08_sessionA"],
+                  k=1)["kitti08_sessionB_reverse_revisit"].table  # fmt: skip
+    top1 = pair.filter(pc.equal(pair.column("rank"), 0))
+    assert top1.num_rows >= 1 and all(top1.column("is_true").to_pylist())
+    assert math.isfinite(top1.column("distance").to_pylist()[0])
