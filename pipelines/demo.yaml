@@ -37,8 +37,8 @@ index:
 
 match:                     # every session against every other, with each model
   out: demo-output/matches
-  db: [00-base, 01-reverse, 02-lane]
-  queries: [00-base, 01-reverse, 02-lane]
+  db: ["*"]                # names or globs; a session is never its own database
+  queries: ["*"]
   top_k: 25
 
 report:                    # demo-output/report/report.md: the models side by side

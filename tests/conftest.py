@@ -185,3 +185,32 @@ def cvtnet_index(tmp_path_factory: pytest.TempPathFactory, small_fleet: Path) ->
     spec = IndexSpec(descriptor="cvtnet", preset="vlp16", precision="fp32", batch_size=8)
     assert index_logs([small_fleet], out, spec).exit_code == 0
     return out
+
+
+@pytest.fixture(scope="session")
+def wide_index(tmp_path_factory: pytest.TempPathFactory, context_index: Path) -> Path:
+    """40 sessions cloned from the small fleet's Scan Context index, descriptors jittered: a
+    fleet wide enough to kill a match run part-way and to report 1,560 pairs."""
+    import pyarrow as pa
+
+    from cvtstream.store.descriptors import read_session
+    from cvtstream.store.index_dir import IndexDir
+    from cvtstream.store.parquet import PartWriter, part_metadata
+
+    out = tmp_path_factory.mktemp("wide") / "idx"
+    parts = IndexDir(context_index).sessions()
+    tables = [read_session(p) for p in parts.values()]
+    meta = part_metadata(next(iter(parts.values()))[0])
+    rng = np.random.default_rng(0)
+    for i in range(40):
+        t = tables[i % 3]
+        flat = t.column("descriptor").combine_chunks().flatten().to_numpy()
+        size = t.schema.field("descriptor").type.list_size
+        noisy = pa.array((flat + rng.normal(0, 0.01, flat.shape)).astype(np.float32))
+        t = t.set_column(t.schema.get_field_index("descriptor"), "descriptor",
+                         pa.FixedSizeListArray.from_arrays(noisy, size))  # fmt: skip
+        t = t.set_column(t.schema.get_field_index("session"), "session",
+                         pa.array([f"s{i:02d}"] * len(t)))  # fmt: skip
+        with PartWriter(IndexDir(out).part_path(f"s{i:02d}", "u"), t.schema, meta) as w:
+            w.write(t)
+    return out

@@ -228,6 +228,23 @@ def test_shipped_pipelines_validate(tmp_path: Path) -> None:
             r"report\.protocol: Input should be 'nclt', 'oxford' or 'kitti'",
         ),
         (
+            "index: {sources: [x], out: y}\nmatch: {out: m, queries: ['*'], method: hnsw}",
+            r"match\.method: Input should be 'auto', 'exact' or 'ivfpq'",
+        ),
+        (
+            "index: {sources: [x], out: y}\n"
+            "match: {out: m, queries: ['*'], against: all-others, loop: true}",
+            r"match: loop closure searches a session's own past; it cannot be combined",
+        ),
+        (
+            "index: {sources: [x], out: y}\nmatch: {out: m, queries: [a]}",
+            r"match: cross-session matching needs --db sessions",
+        ),
+        (
+            "index: {sources: [x], out: y}\nreport: {out: r}",
+            r"report: a report judges matches; add a match stage",
+        ),
+        (
             "synth: {out: f, sessions: 2}\nindex: {sources: [x], out: y}\nsynth: {out: g}",
             "not valid YAML",
         ),  # a repeated section is an error, not a silent override

@@ -1,6 +1,7 @@
-"""Engines move units of indexing work through workers: ``local`` (this machine's processes)
-and ``ray`` (a Ray cluster). Both run :func:`cvtstream.indexing.worker.embed_unit` and hand
-each unit's rows back to one writer, so both produce the same table."""
+"""Engines move work through workers: ``local`` (this machine's processes) and ``ray`` (a Ray
+cluster). Indexing units run :func:`cvtstream.indexing.worker.embed_unit`, matching runs
+:func:`cvtstream.retrieval.run_task` per query session; both hand each result back to one
+writer, so every engine produces the same tables."""
 
 from cvtstream.engine.local import run_local
 

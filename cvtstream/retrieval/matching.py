@@ -29,7 +29,7 @@ from pydantic import Field, model_validator
 from cvtstream.config import Settings
 from cvtstream.errors import ConfigError
 from cvtstream.retrieval import knn
-from cvtstream.retrieval.fleet_index import FleetIndex
+from cvtstream.retrieval.fleet_index import FleetIndex, SessionRange
 from cvtstream.retrieval.ivfpq import IvfPqSettings
 from cvtstream.retrieval.yaw import match_yaw, spectra
 from cvtstream.store.schema import table_schema
@@ -70,7 +70,9 @@ class MatchSettings(Settings):
     exclude_frames: int | None = Field(default=None, ge=0)
     exclude_seconds: float | None = Field(default=None, ge=0)
     radius: float = Field(default=15.0, gt=0)
-    yaw_top: int = Field(default=1, ge=0, le=1000, description="ranks given a yaw estimate")
+    yaw_top: int = Field(
+        default=1, ge=0, le=1000, description="each query's best matches given a yaw estimate"
+    )
     exact_limit_gb: float = Field(default=2.0, gt=0, description="exact search's memory cap")
     ivfpq: IvfPqSettings = IvfPqSettings()
 
@@ -327,49 +329,70 @@ def run_task(
         for (_, ranges), (_, found) in zip(searches, groups, strict=True):
             truth = _exact_of_sample(fleet, settings, task, queries, sample, ranges)
             recall.add(knn.Found(found.distance[sample], found.ids[sample]), truth)
-    query_spectra = None
-    if fleet.signatures is not None and settings.yaw_top:
-        query_spectra = spectra(fleet.signatures[q.start : q.stop])
-    table = pa.concat_tables(
-        [_table(fleet, task.query, found, settings, query_spectra) for _, found in groups]
-    )
+    distance = np.stack([found.distance for _, found in groups])  # [searches, Q, k]
+    ids = np.stack([found.ids for _, found in groups])
+    table = _table(fleet, task.query, distance, ids, _yaw(fleet, q, ids, distance, settings),
+                   settings)  # fmt: skip
     fleet.release()
     return TaskResult(task, table, method, recall)
+
+
+def _yaw(
+    fleet: FleetIndex,
+    q: SessionRange,
+    ids: npt.NDArray[np.int64],
+    distance: npt.NDArray[np.float32],
+    settings: MatchSettings,
+) -> npt.NDArray[np.float32]:
+    """[searches, Q, k] relative yaw of each query's ``yaw_top`` nearest matches over all its
+    searches (NaN elsewhere): its best matches get one, wherever they were found."""
+    yaw = np.full(ids.shape, np.nan, dtype=np.float32)
+    if fleet.signatures is None or not settings.yaw_top:
+        return yaw
+    searches, queries, k = ids.shape
+    flat_ids = ids.transpose(1, 0, 2).reshape(queries, searches * k)  # by search, then rank
+    flat_d = distance.transpose(1, 0, 2).reshape(queries, searches * k)
+    best = np.argsort(flat_d, axis=1, kind="stable")[:, : settings.yaw_top]
+    chosen = np.take_along_axis(flat_ids, best, axis=1)
+    found = match_yaw(spectra(fleet.signatures[q.start : q.stop]), fleet.signatures, chosen)
+    rows = np.broadcast_to(np.arange(queries)[:, None], best.shape)
+    search, rank = np.divmod(best, k)
+    keep = chosen >= 0
+    yaw[search[keep], rows[keep], rank[keep]] = found[keep]
+    return yaw
 
 
 def _table(
     fleet: FleetIndex,
     query: str,
-    found: knn.Found,
+    distance: npt.NDArray[np.float32],
+    ids: npt.NDArray[np.int64],
+    yaw: npt.NDArray[np.float32],
     settings: MatchSettings,
-    query_spectra: npt.NDArray[np.complex64] | None,
 ) -> pa.Table:
-    """The matches table of one search: a row per (query scan, rank) found; the first
-    ``yaw_top`` ranks with their relative yaw (``query_spectra``: the query scans')."""
+    """The matches table of a query session's searches [searches, Q, k]: a row per (search,
+    query scan, rank) found, in that order."""
     q = fleet.session(query)
-    qi, rank = np.nonzero(found.ids >= 0)  # row-major: query by query, rank by rank
-    ids = found.ids[qi, rank]
-    qrows = fleet.rows[q.start + qi]
-    drows = fleet.rows[ids]
-    gap = np.linalg.norm(drows["xyz"] - qrows["xyz"], axis=1)
+    valid = ids >= 0
+    g, qi, rank = np.nonzero(valid)
+    found = ids[valid]
+    mine = np.asarray(fleet.rows[q.start : q.stop])  # the query session's rows, then each match's
+    theirs = fleet.rows[found]
+    diff = theirs["xyz"] - mine["xyz"][qi]
+    gap = np.sqrt(np.einsum("ij,ij->i", diff, diff))
     known = np.isfinite(gap)
-    yaw = np.full(len(ids), np.nan, dtype=np.float32)
-    if query_spectra is not None and fleet.signatures is not None:
-        top = min(settings.yaw_top, found.ids.shape[1])
-        per = match_yaw(query_spectra, fleet.signatures, found.ids[:, :top])
-        wanted = rank < top
-        yaw[wanted] = per[qi[wanted], rank[wanted]]
+    yaws = yaw[valid]
     names = pa.array(fleet.names, pa.string())
     columns = {
-        "query_session": pa.array([query] * len(ids), pa.string()),
-        "query_seq": pa.array(qrows["seq"]),
-        "query_stamp_ns": pa.array(qrows["stamp_ns"]),
-        "db_session": names.take(pa.array(fleet.session_of(ids))),
-        "db_seq": pa.array(drows["seq"]),
-        "db_stamp_ns": pa.array(drows["stamp_ns"]),
+        "query_session": pa.array([query] * len(found), pa.string()),
+        "query_seq": pa.array(mine["seq"][qi]),
+        "query_stamp_ns": pa.array(mine["stamp_ns"][qi]),
+        "db_session": names.take(pa.array(fleet.session_of(found))),
+        "db_seq": pa.array(theirs["seq"]),
+        "db_stamp_ns": pa.array(theirs["stamp_ns"]),
         "rank": pa.array(rank.astype(np.int32)),
-        "distance": pa.array(found.distance[qi, rank].astype(np.float32)),
-        "yaw_deg": pa.array(yaw, mask=np.isnan(yaw)),
+        "distance": pa.array(distance[valid].astype(np.float32, copy=False)),
+        "yaw_deg": pa.array(yaws, mask=np.isnan(yaws)),
         "geo_distance_m": pa.array(gap, mask=~known),
         "is_true": pa.array(gap <= settings.radius, mask=~known),
     }

@@ -1,6 +1,8 @@
 """The Parquet store: table schemas (loaded from ``schemas/``), crash-safe part files, the
-index folder's identity, lock and manifest of finished work."""
+index folder's identity, lock and manifest of finished work, and the descriptor table read
+back one session at a time."""
 
+from cvtstream.store.descriptors import SessionRows, read_session, session_rows
 from cvtstream.store.index_dir import IndexDir, IndexLockedError
 from cvtstream.store.parquet import PartWriter, read_table
 from cvtstream.store.schema import SCHEMA_VERSION, table_schema
@@ -10,6 +12,9 @@ __all__ = [
     "IndexDir",
     "IndexLockedError",
     "PartWriter",
+    "SessionRows",
+    "read_session",
     "read_table",
+    "session_rows",
     "table_schema",
 ]

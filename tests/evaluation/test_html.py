@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 from pathlib import Path
@@ -73,3 +74,22 @@ def test_the_report_renders_in_headless_chromium(report_html: Path, tmp_path: Pa
         done and width > 100 and shown > 100 for done, width, shown in images
     )
     assert shot.stat().st_size > 20_000  # a real page, not a blank one
+
+
+def test_a_report_over_many_pairs_stays_small_and_plots_the_worst_and_best(
+    wide_index: Path, tmp_path: Path
+) -> None:
+    from cvtstream.pipeline import MatchStage, match_index
+
+    match_index(wide_index, MatchStage(out=tmp_path / "m", queries=["*"], db=["*"], top_k=3))
+    report = build_report(wide_index, tmp_path / "m")
+    assert len(report["pairs"]) == 40 * 39 and len(report["sessions"]) == 40
+    assert len(report["_plots"]) == 4  # the two worst and the two best pairs
+    write_report(report, tmp_path / "r", "wide")
+    text = (tmp_path / "r" / "report.html").read_text()
+    assert len(text) < 2_000_000
+    assert "the worst and best of 1560 pairs are listed; report.json holds every one" in text
+    assert text.count("data:image/png;base64,") == 1 + 1 + 1 + 1 + 2 * 4  # recall, PR,
+    # matrix, pooled histogram, a map and a histogram for each plotted pair
+    numbers = json.loads((tmp_path / "r" / "report.json").read_text())
+    assert len(numbers["pairs"]) == 1560 and all(p["pr"]["f1_max"] >= 0 for p in numbers["pairs"])

@@ -12,7 +12,6 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
-import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
@@ -22,7 +21,7 @@ from cvtstream.pipeline import EngineSettings, MatchStage, index_logs, match_ind
 from cvtstream.retrieval import read_matches
 from cvtstream.store.descriptors import read_session
 from cvtstream.store.index_dir import IndexDir
-from cvtstream.store.parquet import PartWriter, part_metadata
+from cvtstream.store.parquet import part_metadata
 
 CLI = [sys.executable, "-m", "cvtstream"]
 ORDER = [("query_session", "ascending"), ("db_session", "ascending"),
@@ -57,28 +56,6 @@ def test_a_rerun_skips_finished_sessions_and_other_settings_redo_them(
     meta = part_metadata(tmp_path / "m" / "matches" / "query_session=02-lane" / "part-0.parquet")
     assert meta["index"]["identity"]["descriptor"]["model"] == "scancontext"
     assert meta["db_sessions"] == ["00-base", "01-reverse"] and meta["mode"] == "cross"
-
-
-@pytest.fixture(scope="module")
-def wide_index(tmp_path_factory: pytest.TempPathFactory, context_index: Path) -> Path:
-    """40 sessions cloned from the small fleet's (descriptors jittered): slow enough to kill."""
-    out = tmp_path_factory.mktemp("wide") / "idx"
-    parts = IndexDir(context_index).sessions()
-    tables = [read_session(p) for p in parts.values()]
-    meta = part_metadata(next(iter(parts.values()))[0])
-    rng = np.random.default_rng(0)
-    for i in range(40):
-        t = tables[i % 3]
-        flat = t.column("descriptor").combine_chunks().flatten().to_numpy()
-        size = t.schema.field("descriptor").type.list_size
-        noisy = pa.array((flat + rng.normal(0, 0.01, flat.shape)).astype(np.float32))
-        t = t.set_column(t.schema.get_field_index("descriptor"), "descriptor",
-                         pa.FixedSizeListArray.from_arrays(noisy, size))  # fmt: skip
-        t = t.set_column(t.schema.get_field_index("session"), "session",
-                         pa.array([f"s{i:02d}"] * len(t)))  # fmt: skip
-        with PartWriter(IndexDir(out).part_path(f"s{i:02d}", "u"), t.schema, meta) as w:
-            w.write(t)
-    return out
 
 
 def _parts(out: Path) -> list[Path]:

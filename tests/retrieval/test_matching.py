@@ -56,7 +56,7 @@ def test_exact_search_gives_the_per_query_path_s_very_matches(
 ) -> None:
     index = _copy_index(context_index if model == "scancontext" else cvtnet_index, tmp_path)
     reference = per_query_search(index, **case)  # type: ignore[arg-type]
-    batched = search(index, method="exact", yaw_top=int(case["k"]), **case)  # type: ignore[arg-type]
+    batched = search(index, method="exact", yaw_top=1000, **case)  # type: ignore[arg-type]
     assert set(batched) == set(reference)
     for name, table in reference.items():
         _same_matches(batched[name].table, table)
