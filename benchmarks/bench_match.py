@@ -44,6 +44,7 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 SCANS = 1000
+ALL = 1000  # yaw_top that gives every match of one-vs-rest a yaw, as the per-query loop did
 POSITION_SIGMA_M = 0.5
 SEED = 5
 MB = 2**20
@@ -213,7 +214,7 @@ def child(stage: str, fleet: Path, work: Path, extra: dict[str, Any]) -> dict[st
             table = search(fleet, queries=[query], db=dbs, k=20, method="exact",
                            yaw_top=int(extra["yaw_top"]))[query].table  # fmt: skip
         out["seconds_search"] = time.perf_counter() - start
-        pq.write_table(table, work / f"{stage}-{extra.get('yaw_top', 20)}.parquet")
+        pq.write_table(table, work / f"{stage}-{extra.get('yaw_top', 'all')}.parquet")
     elif stage == "grid":
         out.update(_grid(fleet, extra))
     out.update(wall_s=time.perf_counter() - start, cpu_s=time.process_time() - cpu,
@@ -277,13 +278,14 @@ def measure(stage: str, fleet: Path, work: Path, **extra: Any) -> dict[str, Any]
 
 
 def _same(work: Path, yaw_top: int) -> bool:
+    """The very matches of the per-query loop (and, with every match given a yaw, its yaws)."""
     import pyarrow.parquet as pq
 
-    old = pq.read_table(work / "one-old-20.parquet")
+    old = pq.read_table(work / "one-old-all.parquet")
     new = pq.read_table(work / f"one-new-{yaw_top}.parquet")
     keys = ["query_seq", "db_session", "db_seq", "rank", "distance"]
     same = all(old.column(k).to_pylist() == new.column(k).to_pylist() for k in keys)
-    if yaw_top >= 20:
+    if yaw_top == ALL:
         same &= old.column("yaw_deg").to_pylist() == new.column("yaw_deg").to_pylist()
     return same
 
@@ -297,14 +299,17 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     source = ensure_source(out)
+    path = out / "match_results.json"
+    earlier = json.loads(path.read_text()) if path.exists() and args.keep else {}
     results: dict[str, Any] = {"machine": machine("faiss-cpu", "numpy", "pyarrow", "scipy"),
-                               "fleets": {}}  # fmt: skip
+                               "fleets": earlier.get("fleets", {})}  # fmt: skip
     for sessions in args.sessions:
         clock = time.perf_counter()
         fleet = ensure_fleet(out, source, sessions)
         work = out / f"work-{sessions}"
         work.mkdir(exist_ok=True)
-        r: dict[str, Any] = {"generate_s": time.perf_counter() - clock,
+        r: dict[str, Any] = {"machine": machine("faiss-cpu"),
+                             "generate_s": time.perf_counter() - clock,
                              "params": json.loads((fleet / "fleet.json").read_text())}  # fmt: skip
         print(f"fleet of {sessions} sessions ready", flush=True)
         r["open"] = measure("open", fleet, work)
@@ -319,18 +324,17 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             r["report-pairs"] = measure("report", fleet, work, of="pairs")
         if sessions <= args.one_up_to:
             against = min(39, sessions - 1)
-            runs: dict[str, list[dict[str, Any]]] = {"old": [], "new-1": [], "new-20": []}
-            for _ in range(args.repeat):
+            tops = (0, 1, ALL)
+            runs: dict[str, list[dict[str, Any]]] = {"old": [], **{f"new-{t}": [] for t in tops}}
+            for _ in range(args.repeat):  # interleaved: old, new, new, new, old, ...
                 runs["old"].append(measure("one-old", fleet, work, against=against))
-                for top in (1, 20):
+                for top in tops:
                     runs[f"new-{top}"].append(measure("one-new", fleet, work, against=against,
                                                       yaw_top=top))  # fmt: skip
             med = {k: statistics.median(x["seconds_search"] for x in v) for k, v in runs.items()}
             r["one-vs-rest"] = {"against": against, "runs": runs, "median_s": med,
-                                "speedup_yaw_top_1": med["old"] / med["new-1"],
-                                "speedup_yaw_top_20": med["old"] / med["new-20"],
-                                "identical_yaw_top_1": _same(work, 1),
-                                "identical_yaw_top_20": _same(work, 20)}  # fmt: skip
+                                "speedup": {str(t): med["old"] / med[f"new-{t}"] for t in tops},
+                                "identical": {str(t): _same(work, t) for t in tops}}  # fmt: skip
         results["fleets"][str(sessions)] = r
         (out / "match_results.json").write_text(json.dumps(results, indent=1))
     return results
@@ -367,14 +371,14 @@ def markdown(results: dict[str, Any]) -> str:
             )
         one = r.get("one-vs-rest")
         if one:
-            med = one["median_s"]
-            lines.append(
-                f"| {size} | one session vs {one['against']}, exact | per-query "
-                f"{med['old']:.2f} / batched {med['new-1']:.3f} (yaw top-1), "
-                f"{med['new-20']:.3f} (yaw top-20) | | {one['speedup_yaw_top_1']:.0f}x / "
-                f"{one['speedup_yaw_top_20']:.0f}x faster; identical matches: "
-                f"{one['identical_yaw_top_1']} / {one['identical_yaw_top_20']} |"
-            )
+            med, up, same = one["median_s"], one["speedup"], one["identical"]
+            for top, what in (("0", "no yaw"), ("1", "yaw for each query's best match"),
+                              (str(ALL), "a yaw for every match, as the loop")):  # fmt: skip
+                lines.append(
+                    f"| {size} | one session vs {one['against']}, exact, {what} | per-query "
+                    f"{med['old']:.2f}, batched {med['new-' + top]:.3f} | | "
+                    f"{up[top]:.0f}x faster; identical matches: {same[top]} |"
+                )
     for sessions, r in results["fleets"].items():
         if "grid" in r:
             g = r["grid"]
@@ -397,6 +401,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--pairs-up-to", type=int, default=40)
     parser.add_argument("--one-up-to", type=int, default=40)
     parser.add_argument("--ivfpq-everywhere", action="store_true")
+    parser.add_argument("--keep", action="store_true", help="keep other fleets' results")
     parser.add_argument("--nprobe", type=int, nargs="+", default=[8, 16, 32])
     parser.add_argument("--candidates", type=int, nargs="+", default=[100, 200, 400, 800])
     parser.add_argument("--child")

@@ -374,7 +374,7 @@ def _table(
     query scan, rank) found, in that order."""
     q = fleet.session(query)
     valid = ids >= 0
-    g, qi, rank = np.nonzero(valid)
+    _, qi, rank = np.nonzero(valid)
     found = ids[valid]
     mine = np.asarray(fleet.rows[q.start : q.stop])  # the query session's rows, then each match's
     theirs = fleet.rows[found]
