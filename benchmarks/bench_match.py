@@ -295,6 +295,7 @@ def _same(work: Path, yaw_top: int) -> bool:
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     from benchmarks.common import machine
+    from cvtstream.retrieval import EXACT_LIMIT
 
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
@@ -313,10 +314,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                              "params": json.loads((fleet / "fleet.json").read_text())}  # fmt: skip
         print(f"fleet of {sessions} sessions ready", flush=True)
         r["open"] = measure("open", fleet, work)
-        if sessions * SCANS > 100_000 or args.ivfpq_everywhere:
+        if sessions * SCANS >= 100_000 or args.ivfpq_everywhere:
             r["ivfpq"] = measure("ivfpq", fleet, work)
             r["grid"] = measure("grid", fleet, work, nprobe=args.nprobe,
                                 candidates=args.candidates)  # fmt: skip
+        if sessions <= args.exact_up_to and sessions * SCANS > EXACT_LIMIT:
+            r["all-others-exact"] = measure("all-others", fleet, work, method="exact")
         r["all-others"] = measure("all-others", fleet, work)
         r["report-all-others"] = measure("report", fleet, work, of="all-others")
         if sessions <= args.pairs_up_to:
@@ -349,12 +352,14 @@ def markdown(results: dict[str, Any]) -> str:
              "|---|---|---|---|---|"]  # fmt: skip
     for sessions, r in results["fleets"].items():
         size = f"{int(sessions)} x {SCANS}"
-        for stage in ("open", "ivfpq", "all-others", "report-all-others", "pairs", "report-pairs"):
+        stages = ("open", "ivfpq", "all-others-exact", "all-others", "report-all-others",
+                  "pairs", "report-pairs")  # fmt: skip
+        for stage in stages:
             if stage not in r:
                 continue
             x = r[stage]
             note = ""
-            if stage in ("all-others", "pairs"):
+            if stage in ("all-others", "all-others-exact", "pairs"):
                 note = f"{x['method']}, {x['rows']:,} matches"
                 if x["recall"].get("recall_sample"):
                     note += (f", Recall@1 vs exact {x['recall']['recall_at_1_vs_exact']:.3f}, "
@@ -365,7 +370,11 @@ def markdown(results: dict[str, Any]) -> str:
                         f"{x['json_mb']:.1f} MB, AR@1 {100 * (x['ar1'] or 0):.1f} %, "
                         f"F1max {x['f1max']:.3f}")  # fmt: skip
             elif stage == "ivfpq":
-                note = x["entry"]["factory"]
+                e = x["entry"]
+                note = (
+                    f"{e['factory']}: trained on {e['trained_rows']:,} rows in "
+                    f"{e['train_seconds']} s, {e['rows']:,} added in {e['add_seconds']} s"
+                )
             lines.append(
                 f"| {size} | {stage} | {x['wall_s']:.1f} | {x['peak_rss_mb']:.0f} | {note} |"
             )
@@ -402,6 +411,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--one-up-to", type=int, default=40)
     parser.add_argument("--ivfpq-everywhere", action="store_true")
     parser.add_argument("--keep", action="store_true", help="keep other fleets' results")
+    parser.add_argument("--exact-up-to", type=int, default=100, help="exact all-others too")
     parser.add_argument("--nprobe", type=int, nargs="+", default=[8, 16, 32])
     parser.add_argument("--candidates", type=int, nargs="+", default=[100, 200, 400, 800])
     parser.add_argument("--child")

@@ -551,7 +551,7 @@ def match(
     exact_limit_gb: Annotated[
         float, typer.Option(help="Refuse exact search holding more descriptors than this.")
     ] = 2.0,
-    nprobe: Annotated[int, typer.Option(help="ivfpq: cells visited per query.")] = 16,
+    nprobe: Annotated[int, typer.Option(help="ivfpq: cells visited per query.")] = 8,
     candidates: Annotated[int, typer.Option(help="ivfpq: codes re-ranked exactly.")] = 400,
     engine: Annotated[Engine, typer.Option(help="local | ray")] = Engine.local,
     workers: Annotated[int | None, typer.Option(help="Ray actors (default: one a node).")] = None,

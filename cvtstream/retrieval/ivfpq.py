@@ -13,6 +13,7 @@ measured choice of benchmarks/README.md ("Search index parameters").
 from __future__ import annotations
 
 import math
+import time
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
@@ -47,7 +48,7 @@ class IvfPqSettings(Settings):
         description="code bytes per scan (divides the descriptor size); "
         f"default: its largest divisor up to {DEFAULT_BYTES}",
     )
-    nprobe: int = Field(default=16, ge=1, description="cells visited per query")
+    nprobe: int = Field(default=8, ge=1, description="cells visited per query")
     candidates: int = Field(default=400, ge=1, description="codes re-ranked exactly per query")
     train_rows: int = Field(default=65536, ge=256, description="rows sampled for training")
 
@@ -97,7 +98,7 @@ def _write(index: Any, path: Path) -> None:
 def _add(index: Any, fleet: FleetIndex, start: int) -> None:
     for lo in range(start, fleet.size, ADD_BLOCK):
         index.add(np.ascontiguousarray(fleet.descriptors[lo : min(lo + ADD_BLOCK, fleet.size)]))
-    fleet.release()
+        fleet.release()  # one block of the rows resident at a time
 
 
 def build(fleet: FleetIndex, settings: IvfPqSettings, serial: int) -> dict[str, Any]:
@@ -109,8 +110,12 @@ def build(fleet: FleetIndex, settings: IvfPqSettings, serial: int) -> dict[str, 
     for clustering in (index.cp, index.pq.cp):  # small fleets train on what they have, quietly
         clustering.min_points_per_centroid = 1
     sample = np.unique(np.linspace(0, fleet.size - 1, min(fleet.size, settings.train_rows)))
+    clock = time.perf_counter()
     index.train(np.ascontiguousarray(fleet.descriptors[sample.astype(np.int64)]))
+    fleet.release()
+    trained = time.perf_counter()
     _add(index, fleet, 0)
+    added = time.perf_counter()
     entry: dict[str, Any] = {
         "file": f"ivfpq-{serial}.faiss",
         "serial": serial,
@@ -121,6 +126,8 @@ def build(fleet: FleetIndex, settings: IvfPqSettings, serial: int) -> dict[str, 
         "trained_rows": len(sample),
         "trained_for": fleet.size,
         "trained_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "train_seconds": round(trained - clock, 1),
+        "add_seconds": round(added - trained, 1),
         "rows": fleet.size,
     }
     _write(index, fleet.folder / entry["file"])

@@ -25,7 +25,7 @@ F32 = npt.NDArray[np.float32]
 I64 = npt.NDArray[np.int64]
 Ranges = Sequence[tuple[int, int]]
 
-BLOCK_ROWS = 1 << 17  # rows per exact call: bounded temporaries, long enough for BLAS
+BLOCK_ROWS = 1 << 16  # rows per exact call (200 MB of CVTNet descriptors), long enough for BLAS
 SLACK = 8  # extra candidates per call, so float rounding at the cut cannot drop a match
 
 
@@ -61,6 +61,7 @@ def exact(
             stop = min(start + BLOCK_ROWS, hi)
             _, ids = faiss.knn(queries, fleet.descriptors[start:stop], min(want, stop - start))
             pieces.append(np.where(ids >= 0, ids + start, -1))
+            fleet.release()  # resident memory: one block of the database at a time
     return _finish(fleet, queries, np.hstack(pieces), k, limit)
 
 

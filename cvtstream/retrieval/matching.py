@@ -47,7 +47,7 @@ __all__ = [
     "sample_rows",
 ]
 
-EXACT_LIMIT = 200_000  # rows one search may cover before ``auto`` takes the compressed index
+EXACT_LIMIT = 50_000  # rows one search may cover before ``auto`` takes the compressed index
 RECALL_SAMPLE = 1000  # queries whose approximate top-k is checked against exact search
 RECALL_TASKS = 10  # query sessions the sample is drawn from (exact search costs a pass each)
 LOOP_ROOM = 64  # loop closure: how much the windows of one block of queries may differ
