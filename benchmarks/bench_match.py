@@ -35,6 +35,7 @@ import shutil
 import statistics
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -50,11 +51,29 @@ SEED = 5
 MB = 2**20
 
 
-def _hwm_mb() -> float:
+def _status_mb(*keys: str) -> dict[str, float]:
+    out = {}
     for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmHWM:"):
-            return int(line.split()[1]) / 1024
-    return float("nan")
+        key = line.split(":")[0]
+        if key in keys:
+            out[key] = int(line.split()[1]) / 1024
+    return out
+
+
+class _PeakMemory(threading.Thread):
+    """Peak anonymous and file-backed resident memory, sampled every 20 ms: memory-mapped
+    files count in RSS as the pages read, though the kernel may drop them at any time."""
+
+    def __init__(self) -> None:
+        super().__init__(daemon=True)
+        self.peak = {"RssAnon": 0.0, "RssFile": 0.0}
+        self.running = True
+
+    def run(self) -> None:
+        while self.running:
+            for key, value in _status_mb("RssAnon", "RssFile").items():
+                self.peak[key] = max(self.peak[key], value)
+            time.sleep(0.02)
 
 
 # ----------------------------------------------------------------------------- the fleets
@@ -149,6 +168,8 @@ def child(stage: str, fleet: Path, work: Path, extra: dict[str, Any]) -> dict[st
     """One measurement, inside a fresh process."""
     start = time.perf_counter()
     cpu = time.process_time()
+    memory = _PeakMemory()
+    memory.start()
     out: dict[str, Any] = {}
     if stage == "open":
         from cvtstream.retrieval import FleetIndex
@@ -217,8 +238,10 @@ def child(stage: str, fleet: Path, work: Path, extra: dict[str, Any]) -> dict[st
         pq.write_table(table, work / f"{stage}-{extra.get('yaw_top', 'all')}.parquet")
     elif stage == "grid":
         out.update(_grid(fleet, extra))
+    memory.running = False
     out.update(wall_s=time.perf_counter() - start, cpu_s=time.process_time() - cpu,
-               peak_rss_mb=_hwm_mb(),
+               peak_rss_mb=_status_mb("VmHWM")["VmHWM"],
+               peak_anon_mb=memory.peak["RssAnon"], peak_file_mb=memory.peak["RssFile"],
                maxrss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)  # fmt: skip
     return out
 
@@ -348,7 +371,7 @@ def markdown(results: dict[str, Any]) -> str:
     lines = [f"Machine: {m['cpu_model']}, {m['cores']} cores, {m['memory_gib']} GiB; faiss "
              f"{m['faiss-cpu']}, numpy {m['numpy']}; {m['date_utc']} UTC; cvtstream "
              f"{m['git_head']}{' (changed)' if m['cvtstream_changed_vs_head'] else ''}.", "",
-             "| sessions x scans | stage | wall s | peak RSS MB | notes |",
+             "| sessions x scans | stage | wall s | peak RSS MB (anon + files) | notes |",
              "|---|---|---|---|---|"]  # fmt: skip
     for sessions, r in results["fleets"].items():
         size = f"{int(sessions)} x {SCANS}"

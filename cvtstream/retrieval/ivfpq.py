@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
+import numpy.typing as npt
 from pydantic import Field
 
 from cvtstream.atomic import AtomicFile
@@ -32,6 +33,7 @@ __all__ = ["RETRAIN_GROWTH", "IvfPqSettings", "build", "extend", "fits", "load"]
 
 RETRAIN_GROWTH = 16
 ADD_BLOCK = 1 << 16
+GATHER_ROWS = 2048
 MIN_ROWS = 32  # fewer scans than this: exact search is the only sensible one
 DEFAULT_BYTES = 64
 
@@ -95,6 +97,16 @@ def _write(index: Any, path: Path) -> None:
     out.commit()
 
 
+def _gather(fleet: FleetIndex, rows: npt.NDArray[np.int64]) -> npt.NDArray[np.float32]:
+    """Scattered rows of the descriptors, a few at a time: the kernel maps tens of kilobytes
+    around each row it reads, so they are given back as they are copied."""
+    out = np.empty((len(rows), fleet.dim), dtype=np.float32)
+    for lo in range(0, len(rows), GATHER_ROWS):
+        out[lo : lo + GATHER_ROWS] = fleet.descriptors[rows[lo : lo + GATHER_ROWS]]
+        fleet.release()
+    return out
+
+
 def _add(index: Any, fleet: FleetIndex, start: int) -> None:
     for lo in range(start, fleet.size, ADD_BLOCK):
         index.add(np.ascontiguousarray(fleet.descriptors[lo : min(lo + ADD_BLOCK, fleet.size)]))
@@ -109,10 +121,10 @@ def build(fleet: FleetIndex, settings: IvfPqSettings, serial: int) -> dict[str, 
     index = faiss.index_factory(fleet.dim, factory)
     for clustering in (index.cp, index.pq.cp):  # small fleets train on what they have, quietly
         clustering.min_points_per_centroid = 1
+    index.do_polysemous_training = False  # Hamming filtering is not used; it costs minutes
     sample = np.unique(np.linspace(0, fleet.size - 1, min(fleet.size, settings.train_rows)))
     clock = time.perf_counter()
-    index.train(np.ascontiguousarray(fleet.descriptors[sample.astype(np.int64)]))
-    fleet.release()
+    index.train(_gather(fleet, sample.astype(np.int64)))
     trained = time.perf_counter()
     _add(index, fleet, 0)
     added = time.perf_counter()

@@ -384,7 +384,7 @@ def _table(
     yaws = yaw[valid]
     names = pa.array(fleet.names, pa.string())
     columns = {
-        "query_session": pa.array([query] * len(found), pa.string()),
+        "query_session": names.take(pa.array(np.full(len(found), fleet.sessions.index(q)))),
         "query_seq": pa.array(mine["seq"][qi]),
         "query_stamp_ns": pa.array(mine["stamp_ns"][qi]),
         "db_session": names.take(pa.array(fleet.session_of(found))),
