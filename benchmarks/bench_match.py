@@ -218,23 +218,26 @@ def child(stage: str, fleet: Path, work: Path, extra: dict[str, Any]) -> dict[st
                    html_mb=(target / "report.html").stat().st_size / MB,
                    json_mb=(target / "report.json").stat().st_size / MB)  # fmt: skip
     elif stage in ("one-old", "one-new"):
+        import faiss  # noqa: F401  (both paths use it: imported before the clock)
         import pyarrow.parquet as pq
+        import scipy.fft  # noqa: F401
 
-        from cvtstream.retrieval import FleetIndex
+        from benchmarks.per_query_search import per_query_search
+        from cvtstream.retrieval import FleetIndex, search
 
         names = FleetIndex.open(fleet).names
         query, dbs = names[0], names[1 : 1 + int(extra["against"])]
-        start, cpu = time.perf_counter(), time.process_time()  # the search alone
-        if stage == "one-old":
-            from benchmarks.per_query_search import per_query_search
-
-            table = per_query_search(fleet, queries=[query], db=dbs, k=20)[query]
-        else:
-            from cvtstream.retrieval import search
-
-            table = search(fleet, queries=[query], db=dbs, k=20, method="exact",
-                           yaw_top=int(extra["yaw_top"]))[query].table  # fmt: skip
-        out["seconds_search"] = time.perf_counter() - start
+        for call in ("first", "second"):  # the first in a fresh process, then again, warm
+            clock = time.perf_counter()
+            if stage == "one-old":
+                table = per_query_search(fleet, queries=[query], db=dbs, k=20)[query]
+            else:
+                table = search(fleet, queries=[query], db=dbs, k=20, method="exact",
+                               yaw_top=int(extra["yaw_top"]))[query].table  # fmt: skip
+            out[f"seconds_{call}"] = time.perf_counter() - clock
+            if stage == "one-old":
+                break  # 55 s: its second call is no different
+        out["seconds_search"] = out["seconds_first"]
         pq.write_table(table, work / f"{stage}-{extra.get('yaw_top', 'all')}.parquet")
     elif stage == "grid":
         out.update(_grid(fleet, extra))
@@ -357,9 +360,14 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 for top in tops:
                     runs[f"new-{top}"].append(measure("one-new", fleet, work, against=against,
                                                       yaw_top=top))  # fmt: skip
-            med = {k: statistics.median(x["seconds_search"] for x in v) for k, v in runs.items()}
+            med = {k: statistics.median(x["seconds_first"] for x in v) for k, v in runs.items()}
+            warm = {k: statistics.median(x.get("seconds_second", x["seconds_first"]) for x in v)
+                    for k, v in runs.items()}  # fmt: skip
             r["one-vs-rest"] = {"against": against, "runs": runs, "median_s": med,
+                                "median_warm_s": warm,
                                 "speedup": {str(t): med["old"] / med[f"new-{t}"] for t in tops},
+                                "speedup_warm": {str(t): med["old"] / warm[f"new-{t}"]
+                                                 for t in tops},
                                 "identical": {str(t): _same(work, t) for t in tops}}  # fmt: skip
         results["fleets"][str(sessions)] = r
         (out / "match_results.json").write_text(json.dumps(results, indent=1))
@@ -398,18 +406,18 @@ def markdown(results: dict[str, Any]) -> str:
                     f"{e['factory']}: trained on {e['trained_rows']:,} rows in "
                     f"{e['train_seconds']} s, {e['rows']:,} added in {e['add_seconds']} s"
                 )
-            lines.append(
-                f"| {size} | {stage} | {x['wall_s']:.1f} | {x['peak_rss_mb']:.0f} | {note} |"
-            )
+            rss = f"{x['peak_rss_mb']:.0f} ({x['peak_anon_mb']:.0f} + {x['peak_file_mb']:.0f})"
+            lines.append(f"| {size} | {stage} | {x['wall_s']:.1f} | {rss} | {note} |")
         one = r.get("one-vs-rest")
         if one:
-            med, up, same = one["median_s"], one["speedup"], one["identical"]
+            med, warm, same = one["median_s"], one["median_warm_s"], one["identical"]
             for top, what in (("0", "no yaw"), ("1", "yaw for each query's best match"),
                               (str(ALL), "a yaw for every match, as the loop")):  # fmt: skip
                 lines.append(
                     f"| {size} | one session vs {one['against']}, exact, {what} | per-query "
-                    f"{med['old']:.2f}, batched {med['new-' + top]:.3f} | | "
-                    f"{up[top]:.0f}x faster; identical matches: {same[top]} |"
+                    f"{med['old']:.2f}; batched {med['new-' + top]:.3f} (first call), "
+                    f"{warm['new-' + top]:.3f} (again) | | {one['speedup'][top]:.0f}x / "
+                    f"{one['speedup_warm'][top]:.0f}x faster; identical matches: {same[top]} |"
                 )
     for sessions, r in results["fleets"].items():
         if "grid" in r:
@@ -437,6 +445,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--exact-up-to", type=int, default=100, help="exact all-others too")
     parser.add_argument("--nprobe", type=int, nargs="+", default=[8, 16, 32])
     parser.add_argument("--candidates", type=int, nargs="+", default=[100, 200, 400, 800])
+    parser.add_argument("--markdown-only", action="store_true", help="table from the JSON")
     parser.add_argument("--child")
     parser.add_argument("--fleet", type=Path)
     parser.add_argument("--work", type=Path)
@@ -444,6 +453,11 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.child:
         print(json.dumps(child(args.child, args.fleet, args.work, json.loads(args.extra))))
+        return 0
+    if args.markdown_only:
+        text = markdown(json.loads((args.out / "match_results.json").read_text()))
+        (args.out / "match_results.md").write_text(text)
+        print(text)
         return 0
     os.environ.setdefault("PYTHONWARNINGS", "ignore")
     results = run(args)
