@@ -109,7 +109,10 @@ def _finish(fleet: FleetIndex, queries: F32, ids: I64, k: int, limit: I64 | None
             faiss.swig_ptr(safe), fleet.dim, len(queries), safe.shape[1],
         )  # fmt: skip
     dist[~valid] = np.inf
-    order = np.lexsort((np.where(valid, safe, np.iinfo(np.int64).max), dist), axis=-1)[:, :k]
+    # Sort by (distance, row) in one integer sort: a non-negative float's bits order as it
+    # does, and rows stay below 2**32.
+    key = (dist.view(np.int32).astype(np.int64) << 32) | np.where(valid, safe, 0)
+    order = np.argsort(key, axis=-1)[:, :k]
     out_ids = np.take_along_axis(np.where(valid, safe, -1), order, axis=1)
     out_dist = np.take_along_axis(dist, order, axis=1)
     if out_ids.shape[1] < k:  # fewer rows than k in reach
