@@ -303,17 +303,34 @@ def measure(stage: str, fleet: Path, work: Path, **extra: Any) -> dict[str, Any]
     return result
 
 
-def _same(work: Path, yaw_top: int) -> bool:
-    """The very matches of the per-query loop (and, with every match given a yaw, its yaws)."""
+def _same(work: Path, yaw_top: int) -> dict[str, Any]:
+    """The per-query loop's matches against the batched ones, and where both give yaws, how many
+    agree: float32 FFTs may pick the neighbouring column on a near-tie."""
+    import numpy as np
     import pyarrow.parquet as pq
 
     old = pq.read_table(work / "one-old-all.parquet")
     new = pq.read_table(work / f"one-new-{yaw_top}.parquet")
     keys = ["query_seq", "db_session", "db_seq", "rank", "distance"]
-    same = all(old.column(k).to_pylist() == new.column(k).to_pylist() for k in keys)
-    if yaw_top == ALL:
-        same &= old.column("yaw_deg").to_pylist() == new.column("yaw_deg").to_pylist()
+    same: dict[str, Any] = {"matches": all(old.column(k).equals(new.column(k)) for k in keys)}
+    if yaw_top == ALL and same["matches"]:
+        a, b = (t.column("yaw_deg").to_numpy() for t in (old, new))
+        diff = np.abs((a - b + 180.0) % 360.0 - 180.0)
+        same.update(yaws=len(a), yaws_equal=int((diff == 0).sum()),
+                    max_yaw_diff_deg=float(diff.max()))  # fmt: skip
     return same
+
+
+def _same_text(same: bool | dict[str, Any]) -> str:
+    if isinstance(same, bool):  # results written before yaws were counted
+        return f"identical matches: {same}"
+    text = f"identical matches: {same['matches']}"
+    if "yaws" in same:
+        text += (
+            f"; yaws equal for {same['yaws_equal']:,} of {same['yaws']:,} (the rest within "
+            f"{same['max_yaw_diff_deg']:.1f} deg)"
+        )
+    return text
 
 
 # ----------------------------------------------------------------------------- the run
@@ -378,7 +395,11 @@ def markdown(results: dict[str, Any]) -> str:
     m = results["machine"]
     lines = [f"Machine: {m['cpu_model']}, {m['cores']} cores, {m['memory_gib']} GiB; faiss "
              f"{m['faiss-cpu']}, numpy {m['numpy']}; {m['date_utc']} UTC; cvtstream "
-             f"{m['git_head']}{' (changed)' if m['cvtstream_changed_vs_head'] else ''}.", "",
+             f"{m['git_head']}{' (changed)' if m['cvtstream_changed_vs_head'] else ''}.",
+             "Each fleet measured at: " + ", ".join(
+                 f"{s} sessions cvtstream {r['machine']['git_head']} ({r['machine']['date_utc']}"
+                 f" UTC, load {r['machine']['load_average_at_start'].split()[0]})"
+                 for s, r in results["fleets"].items()) + ".", "",
              "| sessions x scans | stage | wall s | peak RSS MB (anon + files) | notes |",
              "|---|---|---|---|---|"]  # fmt: skip
     for sessions, r in results["fleets"].items():
@@ -417,7 +438,7 @@ def markdown(results: dict[str, Any]) -> str:
                     f"| {size} | one session vs {one['against']}, exact, {what} | per-query "
                     f"{med['old']:.2f}; batched {med['new-' + top]:.3f} (first call), "
                     f"{warm['new-' + top]:.3f} (again) | | {one['speedup'][top]:.0f}x / "
-                    f"{one['speedup_warm'][top]:.0f}x faster; identical matches: {same[top]} |"
+                    f"{one['speedup_warm'][top]:.0f}x faster; {_same_text(same[top])} |"
                 )
     for sessions, r in results["fleets"].items():
         if "grid" in r:
@@ -455,7 +476,12 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(child(args.child, args.fleet, args.work, json.loads(args.extra))))
         return 0
     if args.markdown_only:
-        text = markdown(json.loads((args.out / "match_results.json").read_text()))
+        results = json.loads((args.out / "match_results.json").read_text())
+        for sessions, r in results["fleets"].items():  # identity from the outputs kept on disk
+            work = args.out / f"work-{sessions}"
+            if "one-vs-rest" in r and (work / "one-old-all.parquet").exists():
+                r["one-vs-rest"]["identical"] = {str(t): _same(work, t) for t in (0, 1, ALL)}
+        text = markdown(results)
         (args.out / "match_results.md").write_text(text)
         print(text)
         return 0

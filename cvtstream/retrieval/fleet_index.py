@@ -135,7 +135,6 @@ class FleetIndex:
             if hasattr(mapped, "madvise"):
                 mapped.madvise(mmap.MADV_DONTNEED)
 
-    # ---------------------------------------------------------------- opening
     @classmethod
     def open(cls, index_dir: str | Path, *, update: bool = True) -> FleetIndex:
         """The folder's search index, brought up to date with its table first (``update``);
@@ -155,7 +154,6 @@ class FleetIndex:
             raise SourceError(catalog_path, "no search index (run cvtstream match first)")
         return cls(root, catalog)
 
-    # ---------------------------------------------------------------- lookups
     @property
     def names(self) -> list[str]:
         return [s.name for s in self.sessions]
@@ -185,7 +183,6 @@ class FleetIndex:
                 out.append((start, stop))
         return out
 
-    # ---------------------------------------------------------------- compressed index
     def ivfpq(self, settings: Any) -> Any:
         """The compressed index (memory-mapped), built first when there is none or it was made
         with other settings (see :mod:`cvtstream.retrieval.ivfpq`)."""
