@@ -251,9 +251,11 @@ def _pairs_table(reports: dict[str, dict[str, Any]]) -> list[str]:
         if len(pairs) > LISTED:
             notes.append(f"{esc(model)}: the worst and best of {len(pairs)} pairs are listed; "
                          "report.json holds every one.")  # fmt: skip
-    out.append("</table>")
-    out += [f"<p class='note'>{n}</p>" for n in notes]
-    return out
+    return [*out, *_end_table(notes)]
+
+
+def _end_table(notes: list[str]) -> list[str]:
+    return ["</table>", *(f"<p class='note'>{n}</p>" for n in notes)]
 
 
 def _sessions_table(reports: dict[str, dict[str, Any]]) -> list[str]:
@@ -281,9 +283,7 @@ def _sessions_table(reports: dict[str, dict[str, Any]]) -> list[str]:
         if len(sessions) > LISTED:
             notes.append(f"{esc(model)}: the {LISTED // 2} worst and best of {len(sessions)} "
                          "sessions by AR@1; report.json holds every one.")  # fmt: skip
-    out.append("</table>")
-    out += [f"<p class='note'>{n}</p>" for n in notes]
-    return out
+    return [*out, *_end_table(notes)]
 
 
 def render_html(reports: dict[str, dict[str, Any]]) -> str:

@@ -35,6 +35,7 @@ from cvtstream.retrieval.matching import (
 )
 from cvtstream.retrieval.yaw import estimate_yaw, match_yaw
 from cvtstream.store.descriptors import (
+    SessionRows,
     descriptor_matrix,
     read_session,
     session_rows,
@@ -167,18 +168,11 @@ def write_matches(
 
 
 @dataclass
-class SessionScans:
+class SessionScans(SessionRows):
     """One session's scans in time order, with their descriptors and yaw signatures."""
 
-    session: str
-    seq: npt.NDArray[np.int64]
-    stamp_ns: npt.NDArray[np.int64]
-    position: npt.NDArray[np.float64]
     descriptors: npt.NDArray[np.float32]
     signatures: npt.NDArray[np.uint8] | None = None
-
-    def __len__(self) -> int:
-        return int(self.seq.shape[0])
 
 
 def load_sessions(
