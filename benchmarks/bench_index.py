@@ -45,7 +45,7 @@ def _hwm_bytes() -> int:
     return 0
 
 
-def child_ours(fleet: Path, weights: Path, workers: int) -> dict[str, Any]:
+def child_ours(fleet: Path, weights: Path, workers: int, backend: str = "auto") -> dict[str, Any]:
     """``cvtstream index`` as the CLI runs it, timed from the start of the process's work (the
     imports included) and, for the steady rate, from when the model is loaded and the work
     planned (the ``planned`` event)."""
@@ -59,7 +59,7 @@ def child_ours(fleet: Path, weights: Path, workers: int) -> dict[str, Any]:
         result = index_logs(
             [fleet],
             Path(tmp) / "idx",
-            IndexSpec(weights=weights, preset="official-nclt"),
+            IndexSpec(weights=weights, preset="official-nclt", backend=backend),
             engine=EngineSettings(workers=workers),
             events=events,
         )
@@ -149,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.child:
         kind, fleet, weights, *rest = args.child
         if kind == "ours":
-            print(json.dumps(child_ours(Path(fleet), Path(weights), int(rest[0]))))
+            print(json.dumps(child_ours(Path(fleet), Path(weights), int(rest[0]), *rest[1:])))
         else:
             print(json.dumps(child_released(Path(fleet), Path(weights), int(rest[0]))))
         return 0
@@ -157,15 +157,18 @@ def main(argv: list[str] | None = None) -> int:
     from benchmarks.bench_model import reference_weights
     from benchmarks.common import machine
 
-    info = machine("numpy", "torch", "pyarrow", "mcap")
+    info = machine("numpy", "torch", "openvino", "pyarrow", "mcap")
     args.out.mkdir(parents=True, exist_ok=True)
     weights = reference_weights(args.out)
     fleet = _fleet(args.out, args.sessions, args.scans, args.seed)
     big = _fleet(args.out, args.sessions, args.scans * args.scale, args.seed)
-    names = ("cvtstream", "cvtstream-2w", "released")
+    names = ("cvtstream", "cvtstream-torch", "cvtstream-2w", "released")
     runs: dict[str, list[dict[str, Any]]] = {name: [] for name in (*names, "cvtstream-big")}
     for _ in range(args.repeat):
         runs["cvtstream"].append(_run("--child", "ours", str(fleet), str(weights), "1"))
+        runs["cvtstream-torch"].append(
+            _run("--child", "ours", str(fleet), str(weights), "1", "torch")
+        )
         runs["cvtstream-2w"].append(_run("--child", "ours", str(fleet), str(weights), "2"))
         runs["released"].append(
             _run("--child", "released", str(fleet), str(weights), str(args.released_scans))
@@ -185,13 +188,18 @@ def main(argv: list[str] | None = None) -> int:
     base = statistics.median(rate(runs["released"]))
     rows = [
         ("released-equivalent serial loop (fp32, batch 1)", runs["released"]),
-        ("`cvtstream index` (1 worker, 2 threads, auto precision, batch 8)", runs["cvtstream"]),
+        (
+            "`cvtstream index` (1 worker, 2 threads, auto backend and precision, batch 8)",
+            runs["cvtstream"],
+        ),
+        ("`cvtstream index --backend torch` (the same on torch)", runs["cvtstream-torch"]),
         ("`cvtstream index --workers 2` (1 thread each)", runs["cvtstream-2w"]),
         (f"`cvtstream index`, fleet {args.scale}x longer", runs["cvtstream-big"]),
     ]
     lines = [
         f"Measured {info['date_utc']} UTC on `{info['cpu_model']}` (AMX: {info['amx']}, "
         f"AVX512-BF16: {info['avx512_bf16']}), {info['cores']} cores, torch {info['torch']}, "
+        f"OpenVINO {info['openvino']}, "
         f"cvtstream `{info['git_head']}`. Fleet: {args.sessions} simulated HDL-32E sessions x "
         f"{args.scans} scans (about 68k points each), preset `official-nclt`, reference "
         f"weights; {args.repeat} runs each (the long fleet once), median (min–max).",

@@ -12,7 +12,10 @@ Everything runs in one process on the same machine with the same torch thread co
   loads the same state_dict and is checked against the released descriptors before timing.
 * ``released + autocast``: the same under ``torch.autocast("cpu", torch.bfloat16)``: the naive
   way to bf16 (weights re-cast on every call).
-* ``cvtstream fp32 / bf16 / auto``: :func:`cvtstream.models.load_model`.
+* ``cvtstream fp32 / bf16 / auto``: :func:`cvtstream.models.load_model` on torch.
+* ``cvtstream openvino f32 / bf16``: the same network on OpenVINO (``backend="openvino"``:
+  the column convolutions in f32, the rest in the given precision), and as an ablation every
+  layer in bf16 (why the columns stay f32); ``cvtstream auto`` is the default backend.
 * ablations (bf16 machines): cvtstream's fp32 weights under autocast instead of pre-cast bf16
   weights; every layer in bf16 (the column convolutions too); plain ops instead of oneDNN's
   fused linear/conv + ReLU; ``--compile`` adds ``torch.compile`` (inductor, freezing).
@@ -57,6 +60,7 @@ from cvtstream import hardware  # noqa: E402
 from cvtstream.models import load_model  # noqa: E402
 from cvtstream.models.cvtnet import prepare_for_inference  # noqa: E402
 from cvtstream.models.embedder import CVTNetModel, build_network  # noqa: E402
+from cvtstream.models.openvino_runtime import openvino_version  # noqa: E402
 
 SHARED = REPO.parent / "shared" / "reference"
 
@@ -295,10 +299,32 @@ def machine_info(threads: int) -> dict[str, Any]:
         "cores": os.cpu_count(),
         "threads": threads,
         "torch": torch.__version__,
+        "openvino": openvino_version(),
         "python": platform.python_version(),
         "platform": platform.platform(),
         "date_utc": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M"),
     }
+
+
+def _openvino_all_bf16(model: CVTNetModel) -> Callable[[np.ndarray], np.ndarray]:
+    """``model``'s OpenVINO graph with the column convolutions compiled in bf16 as well."""
+    import openvino as ov
+
+    folder = model._runtime.folder
+    config = {"INFERENCE_PRECISION_HINT": "bf16", "PERFORMANCE_HINT": "LATENCY",
+              "INFERENCE_NUM_THREADS": torch.get_num_threads()}  # fmt: skip
+    core = ov.Core()
+    columns = core.compile_model(str(folder / "columns.xml"), "CPU", config)
+    head = core.compile_model(str(folder / "head.xml"), "CPU", config)
+
+    def run(images: np.ndarray) -> np.ndarray:
+        out = []
+        for start in range(0, len(images), 16):
+            cols = columns(np.ascontiguousarray(images[start : start + 16], dtype=np.float32))
+            out.append(np.array(head([cols[0], cols[1]])[0]))
+        return np.concatenate(out)
+
+    return run
 
 
 def build_variants(
@@ -311,10 +337,17 @@ def build_variants(
     released.load_state_dict(state, strict=True)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        ours: dict[str, CVTNetModel] = {"fp32": load_model(weights, precision="fp32")}
+        ours: dict[str, CVTNetModel] = {
+            "fp32": load_model(weights, precision="fp32", backend="torch")
+        }
         if hardware.detect().native_bf16:
-            ours["bf16"] = load_model(weights, precision="bf16")
-        auto = load_model(weights, precision="auto")
+            ours["bf16"] = load_model(weights, precision="bf16", backend="torch")
+        auto = load_model(weights, precision="auto", threads=torch.get_num_threads())
+        openvino: dict[str, CVTNetModel] = {}
+        if openvino_version() is not None:
+            for prec in ("fp32", "bf16") if hardware.detect().native_bf16 else ("fp32",):
+                openvino[prec] = load_model(weights, precision=prec, backend="openvino",
+                                            threads=torch.get_num_threads())  # fmt: skip
 
     run_released = _torch_runner(released)
     fp32 = ours["fp32"].embed(inputs)
@@ -327,8 +360,17 @@ def build_variants(
     for prec, model in ours.items():
         for b in batches:
             variants.append(Variant("cvtstream", prec, b, model.embed))
+    for prec, model in openvino.items():
+        for b in batches:
+            variants.append(Variant("cvtstream openvino", prec, b, model.embed))
+    if "bf16" in openvino:
+        every_bf16 = _openvino_all_bf16(openvino["bf16"])
+        for b in (1, max(batches)):
+            variants.append(Variant("ablation: openvino, columns in bf16 too", "bf16", b,
+                                    every_bf16))  # fmt: skip
     for b in (1, max(batches)):
-        variants.append(Variant(f"cvtstream auto (= {auto.precision})", "auto", b, auto.embed))
+        label = f"cvtstream auto (= {auto.backend} {auto.precision})"
+        variants.append(Variant(label, "auto", b, auto.embed))
 
     if hardware.detect().native_bf16:
         big = max(batches)
@@ -393,7 +435,8 @@ def render(variants: list[Variant], machine: dict[str, Any], checks: dict[str, A
         f"Model benchmark, {machine['date_utc']} UTC: `{machine['cpu_model']}`, "
         f"AMX {'yes' if machine['amx'] else 'no'}, AVX512-BF16 "
         f"{'yes' if machine['avx512_bf16'] else 'no'}, {machine['cores']} cores, "
-        f"torch {machine['torch']}, {machine['threads']} threads, Python {machine['python']}.",
+        f"torch {machine['torch']}, OpenVINO {machine['openvino'] or 'not installed'}, "
+        f"{machine['threads']} threads, Python {machine['python']}.",
         "",
         f"Parity (reference weights, 5 reference scans, batch 5): released re-implementation vs "
         f"released descriptors max abs {checks['released_max_abs']:.2g}; cvtstream fp32 vs "

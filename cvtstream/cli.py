@@ -311,6 +311,12 @@ class Descriptor(str, Enum):
     scancontext = "scancontext"
 
 
+class Backend(str, Enum):
+    auto = "auto"
+    torch = "torch"
+    openvino = "openvino"
+
+
 def _index_events(label: str, bar: Any) -> Any:
     """Progress hooks drawing one rich task per index: scans, scans/s, units done, ETA."""
     from cvtstream.pipeline import IndexEvents
@@ -406,6 +412,9 @@ def index(
     weights: Annotated[Path | None, typer.Option(help="CVTNet checkpoint.")] = None,
     descriptor: Annotated[Descriptor, typer.Option(help="Descriptor model.")] = (Descriptor.cvtnet),
     precision: Annotated[str, typer.Option(help="auto | fp32 | bf16")] = "auto",
+    backend: Annotated[
+        Backend, typer.Option(help="Model runtime: auto = OpenVINO where bf16 is native.")
+    ] = Backend.auto,
     workers: Annotated[int | None, typer.Option(help="Worker processes / Ray actors.")] = None,
     threads: Annotated[int | None, typer.Option(help="Torch threads per worker.")] = None,
     batch_size: Annotated[int, typer.Option(help="Scans per model call.")] = 8,
@@ -421,6 +430,7 @@ def index(
         descriptor=descriptor.value,
         weights=weights,
         precision=precision,  # type: ignore[arg-type]
+        backend=backend.value,
         preset=preset,
         threads=threads,
         batch_size=batch_size,
@@ -603,6 +613,7 @@ def report(
         str | None,
         typer.Option(help="Yaw study: Recall@1 with queries turned by start:stop:step degrees."),
     ] = None,
+    backend: Annotated[Backend, typer.Option(help="The yaw study's model runtime.")] = Backend.auto,
 ) -> None:
     """Recall@N, Recall@1%, PR, F1max and AUC per session pair, per session and pooled.
 
@@ -618,7 +629,7 @@ def report(
     if len(set(names)) != len(names):
         names = [f"{p.name}-{i}" for i, p in enumerate(index_dir)]
     stage = ReportStage(out=out, radius=radius, protocol=protocol.value, logg3d=logg3d,
-                        rotate_queries=rotate_queries)  # fmt: skip
+                        rotate_queries=rotate_queries, backend=backend.value)  # fmt: skip
     models = dict(zip(names, zip(index_dir, matches_dir, strict=True), strict=True))
     reports = report_models(models, stage, on_study=lambda name, pair: console.print(
         f"yaw study ({name}): {pair['db']} <- {pair['query']}"))  # fmt: skip

@@ -41,7 +41,7 @@ def parse_angles(text: str) -> list[float]:
         raise ConfigError(f"angles must be start:stop:step or a comma list, not {text!r}") from None
 
 
-def _spec_from_index(index_dir: Path) -> IndexSpec:
+def _spec_from_index(index_dir: Path, backend: str = "auto") -> IndexSpec:
     part = next(iter(IndexDir(index_dir).descriptors.rglob("part-*.parquet")), None)
     if part is None:
         raise ConfigError(f"{index_dir}: no descriptors to take the model from")
@@ -56,6 +56,7 @@ def _spec_from_index(index_dir: Path) -> IndexSpec:
         preset=meta["projection"]["preset"],
         precision=descriptor.get("precision", "auto"),
         bev_head=descriptor.get("bev_head"),
+        backend=backend,  # type: ignore[arg-type]
     )
 
 
@@ -95,10 +96,13 @@ def rotation_study(
     angles: Sequence[float],
     radius: float,
     batch: int = 8,
+    backend: str = "auto",
 ) -> dict[str, Any]:
-    """Recall@1 of ``query`` against ``db`` with every query scan turned by each angle."""
+    """Recall@1 of ``query`` against ``db`` with every query scan turned by each angle, embedded
+    again by the index's own model (on ``backend``: the index does not record one, since both
+    give descriptors within the same bound)."""
     root = Path(index_dir)
-    job = DescriptorJob.load(_spec_from_index(root))
+    job = DescriptorJob.load(_spec_from_index(root, backend))
     base, q = load_sessions(root, [db, query])
     import faiss  # exact search, as the released evaluation
 

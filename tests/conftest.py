@@ -22,6 +22,19 @@ SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 DATA = SHARED / "data"
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _model_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
+    """Converted and compiled models go to a folder of the run, not the user's cache (worker
+    processes inherit it)."""
+    old = os.environ.get("CVTSTREAM_CACHE")
+    os.environ["CVTSTREAM_CACHE"] = str(tmp_path_factory.mktemp("model-cache"))
+    yield
+    if old is None:
+        os.environ.pop("CVTSTREAM_CACHE", None)
+    else:
+        os.environ["CVTSTREAM_CACHE"] = old
+
+
 def shared_path(*parts: str) -> Path:
     """A path under ../shared, or a skip saying it is missing (a user's clone has no shared/)."""
     path = SHARED.joinpath(*parts)

@@ -44,6 +44,7 @@ class IndexSpec(Settings):
     descriptor: Descriptor = "cvtnet"
     weights: Path | None = None
     precision: Literal["auto", "fp32", "bf16"] = "auto"
+    backend: Literal["auto", "torch", "openvino"] = "auto"
     preset: str = "official-nclt"
     bev_head: Literal["released", "corrected"] | None = None
     threads: int | None = Field(default=None, ge=1, le=256)
@@ -118,8 +119,9 @@ class DescriptorJob:
 
         config = spec.projection()
         model = load_model(
-            spec.weights, precision=spec.precision, threads=spec.threads, bev_head=spec.bev_head
-        )
+            spec.weights, precision=spec.precision, threads=spec.threads, bev_head=spec.bev_head,
+            backend=spec.backend,
+        )  # fmt: skip
         if model.input_shape != config.shape:
             raise ConfigError(
                 f"preset {spec.preset!r} makes {config.shape} images; the model takes "

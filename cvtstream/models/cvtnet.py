@@ -260,6 +260,10 @@ class FeatureExtractor(nn.Module):
         return rows
 
     def forward(self, x: Tensor) -> Tensor:
+        return self.tokens(self.columns(x))
+
+    def columns(self, x: Tensor) -> Tensor:
+        """The column convolutions: [B, 5, H, W] -> [B, 128, 1, W] (channels_last)."""
         x = x[:, :, : self.rows_used()].contiguous(memory_format=torch.channels_last)
         for conv in self._convs():
             x = x.to(conv.weight.dtype)
@@ -269,6 +273,10 @@ class FeatureExtractor(nn.Module):
                 )
             else:
                 x = F.relu(conv(x))
+        return x
+
+    def tokens(self, x: Tensor) -> Tensor:
+        """The columns [B, 128, 1, W] as tokens through the encoder: [B, W, 256]."""
         # [B, 128, 1, W] in channels_last is [B, W, 128] in memory: a free view.
         tokens = x.squeeze(2).transpose(1, 2)
         a = _linear(tokens, self.convLast1.weight.flatten(1), None, True, self.fused)
@@ -309,9 +317,20 @@ class CVTNet(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         """``x`` [B, 10, H, W] (RIV channels 0-4, BEV 5-9) -> [B, 768] fp32."""
+        return self.head(*self.columns(x))
+
+    def columns(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """Both views' column convolutions, [B, 128, 1, W] each: the part that sees raw
+        metres, which a runtime may keep in fp32 when it runs the rest in bf16."""
+        return self.featureExtracter_RI.columns(x[:, 0:5]), self.featureExtracter_BEV.columns(
+            x[:, 5:10]
+        )
+
+    def head(self, ri_columns: Tensor, bev_columns: Tensor) -> Tensor:
+        """The rest of the network, from :meth:`columns` to the [B, 768] descriptor."""
         dtype = self.attn1.q_linear.weight.dtype
-        ri = self.featureExtracter_RI(x[:, 0:5])
-        bev = self.featureExtracter_BEV(x[:, 5:10])
+        ri = self.featureExtracter_RI.tokens(ri_columns)
+        bev = self.featureExtracter_BEV.tokens(bev_columns)
         # The residual stream is fp32 whatever the weights' dtype; fp32 + bf16 promotes to fp32.
         ri = self.norm_1(F.normalize(ri.float(), dim=-1))
         bev = self.norm_1(F.normalize(bev.float(), dim=-1))
@@ -320,7 +339,7 @@ class CVTNet(nn.Module):
         if self.fused:
             # NetVLAD's input [[fuse1, bev]; [fuse2, ri]] ([B, 2W, 512]) is written in place,
             # in the compute dtype, instead of three torch.cat copies.
-            tokens = torch.empty((b, 2 * n, 2 * d), dtype=dtype, device=x.device)
+            tokens = torch.empty((b, 2 * n, 2 * d), dtype=dtype, device=ri.device)
             tokens[:, :n, d:].copy_(bev)
             tokens[:, n:, d:].copy_(ri)
 

@@ -7,6 +7,11 @@ than fp32, with bf16's rounding): ask for ``"auto"`` to fall back. bf16 keeps th
 convolutions, norms, softmaxes and NetVLAD's residuals in fp32 (see
 :func:`cvtstream.models.cvtnet.prepare_for_inference`); on the reference inputs its
 descriptors have cosine >= 0.99993 to fp32 ones.
+
+``backend="auto"`` (the default) runs the network on OpenVINO where it is installed and the CPU
+does bf16 natively (its attention is faster there), and on torch otherwise; see
+:mod:`cvtstream.models.openvino_runtime`. Both give descriptors within the same bound of the
+fp32 torch model, so an index does not record which one made it.
 """
 
 from __future__ import annotations
@@ -34,6 +39,8 @@ from cvtstream.models.cvtnet import (
 
 Precision = Literal["fp32", "bf16"]
 PRECISIONS = ("auto", "fp32", "bf16")
+Backend = Literal["torch", "openvino"]
+BACKENDS = ("auto", "torch", "openvino")
 _DTYPES: dict[Precision, torch.dtype] = {"fp32": torch.float32, "bf16": torch.bfloat16}
 #: Scans per forward pass: per-scan time is flat from batch 4 up (measured here), memory is not.
 MAX_BATCH = 16
@@ -54,6 +61,23 @@ def resolve_precision(precision: str, features: hardware.CpuFeatures | None = No
             f"fp32: use precision='auto' or 'fp32'"
         )
     return cast(Precision, precision)
+
+
+def resolve_backend(backend: str, features: hardware.CpuFeatures | None = None) -> Backend:
+    """The runtime to use: "auto" is OpenVINO where it is installed and bf16 is native."""
+    from cvtstream.models.openvino_runtime import INSTALL_HINT, openvino_version
+
+    if backend not in BACKENDS:
+        raise InvalidArgumentError(f"backend must be one of {BACKENDS}, not {backend!r}")
+    if backend == "torch":
+        return "torch"
+    installed = openvino_version() is not None
+    if backend == "openvino":
+        if not installed:
+            raise ModelError(f"backend 'openvino' needs the openvino package: {INSTALL_HINT}")
+        return "openvino"
+    feats = hardware.detect() if features is None else features
+    return "openvino" if installed and feats.native_bf16 else "torch"
 
 
 def build_network(
@@ -118,7 +142,21 @@ class CVTNetModel:
         precision: Precision,
         checkpoint: Checkpoint | None,
         requested: str = "auto",
+        backend: Backend = "torch",
+        threads: int | None = None,
     ) -> None:
+        self._backend: Backend = backend
+        self._runtime: Any = None
+        if backend == "openvino":
+            from cvtstream.models.openvino_runtime import OpenVinoRunner
+
+            key = {
+                "weights_sha256": None if checkpoint is None else checkpoint.sha256,
+                "random_seed": RANDOM_SEED if checkpoint is None else None,
+                "bev_head": network.bev_head,
+                "input_height": network.input_height,
+            }
+            self._runtime = OpenVinoRunner(network, precision=precision, key=key, threads=threads)
         self._net = prepare_for_inference(network, _DTYPES[precision])
         self._precision: Precision = precision
         self._checkpoint = checkpoint
@@ -129,6 +167,11 @@ class CVTNetModel:
     def network(self) -> CVTNet:
         """The torch module (in eval mode, weights possibly bf16)."""
         return self._net
+
+    @property
+    def backend(self) -> Backend:
+        """The runtime that computes the descriptors ("torch" or "openvino")."""
+        return self._backend
 
     @property
     def precision(self) -> Precision:
@@ -162,6 +205,10 @@ class CVTNetModel:
             "precision": self._precision,
             "precision_requested": self._requested,
             "threads": torch.get_num_threads(),
+            "backend": self._backend,
+            "backend_version": (
+                torch.__version__ if self._runtime is None else self._runtime.version
+            ),
             "torch_version": torch.__version__,
             "cvtstream_version": __version__,
             "cpu_features": hardware.detect().as_dict(),
@@ -177,8 +224,15 @@ class CVTNetModel:
         out = np.empty((arr.shape[0], self.dim), dtype=np.float32)
         with torch.inference_mode():
             for start in range(0, arr.shape[0], self.max_batch):
-                chunk = torch.from_numpy(arr[start : start + self.max_batch])
-                out[start : start + chunk.shape[0]] = self._net(chunk).float().numpy()
+                chunk = arr[start : start + self.max_batch]
+                out[start : start + chunk.shape[0]] = self._forward(chunk)
+        return out
+
+    def _forward(self, chunk: np.ndarray) -> np.ndarray:
+        if self._runtime is not None:
+            got: np.ndarray = self._runtime(chunk)
+            return got
+        out: np.ndarray = self._net(torch.from_numpy(chunk)).float().numpy()
         return out
 
 
@@ -189,6 +243,7 @@ def load_model(
     threads: int | None = None,
     bev_head: str | None = None,
     input_height: int | None = None,
+    backend: str = "auto",
 ) -> CVTNetModel:
     """Load CVTNet for inference.
 
@@ -197,12 +252,15 @@ def load_model(
     ``precision``: "auto" | "fp32" | "bf16" (see the module docstring). ``threads`` calls
     ``torch.set_num_threads``, which is per process: it changes every torch op in it.
     ``bev_head``: None = as recorded in the file ("released" for the authors' files).
-    ``input_height`` (32 or 64) only matters without weights.
+    ``input_height`` (32 or 64) only matters without weights. ``backend``: "auto" | "torch"
+    | "openvino" (see the module docstring).
     """
     if threads is not None:
         if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
             raise InvalidArgumentError(f"threads must be a positive integer, not {threads!r}")
         torch.set_num_threads(threads)
     used = resolve_precision(precision)
+    runtime = resolve_backend(backend)
     network, checkpoint = build_network(weights, bev_head=bev_head, input_height=input_height)
-    return CVTNetModel(network, precision=used, checkpoint=checkpoint, requested=precision)
+    return CVTNetModel(network, precision=used, checkpoint=checkpoint, requested=precision,
+                       backend=runtime, threads=threads)  # fmt: skip

@@ -31,6 +31,9 @@ class ReportStage(Settings):
     protocol: Literal["nclt", "oxford", "kitti"] = "nclt"
     logg3d: bool = False
     rotate_queries: str | None = Field(default=None, description="yaw study: start:stop:step")
+    backend: Literal["auto", "torch", "openvino"] = Field(
+        default="auto", description="the yaw study's model runtime"
+    )
 
     @field_validator("rotate_queries")
     @classmethod
@@ -63,7 +66,7 @@ def report_models(
                         on_study(name, pair)
                     pair["rotation"] = rotation_study(
                         index_dir, db=pair["db"], query=pair["query"], angles=angles,
-                        radius=built["radius_m"],
+                        radius=built["radius_m"], backend=stage.backend,
                     )  # fmt: skip
         reports[name] = built
     if len(reports) == 1:
