@@ -130,6 +130,9 @@ def _compiled(folder: Path, precision: str, threads: int | None, root: Path) -> 
                 # One blob folder per precision: OpenVINO 2026.4 names a blob by the model
                 # alone, so an f32 and a bf16 compilation of one graph would share (and crash).
                 "CACHE_DIR": str(root / "compiled" / hint),
+                # Unpinned: several workers each pinning their threads to the first cores
+                # share those cores (2 workers x 1 thread ran at half speed pinned).
+                "ENABLE_CPU_PINNING": False,
             }
             if threads is not None:
                 config["INFERENCE_NUM_THREADS"] = threads
