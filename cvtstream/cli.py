@@ -416,7 +416,9 @@ def index(
         Backend, typer.Option(help="Model runtime: auto = OpenVINO where bf16 is native.")
     ] = Backend.auto,
     workers: Annotated[int | None, typer.Option(help="Worker processes / Ray actors.")] = None,
-    threads: Annotated[int | None, typer.Option(help="Torch threads per worker.")] = None,
+    threads: Annotated[
+        int | None, typer.Option(help="Model threads per worker (torch or OpenVINO).")
+    ] = None,
     batch_size: Annotated[int, typer.Option(help="Scans per model call.")] = 8,
     engine: Annotated[Engine, typer.Option(help="local | ray")] = Engine.local,
     ray_address: Annotated[str | None, typer.Option(help="Existing Ray cluster.")] = None,

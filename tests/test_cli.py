@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import warnings
@@ -11,6 +12,8 @@ from pathlib import Path
 import pytest
 
 from tests.conftest import shared_path
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def _run(*args: str | Path, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
@@ -153,6 +156,22 @@ def test_index_usage_errors_exit_2_with_one_line(tmp_path: Path) -> None:
     assert len(result.stderr.strip().splitlines()) == 1
     missing = _run("index", tmp_path, "--out", tmp_path / "o", "--weights", tmp_path / "w.pth")
     assert missing.returncode == 2 and "does not exist" in missing.stderr
+
+
+def test_backend_openvino_without_openvino_is_one_line_naming_the_fix(tmp_path: Path) -> None:
+    blocker = tmp_path / "site" / "openvino"
+    blocker.mkdir(parents=True)
+    (blocker / "__init__.py").write_text("raise ImportError('no openvino here')\n")
+    log = shared_path("data", "real", "kitti00_sessionB_revisit.mcap")
+    env = {**os.environ, "PYTHONPATH": f"{tmp_path / 'site'}{os.pathsep}{REPO}"}
+    result = subprocess.run(
+        [sys.executable, "-m", "cvtstream", "index", str(log), "--out", str(tmp_path / "o"),
+         "--backend", "openvino"], capture_output=True, text=True, timeout=300, env=env,
+    )  # fmt: skip
+    assert result.returncode != 0
+    errors = [line for line in result.stderr.splitlines() if line.startswith("error")]
+    assert len(errors) == 1, result.stderr
+    assert "backend 'openvino' needs the openvino package: pip install openvino" in errors[0]
 
 
 def test_convert_kitti_folder_then_inspect(tmp_path: Path) -> None:
