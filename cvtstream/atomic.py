@@ -18,7 +18,8 @@ from typing import IO, TypeVar
 from cvtstream.errors import OutputError
 
 
-def _fsync_dir(folder: Path) -> None:
+def fsync_dir(folder: Path) -> None:
+    """Make a rename inside ``folder`` durable."""
     with contextlib.suppress(OSError):  # some filesystems refuse to open folders
         fd = os.open(folder, os.O_RDONLY)
         try:
@@ -100,7 +101,7 @@ class AtomicFile:
             self.abort()
             raise
         self.done = True
-        _fsync_dir(self.path.parent)
+        fsync_dir(self.path.parent)
 
     def abort(self) -> None:
         """Drop what was written; the target is left as it was."""

@@ -26,7 +26,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from cvtstream.errors import ModelError
+from cvtstream.atomic import fsync_dir, output_error
+from cvtstream.errors import ModelError, OutputError
 from cvtstream.models.cvtnet import CHANNELS, WIDTH, CVTNet, prepare_for_inference
 
 __all__ = ["OpenVinoRunner", "cache_dir", "openvino_version"]
@@ -105,6 +106,7 @@ def _convert(net: CVTNet, folder: Path) -> None:
         except OSError:  # another process converted it first: theirs is as good
             if not (folder / "head.xml").exists():
                 raise
+        fsync_dir(folder.parent)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
 
@@ -165,6 +167,10 @@ class OpenVinoRunner:
             if not (self.folder / "head.xml").exists():
                 _convert(net, self.folder)
             columns, head = _compiled(self.folder, precision, threads, root)
+        except OSError as exc:  # the cache, not OpenVINO: say where and how to move it
+            error = output_error(self.folder, exc)
+            raise OutputError(self.folder, f"{error.reason}; set {CACHE_ENV} to a writable "
+                              "folder") from exc  # fmt: skip
         except Exception as exc:  # OpenVINO raises RuntimeError for anything it cannot do
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
             raise ModelError(

@@ -331,8 +331,7 @@ def run_task(
             recall.add(knn.Found(found.distance[sample], found.ids[sample]), truth)
     distance = np.stack([found.distance for _, found in groups])  # [searches, Q, k]
     ids = np.stack([found.ids for _, found in groups])
-    table = _table(fleet, task.query, distance, ids, _yaw(fleet, q, ids, distance, settings),
-                   settings)  # fmt: skip
+    table = _table(fleet, q, distance, ids, _yaw(fleet, q, ids, distance, settings), settings)
     fleet.release()
     return TaskResult(task, table, method, recall)
 
@@ -364,7 +363,7 @@ def _yaw(
 
 def _table(
     fleet: FleetIndex,
-    query: str,
+    q: SessionRange,
     distance: npt.NDArray[np.float32],
     ids: npt.NDArray[np.int64],
     yaw: npt.NDArray[np.float32],
@@ -372,7 +371,6 @@ def _table(
 ) -> pa.Table:
     """The matches table of a query session's searches [searches, Q, k]: a row per (search,
     query scan, rank) found, in that order."""
-    q = fleet.session(query)
     valid = ids >= 0
     _, qi, rank = np.nonzero(valid)
     found = ids[valid]

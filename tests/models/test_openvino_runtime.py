@@ -137,3 +137,15 @@ def test_errors_name_the_fix(
     monkeypatch.setattr(ovr, "openvino_version", lambda: None)
     with pytest.raises(ModelError, match="needs the openvino package: pip install openvino"):
         load_model(reference_weights, backend="openvino")
+
+
+def test_an_unwritable_cache_is_an_output_error_naming_the_setting(
+    reference_weights: Path, monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    from cvtstream.errors import OutputError
+
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder")
+    monkeypatch.setenv(ovr.CACHE_ENV, str(blocker / "cache"))
+    with pytest.raises(OutputError, match=r"cannot write: .*; set CVTSTREAM_CACHE to a writable"):
+        load_model(reference_weights, precision="fp32", backend="openvino")
