@@ -668,6 +668,9 @@ def train(
     lr: Annotated[float, typer.Option(help="Adam learning rate.")] = 5e-6,
     precision: Annotated[str, typer.Option(help="auto | fp32 | bf16 (autocast)")] = "auto",
     bev_head: Annotated[str, typer.Option(help="released | corrected")] = "released",
+    backend: Annotated[
+        Backend, typer.Option(help="Runtime of the validation embedding (auto: torch).")
+    ] = Backend.auto,
 ) -> None:
     """Train CVTNet on your logs: labels from their poses, the paper's loss, released format."""
     from rich.progress import Progress
@@ -679,6 +682,7 @@ def train(
         "sessions": sessions, "out": out, "val": val or [], "epochs": epochs, "preset": preset,
         "weights": weights, "labels": labels, "anchors_every": anchors_every,
         "max_steps": max_steps, "lr": lr, "precision": precision, "bev_head": bev_head,
+        "backend": backend.value,
     }  # fmt: skip
     config = TrainConfig(**options)  # strings checked there, with one-line errors
     check_inputs(config)

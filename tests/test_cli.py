@@ -158,15 +158,22 @@ def test_index_usage_errors_exit_2_with_one_line(tmp_path: Path) -> None:
     assert missing.returncode == 2 and "does not exist" in missing.stderr
 
 
-def test_backend_openvino_without_openvino_is_one_line_naming_the_fix(tmp_path: Path) -> None:
+@pytest.mark.parametrize("command", ["index", "train"])
+def test_backend_openvino_without_openvino_is_one_line_naming_the_fix(
+    tmp_path: Path, command: str
+) -> None:
     blocker = tmp_path / "site" / "openvino"
     blocker.mkdir(parents=True)
     (blocker / "__init__.py").write_text("raise ImportError('no openvino here')\n")
-    log = shared_path("data", "real", "kitti00_sessionB_revisit.mcap")
+    log = str(shared_path("data", "real", "kitti00_sessionB_revisit.mcap"))
     env = {**os.environ, "PYTHONPATH": f"{tmp_path / 'site'}{os.pathsep}{REPO}"}
+    args = {
+        "index": [log, "--out", str(tmp_path / "o")],
+        "train": ["--sessions", log, "--val", log, "--out", str(tmp_path / "m.pth.tar")],
+    }[command]
     result = subprocess.run(
-        [sys.executable, "-m", "cvtstream", "index", str(log), "--out", str(tmp_path / "o"),
-         "--backend", "openvino"], capture_output=True, text=True, timeout=300, env=env,
+        [sys.executable, "-m", "cvtstream", command, *args, "--backend", "openvino"],
+        capture_output=True, text=True, timeout=300, env=env,
     )  # fmt: skip
     assert result.returncode != 0
     errors = [line for line in result.stderr.splitlines() if line.startswith("error")]

@@ -144,7 +144,10 @@ class CVTNetModel:
         requested: str = "auto",
         backend: Backend = "torch",
         threads: int | None = None,
+        cached: bool = True,
     ) -> None:
+        """``cached`` False keeps OpenVINO's conversion out of the cache, for weights that are
+        about to change (validation while training); ``network`` is prepared in place."""
         self._backend: Backend = backend
         self._runtime: Any = None
         if backend == "openvino":
@@ -156,7 +159,9 @@ class CVTNetModel:
                 "bev_head": network.bev_head,
                 "input_height": network.input_height,
             }
-            self._runtime = OpenVinoRunner(network, precision=precision, key=key, threads=threads)
+            self._runtime = OpenVinoRunner(
+                network, precision=precision, key=key if cached else None, threads=threads
+            )
         self._net = prepare_for_inference(network, _DTYPES[precision])
         self._precision: Precision = precision
         self._checkpoint = checkpoint

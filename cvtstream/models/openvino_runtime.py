@@ -72,8 +72,8 @@ class _Head(torch.nn.Module):
         return self.net.head(ri, bev)
 
 
-def _convert(net: CVTNet, folder: Path) -> None:
-    """Both parts as IR into ``folder``, which appears whole or not at all."""
+def _parts(net: CVTNet) -> dict[str, Any]:
+    """The two parts as OpenVINO models, converted in memory."""
     import openvino as ov
 
     prepare_for_inference(net, torch.float32, fused=False)
@@ -84,7 +84,7 @@ def _convert(net: CVTNet, folder: Path) -> None:
     columns_shape = (-1, *ri.shape[1:])
     with warnings.catch_warnings():  # OpenVINO traces with torch.jit, which torch 2.13 deprecates
         warnings.filterwarnings("ignore", category=DeprecationWarning, module=r"torch\.jit")
-        parts = {
+        return {
             "columns": ov.convert_model(
                 _Columns(net), example_input=example,
                 input=[(-1, CHANNELS, net.input_height, WIDTH)],
@@ -93,6 +93,13 @@ def _convert(net: CVTNet, folder: Path) -> None:
                 _Head(net), example_input=(ri, bev), input=[columns_shape, columns_shape]
             ),
         }  # fmt: skip
+
+
+def _convert(net: CVTNet, folder: Path) -> None:
+    """Both parts as IR into ``folder``, which appears whole or not at all."""
+    import openvino as ov
+
+    parts = _parts(net)
     folder.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{folder.name}-", dir=folder.parent))
     try:
@@ -116,42 +123,56 @@ _CORE: Any = None
 _COMPILED: dict[tuple[str, str, int | None], tuple[Any, Any]] = {}
 
 
-def _compiled(folder: Path, precision: str, threads: int | None, root: Path) -> tuple[Any, Any]:
+def _compile(
+    models: dict[str, Any], precision: str, threads: int | None, root: Path | None
+) -> tuple[Any, Any]:
+    """Compile both parts (IR paths or in-memory models); ``root`` None: no blob cache."""
     global _CORE
+    import openvino as ov
+
+    if _CORE is None:
+        _CORE = ov.Core()
+    parts = []
+    for part, hint in (("columns", "f32"), ("head", "bf16" if precision == "bf16" else "f32")):
+        config: dict[str, Any] = {
+            "PERFORMANCE_HINT": "LATENCY",
+            "INFERENCE_PRECISION_HINT": hint,
+            # Unpinned: several workers each pinning their threads to the first cores
+            # share those cores (2 workers x 1 thread ran at half speed pinned).
+            "ENABLE_CPU_PINNING": False,
+        }
+        if root is not None:
+            # One blob folder per precision: OpenVINO 2026.4 names a blob by the model
+            # alone, so an f32 and a bf16 compilation of one graph would share (and crash).
+            config["CACHE_DIR"] = str(root / "compiled" / hint)
+        if threads is not None:
+            config["INFERENCE_NUM_THREADS"] = threads
+        parts.append(_CORE.compile_model(models[part], "CPU", config))
+    return parts[0], parts[1]
+
+
+def _compiled(folder: Path, precision: str, threads: int | None, root: Path) -> tuple[Any, Any]:
     key = (str(folder), precision, threads)
     if key not in _COMPILED:
-        import openvino as ov
-
-        if _CORE is None:
-            _CORE = ov.Core()
-        parts = []
-        for part, hint in (("columns", "f32"), ("head", "bf16" if precision == "bf16" else "f32")):
-            config: dict[str, Any] = {
-                "PERFORMANCE_HINT": "LATENCY",
-                "INFERENCE_PRECISION_HINT": hint,
-                # One blob folder per precision: OpenVINO 2026.4 names a blob by the model
-                # alone, so an f32 and a bf16 compilation of one graph would share (and crash).
-                "CACHE_DIR": str(root / "compiled" / hint),
-                # Unpinned: several workers each pinning their threads to the first cores
-                # share those cores (2 workers x 1 thread ran at half speed pinned).
-                "ENABLE_CPU_PINNING": False,
-            }
-            if threads is not None:
-                config["INFERENCE_NUM_THREADS"] = threads
-            parts.append(_CORE.compile_model(str(folder / f"{part}.xml"), "CPU", config))
-        _COMPILED[key] = (parts[0], parts[1])
+        models = {part: str(folder / f"{part}.xml") for part in ("columns", "head")}
+        _COMPILED[key] = _compile(models, precision, threads, root)
     return _COMPILED[key]
 
 
 class OpenVinoRunner:
-    """Runs a converted CVTNet: ``runner(images [B, 10, H, 900]) -> [B, 768]``."""
+    """Runs a converted CVTNet: ``runner(images [B, 10, H, 900]) -> [B, 768]``.
+
+    ``key`` names what decides the graph (see the module docstring), so that the conversion
+    and compilation are cached under it; None converts and compiles in memory, uncached, for
+    weights that are about to change (validation during training).
+    """
 
     def __init__(
         self,
         net: CVTNet,
         *,
         precision: str,
-        key: dict[str, Any],
+        key: dict[str, Any] | None,
         threads: int | None = None,
         cache: Path | None = None,
     ) -> None:
@@ -160,16 +181,22 @@ class OpenVinoRunner:
             raise ModelError(f"backend 'openvino' needs the openvino package: {INSTALL_HINT}")
         self.version = version
         root = cache or cache_dir()
-        ident = {**key, "openvino": version, "format": 1}
-        digest = hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:20]
-        self.folder = root / f"cvtnet-{digest}"
+        self.folder: Path | None = None
+        if key is not None:
+            ident = {**key, "openvino": version, "format": 1}
+            digest = hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:20]
+            self.folder = root / f"cvtnet-{digest}"
         try:
-            if not (self.folder / "head.xml").exists():
-                _convert(net, self.folder)
-            columns, head = _compiled(self.folder, precision, threads, root)
+            if self.folder is None:
+                columns, head = _compile(_parts(net), precision, threads, None)
+            else:
+                if not (self.folder / "head.xml").exists():
+                    _convert(net, self.folder)
+                columns, head = _compiled(self.folder, precision, threads, root)
         except OSError as exc:  # the cache, not OpenVINO: say where and how to move it
-            error = output_error(self.folder, exc)
-            raise OutputError(self.folder, f"{error.reason}; set {CACHE_ENV} to a writable "
+            where = self.folder or root
+            error = output_error(where, exc)
+            raise OutputError(where, f"{error.reason}; set {CACHE_ENV} to a writable "
                               "folder") from exc  # fmt: skip
         except Exception as exc:  # OpenVINO raises RuntimeError for anything it cannot do
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__

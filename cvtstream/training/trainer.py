@@ -6,10 +6,13 @@ hinges summed. Adam (lr 5e-6), the learning rate times 0.9 every 5 epochs. After
 Recall@1 on the validation sessions (against the training scans) decides which checkpoint is
 the best; ``OUT`` holds the best, ``OUT.last`` the latest with its optimiser, from which a
 run resumes. bf16 autocast where the CPU does bf16 natively; a CUDA GPU when there is one.
+Validation embeds with a CPU copy of the network as ``index`` does (bf16 weights where native,
+torch or OpenVINO by ``backend``): 2.7x faster than the fp32 eager pass it replaced.
 """
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from collections.abc import Callable
@@ -25,7 +28,13 @@ from cvtstream.config import Settings
 from cvtstream.errors import ConfigError
 from cvtstream.models.checkpoints import read_checkpoint, save_checkpoint
 from cvtstream.models.cvtnet import CVTNet
-from cvtstream.models.embedder import build_network, resolve_precision
+from cvtstream.models.embedder import (
+    Backend,
+    CVTNetModel,
+    build_network,
+    resolve_backend,
+    resolve_precision,
+)
 from cvtstream.projection import preset
 from cvtstream.training.data import ScanCache, build_cache
 from cvtstream.training.tuples import TupleSampler
@@ -57,6 +66,9 @@ class TrainConfig(Settings):
     lr_step_epochs: int = Field(default=5, ge=1)
     lr_gamma: float = Field(default=0.9, gt=0, le=1)
     precision: Literal["auto", "fp32", "bf16"] = "auto"
+    backend: Literal["auto", "torch", "openvino"] = Field(
+        default="auto", description="runtime of the validation embedding (auto: torch)"
+    )
     val_radius_m: float = Field(default=15.0, gt=0)
     seed: int = 0
 
@@ -79,19 +91,25 @@ class TrainResult:
     history: list[dict[str, Any]] = field(default_factory=list)
 
 
-def _recall_at_1(net: CVTNet, db: ScanCache, queries: ScanCache, radius: float) -> float | None:
+def _recall_at_1(
+    net: CVTNet, db: ScanCache, queries: ScanCache, radius: float, config: TrainConfig
+) -> float | None:
     """Recall@1 of the validation scans against the training scans (queries with a true
-    match within ``radius`` only)."""
+    match within ``radius`` only), embedded by a CPU copy of ``net`` as ``index`` would."""
+    model = CVTNetModel(
+        copy.deepcopy(net).cpu(), precision=resolve_precision(config.precision),
+        checkpoint=None, backend=_validation_backend(config.backend), cached=False,
+    )  # fmt: skip
 
     def embed(cache: ScanCache) -> np.ndarray:
-        out = []
-        with torch.no_grad():
-            for start in range(0, len(cache), 16):
-                rows = range(start, min(start + 16, len(cache)))
-                out.append(net(torch.from_numpy(cache.batch(list(rows)))).float().numpy())
-        return np.concatenate(out)
+        steps = range(0, len(cache), model.max_batch)
+        return np.concatenate(
+            [
+                model.embed(cache.batch(range(s, min(s + model.max_batch, len(cache)))))
+                for s in steps
+            ]
+        )
 
-    net.eval()
     a, b = embed(db), embed(queries)
     d2 = (b**2).sum(1)[:, None] - 2 * b @ a.T + (a**2).sum(1)[None]
     top1 = np.argmin(d2, axis=1)
@@ -102,9 +120,17 @@ def _recall_at_1(net: CVTNet, db: ScanCache, queries: ScanCache, radius: float) 
     return float((geo[np.arange(len(top1)), top1] <= radius)[has].mean())
 
 
+def _validation_backend(backend: str) -> Backend:
+    """ "auto" is torch here: the weights change every epoch, so OpenVINO converts every epoch
+    (about 5 s), which its faster forward repays only past about 700 scans (measured: 200
+    validation scans took 6.6 s on torch bf16, 10.5 s on OpenVINO bf16 with its conversion)."""
+    return "torch" if backend == "auto" else resolve_backend(backend)
+
+
 def _resumable_settings(config: TrainConfig) -> dict[str, Any]:
-    """What must not change between a run and its resumption (everything but the epochs)."""
-    settings = config.model_dump(mode="json", exclude={"epochs", "out"})
+    """What must not change between a run and its resumption: everything but the epochs and
+    the validation runtime (whose descriptors agree within the precision bound)."""
+    settings = config.model_dump(mode="json", exclude={"epochs", "out", "backend"})
     for key in ("sessions", "val"):
         settings[key] = [str(Path(p).resolve()) for p in settings[key]]
     if settings["weights"] is not None:
@@ -123,11 +149,15 @@ def _check_same_settings(last: Path, before: dict[str, Any], now: dict[str, Any]
 
 
 def check_inputs(config: TrainConfig) -> None:
-    """Refuse sessions that are not there before minutes of caching, not after. (Not a
-    validator: a pipeline's train stage may name logs its synth stage has yet to write.)"""
+    """Refuse sessions that are not there, and a precision or runtime this machine lacks,
+    before minutes of caching, not after. (Not a validator: a pipeline's train stage may name
+    logs its synth stage has yet to write.)"""
     missing = [str(p) for p in [*config.sessions, *config.val] if not Path(p).exists()]
     if missing:
         raise ConfigError(f"training sessions that do not exist: {', '.join(missing)}")
+    resolve_precision(config.precision)
+    if config.val:
+        _validation_backend(config.backend)
 
 
 def train(
@@ -200,7 +230,9 @@ def train(
             losses.append(float(loss.detach()))
             if on_step is not None:
                 on_step(step + 1, len(order), float(np.mean(losses)))
-        recall = _recall_at_1(net, cache, val, config.val_radius_m) if val is not None else None
+        recall = (
+            _recall_at_1(net, cache, val, config.val_radius_m, config) if val is not None else None
+        )
         record = {
             "epoch": epoch + 1,
             "loss": float(np.mean(losses)) if losses else math.nan,

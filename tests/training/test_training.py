@@ -13,8 +13,8 @@ import torch
 from cvtstream.errors import ConfigError
 from cvtstream.models import load_model
 from cvtstream.projection import preset
-from cvtstream.training.data import build_cache
-from cvtstream.training.trainer import TrainConfig, train, tuple_loss
+from cvtstream.training.data import ScanCache, build_cache
+from cvtstream.training.trainer import TrainConfig, _recall_at_1, train, tuple_loss
 from cvtstream.training.tuples import TupleSampler, overlap
 
 
@@ -36,6 +36,30 @@ def test_overlap_counts_pixels_whose_ranges_agree() -> None:
 def cache(tmp_path_factory: pytest.TempPathFactory, small_fleet: Path):  # type: ignore[no-untyped-def]
     out = tmp_path_factory.mktemp("cache") / "c"
     return build_cache([small_fleet / "00-base.mcap"], out, preset("vlp16"))
+
+
+def test_validation_embeds_a_copy_alike_on_either_runtime_and_caches_nothing(
+    cache: ScanCache, tmp_path: Path, small_fleet: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from cvtstream.models.cvtnet import CVTNet
+
+    monkeypatch.setenv("CVTSTREAM_CACHE", str(tmp_path / "model-cache"))
+    pytest.importorskip("openvino")
+    val = build_cache([small_fleet / "01-reverse.mcap"], tmp_path / "v", preset("vlp16"))
+    torch.manual_seed(3)
+    net = CVTNet().train()
+    before = {k: v.clone() for k, v in net.state_dict().items()}
+    config = TrainConfig(sessions=[small_fleet / "00-base.mcap"], out=tmp_path / "m.pth.tar",
+                         precision="fp32", backend="torch")  # fmt: skip
+    on_torch = _recall_at_1(net, cache, val, 15.0, config)
+    on_openvino = _recall_at_1(
+        net, cache, val, 15.0, config.model_copy(update={"backend": "openvino"})
+    )
+    assert on_torch is not None and on_torch == on_openvino
+    # the network in training is left as it was: fp32, train mode, the same weights
+    assert net.training and all(torch.equal(before[k], v) for k, v in net.state_dict().items())
+    # weights that change every epoch are converted in memory, not into the model cache
+    assert not list((tmp_path / "model-cache").glob("openvino/cvtnet-*"))
 
 
 def test_the_cache_holds_every_scan_and_is_reused(cache, tmp_path: Path, small_fleet: Path) -> None:  # type: ignore[no-untyped-def]
@@ -84,6 +108,9 @@ def test_a_short_run_checkpoints_in_the_released_format_and_resumes(
     assert any(not torch.equal(before[k], after[k]) for k in before)  # it learned something
     with pytest.raises(ConfigError, match=r"cannot resume, .*\(lr: 5e-06 then, 0\.001 now\)"):
         train(config.model_copy(update={"epochs": 3, "lr": 1e-3}))  # not silently mixed
+    # the validation runtime is not a training setting: another one resumes
+    third = train(config.model_copy(update={"epochs": 3, "backend": "torch"}))
+    assert third.epochs_run == 1 and third.history[0]["epoch"] == 3
 
 
 def test_no_positives_is_a_clear_error(tmp_path: Path, small_fleet: Path) -> None:
