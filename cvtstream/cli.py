@@ -165,16 +165,18 @@ def scans(
         str,
         typer.Option(help="auto | tf | topic:/name | navsatfix:/name | none | a pose file."),
     ] = "auto",
-    limit: Annotated[int, typer.Option(help="Rows to print (0: all).")] = 20,
+    pose_time_offset: Annotated[
+        int, typer.Option(help="ns added to a pose file's times (KITTI's start at 0).")
+    ] = 0,
+    limit: Annotated[int, typer.Option(help="Scans to read and print (0: all).")] = 20,
 ) -> None:
-    """Decode every scan and print one line per scan with its pose."""
+    """Decode scans and print one line per scan with its pose."""
     from cvtstream.sources.scans import read_scans
 
-    reader = read_scans(paths, topic=topic, poses=poses)
+    reader = read_scans(paths, topic=topic, poses=poses, pose_time_offset_ns=pose_time_offset)
     table = Table("session", "topic", "seq", "stamp s", "points", "x", "y", "z", box=None)
+    stopped = False
     for i, scan in enumerate(reader):
-        if limit and i >= limit:
-            continue
         xyz = scan.pose[:3, 3] if scan.pose is not None else None
         table.add_row(
             scan.session,
@@ -184,8 +186,13 @@ def scans(
             str(scan.num_points),
             *(f"{v:.2f}" for v in xyz) if xyz is not None else ("-", "-", "-"),
         )
+        if limit and i + 1 >= limit:
+            stopped = True  # the rest is not decoded: --limit is for a quick look
+            break
     console.print(table)
     _print_read_report(reader.report)
+    if stopped:
+        console.print(f"stopped after {limit} scans (--limit 0 reads every scan)")
     raise typer.Exit(1 if reader.report.failed or any(r.damage for r in reader.report.logs) else 0)
 
 
@@ -233,13 +240,16 @@ def convert(
     poses: Annotated[Path | None, typer.Option(help="Pose file (KITTI, NCLT, TUM, CSV).")] = None,
     calib: Annotated[Path | None, typer.Option(help="KITTI calib.txt (Tr: velo->cam).")] = None,
     times: Annotated[Path | None, typer.Option(help="KITTI times.txt.")] = None,
-    start_ns: Annotated[int, typer.Option(help="Time of the first scan, ns.")] = 0,
+    start_ns: Annotated[
+        int | None, typer.Option(help="Time of the first scan, ns (KITTI, PCD; default 0).")
+    ] = None,
     axes: Annotated[str, typer.Option(help="NCLT axes: flu | released.")] = "flu",
 ) -> None:
     """Turn a KITTI, NCLT or PCD folder into a ROS 2 MCAP session."""
     from cvtstream.sources.datasets import convert as convert_dataset
 
-    options: dict[str, Any] = {"start_ns": start_ns}
+    # Only what was asked for: NCLT's times are in its file names, so it takes no start_ns.
+    options: dict[str, Any] = {} if start_ns is None else {"start_ns": start_ns}
     if kind is DatasetKind.kitti:
         options.update(calib=calib, times=times)
     elif kind is DatasetKind.nclt:
@@ -568,10 +578,14 @@ def match(
     engine: Annotated[Engine, typer.Option(help="local | ray")] = Engine.local,
     workers: Annotated[int | None, typer.Option(help="Ray actors (default: one a node).")] = None,
     ray_address: Annotated[str | None, typer.Option(help="Existing Ray cluster.")] = None,
+    overwrite: Annotated[
+        bool, typer.Option(help="Replace matches that other settings wrote into OUT.")
+    ] = False,
 ) -> None:
     """Find each query scan's nearest database scans (FAISS, squared L2) into Parquet.
 
-    Resumable: a re-run with the same settings skips the query sessions already written.
+    Resumable: a re-run with the same settings skips the query sessions already written; one
+    with other settings (another --db, say) is refused rather than mixed, unless --overwrite.
     """
     from rich.progress import Progress
 
@@ -584,6 +598,7 @@ def match(
         exclude_seconds=exclude_seconds, radius=radius, yaw_top=yaw_top,
         exact_limit_gb=exact_limit_gb, ivfpq=IvfPqSettings(nprobe=nprobe, candidates=candidates),
         engine=EngineSettings(kind=engine.value, workers=workers, address=ray_address),
+        overwrite=overwrite,
     )  # fmt: skip
     show = _part_printer()
 

@@ -181,6 +181,46 @@ def test_backend_openvino_without_openvino_is_one_line_naming_the_fix(
     assert "backend 'openvino' needs the openvino package: pip install openvino" in errors[0]
 
 
+def test_scans_limit_stops_reading_and_plain_kitti_poses_are_refused() -> None:
+    first = shared_path("data", "real", "kitti00_sessionA_first_pass.mcap")  # 10 scans
+    peek = _run("scans", first, "--limit", "3")
+    assert peek.returncode == 0, peek.stderr
+    assert "stopped after 3 scans" in peek.stdout
+    row = next(line for line in peek.stdout.splitlines() if "kitti00_sessionA" in line
+               and "indexed" in line)  # fmt: skip
+    assert row.split()[2] == "3"  # read 3 scans, not the log's 10
+    revisit = shared_path("data", "real", "kitti00_sessionB_revisit.mcap")
+    plain = shared_path("data", "real", "kitti00_gt_poses.csv")
+    refused = _run("scans", revisit, "--poses", plain)
+    errors = [line for line in refused.stderr.splitlines() if line.startswith("error")]
+    assert refused.returncode == 1 and len(errors) == 1 and "4541 poses without times" in errors[0]
+    timed = shared_path("data", "real", "kitti00_gt_poses_with_times.txt")
+    offset = "1317354000000000000"  # KITTI's times start at 0; the log's clock does not
+    right = _run("scans", revisit, "--poses", timed, "--pose-time-offset", offset)
+    assert right.returncode == 0, right.stderr
+    assert "-3.10  -1.99  51.51" in right.stdout  # frame 4501's pose, not frame 0's
+
+
+def test_convert_nclt_folder_on_the_command_line(tmp_path: Path) -> None:
+    # It used to fail on every folder: the CLI passed start_ns, which NCLT does not take.
+    scan = shared_path("data", "real", "nclt", "2012-01-15_1326652795280148.bin")
+    src = tmp_path / "velodyne_sync"
+    src.mkdir()
+    (src / "1326652795280148.bin").write_bytes(scan.read_bytes())
+    (tmp_path / "gt.csv").write_text(
+        "1326652795230148,0.0,4.0,-1.0,0.0,0.0,0.2\n1326652795330148,10.0,4.0,-1.0,0.0,0.0,0.4\n"
+    )
+    out = tmp_path / "nclt.mcap"
+    result = _run(
+        "convert", "nclt", str(src), "--out", str(out), "--poses", str(tmp_path / "gt.csv")
+    )
+    assert result.returncode == 0, result.stderr
+    assert "1 scans (1 with pose, 0 without, 0 skipped)" in result.stdout and out.exists()
+    wrong = _run("convert", "nclt", str(src), "--out", str(out), "--start-ns", "5")
+    errors = [line for line in wrong.stderr.splitlines() if line.startswith("error")]
+    assert wrong.returncode == 2 and len(errors) == 1 and "no option 'start_ns'" in errors[0]
+
+
 def test_convert_kitti_folder_then_inspect(tmp_path: Path) -> None:
     import numpy as np
 

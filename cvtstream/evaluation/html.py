@@ -3,8 +3,10 @@
 Plots (matplotlib, Agg, PNG as base64): Recall@N and PR curves (with the F1max point) of every
 model's pooled pairs, and of each pair while there are few; the AR@1 matrix as a heat map; the
 distance histograms of true and false top-1 matches; and for the worst and best pairs a
-trajectory map with each query's top-1 drawn as a line (green true, red false). Several
-models (one report each) go side by side in one page, whose size stays flat with the fleet.
+trajectory map with each query's top-1 drawn as an arc (green true, red false). Several
+models (one report each) go side by side in one page, whose size stays flat with the fleet;
+each model keeps one line style and marker in every plot, each pair one colour, and legends
+lie beside the axes, never over the curves.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ from __future__ import annotations
 import base64
 import html
 import io
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -31,14 +34,49 @@ img{max-width:100%;height:auto;display:block;margin:.4em 0} .note{color:#666;fon
 """
 
 
-def _png(fig: Any) -> str:
+def _png(fig: Any, alt: str) -> str:
+    """The figure as an embedded image; ``alt`` says what it shows, for those who cannot see
+    it. The tight box takes in the legends, which lie outside the axes."""
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=90, bbox_inches="tight")
     import matplotlib.pyplot as plt
 
     plt.close(fig)
     data = base64.b64encode(buffer.getvalue()).decode("ascii")
-    return f'<img alt="plot" src="data:image/png;base64,{data}">'
+    return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{data}">'
+
+
+def _pair_name(pair: dict[str, Any]) -> str:
+    """The one way the page names a pair, in titles, legends and alt texts alike."""
+    return f"{pair['db']} → {pair['query']}"
+
+
+def _legend(ax: Any) -> None:
+    """The legend right of the axes, so that it hides no curve, however many there are."""
+    rows = len(ax.get_legend_handles_labels()[1])
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0,
+              ncol=1 + rows // 25)  # fmt: skip
+
+
+_LINESTYLES = ["-", "--", ":", "-."]
+_MARKERS = ["o", "s", "^", "D", "v", "P"]
+
+
+def _model_styles(models: Iterable[str]) -> dict[str, dict[str, Any]]:
+    """One line style and marker per model, the same in every plot: models are told apart by
+    the line, pairs by the colour."""
+    return {m: {"ls": _LINESTYLES[i % len(_LINESTYLES)], "marker": _MARKERS[i % len(_MARKERS)]}
+            for i, m in enumerate(models)}  # fmt: skip
+
+
+def _pair_colours(pairs: list[dict[str, Any]]) -> dict[tuple[str, str], Any]:
+    """One colour per (db, query), the same for every model, so one pair compares across them;
+    black is left to the pooled curves."""
+    import matplotlib.pyplot as plt
+
+    keys = list(dict.fromkeys((p["db"], p["query"]) for p in pairs))
+    cmap = plt.get_cmap("tab10" if len(keys) <= 10 else "tab20")
+    return {key: cmap(i % cmap.N) for i, key in enumerate(keys)}
 
 
 def _pct(value: float | None) -> str:
@@ -53,31 +91,40 @@ LABELLED = 30  # sessions a side up to which the AR@1 matrix names and numbers i
 def _recall_plot(reports: dict[str, dict[str, Any]]) -> str:
     import matplotlib.pyplot as plt
 
+    styles = _model_styles(reports)
+    few = [p for r in reports.values() if len(r["pairs"]) <= FEW for p in r["pairs"]]
+    colours = _pair_colours(few)
     fig, ax = plt.subplots(figsize=(7, 4))
     for model, rep in reports.items():
+        style = styles[model]
         total = rep["total"].get("recall_at_n")
         if total:
             curve = [np.nan if v is None else 100 * v for v in total]
-            ax.plot(range(1, len(curve) + 1), curve, lw=2.5, label=f"{model}: all pairs")
+            ax.plot(range(1, len(curve) + 1), curve, lw=2.5, color="k", ms=4, **style,
+                    label=f"{model}: all pairs")  # fmt: skip
         if len(rep["pairs"]) <= FEW:
             for pair in rep["pairs"]:
                 curve = [np.nan if v is None else 100 * v for v in pair["recall_at_n"]]
-                ax.plot(range(1, len(curve) + 1), curve, marker=".", lw=1,
-                        label=f"{model}: {pair['db']} → {pair['query']}")  # fmt: skip
+                ax.plot(range(1, len(curve) + 1), curve, lw=1, ms=3, **style,
+                        color=colours[pair["db"], pair["query"]],
+                        label=f"{model}: {_pair_name(pair)}")  # fmt: skip
     ax.set(xlabel="N", ylabel="Recall@N (%)", ylim=(0, 101), title="Recall@N")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="lower right")
-    return _png(fig)
+    _legend(ax)
+    each = " and of each pair" if few else ""
+    return _png(fig, f"Recall@N (%) against N for {', '.join(reports)}: all pairs pooled{each}")
 
 
-def _pr_line(ax: Any, pr: dict[str, Any], label: str, lw: float) -> None:
-    line = ax.plot(pr["recall"], pr["precision"], lw=lw, label=label)[0]
+def _pr_line(ax: Any, pr: dict[str, Any], label: str, lw: float, colour: Any,
+             style: dict[str, Any]) -> None:  # fmt: skip
+    """The curve with its F1max point marked; the value goes in the legend, since labels at
+    the points crowd each other where the curves end."""
     p, r = np.array(pr["precision"]), np.array(pr["recall"])
+    label = f"{label}, F1max {pr['f1_max']:.2f} at {pr['threshold']:.3g}"
+    ax.plot(r, p, lw=lw, color=colour, ls=style["ls"], label=label)
     if len(p):
         best = int(np.argmax(np.where(p + r > 0, 2 * p * r / np.maximum(p + r, 1e-12), 0)))
-        ax.plot(r[best], p[best], "o", color=line.get_color())
-        ax.annotate(f"F1max {pr['f1_max']:.2f} @ {pr['threshold']:.3g}", (r[best], p[best]),
-                    fontsize=7, xytext=(4, -10), textcoords="offset points")  # fmt: skip
+        ax.plot(r[best], p[best], style["marker"], color=colour, ms=5)
 
 
 def _pr_plot(reports: dict[str, dict[str, Any]]) -> str | None:
@@ -87,35 +134,46 @@ def _pr_plot(reports: dict[str, dict[str, Any]]) -> str | None:
               if r["total"].get("pr") and r["total"].get("with_true_match")]  # fmt: skip
     if not pooled:
         return None
+    styles = _model_styles(reports)
+    each = {m: [p for p in reports[m]["pairs"] if p["with_true_match"]]
+            if 1 < len(reports[m]["pairs"]) <= FEW else [] for m, _ in pooled}  # fmt: skip
+    colours = _pair_colours([p for pairs in each.values() for p in pairs])
     fig, ax = plt.subplots(figsize=(6, 4))
     for model, pr in pooled:
-        _pr_line(ax, pr, f"{model}: all pairs", 2.5)
-        pairs = reports[model]["pairs"]
-        if 1 < len(pairs) <= FEW:
-            for pair in pairs:
-                if pair["with_true_match"]:
-                    _pr_line(ax, pair["pr"], f"{model}: {pair['db']} → {pair['query']}", 1)
+        _pr_line(ax, pr, f"{model}: all pairs", 2.5, "k", styles[model])
+        for pair in each[model]:
+            _pr_line(ax, pair["pr"], f"{model}: {_pair_name(pair)}", 1,
+                     colours[pair["db"], pair["query"]], styles[model])  # fmt: skip
     ax.set(xlabel="recall", ylabel="precision", xlim=(0, 1.02), ylim=(0, 1.02),
            title="Precision and recall over every top-1 distance")  # fmt: skip
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-    return _png(fig)
+    _legend(ax)
+    alt = (f"Precision against recall over the top-1 distance threshold for "
+           f"{', '.join(m for m, _ in pooled)}: all pairs pooled"
+           f"{' and each pair' if colours else ''}, the F1max point of each marked")  # fmt: skip
+    return _png(fig, alt)
 
 
-def _rotation_plot(turned: list[tuple[str, dict[str, Any]]]) -> str:
+def _rotation_plot(models: list[str], turned: list[tuple[str, dict[str, Any]]]) -> str:
+    """``models`` are every model of the page, in order, so each keeps its line style."""
     import matplotlib.pyplot as plt
 
+    styles = _model_styles(models)
+    colours = _pair_colours([pair for _, pair in turned])
     fig, ax = plt.subplots(figsize=(7, 3.5))
     for model, pair in turned:
         rot = pair["rotation"]
         values = [np.nan if v is None else 100 * v for v in rot["recall_at_1"]]
-        ax.plot(rot["angles_deg"], values, marker="o",
-                label=f"{model}: {pair['db']} → {pair['query']}")  # fmt: skip
+        colour = colours[pair["db"], pair["query"]]
+        ax.plot(rot["angles_deg"], values, **styles[model], color=colour,
+                label=f"{model}: {_pair_name(pair)}")  # fmt: skip
     ax.set(xlabel="query turned by (degrees)", ylabel="Recall@1 (%)", ylim=(0, 101),
            title="Yaw study: Recall@1 under query rotation")  # fmt: skip
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-    return _png(fig)
+    _legend(ax)
+    names = ", ".join(f"{m}: {_pair_name(p)}" for m, p in turned[:FEW])
+    names += f" and {len(turned) - FEW} more pairs" if len(turned) > FEW else ""
+    return _png(fig, f"Recall@1 (%) against the yaw the queries are turned by, for {names}")
 
 
 def _matrix_plot(model: str, rep: dict[str, Any]) -> str | None:
@@ -128,7 +186,9 @@ def _matrix_plot(model: str, rep: dict[str, Any]) -> str | None:
     values = np.array([[np.nan if v is None else 100 * v for v in row] for row in m["values"]])
     rows, cols = values.shape
     small = max(rows, cols) <= LABELLED
-    size = (1.6 + 1.1 * cols, 1.2 + 0.6 * rows) if small else (9, 8)
+    size = (1.6 + 1.1 * cols, 1.2 + 0.6 * rows) if small else (9.0, 8.0)
+    # One database against many queries would otherwise be a strip too thin to read.
+    size = (max(size[0], size[1] / 3), max(size[1], size[0] / 3))
     fig, ax = plt.subplots(figsize=size)
     image = ax.imshow(values, vmin=0, vmax=100, cmap="viridis", aspect="auto",
                       interpolation="nearest")  # fmt: skip
@@ -141,37 +201,73 @@ def _matrix_plot(model: str, rep: dict[str, Any]) -> str | None:
     ax.set(title=f"{model}: AR@1 (%), {rows} databases x {cols} queries", xlabel="query",
            ylabel="database")  # fmt: skip
     fig.colorbar(image, ax=ax, fraction=0.05)
-    return _png(fig)
+    return _png(fig, f"{model}: heat map of AR@1 (%) over {rows} databases x {cols} queries")
+
+
+MAP_SIDES = 3.0  # a map's long side against its short one at most: no sliver of a straight route
+BULGE = 0.3  # how far a top-1 arc bows out of its chord, as a share of the chord's length
+
+
+def _arcs(start: np.ndarray, end: np.ndarray, points: int = 12) -> np.ndarray:
+    """Each top-1 as an arc bowed to the left of its chord: along a straight route a chord would
+    lie on the tracks and be lost under them."""
+    t = np.linspace(0.0, 1.0, points)[None, :, None]
+    chord = end - start
+    control = (start + end) / 2 + BULGE * np.stack([-chord[:, 1], chord[:, 0]], axis=1)
+    a, c, b = start[:, None], control[:, None], end[:, None]
+    out: np.ndarray = (1 - t) ** 2 * a + 2 * t * (1 - t) * c + t**2 * b
+    return out
+
+
+def _window(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The centre and size of a window around the points, padded on the short side to at least
+    a third of the long one, so that a straight route is not a sliver."""
+    finite = points[np.isfinite(points).all(axis=1)]
+    if not len(finite):
+        return np.zeros(2), np.full(2, 20.0)
+    low, high = finite.min(axis=0), finite.max(axis=0)
+    size = np.maximum((high - low) * 1.1, 20.0)
+    return (low + high) / 2, np.maximum(size, size.max() / MAP_SIDES)
 
 
 def _map_plot(model: str, pair: dict[str, Any], plot: dict[str, Any]) -> str:
+    """Both tracks with each query's top-1 as an arc, in equal aspect; the figure takes the
+    shape of the window, so the arcs fill it whichever way the route runs."""
     import matplotlib.pyplot as plt
+    from matplotlib.collections import LineCollection
 
-    fig, ax = plt.subplots(figsize=(6, 5))
     db, q = np.asarray(plot["db_xy"]).reshape(-1, 2), np.asarray(plot["query_xy"]).reshape(-1, 2)
+    start = np.asarray(plot["top1_from"], dtype=float).reshape(-1, 2)
+    end = np.asarray(plot["top1_to"], dtype=float).reshape(-1, 2)
+    true = np.asarray(plot["top1_true"], dtype=bool)
+    known = np.isfinite(start).all(axis=1) & np.isfinite(end).all(axis=1)
+    start, end, true = start[known], end[known], true[known]
+    arcs = _arcs(start, end)
+    centre, size = _window(np.vstack([db, q, arcs.reshape(-1, 2)]))
+    wide = size[0] / size[1]
+    fig, ax = plt.subplots(figsize=(7.0, max(7.0 / wide, 2.0)) if wide >= 1 else (6.0 * wide, 6.0))
     style = "-" if plot.get("connect", True) else "."
     ax.plot(db[:, 0], db[:, 1], style, color="0.6", lw=2, ms=1, label=f"database {pair['db']}")
     ax.plot(q[:, 0], q[:, 1], "-", color="tab:blue", lw=1, label=f"query {pair['query']}")
-    for a, b, true in zip(plot["top1_from"], plot["top1_to"], plot["top1_true"], strict=True):
-        ax.plot([a[0], b[0]], [a[1], b[1]], "-", lw=0.6, color="tab:green" if true else "tab:red")
-    ax.plot([], [], color="tab:green", label="top-1 true")
-    ax.plot([], [], color="tab:red", label="top-1 false")
-    # A square window around both tracks: a straight route in equal aspect is otherwise a
-    # sliver too thin to read.
-    both = np.vstack([db, q])
-    finite = both[np.isfinite(both).all(axis=1)]
-    if len(finite):
-        low, high = finite.min(axis=0), finite.max(axis=0)
-        centre, half = (low + high) / 2, max(float((high - low).max()) * 0.55, 10.0)
-        ax.set_xlim(centre[0] - half, centre[0] + half)
-        ax.set_ylim(centre[1] - half, centre[1] + half)
-    ax.set(aspect="equal", title=f"{model}: {pair['db']} → {pair['query']}", xlabel="x (m)",
-           ylabel="y (m)")  # fmt: skip
-    ax.legend(fontsize=7)
-    return _png(fig)
+    for outcome, colour in ((True, "tab:green"), (False, "tab:red")):
+        mine = true == outcome
+        label = f"top-1 {'true' if outcome else 'false'} ({int(mine.sum())})"
+        ax.add_collection(LineCollection(list(arcs[mine]), colors=colour, linewidths=0.7,
+                                         zorder=3, label=label))  # fmt: skip
+        # The query end marked too: a true top-1 is short, its arc hardly longer than a dot.
+        ax.plot(start[mine, 0], start[mine, 1], "o", color=colour, ms=2, zorder=4)
+    ax.set_xlim(centre[0] - size[0] / 2, centre[0] + size[0] / 2)
+    ax.set_ylim(centre[1] - size[1] / 2, centre[1] + size[1] / 2)
+    ax.set(aspect="equal", title=f"{model}: {_pair_name(pair)}", xlabel="x (m)", ylabel="y (m)")
+    _legend(ax)
+    alt = (f"{model}: trajectory map of {_pair_name(pair)}, the database and query tracks with "
+           f"each query's top-1 drawn as an arc, {int(true.sum())} true in green and "
+           f"{int((~true).sum())} false in red")  # fmt: skip
+    return _png(fig, alt)
 
 
-def _histogram(title: str, edges: list[float], true: list[int], false: list[int]) -> str:
+def _histogram(title: str, edges: list[float], true: list[int], false: list[int],
+               alt: str) -> str:  # fmt: skip
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 3))
@@ -182,17 +278,19 @@ def _histogram(title: str, edges: list[float], true: list[int], false: list[int]
     ax.bar(e[:-1], false, width=width, align="edge", alpha=0.6, color="tab:red",
            label=f"false ({int(np.sum(false))})")  # fmt: skip
     ax.set(xlabel="descriptor distance of the top-1 (squared L2)", ylabel="queries", title=title)
-    ax.legend(fontsize=7)
-    return _png(fig)
+    _legend(ax)
+    return _png(fig, alt)
 
 
 def _pair_histogram(model: str, pair: dict[str, Any], plot: dict[str, Any]) -> str:
     d = np.asarray(plot["top1_distance"], dtype=float)
     t = np.asarray(plot["top1_true"], dtype=bool)
     edges = np.linspace(0, max(float(d.max()) if d.size else 1.0, 1e-6), 30)
-    return _histogram(f"{model}: {pair['db']} → {pair['query']}", edges.tolist(),
-                      np.histogram(d[t], edges)[0].tolist(),
-                      np.histogram(d[~t], edges)[0].tolist())  # fmt: skip
+    name = f"{model}: {_pair_name(pair)}"
+    return _histogram(name, edges.tolist(), np.histogram(d[t], edges)[0].tolist(),
+                      np.histogram(d[~t], edges)[0].tolist(),
+                      f"{name}: histogram of the top-1 descriptor distances, true and false "
+                      "matches apart")  # fmt: skip
 
 
 def _cells(values: list[Any]) -> str:
@@ -317,7 +415,10 @@ def render_html(reports: dict[str, dict[str, Any]]) -> str:
         parts += ["<h2>Precision and recall</h2>", pr_plot]
     turned = [(m, p) for m, r in reports.items() for p in r["pairs"] if p.get("rotation")]
     if turned:
-        parts += ["<h2>Recall@1 with the queries turned</h2>", _rotation_plot(turned)]
+        parts += [
+            "<h2>Recall@1 with the queries turned</h2>",
+            _rotation_plot(list(reports), turned),
+        ]
     matrices = [m for m in (_matrix_plot(name, rep) for name, rep in reports.items()) if m]
     if matrices:
         parts += ["<h2>AR@1 over all session pairs</h2>", *matrices]
@@ -325,7 +426,9 @@ def render_html(reports: dict[str, dict[str, Any]]) -> str:
     for model, rep in reports.items():
         h = rep.get("_pooled")
         if h:
-            parts.append(_histogram(f"{model}: all pairs", h["edges"], h["true"], h["false"]))
+            parts.append(_histogram(f"{model}: all pairs", h["edges"], h["true"], h["false"],
+                                    f"{model}: histogram of the top-1 descriptor distances "
+                                    "over all pairs, true and false matches apart"))  # fmt: skip
     parts.append("<h2>Trajectories and top-1 matches</h2>")
     for model, rep in reports.items():
         plots = rep.get("_plots", {})

@@ -20,8 +20,10 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, ClassVar
 
+from pydantic import Field
+
 from cvtstream.atomic import write_text_atomic
-from cvtstream.errors import CvtstreamError
+from cvtstream.errors import ConfigError, CvtstreamError
 from cvtstream.pipeline.index import EngineSettings
 from cvtstream.retrieval import (
     MatchSettings,
@@ -47,6 +49,9 @@ class MatchStage(MatchSettings):
 
     out: Path
     engine: EngineSettings = EngineSettings()
+    overwrite: bool = Field(
+        default=False, description="replace parts that other match settings wrote into out"
+    )
 
 
 @dataclass
@@ -64,13 +69,18 @@ class MatchResult:
     seconds: float = 0.0
 
 
-def _run_key(run: Prepared, task: QueryTask) -> str:
-    """Everything a query session's part depends on, hashed."""
+def _task_settings(run: Prepared, task: QueryTask) -> dict[str, Any]:
+    """What a query session's part answers: its databases and the match settings."""
     settings = run.settings.model_dump(mode="json", exclude={"queries", "db"})
+    kept = {k: v for k, v in settings.items() if k not in ("out", "engine", "overwrite")}
+    return {**kept, "query": task.query, "db": list(task.dbs)}
+
+
+def _run_key(run: Prepared, task: QueryTask) -> str:
+    """Everything a query session's part depends on, hashed: its settings and the index."""
     catalog = run.fleet.catalog
     basis = {
-        "settings": {k: v for k, v in settings.items() if k not in ("out", "engine")},
-        "task": [task.query, list(task.dbs)],
+        "task": _task_settings(run, task),
         "method": run.method,
         "index": [
             catalog["generation"],
@@ -83,18 +93,36 @@ def _run_key(run: Prepared, task: QueryTask) -> str:
     return hashlib.sha256(json.dumps(basis, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def _finished(out: Path, task: QueryTask, key: str) -> RecallSample | None:
-    """The recall counts of a part this run would write again, or None."""
+def _part_meta(out: Path, task: QueryTask) -> dict[str, Any] | None:
     path = part_path(out, task.query)
     if not path.is_file():
         return None
     try:
-        meta = part_metadata(path)
+        return part_metadata(path)
     except (CvtstreamError, OSError, ValueError):
         return None
-    if meta.get("run_key") != key:
+
+
+def _finished(meta: dict[str, Any] | None, key: str) -> RecallSample | None:
+    """The recall counts of a part this run would write again, or None."""
+    if meta is None or meta.get("run_key") != key:
         return None
     return RecallSample(**meta.get("search", {}).get("recall_counts", {}))
+
+
+def _refuse_other_settings(out: Path, task: QueryTask, meta: dict[str, Any] | None,
+                           now: dict[str, Any]) -> None:  # fmt: skip
+    """A part another run's settings wrote is that run's result: replaced only when asked.
+    (A part from the same settings and an older index is simply brought up to date.)"""
+    before = (meta or {}).get("task_settings")
+    if before is None or before == now:
+        return
+    changed = sorted(k for k in before.keys() | now.keys() if before.get(k) != now.get(k))
+    what = "; ".join(f"{k}: {before.get(k)!r} then, {now.get(k)!r} now" for k in changed)
+    raise ConfigError(
+        f"{out}: already holds matches of query session {task.query} made with other settings "
+        f"({what}); use another --out, or --overwrite to replace them"
+    )
 
 
 def match_index(
@@ -114,9 +142,13 @@ def match_index(
     index_meta = {"path": str(root), "identity": IndexDir(root).identity()}
     recall = RecallSample()
     keys = {t.query: _run_key(run, t) for t in run.tasks}
+    metas = {t.query: _part_meta(out, t) for t in run.tasks}
+    if not stage.overwrite:  # checked before anything is written
+        for task in run.tasks:
+            _refuse_other_settings(out, task, metas[task.query], _task_settings(run, task))
     todo = []
     for task in run.tasks:
-        done = _finished(out, task, keys[task.query])
+        done = _finished(metas[task.query], keys[task.query])
         if done is None:
             todo.append(task)
         else:
@@ -126,7 +158,8 @@ def match_index(
     def write(done: TaskResult) -> None:
         meta = run.metadata(done.task, done.recall)
         meta["search"]["recall_counts"] = vars(done.recall)
-        meta.update(index=index_meta, run_key=keys[done.task.query])
+        meta.update(index=index_meta, run_key=keys[done.task.query],
+                    task_settings=_task_settings(run, done.task))  # fmt: skip
         write_part(out, done.task.query, done.table, meta)
         recall.merge(done.recall)
         result.searched += 1
@@ -148,7 +181,7 @@ def match_index(
                            run.sample.get(task.query)))  # fmt: skip
     result.recall = recall.as_dict() if run.method != "exact" else {}
     summary = {
-        "settings": stage.model_dump(mode="json", exclude={"out", "engine"}),
+        "settings": stage.model_dump(mode="json", exclude={"out", "engine", "overwrite"}),
         "method": run.method,
         "index": index_meta,
         "search_index": {

@@ -157,6 +157,12 @@ class _LogScans:
                 log.error(str(exc))
             return
         self.report.mode = mcap.mode
+        refused = self._refuse_poses_by_order(mcap)
+        if refused is not None:
+            self.report.error = refused
+            if self.report.echo:
+                log.error("%s: %s", path, refused)
+            return
         if self.tracker is not None and mcap.mode == "indexed" and not _has_pose_channel(mcap):
             # The index says no pose will ever come: do not hold scans back waiting for one.
             self.tracker = None
@@ -189,6 +195,39 @@ class _LogScans:
                     path,
                     ", ".join(sorted(w.removeprefix("tf:") for w in worlds)),
                 )
+
+    def _refuse_poses_by_order(self, mcap: McapLog) -> str | None:
+        """Why a pose file without times cannot serve this log, or None when it can.
+
+        Such a file (plain KITTI) gives the n-th pose to the n-th scan. That is right only when
+        the log holds the whole sequence: a log of frame 4501 alone would silently get frame
+        0's pose. So each cloud topic must hold exactly as many scans as the file has poses.
+        """
+        pf = self.pose_file
+        if pf is None or pf.by_index is None:
+            return None
+        summary = mcap.summary
+        counts = None if summary is None or summary.statistics is None else (
+            summary.statistics.channel_message_counts
+        )  # fmt: skip
+        fix = "use a pose file with times (KITTI with times, TUM or CSV), with its time offset"
+        if summary is None or not counts:
+            return (f"{pf.path} has poses without times, matched to scans by their order, and "
+                    f"this log has no summary to count its scans by; {fix}")  # fmt: skip
+        clouds = {
+            c.topic: counts.get(c.id, 0)
+            for c in summary.channels.values()
+            if c.schema_id in summary.schemas
+            and summary.schemas[c.schema_id].name in POINT_CLOUD_SCHEMAS
+            and (self.topic is None or c.topic == self.topic)
+        }
+        wrong = {topic: n for topic, n in clouds.items() if n != len(pf.by_index)}
+        if not wrong:
+            return None
+        held = ", ".join(f"{topic} {n}" for topic, n in sorted(wrong.items()))
+        return (f"{pf.path} has {len(pf.by_index)} poses without times, matched to scans by "
+                f"their order, but the log holds other numbers of scans ({held}), so which "
+                f"pose is whose cannot be told; {fix}")  # fmt: skip
 
     def _read_from(self, mcap: McapLog, margin: int) -> int | None:
         """Where reading starts so that ``seq`` still counts from the start of the log.

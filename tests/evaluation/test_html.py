@@ -5,10 +5,15 @@ from __future__ import annotations
 import json
 import os
 import shutil
+from collections.abc import Iterator
+from html.parser import HTMLParser
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import pytest
 
+from cvtstream.evaluation.html import write_html
 from cvtstream.evaluation.report import build_report, write_report
 from cvtstream.indexing.worker import IndexSpec
 from cvtstream.pipeline import index_logs
@@ -93,3 +98,211 @@ def test_a_report_over_many_pairs_stays_small_and_plots_the_worst_and_best(
     # matrix, pooled histogram, a map and a histogram for each plotted pair
     numbers = json.loads((tmp_path / "r" / "report.json").read_text())
     assert len(numbers["pairs"]) == 1560 and all(p["pr"]["f1_max"] >= 0 for p in numbers["pairs"])
+
+
+LAPS = [f"lap{i}" for i in range(1, 11)]  # ten queries against one database: a strip of a matrix
+MODELS = ("alpha", "beta-net")
+
+
+def _pr(shift: float) -> dict[str, Any]:
+    recall = np.linspace(0.0, 1.0, 40)
+    precision = 1.0 - (0.2 + shift) * recall**2
+    f1 = 2 * precision * recall / np.maximum(precision + recall, 1e-12)
+    return {"rule": "within 10 m", "f1_max": float(f1.max()), "threshold": 0.3 + shift,
+            "auc": float(precision.mean()), "thresholds": np.linspace(0, 1, 40).tolist(),
+            "precision": precision.tolist(), "recall": recall.tolist()}  # fmt: skip
+
+
+def _straight_report(shift: float) -> dict[str, Any]:
+    """A report as build_report gives it, over a straight 300 m route run east (the first map)
+    and north (the last): every seventh query's top-1 false, 120 m along the same road."""
+    rng = np.random.default_rng(0)
+    db = np.stack([np.arange(300.0), np.zeros(300)], axis=1)
+    q = np.stack([np.arange(0.0, 300.0, 2.0), np.full(150, 0.5)], axis=1)
+    true = np.arange(150) % 7 != 0
+    to = q + np.array([3.0, -0.5])
+    to[~true, 0] = (q[~true, 0] + 120.0) % 300.0
+    distance = np.where(true, rng.uniform(0.1, 0.4, 150), rng.uniform(0.3, 0.8, 150))
+    at_n = [min(1.0, 0.6 - shift + 0.02 * n) for n in range(25)]
+    rotation = {"angles_deg": [0, 90, 180, 270], "recall_at_1": [0.9 - shift, 0.5, 0.4, 0.6]}
+    pairs = [{"db": "base", "query": name, "mode": "cross", "databases": 1, "queries": 150,
+              "with_true_match": 150, "ar1": at_n[0] - 0.01 * i, "ar5": at_n[4], "ar20": at_n[19],
+              "recall_at_1pct": {"value": at_n[2], "k": 3},
+              "recall_at_n": [v - 0.01 * i for v in at_n], "pr": _pr(shift + 0.02 * i),
+              "rotation": rotation if i < 2 else None} for i, name in enumerate(LAPS)]  # fmt: skip
+    edges = np.linspace(0, 1, 41)
+
+    def plot(axes: list[int]) -> dict[str, Any]:
+        return {"db_xy": db[:, axes].tolist(), "query_xy": q[:, axes].tolist(),
+                "top1_from": q[:, axes].tolist(), "top1_to": to[:, axes].tolist(),
+                "top1_true": true.tolist(), "top1_distance": distance.tolist(),
+                "connect": True}  # fmt: skip
+
+    return {
+        "radius_m": 10.0,
+        "protocol": "nclt",
+        "pairs": pairs,
+        "sessions": [],
+        "total": {
+            "queries": 150 * len(pairs),
+            "pairs": len(pairs),
+            "recall_at_n": at_n,
+            "with_true_match": 150 * len(pairs),
+            "ar1": at_n[0],
+            "ar5": at_n[4],
+            "ar20": at_n[19],
+            "pr": _pr(shift),
+        },
+        "ar1_matrix": {"db": ["base"], "query": LAPS, "values": [[p["ar1"] for p in pairs]]},
+        "_pooled": {
+            "edges": edges.tolist(),
+            "true": np.histogram(distance[true], edges)[0].tolist(),
+            "false": np.histogram(distance[~true], edges)[0].tolist(),
+        },
+        "_plots": {0: plot([0, 1]), len(pairs) - 1: plot([1, 0])},
+    }
+
+
+def _straight_reports() -> dict[str, dict[str, Any]]:
+    return {model: _straight_report(0.1 * i) for i, model in enumerate(MODELS)}
+
+
+@pytest.fixture(scope="module")
+def straight_html(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return write_html(_straight_reports(), tmp_path_factory.mktemp("straight") / "report.html")
+
+
+@pytest.fixture(scope="module")
+def figures() -> Iterator[list[Any]]:
+    """Every figure of a straight-route page, kept open to be measured."""
+    import matplotlib.pyplot as plt
+
+    from cvtstream.evaluation import html
+
+    kept: list[Any] = []
+
+    def keep(fig: Any, *_: Any) -> str:
+        kept.append(fig)
+        return ""
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(html, "_png", keep)
+        html.render_html(_straight_reports())
+    yield kept
+    for fig in kept:
+        plt.close(fig)
+
+
+def _titled(figures: list[Any], start: str) -> list[Any]:
+    return [f.axes[0] for f in figures if f.axes[0].get_title().startswith(start)]
+
+
+def _alts(text: str) -> list[str]:
+    alts: list[str] = []
+
+    class Images(HTMLParser):
+        def handle_starttag(self, tag: str, attrs: list[tuple[str, str | None]]) -> None:
+            if tag == "img":
+                alts.append(dict(attrs).get("alt") or "")
+
+    Images().feed(text)
+    return alts
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="Chromium is not installed (apt install chromium)")
+def test_no_plot_of_a_straight_route_is_a_sliver_in_headless_chromium(
+    straight_html: Path, tmp_path: Path
+) -> None:
+    sync_api = pytest.importorskip("playwright.sync_api")
+    with sync_api.sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=FLAGS)
+        page = browser.new_page(viewport={"width": 1200, "height": 900})
+        page.goto(straight_html.as_uri())
+        page.wait_for_load_state("load")
+        images = page.eval_on_selector_all(
+            "img",
+            "els => els.map(e => [e.alt, e.naturalWidth, e.naturalHeight,"
+            " e.getBoundingClientRect().width, e.getBoundingClientRect().height])",
+        )
+        shot = Path(os.environ.get("CVTSTREAM_SCREENSHOT_STRAIGHT", tmp_path / "straight.png"))
+        page.screenshot(path=str(shot), full_page=True)
+        browser.close()
+    assert len(images) == 1 + 1 + 1 + 2 * (1 + 1 + 2 * 2)  # recall, PR, yaw; per model a
+    # matrix, a pooled histogram, and a map and a histogram for each of two pairs
+    for alt, width, height, shown_w, shown_h in images:
+        assert width > 100 and 1 / 4 <= width / height <= 4, (alt, width, height)
+        assert shown_w > 100 and 1 / 4 <= shown_w / shown_h <= 4, (alt, shown_w, shown_h)
+    maps = [(w, h) for alt, w, h, _, _ in images if "trajectory map" in alt]
+    # The maps take the route's shape: the east one wide, the north one tall, neither thin.
+    assert len(maps) == 4 and all(w > 1.5 * h for w, h in maps[0::2])
+    assert all(h > 1.5 * w for w, h in maps[1::2])
+    assert shot.stat().st_size > 20_000
+
+
+def test_every_image_says_what_it_shows_and_for_which_model(straight_html: Path) -> None:
+    alts = _alts(straight_html.read_text())
+    assert len(alts) == 15 and all(alts)
+    assert all(any(m in alt for m in MODELS) for alt in alts), alts
+    assert not [alt for alt in alts if alt.strip().lower() in {"plot", "image", "figure"}]
+    assert len(set(alts)) == len(alts)  # each tells its plot apart from the others
+    for model in MODELS:
+        mine = [alt for alt in alts if alt.startswith(f"{model}: ")]
+        assert sum("heat map of AR@1" in alt for alt in mine) == 1
+        pairs = [alt for alt in mine if "trajectory map" in alt or "→" in alt]
+        assert {a.split(":")[1].split(",")[0].split(" of ")[-1].strip() for a in pairs} == {
+            "base → lap1",
+            "base → lap10",
+        }
+    assert "Recall@N" in alts[0] and "Precision against recall" in alts[1]
+
+
+def test_legends_lie_outside_the_axes(figures: list[Any]) -> None:
+    checked = 0
+    for fig in figures:
+        fig.canvas.draw()
+        renderer = fig.canvas.get_renderer()
+        for ax in fig.axes:
+            legend = ax.get_legend()
+            if legend is not None:
+                box, axes_box = legend.get_window_extent(renderer), ax.get_window_extent(renderer)
+                assert not box.overlaps(axes_box), ax.get_title()
+                checked += 1
+    assert checked == 3 + 2 * (1 + 2 * 2)  # recall, PR, yaw; histograms and maps of each model
+
+
+def test_each_model_keeps_one_line_style_in_every_plot(figures: list[Any]) -> None:
+    lines: dict[str, set[str]] = {m: set() for m in MODELS}
+    markers: dict[str, set[str]] = {m: set() for m in MODELS}
+    for title in ("Recall@N", "Precision and recall", "Yaw study"):
+        (ax,) = _titled(figures, title)
+        for line in ax.get_lines():
+            model = line.get_label().split(":")[0]
+            if model in lines:
+                lines[model].add(line.get_linestyle())
+                if title != "Precision and recall":  # PR curves: a marker at F1max only
+                    markers[model].add(line.get_marker())
+    assert all(len(s) == 1 for s in [*lines.values(), *markers.values()]), (lines, markers)
+    assert lines["alpha"] != lines["beta-net"] and markers["alpha"] != markers["beta-net"]
+
+
+def test_the_f1max_of_each_curve_is_in_the_legend_not_crowded_at_its_point(
+    figures: list[Any],
+) -> None:
+    (ax,) = _titled(figures, "Precision and recall")
+    assert not ax.texts  # no label at the points, where the curves end together
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert len(labels) == 2 * (1 + len(LAPS)) and all("F1max 0." in t for t in labels)
+
+
+def test_false_matches_along_a_straight_route_are_drawn_off_it(figures: list[Any]) -> None:
+    import matplotlib.colors
+
+    red = matplotlib.colors.to_rgba("tab:red")
+    (ax, *_) = _titled(figures, "alpha: base → lap1")
+    assert ax.get_aspect() == 1.0  # equal aspect still: metres are metres both ways
+    ys = [y for line in ax.get_lines() if matplotlib.colors.to_rgba(line.get_color()) == red
+          for y in line.get_ydata()]  # fmt: skip
+    for c in ax.collections:
+        if any(tuple(e) == red for e in c.get_edgecolor()):
+            ys += [y for path in c.get_paths() for y in path.vertices[:, 1]]
+    assert ys and max(abs(y) for y in ys) > 10  # the route runs along y = 0 to 0.5 m

@@ -16,6 +16,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from cvtstream.errors import ConfigError
 from cvtstream.indexing.worker import IndexSpec
 from cvtstream.pipeline import EngineSettings, MatchStage, index_logs, match_index
 from cvtstream.retrieval import read_matches
@@ -38,7 +39,7 @@ def _matches(out: Path) -> pa.Table:
     return read_matches(out).sort_by(ORDER)
 
 
-def test_a_rerun_skips_finished_sessions_and_other_settings_redo_them(
+def test_a_rerun_skips_finished_sessions_and_other_settings_redo_them_when_asked(
     context_index: Path, tmp_path: Path
 ) -> None:
     index = _copy(context_index, tmp_path)
@@ -48,7 +49,9 @@ def test_a_rerun_skips_finished_sessions_and_other_settings_redo_them(
     assert first.rows == 3 * 2 * 30 * 4  # every session against each of the other two
     again = match_index(index, stage)
     assert (again.searched, again.already_done) == (0, 3)
-    other = match_index(index, stage.model_copy(update={"top_k": 5}))
+    with pytest.raises(ConfigError, match=r"other settings \(top_k: 4 then, 5 now\)"):
+        match_index(index, stage.model_copy(update={"top_k": 5}))
+    other = match_index(index, stage.model_copy(update={"top_k": 5, "overwrite": True}))
     assert other.searched == 3 and _matches(tmp_path / "m").num_rows == 3 * 2 * 30 * 5
     summary = json.loads((tmp_path / "m" / "match.json").read_text())
     assert summary["method"] == "exact" and summary["settings"]["top_k"] == 5
@@ -154,6 +157,28 @@ def test_usage_errors_are_one_line_with_exit_code_2(context_index: Path, tmp_pat
         lines = done.stderr.strip().splitlines()
         assert len(lines) == 1 and message in lines[0], (args, done.stderr)
     assert not (tmp_path / "m" / "matches").exists()  # nothing written
+
+
+def test_a_second_run_with_other_settings_into_the_same_out_is_refused_not_mixed(
+    context_index: Path, tmp_path: Path
+) -> None:
+    index, out = _copy(context_index, tmp_path), tmp_path / "m"
+    base = ["match", "--index", index, "--out", out, "--query", "01-reverse"]
+    first = _cli(*base, "--db", "00-base")
+    assert first.returncode == 0, first.stderr
+    (part,) = _parts(out)
+    before = pq.read_table(part)
+    other = _cli(*base, "--db", "02-lane")  # it used to replace the first run's part silently
+    lines = other.stderr.strip().splitlines()
+    assert other.returncode == 2 and len(lines) == 1, other.stderr
+    assert "already holds matches of query session 01-reverse made with other settings" in lines[0]
+    assert "db: ['00-base'] then, ['02-lane'] now" in lines[0] and "--overwrite" in lines[0]
+    assert pq.read_table(part).equals(before)
+    same = _cli(*base, "--db", "00-base")
+    assert same.returncode == 0 and "1 already done" in same.stdout
+    replaced = _cli(*base, "--db", "02-lane", "--overwrite")
+    assert replaced.returncode == 0, replaced.stderr
+    assert part_metadata(part)["db_sessions"] == ["02-lane"]
 
 
 def test_the_fleet_question_on_the_command_line(context_index: Path, tmp_path: Path) -> None:

@@ -372,26 +372,45 @@ def _write_ros1_cloud(path: Path, pts: np.ndarray) -> None:
         writer.finish()
 
 
-def test_pose_file_by_index(tmp_path: Path) -> None:
+def test_pose_file_by_index_only_for_the_whole_sequence(tmp_path: Path) -> None:
     log = tmp_path / "five.mcap"
     _write_session(log, 5)
-    poses = tmp_path / "poses.txt"
     rows = []
     for i in range(5):
         m = np.eye(4)[:3]
         m[1, 3] = 100.0 + i
         rows.append(" ".join(f"{v:.6f}" for v in m.ravel()))
-    poses.write_text("\n".join(rows[:4]) + "\n")  # one pose short
-    pose_file = read_pose_file(poses)
-    reader = read_scans(log, poses=pose_file)
-    scans = list(reader)
-    assert [s.pose[1, 3] if s.pose is not None else None for s in scans] == [
+    whole, short = tmp_path / "poses.txt", tmp_path / "short.txt"
+    whole.write_text("\n".join(rows) + "\n")
+    short.write_text("\n".join(rows[:4]) + "\n")
+    scans = list(read_scans(log, poses=read_pose_file(whole)))
+    assert [s.pose[1, 3] for s in scans if s.pose is not None] == [
         100.0,
         101.0,
         102.0,
         103.0,
-        None,
+        104.0,
     ]
+    # One pose short: which scan lacks its pose cannot be told, so none gets a guessed one.
+    reader = read_scans(log, poses=read_pose_file(short))
+    assert list(reader) == []
+    error = reader.report.logs[0].error or ""
+    assert "short.txt has 4 poses without times" in error and "/points 5" in error
+
+
+def test_a_kitti_pose_file_without_times_is_refused_for_one_revisit_frame() -> None:
+    # The log is frame 4501 alone; by order it would silently get frame 0's pose.
+    log = shared_path("data", "real", "kitti00_sessionB_revisit.mcap")
+    poses = shared_path("data", "real", "kitti00_gt_poses.csv")
+    reader = read_scans(log, poses=poses)
+    assert list(reader) == []
+    assert "4541 poses without times" in (reader.report.logs[0].error or "")
+    assert reader.report.failed and "/velodyne_points 1" in reader.report.failed[0]
+    timed = shared_path("data", "real", "kitti00_gt_poses_with_times.txt")
+    (scan,) = read_scans(log, poses=timed, pose_time_offset_ns=KITTI_T0_NS)
+    assert scan.pose is not None
+    want = np.loadtxt(timed)[4501, 1:].reshape(3, 4)
+    np.testing.assert_allclose(scan.pose[:3, :4], want, atol=1e-6)
 
 
 def test_nav2_poses_through_the_project_reader() -> None:
