@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING, Any
 __version__ = "0.1.0"
 
 _EXPORTS = {
+    "Index": "cvtstream.api",
     "read_scans": "cvtstream.sources.scans",
     "Scan": "cvtstream.sources.scans",
     "ScanReader": "cvtstream.sources.scans",
@@ -31,6 +32,7 @@ _EXPORTS = {
 }
 
 if TYPE_CHECKING:
+    from cvtstream.api import Index
     from cvtstream.errors import ConfigError, CvtstreamError, SourceError
     from cvtstream.models.embedder import load_model
     from cvtstream.models.scancontext import ScanContextModel
@@ -51,6 +53,7 @@ def __getattr__(name: str) -> Any:
 __all__ = [
     "ConfigError",
     "CvtstreamError",
+    "Index",
     "McapLog",
     "ProjectionConfig",
     "Scan",

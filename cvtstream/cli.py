@@ -138,22 +138,34 @@ def inspect(
     files: Annotated[list[Path], typer.Argument(help="MCAP files, folders or globs.")],
     as_json: Annotated[bool, typer.Option("--json", help="One JSON object per file.")] = False,
 ) -> None:
-    """Say what a log holds: topics, point clouds, pose sources, time span, damage."""
+    """Say what a log holds: topics, point clouds, pose sources, time span, damage.
+
+    With --json every argument gets its objects, in the order given: a path that names no log
+    gets one with ``error`` set, so a script reading stdout misses nothing stderr reports.
+    """
     from cvtstream.sources.discovery import expand_paths
     from cvtstream.sources.inspection import LogInspection, inspect_log
 
-    logs, missing = expand_paths(files)
     failed = False
-    for problem in missing:
-        err_console.print(f"[red]error:[/] {problem}")
-        failed = True
-    for logfile in logs:
-        info: LogInspection = inspect_log(logfile.path)
-        failed |= bool(info.error or info.damage)
-        if as_json:
-            sys.stdout.write(json.dumps(info.to_dict()) + "\n")
-        else:
-            _print_inspection(info)
+    seen: set[Path] = set()
+    for argument in files:
+        logs, missing = expand_paths([argument])
+        for problem in missing:
+            err_console.print(f"[red]error:[/] {problem}")
+            failed = True
+            if as_json:
+                gone = LogInspection(path=problem.path, error=problem.reason)
+                sys.stdout.write(json.dumps(gone.to_dict()) + "\n")
+        for logfile in logs:
+            if logfile.path in seen:  # named twice (a file and its folder): described once
+                continue
+            seen.add(logfile.path)
+            info: LogInspection = inspect_log(logfile.path)
+            failed |= bool(info.error or info.damage)
+            if as_json:
+                sys.stdout.write(json.dumps(info.to_dict()) + "\n")
+            else:
+                _print_inspection(info)
     raise typer.Exit(1 if failed else 0)
 
 
@@ -381,11 +393,11 @@ def _print_index_result(name: str, result: Any) -> None:
         "log", "session", "scans", "skipped", "no pose", "problems", title=f"{name}: {result.out}",
         box=None, pad_edge=False,
     )  # fmt: skip
-    for summary in sorted(result.logs.values(), key=lambda s: (s.session, s.log)):
+    for summary in sorted(result.logs.values(), key=lambda s: (s.sessions, s.log)):
         skipped = ", ".join(f"{n} {why}" for why, n in summary.skipped.items()) or "0"
         table.add_row(
             Path(summary.log).name,
-            summary.session,
+            "\n".join(summary.sessions),
             str(summary.scans),
             skipped,
             str(summary.without_pose),
@@ -398,7 +410,7 @@ def _print_index_result(name: str, result: Any) -> None:
         f"{rate:.1f} scans/s), {result.already_done} already done; {result.scans} scans in "
         f"the table; {result.seconds:.1f} s"
     )
-    console.print(f"descriptors: {result.out / 'descriptors'}/session=*/part-*.parquet")
+    console.print(f"descriptors: {result.out / 'descriptors'}/*/part-*.parquet")
     for line in result.empty:
         console.print(f"[yellow]nothing to index:[/] {line}")
     messages = [p for s in result.logs.values() for p in s.problems]
@@ -543,7 +555,7 @@ def _print_match_result(result: Any) -> None:
         f"({result.rows} matches), {result.already_done} already done; {result.method}{note}; "
         f"{result.seconds:.1f} s"
     )
-    console.print(f"matches: {result.out / 'matches'}/query_session=*/part-0.parquet")
+    console.print(f"matches: {result.out / 'matches'}/*/part-0.parquet")
 
 
 @app.command()

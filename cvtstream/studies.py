@@ -23,7 +23,6 @@ from cvtstream.retrieval import load_sessions
 from cvtstream.sources.scans import read_scans
 from cvtstream.store.descriptors import read_session
 from cvtstream.store.index_dir import IndexDir
-from cvtstream.store.parquet import part_metadata
 
 __all__ = ["parse_angles", "rotation_study"]
 
@@ -39,25 +38,6 @@ def parse_angles(text: str) -> list[float]:
         return [float(v) for v in text.split(",")]
     except ValueError:
         raise ConfigError(f"angles must be start:stop:step or a comma list, not {text!r}") from None
-
-
-def _spec_from_index(index_dir: Path, backend: str = "auto") -> IndexSpec:
-    part = next(iter(IndexDir(index_dir).descriptors.rglob("part-*.parquet")), None)
-    if part is None:
-        raise ConfigError(f"{index_dir}: no descriptors to take the model from")
-    meta = part_metadata(part)
-    descriptor = meta["descriptor"]
-    if descriptor["model"] == "scancontext":
-        return IndexSpec(descriptor="scancontext")
-    weights = descriptor.get("weights")
-    return IndexSpec(
-        descriptor="cvtnet",
-        weights=Path(weights) if weights else None,
-        preset=meta["projection"]["preset"],
-        precision=descriptor.get("precision", "auto"),
-        bev_head=descriptor.get("bev_head"),
-        backend=backend,  # type: ignore[arg-type]
-    )
 
 
 def _turn(points: np.ndarray, degrees: float) -> np.ndarray:
@@ -102,7 +82,7 @@ def rotation_study(
     again by the index's own model (on ``backend``: the index does not record one, since both
     give descriptors within the same bound)."""
     root = Path(index_dir)
-    job = DescriptorJob.load(_spec_from_index(root, backend))
+    job = DescriptorJob.load(IndexSpec.of_index(root, backend))
     base, q = load_sessions(root, [db, query])
     import faiss  # exact search, as the released evaluation
 
@@ -113,11 +93,13 @@ def rotation_study(
     keys = list(zip(*(table.column(c).to_pylist() for c in ("log", "topic", "seq")), strict=True))
     row_of = {key: i for i, key in enumerate(keys)}
     logs = sorted({log for log, _, _ in keys})
+    topics = {topic for _, topic, _ in keys}
+    topic = next(iter(topics)) if len(topics) == 1 else None  # a session per topic: read one
     recall = []
     for angle in angles:
         hits = np.zeros(len(q), dtype=bool)
         pending: list[tuple[int, np.ndarray]] = []
-        for scan in read_scans(logs, session=query, poses="none"):
+        for scan in read_scans(logs, topic=topic, session=query, poses="none"):
             row = row_of.get((scan.log, scan.topic, scan.seq))
             if row is None:
                 continue

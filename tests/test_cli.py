@@ -66,8 +66,23 @@ def test_inspect_human_output_and_damage_exit_code(tmp_path: Path) -> None:
     assert result.returncode == 1
     objects = [json.loads(line) for line in result.stdout.splitlines()]
     assert objects[0]["damage"] and "byte" in objects[0]["damage"]
-    assert "not an MCAP file" in objects[1]["error"]
+    assert "not an MCAP file" in objects[1]["error"] and objects[1]["size_bytes"] == 5
+    assert objects[2]["path"] == str(tmp_path / "missing.mcap") and objects[2]["error"]
     assert "missing.mcap" in result.stderr
+
+
+def test_inspect_json_gives_a_missing_file_its_object_in_argument_order(tmp_path: Path) -> None:
+    kitti = shared_path("data", "real", "kitti00_sessionA_first_pass.mcap")
+    missing = tmp_path / "MISSING.mcap"
+    result = _run("inspect", "--json", missing, kitti)
+    assert result.returncode == 1
+    objects = [json.loads(line) for line in result.stdout.splitlines()]
+    assert [o["path"] for o in objects] == [str(missing), str(kitti)]
+    gone, good = objects
+    assert set(gone) == set(good)  # the good files' shape, so one reader handles both
+    assert gone["error"] == "no such file or folder" and good["error"] is None
+    assert gone["size_bytes"] is None and gone["messages"] == 0 and gone["topics"] == []
+    assert "MISSING.mcap: no such file or folder" in result.stderr
 
 
 def test_scans_command_prints_poses() -> None:

@@ -153,7 +153,7 @@ def test_a_full_disk_fails_clearly_leaves_no_partial_part_and_the_next_run_conti
     lines = [line for line in err.splitlines() if line.startswith("error:")]
     assert len(lines) == 1, err
     assert re.fullmatch(
-        r"error: \S+/descriptors/session=00-base/part-\w+\.parquet: cannot write: File too "
+        r"error: \S+/descriptors/00-base/part-\w+\.parquet: cannot write: File too "
         r"large \(disk full or over a file size limit\); nothing partial was left, a re-run "
         r"continues",
         lines[0],
@@ -161,7 +161,7 @@ def test_a_full_disk_fails_clearly_leaves_no_partial_part_and_the_next_run_conti
     files = sorted(p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file())
     assert not [f for f in files if f.endswith(".tmp") or "/." in f], files
     assert [f for f in files if f.endswith(".parquet")] == [
-        f for f in files if f.startswith("descriptors/session=00-aaa/")
+        f for f in files if f.startswith("descriptors/00-aaa/")
     ]
     assert _table(out).num_rows == 3  # what was written before the disk filled is whole
     proc = _index_cli(logs, out, *args)

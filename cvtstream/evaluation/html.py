@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from cvtstream.atomic import write_text_atomic
-from cvtstream.evaluation.report import plotted_pairs
+from cvtstream.evaluation.report import NA, judged, plotted_pairs, pr_cells, recall_cell
 
 __all__ = ["render_html", "write_html"]
 
@@ -79,10 +79,6 @@ def _pair_colours(pairs: list[dict[str, Any]]) -> dict[tuple[str, str], Any]:
     return {key: cmap(i % cmap.N) for i, key in enumerate(keys)}
 
 
-def _pct(value: float | None) -> str:
-    return "–" if value is None else f"{100 * value:.1f}"
-
-
 FEW = 12  # pairs drawn one by one in the Recall@N and PR plots at most
 LISTED = 60  # pairs and sessions listed one by one; beyond, the worst and best
 LABELLED = 30  # sessions a side up to which the AR@1 matrix names and numbers its cells
@@ -127,15 +123,20 @@ def _pr_line(ax: Any, pr: dict[str, Any], label: str, lw: float, colour: Any,
         ax.plot(r[best], p[best], style["marker"], color=colour, ms=5)
 
 
+def _has_curve(row: dict[str, Any]) -> bool:
+    """Whether a pair or total has a PR curve to draw: none without true matches."""
+    pr = row.get("pr") or {}
+    return judged(row) and pr.get("f1_max") is not None
+
+
 def _pr_plot(reports: dict[str, dict[str, Any]]) -> str | None:
     import matplotlib.pyplot as plt
 
-    pooled = [(m, r["total"]["pr"]) for m, r in reports.items()
-              if r["total"].get("pr") and r["total"].get("with_true_match")]  # fmt: skip
+    pooled = [(m, r["total"]["pr"]) for m, r in reports.items() if _has_curve(r["total"])]
     if not pooled:
         return None
     styles = _model_styles(reports)
-    each = {m: [p for p in reports[m]["pairs"] if p["with_true_match"]]
+    each = {m: [p for p in reports[m]["pairs"] if _has_curve(p)]
             if 1 < len(reports[m]["pairs"]) <= FEW else [] for m, _ in pooled}  # fmt: skip
     colours = _pair_colours([p for pairs in each.values() for p in pairs])
     fig, ax = plt.subplots(figsize=(6, 4))
@@ -297,12 +298,6 @@ def _cells(values: list[Any]) -> str:
     return "".join(f"<td>{v}</td>" for v in values)
 
 
-def _f1(pr: dict[str, Any] | None, with_true_match: int) -> tuple[str, str]:
-    if not pr or not with_true_match:
-        return "–", "–"  # no ground truth: no F1
-    return f"{pr['f1_max']:.3f}", f"{pr['auc']:.3f}"
-
-
 def _pairs_table(reports: dict[str, dict[str, Any]]) -> list[str]:
     esc = html.escape
     out = [
@@ -317,14 +312,15 @@ def _pairs_table(reports: dict[str, dict[str, Any]]) -> list[str]:
         for i in shown:
             p = pairs[i]
             one = p["recall_at_1pct"]
-            f1, auc = _f1(p.get("pr"), p["with_true_match"])
+            f1, auc = pr_cells(p)
             out.append("<tr>" + _cells([
                 esc(model), esc(p["db"]), esc(p["query"]), p["mode"], p["queries"],
-                p["with_true_match"], _pct(p["ar1"]), _pct(p["ar5"]), _pct(p["ar20"]),
-                f"{_pct(one['value'])} ({one['k']})", f1, auc]) + "</tr>")  # fmt: skip
+                p["with_true_match"], recall_cell(p, p["ar1"]), recall_cell(p, p["ar5"]),
+                recall_cell(p, p["ar20"]), f"{recall_cell(p, one['value'])} ({one['k']})", f1,
+                auc]) + "</tr>")  # fmt: skip
         t = rep["total"]
         if t.get("queries"):
-            f1, auc = _f1(t.get("pr"), t["with_true_match"])
+            f1, auc = pr_cells(t)
             out.append(
                 "<tr><th>"
                 + esc(model)
@@ -336,9 +332,9 @@ def _pairs_table(reports: dict[str, dict[str, Any]]) -> list[str]:
                         "",
                         t["queries"],
                         t["with_true_match"],
-                        _pct(t["ar1"]),
-                        _pct(t["ar5"]),
-                        _pct(t["ar20"]),
+                        recall_cell(t, t["ar1"]),
+                        recall_cell(t, t["ar5"]),
+                        recall_cell(t, t["ar20"]),
                         "",
                         f1,
                         auc,
@@ -373,11 +369,11 @@ def _sessions_table(reports: dict[str, dict[str, Any]]) -> list[str]:
         shown = order if len(order) <= LISTED else order[: LISTED // 2] + order[-LISTED // 2 :]
         for i in sorted(shown):
             s = sessions[i]
-            f1, auc = _f1(s.get("pr"), s["with_true_match"])
+            f1, auc = pr_cells(s)
             out.append("<tr>" + _cells([
                 esc(model), esc(s["session"]), s["mode"], s["databases"], s["queries"],
-                s["with_true_match"], _pct(s["ar1"]), _pct(s["ar5"]), _pct(s["ar20"]), f1,
-                auc]) + "</tr>")  # fmt: skip
+                s["with_true_match"], recall_cell(s, s["ar1"]), recall_cell(s, s["ar5"]),
+                recall_cell(s, s["ar20"]), f1, auc]) + "</tr>")  # fmt: skip
         if len(sessions) > LISTED:
             notes.append(f"{esc(model)}: the {LISTED // 2} worst and best of {len(sessions)} "
                          "sessions by AR@1; report.json holds every one.")  # fmt: skip
@@ -401,7 +397,8 @@ def render_html(reports: dict[str, dict[str, Any]]) -> str:
         f"<p class='note'>True match within {first['radius_m']:g} m (protocol "
         f"{esc(first['protocol'])}). Recall counts only queries with a true match in the "
         "database. A top-1 is accepted below a distance threshold and is a true positive when "
-        "it lies within the radius (PR, F1max, AUC). Models: "
+        f"it lies within the radius (PR, F1max, AUC). {NA}: no query has a true match (no "
+        "ground truth), so recall, F1max and AUC are undefined. Models: "
         + ", ".join(esc(m) for m in reports)
         + ".</p>",
         "<h2>Summary</h2>",

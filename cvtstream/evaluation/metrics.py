@@ -14,7 +14,9 @@ plain arrays, so each metric can be checked by hand.
   true match). The sweep covers every distinct top-1 distance, so it spans the whole range of
   the descriptor's distances (the released script swept only [0, 1] while CVTNet distances
   reach 12). F1max is the best 2PR / (P + R) with its threshold; AUC the trapezoidal area
-  under precision over recall.
+  under precision over recall. Without any query that has a true match (a log without poses)
+  recall, F1max, its threshold and AUC are undefined: NaN, never 0, so that no report shows a
+  number for a run it cannot judge.
 """
 
 from __future__ import annotations
@@ -59,7 +61,10 @@ def recall_at_one_percent(
 
 @dataclass(frozen=True)
 class PRCurve:
-    """Precision and recall at each threshold (ascending), and the summary numbers."""
+    """Precision and recall at each threshold (ascending), and the summary numbers.
+
+    ``recall``, ``f1_max``, ``f1_threshold`` and ``auc`` are NaN when ``with_true_match`` is 0.
+    """
 
     thresholds: F64
     precision: F64
@@ -89,7 +94,12 @@ def pr_curve(
     last = np.r_[d[1:] != d[:-1], True] if len(d) else np.zeros(0, dtype=bool)
     thresholds, tp, fp = d[last], tp[last], fp[last]  # one point per distinct distance
     precision = np.divide(tp, tp + fp, out=np.ones_like(tp, dtype=np.float64), where=tp + fp > 0)
-    recall = tp / positives if positives else np.zeros_like(tp, dtype=np.float64)
+    if not positives:  # no query can be found: recall is 0 / 0, and so is all that needs it
+        nan = np.full_like(tp, np.nan, dtype=np.float64)
+        return PRCurve(thresholds=thresholds, precision=precision.astype(np.float64), recall=nan,
+                       f1_max=float("nan"), f1_threshold=float("nan"), auc=float("nan"),
+                       queries=len(dist), with_true_match=0)  # fmt: skip
+    recall = tp / positives
     f1 = np.divide(
         2 * precision * recall, precision + recall,
         out=np.zeros_like(precision), where=precision + recall > 0,

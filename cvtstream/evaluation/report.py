@@ -50,12 +50,13 @@ REPORT_FIELDS = {
     "with_true_match, recall_at_n (Recall@1..25, null past the matches' top-k), ar1, ar5, "
     "ar20, recall_at_1pct {value, k}, pr {rule, f1_max, threshold, auc, thresholds, precision, "
     "recall} (a top-1 accepted below the threshold is a true positive within the radius; "
-    "curves thinned to about 100 points)",
+    "curves thinned to about 100 points; f1_max, threshold, auc and recall null where no query "
+    "has a true match, as in a log without poses)",
     "sessions[]": "each query session against all its databases together (cross: their "
     "top-k merged): session, mode, databases, queries, with_true_match, ar1, ar5, ar20, "
     "pr {f1_max, threshold, auc}",
     "total": "every pair's queries pooled: queries, with_true_match, recall_at_n, ar1, ar5, "
-    "ar20, mean_ar1_over_pairs, pr",
+    "ar20, mean_ar1_over_pairs, pr (null where the pairs' metrics are)",
     "ar1_matrix": "{db: [...], query: [...], values: [[AR@1 or null]]} over session pairs "
     "(loop closure on the diagonal)",
     "search": "how the matches were searched (method, k, recall against exact search)",
@@ -124,7 +125,18 @@ def _curve(hits: Bool, has: Bool, k: int) -> list[float | None]:
     return [float(values[i]) if i < min(k, hits.shape[1]) else None for i in range(N_MAX)]
 
 
-def _thin(curve: PRCurve, points: int = CURVE_POINTS) -> dict[str, list[float]]:
+def _defined(value: float) -> float | None:
+    """A metric as report.json holds it: None (null) where it is undefined (NaN), never 0."""
+    return None if np.isnan(value) else float(value)
+
+
+def _pr_numbers(curve: PRCurve) -> dict[str, float | None]:
+    """F1max, its threshold and AUC; all None without a query that has a true match."""
+    return {"f1_max": _defined(curve.f1_max), "threshold": _defined(curve.f1_threshold),
+            "auc": _defined(curve.auc)}  # fmt: skip
+
+
+def _thin(curve: PRCurve, points: int = CURVE_POINTS) -> dict[str, list[float | None]]:
     """About ``points`` of the curve, evenly by index, the F1max point kept."""
     n = len(curve.thresholds)
     keep = np.arange(n)
@@ -134,7 +146,7 @@ def _thin(curve: PRCurve, points: int = CURVE_POINTS) -> dict[str, list[float]]:
     return {
         "thresholds": curve.thresholds[keep].tolist(),
         "precision": curve.precision[keep].tolist(),
-        "recall": curve.recall[keep].tolist(),
+        "recall": [_defined(r) for r in curve.recall[keep].tolist()],
     }
 
 
@@ -149,8 +161,7 @@ def _pr(g: _Group, has: Bool, logg3d: bool, near3: Bool | None) -> dict[str, Any
         s = g.searched
         curve = pr_curve(g.top1_d[s], g.top1_true[s], has[s])
         rule = None
-    return {"rule": rule, "f1_max": curve.f1_max, "threshold": curve.f1_threshold,
-            "auc": curve.auc, **_thin(curve)}  # fmt: skip
+    return {"rule": rule, **_pr_numbers(curve), **_thin(curve)}
 
 
 def _summary(g: _Group, has: Bool, k: int, db_size: int) -> dict[str, Any]:
@@ -221,7 +232,7 @@ class _Pooled:
             ar5=curve[4],
             ar20=curve[19],
             mean_ar1_over_pairs=_mean([p["ar1"] for p in pairs]),
-            pr={"f1_max": pr.f1_max, "threshold": pr.f1_threshold, "auc": pr.auc, **_thin(pr)},
+            pr={**_pr_numbers(pr), **_thin(pr)},
         )
         return out
 
@@ -374,8 +385,7 @@ def build_report(
         sessions.append({"session": qname, "mode": mode, "databases": databases,
                          **{key: summary[key] for key in ("queries", "with_true_match", "ar1",
                                                           "ar5", "ar20")},
-                         "pr": {"f1_max": whole.f1_max, "threshold": whole.f1_threshold,
-                                "auc": whole.auc}})  # fmt: skip
+                         "pr": _pr_numbers(whole)})  # fmt: skip
     cross = [p for p in pairs if p["mode"] != "all-others"]  # loop closure: the diagonal
     dbs = sorted({p["db"] for p in cross})
     queries = sorted({p["query"] for p in cross})
@@ -456,6 +466,29 @@ def _pct(value: float | None) -> str:
     return "–" if value is None else f"{100 * value:.1f}"
 
 
+NA = "n/a"  # a metric that needs true matches, where no query has one (no ground truth)
+
+
+def judged(row: dict[str, Any]) -> bool:
+    """Whether a pair, session or total has a query with a true match: without one, recall,
+    F1max and AUC are not 0 but undefined, and shown as n/a."""
+    return bool(row.get("with_true_match"))
+
+
+def recall_cell(row: dict[str, Any], value: float | None) -> str:
+    """A recall (%) of ``row``: n/a without true matches, "–" past the search's top-k."""
+    return _pct(value) if judged(row) else NA
+
+
+def pr_cells(row: dict[str, Any], threshold: bool = False) -> tuple[str, str]:
+    """``row``'s F1max (with its threshold if asked) and AUC, or n/a for both."""
+    pr = row.get("pr")
+    if not judged(row) or not pr or pr.get("f1_max") is None:
+        return NA, NA
+    at = f" ({pr['threshold']:.3g})" if threshold and pr.get("threshold") is not None else ""
+    return f"{pr['f1_max']:.3f}{at}", f"{pr['auc']:.3f}"
+
+
 MARKDOWN_PAIRS = 200  # pairs listed in report.md; report.json has every one
 
 
@@ -470,7 +503,9 @@ def render_markdown(report: dict[str, Any]) -> str:
         f"{report['radius_m']:g} m (protocol {report['protocol']}); search "
         f"{search.get('method')} top-{search.get('k')}{note}.",
         "Recall counts only queries with a true match in the database. A top-1 is accepted "
-        "below a distance threshold and is a true positive within the radius (PR, F1max, AUC).",
+        "below a distance threshold and is a true positive within the radius (PR, F1max, AUC). "
+        f"{NA}: no query has a true match (no ground truth), so recall, F1max and AUC are "
+        "undefined.",
         "",
         "| db | query | mode | queries | with a true match | AR@1 % | AR@5 % | AR@20 % "
         "| Recall@1% (k) | F1max (threshold) | AUC |",
@@ -479,14 +514,13 @@ def render_markdown(report: dict[str, Any]) -> str:
     pairs = report["pairs"]
     shown = pairs if len(pairs) <= MARKDOWN_PAIRS else [pairs[i] for i in plotted_pairs(pairs)]
     for p in shown:
-        pr = p["pr"] if p["with_true_match"] else None  # no ground truth: no F1
-        f1 = f"{pr['f1_max']:.3f} ({pr['threshold']:.3g})" if pr else "–"
-        auc = f"{pr['auc']:.3f}" if pr else "–"
+        f1, auc = pr_cells(p, threshold=True)
         one = p["recall_at_1pct"]
         lines.append(
             f"| {p['db']} | {p['query']} | {p['mode']} | {p['queries']} | {p['with_true_match']} "
-            f"| {_pct(p['ar1'])} | {_pct(p['ar5'])} | {_pct(p['ar20'])} "
-            f"| {_pct(one['value'])} ({one['k']}) | {f1} | {auc} |"
+            f"| {recall_cell(p, p['ar1'])} | {recall_cell(p, p['ar5'])} "
+            f"| {recall_cell(p, p['ar20'])} | {recall_cell(p, one['value'])} ({one['k']}) "
+            f"| {f1} | {auc} |"
         )
     if len(shown) < len(pairs):
         lines.append(
@@ -494,12 +528,11 @@ def render_markdown(report: dict[str, Any]) -> str:
         )
     t = report["total"]
     if t.get("queries"):
-        pr = t["pr"] if t["with_true_match"] else None
-        f1 = f"{pr['f1_max']:.3f} ({pr['threshold']:.3g})" if pr else "–"
-        auc = f"{pr['auc']:.3f}" if pr else "–"
+        f1, auc = pr_cells(t, threshold=True)
         lines.append(
-            f"| **all pairs** | | | {t['queries']} | {t['with_true_match']} | {_pct(t['ar1'])} "
-            f"| {_pct(t['ar5'])} | {_pct(t['ar20'])} | | {f1} | {auc} |"
+            f"| **all pairs** | | | {t['queries']} | {t['with_true_match']} "
+            f"| {recall_cell(t, t['ar1'])} | {recall_cell(t, t['ar5'])} "
+            f"| {recall_cell(t, t['ar20'])} | | {f1} | {auc} |"
         )
     turned = [p for p in pairs if p.get("rotation")]
     if turned:
@@ -512,11 +545,14 @@ def render_markdown(report: dict[str, Any]) -> str:
             lines.append(f"| {p['db']} | {p['query']} | {cells} |")
     m = report["ar1_matrix"]
     if m["db"] and len(m["query"]) <= 30:
+        unjudged = {(p["db"], p["query"]) for p in pairs if not judged(p)}
         lines += ["", "AR@1 % (rows: database, columns: query)", ""]
         lines.append("| db \\ query | " + " | ".join(m["query"]) + " |")
         lines.append("|---" * (len(m["query"]) + 1) + "|")
         for name, row in zip(m["db"], m["values"], strict=True):
-            lines.append(f"| {name} | " + " | ".join(_pct(v) for v in row) + " |")
+            values = [NA if (name, q) in unjudged else _pct(v)
+                      for q, v in zip(m["query"], row, strict=True)]  # fmt: skip
+            lines.append(f"| {name} | " + " | ".join(values) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -539,16 +575,17 @@ def side_by_side(reports: dict[str, dict[str, Any]]) -> str:
         for name in names:
             pair = index[name].get((db, query))
             cells.append(
-                "–" if pair is None
+                "–" if pair is None else NA if not judged(pair)
                 else f"{_pct(pair['ar1'])} / {_pct(pair['ar5'])} / {_pct(pair['ar20'])}"
             )  # fmt: skip
         lines.append(f"| {db} | {query} | " + " | ".join(cells) + " |")
     if len(keys) > MARKDOWN_PAIRS:
         lines.append(f"| ({len(keys) - MARKDOWN_PAIRS} more pairs in each report.json) | |"
                      + " |" * len(names))  # fmt: skip
-    totals = [_pct(reports[n]["total"].get("ar1")) for n in names]
+    totals = [recall_cell(reports[n]["total"], reports[n]["total"].get("ar1"))
+              if reports[n]["total"].get("pairs") else "–" for n in names]  # fmt: skip
     lines.append("| **all pairs, AR@1** | | " + " | ".join(totals) + " |")
-    f1 = [f"{r['total']['pr']['f1_max']:.3f}" if r["total"].get("pr") else "–"
+    f1 = [pr_cells(r["total"])[0] if r["total"].get("pr") else "–"
           for r in reports.values()]  # fmt: skip
     lines.append("| **all pairs, F1max** | | " + " | ".join(f1) + " |")
     radius = {r["radius_m"] for r in reports.values()}

@@ -4,6 +4,11 @@ A unit is what one worker does in one go and what the manifest records as done. 
 are cut at chunk boundaries into parts of about ``split_bytes`` compressed bytes, so two
 workers can share one log; scans are numbered as in the whole log whatever part reads them
 (see :class:`~cvtstream.sources.scans.ScanReader`).
+
+A log with several point cloud topics (a vehicle with several LiDARs) gives one session per
+topic, named ``<session>@<topic>`` with the topic's slashes as dots (``drive@ouster.front.points``
+for ``/ouster/front/points``): a scan's key stays (session, seq) everywhere downstream, and
+each sensor is matched against its own kind. ``--topic`` picks one and keeps the plain name.
 """
 
 from __future__ import annotations
@@ -15,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from cvtstream.errors import CvtstreamError
-from cvtstream.sources.discovery import LogFile, expand_paths
+from cvtstream.sources.discovery import LogFile, expand_paths, topic_session
 from cvtstream.sources.mcap_log import ChunkSpan, McapLog
 from cvtstream.sources.messages import POINT_CLOUD_SCHEMAS
 
@@ -147,6 +152,8 @@ def _log_units(
         topics = list(found) if found is not None else [None]
     digest = fingerprint(path)
     splits = _splits(mcap.chunk_spans(), split_bytes)
+    base = session or logfile.session
+    several = len(topics) > 1
     units = []
     for t in topics:
         for k, (start, end, spans) in enumerate(splits):
@@ -157,7 +164,7 @@ def _log_units(
                 Unit(
                     id=_unit_id(str(path), t, start, end),
                     log=str(path),
-                    session=session or logfile.session,
+                    session=topic_session(base, t) if several and t is not None else base,
                     topic=t,
                     start_ns=start,
                     end_ns=end,

@@ -23,7 +23,7 @@ import pyarrow as pa
 from pydantic import Field, field_validator
 
 from cvtstream.config import Settings
-from cvtstream.errors import ConfigError
+from cvtstream.errors import ConfigError, SourceError
 from cvtstream.indexing.plan import Unit
 from cvtstream.models.base import PlaceModel
 from cvtstream.projection import ProjectionConfig, preset, project_batch, scan_context
@@ -67,6 +67,30 @@ class IndexSpec(Settings):
 
     def projection(self) -> ProjectionConfig:
         return preset(self.preset)
+
+    @classmethod
+    def of_index(cls, index_dir: str | Path, backend: str = "auto") -> IndexSpec:
+        """The settings an index's descriptors were made with, from its parts' metadata: to
+        embed new scans (queries, turned scans, more logs) the way its rows were embedded."""
+        from cvtstream.store.index_dir import IndexDir
+        from cvtstream.store.parquet import part_metadata
+
+        part = next(iter(IndexDir(index_dir).descriptors.rglob("part-*.parquet")), None)
+        if part is None:
+            raise ConfigError(f"{index_dir}: no descriptors to take the model from")
+        meta = part_metadata(part)
+        descriptor = meta["descriptor"]
+        if descriptor["model"] == "scancontext":
+            return cls(descriptor="scancontext")
+        weights = descriptor.get("weights")
+        return cls(
+            descriptor="cvtnet",
+            weights=Path(weights) if weights else None,
+            preset=meta["projection"]["preset"],
+            precision=descriptor.get("precision_requested", "auto"),
+            bev_head=descriptor.get("bev_head"),
+            backend=backend,  # type: ignore[arg-type]
+        )
 
 
 SIGNATURE_ROWS = 8
@@ -316,7 +340,14 @@ def embed_unit(
     )
     schema = job.schema
     tables = []
+    topics: set[str] = set()
     for n, (scans, images) in enumerate(_batches(iter(reader), spec.batch_size, job.images)):
+        topics.update(s.topic for s in scans)
+        if unit.topic is None and len(topics) > 1:  # no summary said so when it was planned
+            raise SourceError(
+                Path(unit.log), f"point clouds on several topics ({', '.join(sorted(topics))}) "
+                "and no summary to plan one session per topic by: pass --topic, once per topic",
+            )  # fmt: skip
         signatures = job.signatures([s.points for s in scans], images)
         tables.append(_rows(unit, scans, job.model.embed(images), signatures, schema))
         del images

@@ -101,7 +101,8 @@ def build_network(
     if weights is None:
         message = (
             "cvtstream: no CVTNet weights given, so the model is RANDOMLY INITIALISED (seed "
-            f"{RANDOM_SEED}): its descriptors mean nothing for place recognition; pass weights=..."
+            f"{RANDOM_SEED}): its descriptors mean nothing for place recognition; pass weights=... "
+            "(--weights on the command line)"
         )
         warnings.warn(message, UserWarning, stacklevel=3)
         head = bev_head or "released"

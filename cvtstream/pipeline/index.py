@@ -58,7 +58,7 @@ class IndexEvents:
 @dataclass
 class LogSummary:
     log: str
-    session: str
+    sessions: list[str]  # one, or one per point cloud topic
     scans: int = 0
     skipped: Counter[str] = field(default_factory=Counter)
     without_pose: int = 0
@@ -105,7 +105,7 @@ def _is_done(index: IndexDir, unit: Unit) -> bool:
     if entry is None or entry.get("unit", {}).get("fingerprint") != unit.fingerprint:
         return False
     part = entry.get("part")
-    return part is None or (index.root / part).exists()
+    return part is None or index.recorded_part(part).exists()
 
 
 def _reconcile(index: IndexDir, units: list[Unit]) -> None:
@@ -120,12 +120,15 @@ def _reconcile(index: IndexDir, units: list[Unit]) -> None:
         if ids is None or ids.get(meta.get("id")) == meta.get("fingerprint"):
             continue
         if entry.get("part"):
-            (index.root / entry["part"]).unlink(missing_ok=True)  # the part first, then entry
+            index.recorded_part(entry["part"]).unlink(missing_ok=True)  # the part, then entry
         (index.manifest / f"{meta.get('id')}.json").unlink(missing_ok=True)
 
 
 def check_session(name: str) -> None:
-    if not name or "/" in name or "\\" in name or name.startswith(".") or "\0" in name:
+    """A session names its folder: no separators, no hidden names, and no '=' (which Parquet
+    readers would take for a hive partition key)."""
+    bad = ("/", "\\", "\0", "=")
+    if not name or any(c in name for c in bad) or name.startswith((".", "_")):
         raise ConfigError(f"session name {name!r} cannot name a partition folder")
 
 
@@ -177,7 +180,10 @@ def index_logs(
             if output.table.num_rows:
                 path = index.part_path(unit.session, unit.id)
                 with PartWriter(path, schema, {**metadata, "unit": unit.as_dict()}) as writer:
-                    for batch in output.table.to_batches(max_chunksize=ROW_GROUP):
+                    # One row group per ROW_GROUP rows, not per model batch: readers prune by
+                    # row-group statistics, which 8-row groups make useless.
+                    rows = output.table.combine_chunks()
+                    for batch in rows.to_batches(max_chunksize=ROW_GROUP):
                         writer.write(pa.Table.from_batches([batch]))
                 part = str(path.relative_to(index.root))
             entry = {
@@ -226,9 +232,9 @@ def index_logs(
             meta = entry.get("unit", {})
             if meta.get("id") not in planned:
                 continue
-            summary = result.logs.setdefault(
-                meta["log"], LogSummary(log=meta["log"], session=meta["session"])
-            )
+            summary = result.logs.setdefault(meta["log"], LogSummary(meta["log"], []))
+            if meta["session"] not in summary.sessions:
+                summary.sessions.append(meta["session"])
             report = entry.get("report", {})
             summary.scans += int(entry.get("rows", 0))
             summary.skipped.update(report.get("skipped", {}))

@@ -22,7 +22,7 @@ from typing import Any, ClassVar
 
 from pydantic import Field
 
-from cvtstream.atomic import write_text_atomic
+from cvtstream.atomic import output_error, write_text_atomic
 from cvtstream.errors import ConfigError, CvtstreamError
 from cvtstream.pipeline.index import EngineSettings
 from cvtstream.retrieval import (
@@ -36,7 +36,8 @@ from cvtstream.retrieval import (
     run_task,
     write_part,
 )
-from cvtstream.store.index_dir import IndexDir
+from cvtstream.retrieval.matches import HIVE_PREFIX
+from cvtstream.store.index_dir import IndexDir, plain_partitions
 from cvtstream.store.parquet import part_metadata
 
 __all__ = ["MatchResult", "MatchStage", "match_index"]
@@ -136,7 +137,11 @@ def match_index(
     root = Path(index_dir)
     run = prepare(root, stage)
     out = Path(stage.out)
-    for stale in (out / "matches").glob("query_session=*/.*.tmp"):  # what a kill left
+    try:
+        plain_partitions(out / "matches", HIVE_PREFIX)  # an earlier layout's folders
+    except OSError as exc:
+        raise output_error(out / "matches", exc) from exc
+    for stale in (out / "matches").glob("*/.*.tmp"):  # what a kill left
         stale.unlink(missing_ok=True)
     result = MatchResult(out=out, method=run.method, queries=run.tasks)
     index_meta = {"path": str(root), "identity": IndexDir(root).identity()}

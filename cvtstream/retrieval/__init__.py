@@ -163,7 +163,7 @@ def search(
 def write_matches(
     out: str | Path, matches: dict[str, Matches], extra: dict[str, Any]
 ) -> list[Path]:
-    """Each query session's matches as ``out/matches/query_session=NAME/part-0.parquet``."""
+    """Each query session's matches as ``out/matches/NAME/part-0.parquet``."""
     return [write_part(out, name, m.table, {**extra, **m.metadata}) for name, m in matches.items()]
 
 

@@ -1,8 +1,10 @@
 """The matches table on disk: one part per query session, written whole or not at all.
 
-``OUT/matches/query_session=NAME/part-0.parquet`` holds the query session's rows (columns of
+``OUT/matches/NAME/part-0.parquet`` holds the query session's rows (columns of
 ``schemas/matches-v1.json``) and, in its metadata, how they were searched. ``OUT/match.json``
-says what the last run did as a whole (settings, method, recall against exact search).
+says what the last run did as a whole (settings, method, recall against exact search). The
+folders are named plainly, as the index's are (see :mod:`cvtstream.store.index_dir`); the
+hive-style ``query_session=NAME`` of earlier runs is still read, and renamed by the next run.
 """
 
 from __future__ import annotations
@@ -18,13 +20,15 @@ from cvtstream.errors import SourceError
 from cvtstream.store.parquet import PartWriter, part_metadata, read_table
 from cvtstream.store.schema import SCHEMA_VERSION, table_schema
 
-__all__ = ["iter_parts", "part_path", "read_matches", "write_part"]
+__all__ = ["HIVE_PREFIX", "iter_parts", "part_path", "read_matches", "write_part"]
 
 ROW_GROUP = 1 << 17
+#: How query session folders were named before the plain layout.
+HIVE_PREFIX = "query_session="
 
 
 def part_path(out: str | Path, query: str) -> Path:
-    return Path(out) / "matches" / f"query_session={query}" / "part-0.parquet"
+    return Path(out) / "matches" / query / "part-0.parquet"
 
 
 def write_part(out: str | Path, query: str, table: pa.Table, metadata: dict[str, Any]) -> Path:
@@ -32,7 +36,7 @@ def write_part(out: str | Path, query: str, table: pa.Table, metadata: dict[str,
     path = part_path(out, query)
     meta = {"schema": {"table": "matches", "version": SCHEMA_VERSION}, **metadata}
     with PartWriter(path, table_schema("matches"), meta) as writer:
-        for batch in table.to_batches(max_chunksize=ROW_GROUP):
+        for batch in table.combine_chunks().to_batches(max_chunksize=ROW_GROUP):
             writer.write(pa.Table.from_batches([batch], schema=table.schema))
     return path
 
@@ -43,12 +47,14 @@ def iter_parts(
     """Each query session's (metadata, rows), one at a time (those in ``only`` when given;
     ``columns`` only): readers stay bounded however many sessions there are."""
     root = Path(folder) / "matches"
-    parts = sorted(p for p in root.glob("query_session=*/*.parquet")
-                   if not p.name.startswith((".", "_")))  # fmt: skip
+    parts = sorted(
+        (p.parent.name.removeprefix(HIVE_PREFIX), p) for p in root.glob("*/*.parquet")
+        if not p.name.startswith((".", "_")) and not p.parent.name.startswith((".", "_"))
+    )  # fmt: skip
     if not parts:
         raise SourceError(Path(folder), "no matches found (run cvtstream match first)")
-    for path in parts:
-        if only is not None and path.parent.name.removeprefix("query_session=") not in only:
+    for query, path in parts:
+        if only is not None and query not in only:
             continue
         schema = table_schema("matches")
         yield part_metadata(path), pq.read_table(path, schema=schema, columns=columns)

@@ -21,6 +21,12 @@ class LogFile:
     session: str
 
 
+def topic_session(session: str, topic: str) -> str:
+    """The session of one topic of a log with several point cloud topics (one per LiDAR):
+    ``drive@ouster.front.points`` for ``/ouster/front/points`` of ``drive``."""
+    return f"{session}@{topic.strip('/').replace('/', '.')}"
+
+
 def session_name(path: Path) -> str:
     """The file stem, or the folder name for a split bag.
 

@@ -10,7 +10,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from cvtstream.errors import CvtstreamError, MessageDecodeError
+from cvtstream.errors import CvtstreamError, FileError, MessageDecodeError
 from cvtstream.sources.mcap_log import McapLog
 from cvtstream.sources.messages import POINT_CLOUD_SCHEMAS, MessageDecoder, decode_cloud
 from cvtstream.sources.pointcloud import layout_from_pointcloud2
@@ -52,10 +52,14 @@ class PoseTopicInfo:
 
 @dataclass
 class LogInspection:
-    """The answer ``cvtstream inspect`` prints; ``to_dict`` is its ``--json`` form."""
+    """The answer ``cvtstream inspect`` prints; ``to_dict`` is its ``--json`` form.
+
+    ``size_bytes`` is the file's size on disk, also when it is no log; None where there is no
+    file to measure (a missing path, a directory).
+    """
 
     path: str
-    size_bytes: int = 0
+    size_bytes: int | None = None
     summary: bool = False
     read_mode: str | None = None
     summary_note: str | None = None
@@ -78,7 +82,8 @@ def inspect_log(path: str | Path) -> LogInspection:
     try:
         mcap = McapLog(path)
     except CvtstreamError as exc:
-        info.error = str(exc).removeprefix(f"{path}: ")
+        info.error = exc.reason if isinstance(exc, FileError) else str(exc)
+        info.size_bytes = _file_size(Path(path))
         return info
     info.size_bytes = mcap.size
     info.summary = mcap.summary is not None
@@ -141,6 +146,15 @@ def inspect_log(path: str | Path) -> LogInspection:
     if mcap.damage:
         info.damage = "; ".join(str(d) for d in mcap.damage)
     return info
+
+
+def _file_size(path: Path) -> int | None:
+    """The size of a file that could not be read as a log (it says what the file is: empty,
+    cut short, something else); None where there is no regular file to measure."""
+    try:
+        return path.stat().st_size if path.is_file() else None
+    except OSError:
+        return None
 
 
 def _inspect_cloud(

@@ -3,7 +3,7 @@
 Layout::
 
     OUT/index.json                              identity: schema, descriptor model, projection
-    OUT/descriptors/session=NAME/part-UNIT.parquet
+    OUT/descriptors/NAME/part-UNIT.parquet      NAME: the session (also a column)
     OUT/manifest/UNIT.json                      one per finished unit of work
     OUT/search/                                 the search index built from the table
     OUT/.lock                                   held while a run writes
@@ -12,6 +12,11 @@ Exactly-once without a database: a unit's rows go into one part file named by th
 redoing a unit replaces its part instead of adding to the table; the manifest entry is written
 after the part, so a unit without one is simply done again. Every file is written beside its
 name and renamed (after fsync), so a run killed at any moment leaves whole files only.
+
+Session folders are named plainly, not hive-style (``session=NAME``, as earlier indexes
+did): with a hive folder and the ``session`` column in the files, pandas and pyarrow refused
+the folder (a string column against a dictionary partition key). Older indexes are renamed to
+the plain layout by the first run that writes them, and read either way until then.
 """
 
 from __future__ import annotations
@@ -24,10 +29,38 @@ from pathlib import Path
 from types import TracebackType
 from typing import IO, Any
 
-from cvtstream.atomic import write_text_atomic
+from cvtstream.atomic import fsync_dir, write_text_atomic
 from cvtstream.errors import ConfigError, SourceError
 
-__all__ = ["IndexDir", "IndexLockedError"]
+__all__ = ["IndexDir", "IndexLockedError", "plain_partitions"]
+
+#: How session folders were named before the plain layout.
+HIVE_PREFIX = "session="
+
+
+def plain_partitions(table: Path, prefix: str) -> None:
+    """Rename ``table/<prefix>NAME`` folders to ``table/NAME`` (the caller holds the lock).
+    Each rename is atomic; a folder whose plain name exists already has its files moved."""
+    if not table.is_dir():
+        return
+    moved = False
+    for old in sorted(table.glob(f"{prefix}*")):
+        new = table / old.name.removeprefix(prefix)
+        if not old.is_dir():
+            continue
+        if not new.exists():
+            old.rename(new)
+        else:
+            for item in old.iterdir():
+                item.rename(new / item.name)
+            old.rmdir()
+        moved = True
+    if moved:
+        fsync_dir(table)
+
+
+def _folder_session(folder: Path, prefix: str) -> str:
+    return folder.name.removeprefix(prefix)
 
 
 class IndexLockedError(ConfigError):
@@ -67,6 +100,11 @@ class IndexDir:
         lock.flush()
         self._lock = lock
         self._sweep_temporaries()
+        try:
+            plain_partitions(self.descriptors, HIVE_PREFIX)
+        except OSError as exc:
+            raise SourceError(self.descriptors, f"cannot rename the session folders: "
+                              f"{exc.strerror}") from exc  # fmt: skip
         return self
 
     def __exit__(
@@ -151,18 +189,29 @@ class IndexDir:
         write_text_atomic(self._entry(unit), json.dumps(entry, indent=1, sort_keys=True))
 
     def part_path(self, session: str, unit: str) -> Path:
-        return self.descriptors / f"session={session}" / f"part-{unit}.parquet"
+        return self.descriptors / session / f"part-{unit}.parquet"
+
+    def recorded_part(self, relative: str) -> Path:
+        """A part path as a manifest entry records it, in today's layout (entries written
+        before the plain layout name ``descriptors/session=NAME/...``)."""
+        parts = Path(relative).parts
+        if len(parts) == 3 and parts[0] == "descriptors":
+            return self.descriptors / parts[1].removeprefix(HIVE_PREFIX) / parts[2]
+        return self.root / relative
 
     def sessions(self) -> dict[str, list[Path]]:
         """Each session's finished part files, by session name (in name order)."""
         if not self.descriptors.is_dir():
             raise SourceError(self.root, "not a descriptor index (no descriptors/ folder)")
         out: dict[str, list[Path]] = {}
-        for folder in sorted(self.descriptors.glob("session=*")):
+        for folder in sorted(p for p in self.descriptors.iterdir() if p.is_dir()):
+            if folder.name.startswith((".", "_")):
+                continue
             parts = sorted(p for p in folder.glob("*.parquet") if not p.name.startswith((".", "_")))
             if parts:
-                out[folder.name.removeprefix("session=")] = parts
-        return out
+                name = _folder_session(folder, HIVE_PREFIX)
+                out[name] = sorted([*out.get(name, []), *parts])
+        return dict(sorted(out.items()))
 
 
 def _leaves(value: Any, prefix: str = "") -> dict[str, Any]:

@@ -77,7 +77,7 @@ def part_metadata(path: str | Path) -> dict[str, Any]:
 
 
 def read_table(folder: str | Path, schema: pa.Schema | None = None) -> pa.Table:
-    """Every part under ``folder`` (hive ``session=...`` folders), as one table.
+    """Every part under ``folder`` (one folder per session), as one table.
 
     Files whose names start with ``.`` or ``_`` (parts still being written) are ignored, as
     pyarrow, DuckDB and Spark ignore them.

@@ -53,6 +53,16 @@ def test_pr_curve_ties_are_one_threshold() -> None:
     np.testing.assert_allclose(pr.precision, [0.5, 2 / 3])
 
 
+def test_pr_curve_without_a_true_match_is_undefined_not_zero() -> None:
+    # No query has a true match (a log without poses): recall is 0 / 0, and so F1 and AUC.
+    pr = pr_curve([2.0, 1.0, 3.0], [False, False, False], [False, False, False])
+    assert np.isnan(pr.f1_max) and np.isnan(pr.auc) and np.isnan(pr.f1_threshold)
+    assert np.isnan(pr.recall).all() and len(pr.recall) == 3
+    np.testing.assert_allclose(pr.precision, [0.0, 0.0, 0.0])  # precision is defined: 0
+    assert pr.with_true_match == 0 and pr.queries == 3
+    assert np.isnan(pr_curve([], [], []).f1_max)
+
+
 @pytest.mark.parametrize("seed", range(5))
 def test_pr_curve_and_auc_agree_with_scikit_learn(seed: int) -> None:
     rng = np.random.default_rng(seed)

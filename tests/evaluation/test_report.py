@@ -6,12 +6,14 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
 from cvtstream.errors import ConfigError, SourceError
-from cvtstream.evaluation.report import build_report, write_report
+from cvtstream.evaluation.html import render_html
+from cvtstream.evaluation.report import build_report, render_markdown, side_by_side, write_report
 from cvtstream.indexing.worker import IndexSpec
 from cvtstream.pipeline import index_logs
 from cvtstream.retrieval import load_sessions, search, write_matches
@@ -26,6 +28,75 @@ def matched(tmp_path_factory: pytest.TempPathFactory, small_fleet: Path) -> tupl
     loop = search(index, queries=["00-base"], loop=True, k=5, exclude_frames=10)
     write_matches(root / "m", {**cross, **loop}, {})
     return index, root / "m"
+
+
+@pytest.fixture(scope="module")
+def unposed(tmp_path_factory: pytest.TempPathFactory, small_fleet: Path) -> tuple[Path, Path]:
+    """The small fleet indexed without poses: no scan has a position, so no ground truth."""
+    root = tmp_path_factory.mktemp("unposed")
+    index = root / "idx"
+    spec = IndexSpec(descriptor="scancontext", poses="none")
+    assert index_logs([small_fleet], index, spec).exit_code == 0
+    cross = search(index, queries=["01-reverse", "02-lane"], db=["00-base"], k=5)
+    loop = search(index, queries=["00-base"], loop=True, k=5, exclude_frames=10)
+    write_matches(root / "m", {**cross, **loop}, {})
+    return index, root / "m"
+
+
+def _strict_json(text: str) -> Any:
+    """JSON as other tools read it: NaN and Infinity are not JSON."""
+
+    def refuse(name: str) -> None:
+        raise ValueError(f"{name} in report.json")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+def test_without_ground_truth_metrics_are_null_and_shown_as_na(
+    unposed: tuple[Path, Path], tmp_path: Path
+) -> None:
+    index, matches = unposed
+    report = build_report(index, matches)
+    write_report(report, tmp_path / "r", "ctx")
+    data = _strict_json((tmp_path / "r" / "report.json").read_text())
+    assert len(data["pairs"]) == 3 and len(data["sessions"]) == 3
+    for row in [*data["pairs"], *data["sessions"], data["total"]]:
+        assert row["with_true_match"] == 0 and row["ar1"] is None
+        pr = row["pr"]
+        assert pr["f1_max"] is None and pr["auc"] is None and pr["threshold"] is None, row
+    for curve in [*(p["pr"] for p in data["pairs"]), data["total"]["pr"]]:
+        assert curve["recall"] and all(r is None for r in curve["recall"])
+        assert curve["precision"] and all(p == 0.0 for p in curve["precision"])  # all false
+    md = (tmp_path / "r" / "report.md").read_text()
+    assert "| 00-base | 02-lane | cross | 30 | 0 | n/a | n/a | n/a | n/a (1) | n/a | n/a |" in md
+    assert "| **all pairs** | | | 90 | 0 | n/a | n/a | n/a | | n/a | n/a |" in md
+    assert "0.000" not in md
+    page = (tmp_path / "r" / "report.html").read_text()
+    assert "<td>n/a</td><td>n/a</td></tr>" in page and "<td>0.000</td>" not in page
+    assert render_html({"ctx": report}).count("<td>n/a</td>") >= 7 * 5  # 3 pairs, 1 total,
+    # 3 sessions: each with AR@1, AR@5, AR@20, F1max and AUC n/a
+    both = side_by_side({"a": report, "b": report})
+    assert "| **all pairs, F1max** | | n/a | n/a |" in both
+    assert "| **all pairs, AR@1** | | n/a | n/a |" in both
+    assert "| 00-base | 02-lane | n/a | n/a |" in both and "0.000" not in both
+
+
+def test_without_ground_truth_the_terminal_says_na(
+    unposed: tuple[Path, Path], tmp_path: Path
+) -> None:
+    index, matches = unposed
+    run = [sys.executable, "-m", "cvtstream", "report", "--index", str(index), "--matches",
+           str(matches)]  # fmt: skip
+    one = subprocess.run([*run, "--out", str(tmp_path / "one")], capture_output=True, text=True,
+                         timeout=300)  # fmt: skip
+    assert one.returncode == 0, one.stderr
+    assert "| **all pairs** | | | 90 | 0 | n/a | n/a | n/a | | n/a | n/a |" in one.stdout
+    assert "0.000" not in one.stdout
+    two = subprocess.run([*run, "--index", str(index), "--matches", str(matches), "--out",
+                          str(tmp_path / "two")], capture_output=True, text=True,
+                         timeout=300)  # fmt: skip
+    assert two.returncode == 0, two.stderr
+    assert "| **all pairs, F1max** | | n/a | n/a |" in two.stdout and "0.000" not in two.stdout
 
 
 def test_pairs_total_and_matrix(matched: tuple[Path, Path]) -> None:
@@ -102,9 +173,16 @@ def test_the_logg3d_rule_leaves_out_top1s_between_3_and_20_m(matched: tuple[Path
     assert loop_rule["pr"]["rule"] == "logg3d 3 m / 20 m"
     assert loop_plain["pr"]["rule"] == "within 15 m"
     assert loop_rule["recall_at_n"] == loop_plain["recall_at_n"]  # Recall@N keeps the radius
-    # Scans 1 m apart, top-1s more than 10 scans back: none within 3 m, so every top-1
-    # is either left out (3-20 m) or false (beyond 20 m); no recall, no true positive.
-    assert max(loop_rule["pr"]["recall"], default=0.0) == 0.0
+    # Scans 1 m apart, top-1s more than 10 scans back: no loop within 3 m, so every top-1
+    # is either left out (3-20 m) or false (beyond 20 m); with no loop to find, recall, F1max
+    # and AUC are undefined (null), not 0.
+    pr = loop_rule["pr"]
+    assert pr["f1_max"] is None and pr["auc"] is None and pr["threshold"] is None
+    assert all(r is None for r in pr["recall"])  # (every top-1 may be left out: no curve)
+    assert loop_rule["with_true_match"] == 19  # within 15 m there are: recall is measured
+    row = next(line for line in render_markdown(rule).splitlines() if "| loop |" in line)
+    cells = [cell.strip() for cell in row.strip("|").split("|")]
+    assert cells[5] != "n/a" and cells[-2:] == ["n/a", "n/a"]  # AR@1 a number, F1max and AUC not
 
 
 def test_several_indexes_make_one_report_side_by_side(

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import re
 from pathlib import Path
 from typing import Any
 
@@ -101,6 +102,15 @@ def test_random_init_warns_loudly() -> None:
         again = load_model(precision="fp32")  # seeded: the same random model
     x = np.random.default_rng(0).uniform(0, 50, (1, 10, 32, 900)).astype(np.float32)
     assert np.array_equal(model.embed(x), again.embed(x))
+
+
+def test_random_init_warning_names_the_command_line_option() -> None:
+    from cvtstream.models.embedder import build_network
+
+    # Library callers pass weights=..., command-line users --weights: the warning names both.
+    said = re.escape("pass weights=... (--weights on the command line)")
+    with pytest.warns(UserWarning, match=f"RANDOMLY INITIALISED.*{said}"):
+        build_network(None)
 
 
 def test_precision_choice() -> None:

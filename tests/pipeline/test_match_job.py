@@ -56,13 +56,13 @@ def test_a_rerun_skips_finished_sessions_and_other_settings_redo_them_when_asked
     summary = json.loads((tmp_path / "m" / "match.json").read_text())
     assert summary["method"] == "exact" and summary["settings"]["top_k"] == 5
     assert summary["queries"] == ["00-base", "01-reverse", "02-lane"]
-    meta = part_metadata(tmp_path / "m" / "matches" / "query_session=02-lane" / "part-0.parquet")
+    meta = part_metadata(tmp_path / "m" / "matches" / "02-lane" / "part-0.parquet")
     assert meta["index"]["identity"]["descriptor"]["model"] == "scancontext"
     assert meta["db_sessions"] == ["00-base", "01-reverse"] and meta["mode"] == "cross"
 
 
 def _parts(out: Path) -> list[Path]:
-    return sorted((out / "matches").glob("query_session=*/part-0.parquet"))
+    return sorted((out / "matches").glob("*/part-0.parquet"))
 
 
 def test_a_killed_run_leaves_whole_parts_only_and_a_rerun_gives_a_clean_run_s_output(

@@ -22,7 +22,7 @@ def _index_without(index: Path, tmp_path: Path, *held: str) -> tuple[Path, Path]
     away = tmp_path / "held"
     away.mkdir()
     for name in held:
-        shutil.move(dst / "descriptors" / f"session={name}", away / name)
+        shutil.move(dst / "descriptors" / name, away / name)
     return dst, away
 
 
@@ -37,7 +37,7 @@ def test_new_sessions_are_appended_and_rows_hold_the_table(
     index, away = _index_without(context_index, tmp_path, "02-lane")
     first = FleetIndex.open(index)
     assert first.names == ["00-base", "01-reverse"] and first.size == 60
-    shutil.move(away / "02-lane", index / "descriptors" / "session=02-lane")
+    shutil.move(away / "02-lane", index / "descriptors" / "02-lane")
     grown = FleetIndex.open(index)
     assert [(s.name, s.start, s.count) for s in grown.sessions] == [
         ("00-base", 0, 30), ("01-reverse", 30, 30), ("02-lane", 60, 30)
@@ -56,7 +56,7 @@ def test_new_sessions_are_appended_and_rows_hold_the_table(
 def test_a_changed_session_makes_a_new_generation(context_index: Path, tmp_path: Path) -> None:
     index, _ = _index_without(context_index, tmp_path)
     FleetIndex.open(index)
-    part = next((index / "descriptors" / "session=01-reverse").glob("*.parquet"))
+    part = next((index / "descriptors" / "01-reverse").glob("*.parquet"))
     os.utime(part, ns=(1, 1))  # re-indexed, as far as the fingerprint can tell
     rebuilt = FleetIndex.open(index)
     catalog = _catalog(index)
@@ -71,7 +71,7 @@ def test_what_a_killed_update_left_is_cut_off(context_index: Path, tmp_path: Pat
     rows = index / "search" / "rows-1.bin"
     with rows.open("ab") as f:
         f.write(b"\xff" * 1000)  # an append that never reached the catalog
-    shutil.move(away / "02-lane", index / "descriptors" / "session=02-lane")
+    shutil.move(away / "02-lane", index / "descriptors" / "02-lane")
     grown = FleetIndex.open(index)
     assert rows.stat().st_size == 90 * 40
     assert (grown.rows["seq"][60:] == np.arange(30)).all()
@@ -84,7 +84,7 @@ def test_the_compressed_index_grows_without_training_again(
     first = FleetIndex.open(index)
     assert first.ivfpq(IvfPqSettings()).ntotal == 60
     trained = _catalog(index)["ivfpq"]
-    shutil.move(away / "02-lane", index / "descriptors" / "session=02-lane")
+    shutil.move(away / "02-lane", index / "descriptors" / "02-lane")
     grown = FleetIndex.open(index)
     entry = grown.catalog["ivfpq"]
     assert entry["rows"] == 90 and entry["serial"] == trained["serial"] + 1

@@ -81,3 +81,16 @@ def test_damaged_and_foreign_files_are_described(tmp_path: Path) -> None:
     text = tmp_path / "x.mcap"
     text.write_text("hello")
     assert "not an MCAP file" in (inspect_log(text).error or "")
+
+
+def test_a_file_that_is_no_log_keeps_its_real_size(tmp_path: Path) -> None:
+    six = tmp_path / "six.mcap"
+    six.write_bytes(b"abcdef")
+    info = inspect_log(six)
+    assert info.size_bytes == 6
+    assert info.error is not None and info.error.startswith("not an MCAP file")
+    empty = tmp_path / "empty.mcap"
+    empty.write_bytes(b"")
+    assert inspect_log(empty).size_bytes == 0 and "empty file" in (inspect_log(empty).error or "")
+    assert inspect_log(tmp_path / "missing.mcap").size_bytes is None  # nothing to measure
+    assert inspect_log(tmp_path).size_bytes is None  # a directory is no file

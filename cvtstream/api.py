@@ -1,0 +1,216 @@
+"""The Python query API: an index folder as an object to read, search and grow.
+
+``Index.open(path)`` reads nothing but the folder's identity; the model that embeds queries
+is the one the index was made with (from its parts' metadata), loaded on the first search
+that needs it, and the search index beside the table is brought up to date as
+``cvtstream match`` does. Every answer is a pyarrow table, as the files on disk are::
+
+    from cvtstream import Index, read_scans
+    index = Index.open("index/")
+    scan = next(iter(read_scans("drive.mcap")))
+    hits = index.search(scan, k=5, exclude=[scan.session])
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.dataset as ds
+
+from cvtstream.errors import ConfigError, InvalidArgumentError, SourceError
+from cvtstream.store.index_dir import IndexDir
+
+if TYPE_CHECKING:
+    from cvtstream.indexing.worker import DescriptorJob
+    from cvtstream.pipeline.index import IndexResult
+    from cvtstream.retrieval.fleet_index import FleetIndex
+
+__all__ = ["Index"]
+
+#: The columns of :meth:`Index.search`'s answer besides the pose.
+POSE_COLUMNS = ["x", "y", "z", "qx", "qy", "qz", "qw"]
+
+
+class Index:
+    """One descriptor index folder (what ``cvtstream index`` writes)."""
+
+    def __init__(self, root: Path, *, backend: str = "auto") -> None:
+        self.root = root
+        self.backend = backend
+        self._store = IndexDir(root)
+        self._job: DescriptorJob | None = None
+
+    @classmethod
+    def open(cls, path: str | Path, *, backend: str = "auto") -> Index:
+        """The index at ``path``; ``backend`` runs the model for queries given as points."""
+        root = Path(path)
+        if IndexDir(root).identity() is None or not (root / "descriptors").is_dir():
+            raise SourceError(root, "not a descriptor index (no index.json or descriptors/)")
+        return cls(root, backend=backend)
+
+    @property
+    def identity(self) -> dict[str, Any]:
+        """What the table holds: descriptor model, projection, schema (``index.json``)."""
+        return self._store.identity() or {}
+
+    @property
+    def sessions(self) -> list[str]:
+        """The session names, in name order."""
+        return list(self._store.sessions())
+
+    def table(self, columns: Sequence[str] | None = None) -> pa.Table:
+        """The whole table (``columns`` only, when given), sessions in name order."""
+        parts = [str(p) for ps in self._store.sessions().values() for p in ps]
+        if not parts:
+            raise SourceError(self.root, "the descriptor index holds no sessions yet")
+        return ds.dataset(parts, format="parquet").to_table(
+            columns=None if columns is None else list(columns)
+        )
+
+    def add(self, logs: Iterable[str | Path], **options: Any) -> IndexResult:
+        """Index ``logs`` into this folder with the index's own model and projection, exactly
+        once (finished units are skipped, as ``cvtstream index`` skips them). ``options`` go
+        to :func:`cvtstream.pipeline.index_logs` (``topic``, ``session``, ``engine``...)."""
+        from cvtstream.indexing.worker import IndexSpec
+        from cvtstream.pipeline import index_logs
+
+        return index_logs(list(logs), self.root, IndexSpec.of_index(self.root, self.backend),
+                          **options)  # fmt: skip
+
+    def embed(self, x: Any) -> np.ndarray:
+        """Descriptors [N, dim] of ``x`` (see :meth:`search`), with the index's model."""
+        return self._query(x)[0]
+
+    def search(
+        self,
+        x: Any,
+        *,
+        k: int = 5,
+        sessions: Sequence[str] | None = None,
+        exclude: Sequence[str] | None = None,
+    ) -> pa.Table:
+        """The ``k`` nearest rows (squared L2, exact) of each query in ``x``.
+
+        ``x``: a :class:`~cvtstream.sources.scans.Scan` or a list of them, a point cloud
+        ``[N, 3+]`` or a list of them (embedded by the index's own model), or descriptors
+        ``[dim]`` / ``[M, dim]``. ``sessions`` (names or globs) limits the database,
+        ``exclude`` removes sessions from it. One row per hit: ``query`` (position in ``x``),
+        ``rank``, ``session``, ``topic``, ``seq``, ``stamp_ns``, the pose ``x .. qw`` (null
+        without one), ``distance`` and ``yaw_deg`` (the query's heading relative to the hit,
+        from the yaw signatures; null for descriptor queries).
+        """
+        from cvtstream.retrieval import knn
+        from cvtstream.retrieval.fleet_index import FleetIndex
+        from cvtstream.retrieval.matching import select
+        from cvtstream.retrieval.yaw import match_yaw, spectra
+
+        if isinstance(k, bool) or not isinstance(k, int) or k < 1:
+            raise InvalidArgumentError(f"k must be a positive integer, not {k!r}")
+        fleet = FleetIndex.open(self.root)
+        names = select(fleet.names, list(sessions), str(self.root)) if sessions else fleet.names
+        dropped = set(select(fleet.names, list(exclude), str(self.root))) if exclude else set()
+        names = [n for n in names if n not in dropped]
+        if not names:
+            raise ConfigError(f"{self.root}: no session left to search")
+        descriptors, signatures = self._query(x)
+        if descriptors.shape[1] != fleet.dim:
+            raise InvalidArgumentError(
+                f"descriptors of dimension {descriptors.shape[1]} given; {self.root} holds "
+                f"{fleet.dim}"
+            )
+        found = knn.exact(fleet, descriptors, k, fleet.ranges(names))
+        yaw = np.full(found.ids.shape, np.nan, dtype=np.float32)
+        shape = fleet.signature_shape
+        if signatures is not None and fleet.signatures is not None and shape is not None:
+            grids = signatures.reshape(len(signatures), *shape)  # rows are stored flat
+            yaw = match_yaw(spectra(grids), fleet.signatures, found.ids)
+        return self._rows(fleet, found.ids, found.distance, yaw)
+
+    # ----------------------------------------------------------------- inside
+    def _query(self, x: Any) -> tuple[np.ndarray, np.ndarray | None]:
+        """(descriptors [Q, dim] float32, yaw signatures [Q, R, C] or None) of a query."""
+        from cvtstream.sources.scans import Scan
+
+        if isinstance(x, Scan) or (isinstance(x, np.ndarray) and x.ndim == 2
+                                   and x.shape[1] < 16):  # fmt: skip
+            x = [x]
+        if isinstance(x, np.ndarray):
+            arr = np.asarray(x, dtype=np.float32)
+            if arr.ndim == 1:
+                arr = arr[None]
+            if arr.ndim != 2 or not np.isfinite(arr).all():
+                raise InvalidArgumentError(
+                    f"descriptors must be a finite [dim] or [M, dim] array, not shape {arr.shape}"
+                )
+            return np.ascontiguousarray(arr), None
+        clouds = [_points(item) for item in x]
+        if not clouds:
+            raise InvalidArgumentError("nothing to search for: no scans given")
+        job = self._model()
+        out, sigs = [], []
+        for start in range(0, len(clouds), job.spec.batch_size):
+            batch = clouds[start : start + job.spec.batch_size]
+            images = job.images(batch)
+            out.append(job.model.embed(images))
+            sigs.append(job.signatures(batch, images))
+        return np.ascontiguousarray(np.concatenate(out), dtype=np.float32), np.concatenate(sigs)
+
+    def _model(self) -> DescriptorJob:
+        if self._job is None:
+            from cvtstream.indexing.worker import DescriptorJob, IndexSpec
+
+            self._job = DescriptorJob.load(IndexSpec.of_index(self.root, self.backend))
+        return self._job
+
+    def _rows(
+        self, fleet: FleetIndex, ids: np.ndarray, distance: np.ndarray, yaw: np.ndarray
+    ) -> pa.Table:
+        from cvtstream.store.descriptors import read_session
+
+        query, rank = np.nonzero(ids >= 0)
+        hit = ids[query, rank]
+        which = fleet.session_of(hit)
+        parts = self._store.sessions()
+        wanted = ["topic", "seq", *POSE_COLUMNS]
+        topic = np.empty(len(hit), dtype=object)
+        pose = np.full((len(hit), 7), np.nan)
+        for s in np.unique(which):
+            name = fleet.sessions[s].name
+            rows = read_session(parts[name], wanted)  # in time order, as the search index
+            mine = np.nonzero(which == s)[0]
+            local = hit[mine] - fleet.sessions[s].start
+            topic[mine] = np.asarray(rows.column("topic").to_pylist(), dtype=object)[local]
+            for c, column in enumerate(POSE_COLUMNS):
+                values = rows.column(column).to_numpy(zero_copy_only=False).astype(np.float64)
+                pose[mine, c] = values[local]
+        has = np.isfinite(pose).all(axis=1)
+        columns: dict[str, Any] = {
+            "query": pa.array(query, pa.int64()),
+            "rank": pa.array(rank, pa.int32()),
+            "session": pa.array([fleet.sessions[s].name for s in which], pa.string()),
+            "topic": pa.array(topic.tolist(), pa.string()),
+            "seq": pa.array(fleet.rows["seq"][hit], pa.int64()),
+            "stamp_ns": pa.array(fleet.rows["stamp_ns"][hit], pa.int64()),
+        }
+        for c, column in enumerate(POSE_COLUMNS):
+            columns[column] = pa.array(pose[:, c], pa.float64(), mask=~has)
+        columns["distance"] = pa.array(distance[query, rank], pa.float32())
+        angle = yaw[query, rank]
+        columns["yaw_deg"] = pa.array(angle, pa.float32(), mask=~np.isfinite(angle))
+        return pa.table(columns)
+
+
+def _points(item: Any) -> np.ndarray:
+    from cvtstream.sources.scans import Scan
+
+    points = item.points if isinstance(item, Scan) else np.asarray(item, dtype=np.float32)
+    if points.ndim != 2 or points.shape[1] < 3:
+        raise InvalidArgumentError(
+            f"a point cloud must be an [N, 3+] array (x, y, z[, intensity]), not shape "
+            f"{points.shape}"
+        )
+    return np.asarray(points, dtype=np.float32)

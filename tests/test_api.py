@@ -1,0 +1,129 @@
+"""The Python query API on the real KITTI revisit: frame 4501 of session B finds frame 52."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pytest
+
+import cvtstream
+from cvtstream import Index, read_scans
+from cvtstream.errors import ConfigError, InvalidArgumentError, SourceError
+from cvtstream.indexing.worker import IndexSpec
+from cvtstream.pipeline import index_logs
+from tests.conftest import shared_path
+
+A, B = "kitti00_sessionA_first_pass", "kitti00_sessionB_revisit"
+FRAME_52 = 3  # session A holds frames 0, 5, 15, 52, ...: frame 52 is its fourth scan
+
+
+@pytest.fixture(scope="module")
+def kitti(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Session A indexed with Scan Context (B is added by the API)."""
+    out = tmp_path_factory.mktemp("api") / "idx"
+    log = shared_path("data", "real", f"{A}.mcap")
+    assert index_logs([log], out, IndexSpec(descriptor="scancontext")).exit_code == 0
+    return out
+
+
+def test_the_readme_example_finds_frame_52(kitti: Path) -> None:
+    index = Index.open(kitti)
+    assert index.sessions == [A] and cvtstream.Index is Index
+    (scan,) = read_scans(shared_path("data", "real", f"{B}.mcap"))
+    hits = index.search(scan, k=3)
+    assert hits.num_rows == 3 and hits.column("rank").to_pylist() == [0, 1, 2]
+    top = hits.to_pylist()[0]
+    assert (top["session"], top["topic"], top["seq"]) == (A, "/velodyne_points", FRAME_52)
+    assert top["query"] == 0 and top["distance"] >= 0 and math.isfinite(top["yaw_deg"])
+    assert top["x"] is not None and top["qw"] is not None  # frame 52's pose, from the table
+    assert hits.column("distance").to_pylist() == sorted(hits.column("distance").to_pylist())
+    # The same scan as a bare point cloud is the same query.
+    again = index.search(scan.points, k=3)
+    assert again.equals(hits)
+
+
+def test_descriptors_search_as_rows_and_table_reads_columns(kitti: Path) -> None:
+    index = Index.open(kitti)
+    table = index.table(columns=["session", "seq", "descriptor"])
+    assert table.column_names == ["session", "seq", "descriptor"] and table.num_rows == 10
+    own = np.asarray(table.column("descriptor").to_pylist()[FRAME_52], dtype=np.float32)
+    hits = index.search(own, k=1)
+    assert hits.column("seq").to_pylist() == [FRAME_52]
+    assert hits.column("distance").to_pylist() == [0.0]
+    assert hits.column("yaw_deg").null_count == 1  # no signature given with a descriptor
+
+
+def test_add_indexes_new_logs_once_with_the_index_s_own_model(kitti: Path, tmp_path: Path) -> None:
+    import shutil
+
+    copy = tmp_path / "idx"
+    shutil.copytree(kitti, copy, ignore=shutil.ignore_patterns(".lock", "search"))
+    index = Index.open(copy)
+    revisit = shared_path("data", "real", f"{B}.mcap")
+    first = index.add([revisit])
+    assert first.exit_code == 0 and first.indexed == 1
+    assert index.add([revisit]).already_done == 1  # exactly once
+    assert index.sessions == [A, B]
+    (row,) = index.search(next(iter(read_scans(revisit))), k=1, exclude=[B]).to_pylist()
+    assert (row["session"], row["seq"]) == (A, FRAME_52)
+    mine = index.search(next(iter(read_scans(revisit))), k=1, sessions=[B]).to_pylist()
+    assert mine[0]["session"] == B and mine[0]["distance"] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_bad_queries_and_folders_are_clear_errors(kitti: Path, tmp_path: Path) -> None:
+    index = Index.open(kitti)
+    with pytest.raises(SourceError, match="not a descriptor index"):
+        Index.open(tmp_path)
+    with pytest.raises(InvalidArgumentError, match="dimension 700 given"):
+        index.search(np.ones((1, 700)))
+    with pytest.raises(ConfigError, match="no session x"):
+        index.search(np.ones(1200, dtype=np.float32), sessions=["x"])
+    with pytest.raises(ConfigError, match="no session left"):
+        index.search(np.ones(1200, dtype=np.float32), exclude=["*"])
+    with pytest.raises(InvalidArgumentError, match="k must be a positive integer"):
+        index.search(np.ones(1200, dtype=np.float32), k=0)
+    every = index.search(np.ones(1200, dtype=np.float32), k=20)  # more than the 10 rows
+    assert isinstance(every, pa.Table) and every.num_rows == 10
+
+
+def test_a_cvtnet_index_embeds_point_queries_with_its_own_model(
+    cvtnet_index: Path, small_fleet: Path, tmp_path: Path
+) -> None:
+    import shutil
+
+    copy = tmp_path / "idx"  # searching writes the search index beside the table
+    shutil.copytree(cvtnet_index, copy, ignore=shutil.ignore_patterns(".lock", "search"))
+    index = Index.open(copy)
+    scans = list(read_scans(small_fleet / "01-reverse.mcap"))[:3]
+    with pytest.warns(UserWarning, match="RANDOMLY INITIALISED"):  # as the index was made
+        hits = index.search(scans, k=1, sessions=["01-reverse"])
+    assert hits.column("seq").to_pylist() == [s.seq for s in scans]  # each finds itself
+    assert max(hits.column("distance").to_pylist()) < 1e-6
+    assert [abs(v) for v in hits.column("yaw_deg").to_pylist()] == [0.0, 0.0, 0.0]
+
+
+def test_the_readme_s_api_example_runs_as_written(
+    cvtnet_index: Path, small_fleet: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import re
+    import shutil
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = readme.split("### Searching an index from Python", 1)[1]
+    code = re.search(r"```python\n(.*?)```", section, re.S)
+    assert code is not None
+    shutil.copytree(cvtnet_index, tmp_path / "index" / "cvtnet",
+                    ignore=shutil.ignore_patterns(".lock", "search"))  # fmt: skip
+    shutil.copytree(small_fleet, tmp_path / "fleet")
+    shutil.copy(small_fleet / "02-lane.mcap", tmp_path / "fleet" / "05-new.mcap")
+    monkeypatch.chdir(tmp_path)
+    scope: dict[str, object] = {}
+    with pytest.warns(UserWarning, match="RANDOMLY INITIALISED"):
+        exec(compile(code.group(1), "README.md", "exec"), scope)
+    hits = scope["hits"]
+    assert isinstance(hits, pa.Table) and hits.num_rows == 5
+    assert "01-reverse" not in hits.column("session").to_pylist()
+    assert "05-new" in scope["index"].sessions  # type: ignore[attr-defined]
