@@ -24,8 +24,9 @@ app = typer.Typer(
     name="cvtstream",
     help="LiDAR place recognition (CVTNet) over MCAP fleet logs.",
     no_args_is_help=True,
-    add_completion=False,
+    add_completion=True,  # --install-completion / --show-completion for bash, zsh, fish
     pretty_exceptions_enable=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
 )
 # Piped output (CI logs, `| less`) gets wide tables instead of rich's 80-column default.
 console = Console(width=None if sys.stdout.isatty() else 160)
@@ -52,11 +53,89 @@ def _setup_logging(verbose: bool) -> None:
     warnings.showwarning = show  # library warnings print as the same one-liners
 
 
+def _version(value: bool) -> None:
+    if value:
+        from cvtstream import __version__
+
+        console.print(f"cvtstream {__version__}")
+        raise typer.Exit(0)
+
+
 @app.callback()
 def _main(
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Say more.")] = False,
+    version: Annotated[
+        bool,
+        typer.Option("--version", callback=_version, is_eager=True, help="Print the version."),
+    ] = False,
 ) -> None:
     _setup_logging(verbose)
+
+
+# ------------------------------------------------------------ machine-readable output
+#: ``--json`` on a command: one JSON object per line on stdout, each with an ``event``.
+JsonFlag = Annotated[
+    bool,
+    typer.Option("--json", help="JSON lines on stdout: an object per event, then a summary; "
+                 "errors too."),
+]  # fmt: skip
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, Path):
+        return str(value)
+    if isinstance(value, set | frozenset | tuple):
+        return list(value)
+    if hasattr(value, "item"):  # numpy scalars
+        return value.item()
+    if isinstance(value, float) and value != value:  # NaN: JSON has none
+        return None
+    return str(value)
+
+
+def emit(event: str, **fields: Any) -> None:
+    """One JSON object on one line of stdout, flushed (a reader sees it as it happens)."""
+    clean = {k: (None if isinstance(v, float) and v != v else v) for k, v in fields.items()}
+    sys.stdout.write(json.dumps({"event": event, **clean}, default=_jsonable) + "\n")
+    sys.stdout.flush()
+
+
+def _wants_json() -> bool:
+    """Whether the command line asked for JSON (read before parsing, for usage errors)."""
+    return "--json" in sys.argv[1:]
+
+
+# ---------------------------------------------------------------- known choices
+class Precision(str, Enum):
+    auto = "auto"
+    fp32 = "fp32"
+    bf16 = "bf16"
+
+
+class Labels(str, Enum):
+    distance = "distance"
+    overlap = "overlap"
+
+
+class BevHead(str, Enum):
+    released = "released"
+    corrected = "corrected"
+
+
+def _names_in(data_file: str) -> list[str]:
+    """The entries of one of the package's preset files, read without importing numpy."""
+    from importlib.resources import files
+
+    import yaml
+
+    loaded = yaml.safe_load((files("cvtstream") / "presets" / data_file).read_text())
+    return sorted(loaded)
+
+
+Preset = Enum("Preset", {n.replace("-", "_"): n for n in _names_in("projection.yaml")}, type=str)  # type: ignore[misc]
+Sensor = Enum("Sensor", {n.replace("-", "_"): n for n in _names_in("sensors.yaml")}, type=str)  # type: ignore[misc]
+OFFICIAL_NCLT = Preset("official-nclt")
+HDL32E = Sensor("hdl32e")
 
 
 def _ns_to_s(ns: int | None) -> str:
@@ -181,31 +260,52 @@ def scans(
         int, typer.Option(help="ns added to a pose file's times (KITTI's start at 0).")
     ] = 0,
     limit: Annotated[int, typer.Option(help="Scans to read and print (0: all).")] = 20,
+    as_json: JsonFlag = False,
 ) -> None:
     """Decode scans and print one line per scan with its pose."""
     from cvtstream.sources.scans import read_scans
 
-    reader = read_scans(paths, topic=topic, poses=poses, pose_time_offset_ns=pose_time_offset)
+    reader = read_scans(paths, topic=topic, poses=poses, pose_time_offset_ns=pose_time_offset,
+                        quiet=as_json)  # fmt: skip
     table = Table("session", "topic", "seq", "stamp s", "points", "x", "y", "z", box=None)
     stopped = False
     for i, scan in enumerate(reader):
         xyz = scan.pose[:3, 3] if scan.pose is not None else None
-        table.add_row(
-            scan.session,
-            scan.topic,
-            str(scan.seq),
-            _ns_to_s(scan.stamp_ns),
-            str(scan.num_points),
-            *(f"{v:.2f}" for v in xyz) if xyz is not None else ("-", "-", "-"),
-        )
+        if as_json:
+            emit("scan", session=scan.session, log=scan.log, topic=scan.topic, seq=scan.seq,
+                 stamp_ns=scan.stamp_ns, points=scan.num_points,
+                 xyz=None if xyz is None else [float(v) for v in xyz])  # fmt: skip
+        else:
+            table.add_row(
+                scan.session,
+                scan.topic,
+                str(scan.seq),
+                _ns_to_s(scan.stamp_ns),
+                str(scan.num_points),
+                *(f"{v:.2f}" for v in xyz) if xyz is not None else ("-", "-", "-"),
+            )
         if limit and i + 1 >= limit:
             stopped = True  # the rest is not decoded: --limit is for a quick look
             break
+    code = 1 if reader.report.failed or any(r.damage for r in reader.report.logs) else 0
+    if as_json:
+        emit("summary", logs=[_log_report(r) for r in reader.report.logs],
+             failed=reader.report.failed, stopped_at_limit=stopped, exit_code=code)  # fmt: skip
+        raise typer.Exit(code)
     console.print(table)
     _print_read_report(reader.report)
     if stopped:
         console.print(f"stopped after {limit} scans (--limit 0 reads every scan)")
-    raise typer.Exit(1 if reader.report.failed or any(r.damage for r in reader.report.logs) else 0)
+    raise typer.Exit(code)
+
+
+def _log_report(report: Any) -> dict[str, Any]:
+    return {
+        "path": report.path, "session": report.session, "mode": report.mode,
+        "scans": report.scans, "skipped": dict(report.skipped),
+        "without_pose": dict(report.without_pose), "damage": [str(d) for d in report.damage],
+        "error": report.error,
+    }  # fmt: skip
 
 
 def _print_read_report(report: Any) -> None:
@@ -279,7 +379,7 @@ def synth(
     out: Annotated[Path, typer.Option("--out", help="Folder to write the session logs into.")],
     sessions: Annotated[int, typer.Option(help="Sessions (logs) to drive.")] = 3,
     scans_per_session: Annotated[int, typer.Option(help="Sweeps per session (10 Hz).")] = 100,
-    sensor: Annotated[str, typer.Option(help="hdl32e | hdl64e | vlp16 | os1-128")] = "hdl32e",
+    sensor: Annotated[Sensor, typer.Option(help="LiDAR to simulate.")] = HDL32E,
     seed: Annotated[int, typer.Option(help="Same seed, same town, same logs.")] = 0,
     gnss: Annotated[bool, typer.Option(help="Also record a NavSatFix topic.")] = False,
     blocks: Annotated[
@@ -298,14 +398,14 @@ def synth(
     config = FleetConfig(
         sessions=sessions,
         scans_per_session=scans_per_session,
-        sensor=sensor,
+        sensor=sensor.value,
         seed=seed,
         gnss=gnss,
         blocks=blocks,
     )
     columns = (*Progress.get_default_columns()[:1], BarColumn(), MofNCompleteColumn())
     with Progress(*columns, TimeRemainingColumn(), console=err_console) as bar:
-        task = bar.add_task(f"synth {sensor}", total=sessions * scans_per_session)
+        task = bar.add_task(f"synth {sensor.value}", total=sessions * scans_per_session)
         logs = write_fleet(out, config, progress=lambda n: bar.advance(task, n))
     table = Table("log", "kind", "scans", "route m", "lane", "start (UTC)", box=None)
     from datetime import datetime, timezone
@@ -424,43 +524,77 @@ def _print_index_result(name: str, result: Any) -> None:
             console.print(f"  {line}", markup=False, highlight=False, soft_wrap=True)
 
 
+def _index_summary(result: Any) -> dict[str, Any]:
+    """What ``index --json`` ends with: the run's counts and every log's."""
+    return {
+        "out": result.out, "units": result.units, "indexed": result.indexed,
+        "already_done": result.already_done, "rows_written": result.rows_written,
+        "scans": result.scans, "seconds": round(result.seconds, 3), "failed": result.failed,
+        "damaged": result.damaged, "empty": result.empty, "exit_code": result.exit_code,
+        "logs": [{"log": s.log, "sessions": s.sessions, "scans": s.scans,
+                  "skipped": dict(s.skipped), "without_pose": s.without_pose,
+                  "damage": s.damage} for s in result.logs.values()],
+    }  # fmt: skip
+
+
 @app.command()
 def index(
     sources: Annotated[list[Path], typer.Argument(help="MCAP logs, folders or globs.")],
     out: Annotated[Path, typer.Option("--out", help="Index folder (created or resumed).")],
     session: Annotated[str | None, typer.Option(help="Session name for every log.")] = None,
     topic: Annotated[str | None, typer.Option(help="Point cloud topic (default: all).")] = None,
-    preset: Annotated[str, typer.Option(help="Projection preset.")] = "official-nclt",
+    preset: Annotated[Preset, typer.Option(help="Projection preset.")] = OFFICIAL_NCLT,
     weights: Annotated[Path | None, typer.Option(help="CVTNet checkpoint.")] = None,
     descriptor: Annotated[Descriptor, typer.Option(help="Descriptor model.")] = (Descriptor.cvtnet),
-    precision: Annotated[str, typer.Option(help="auto | fp32 | bf16")] = "auto",
+    precision: Annotated[Precision, typer.Option(help="Model precision.")] = Precision.auto,
     backend: Annotated[
-        Backend, typer.Option(help="Model runtime: auto = OpenVINO where bf16 is native.")
+        Backend,
+        typer.Option(
+            help="Model runtime: auto = OpenVINO where bf16 is native.", envvar="CVTSTREAM_BACKEND"
+        ),
     ] = Backend.auto,
+    poses: Annotated[
+        str,
+        typer.Option(help="auto | tf | topic:/name | navsatfix:/name | none | a pose file."),
+    ] = "auto",
     workers: Annotated[int | None, typer.Option(help="Worker processes / Ray actors.")] = None,
     threads: Annotated[
-        int | None, typer.Option(help="Model threads per worker (torch or OpenVINO).")
+        int | None,
+        typer.Option(
+            help="Model threads per worker (torch or OpenVINO).", envvar="CVTSTREAM_THREADS"
+        ),
     ] = None,
     batch_size: Annotated[int, typer.Option(help="Scans per model call.")] = 8,
     engine: Annotated[Engine, typer.Option(help="local | ray")] = Engine.local,
     ray_address: Annotated[str | None, typer.Option(help="Existing Ray cluster.")] = None,
     split_mb: Annotated[int, typer.Option(help="Split logs into parts of this many MB.")] = 256,
+    as_json: JsonFlag = False,
 ) -> None:
     """Index every scan of the logs into Parquet descriptors; re-runs resume where they stopped."""
+    import contextlib
+
     from cvtstream.indexing.worker import IndexSpec
-    from cvtstream.pipeline import EngineSettings, index_logs
+    from cvtstream.pipeline import EngineSettings, IndexEvents, index_logs
 
     spec = IndexSpec(
         descriptor=descriptor.value,
         weights=weights,
-        precision=precision,  # type: ignore[arg-type]
+        precision=precision.value,
         backend=backend.value,
-        preset=preset,
+        preset=preset.value,
         threads=threads,
         batch_size=batch_size,
+        poses=poses,
     )
     settings = EngineSettings(kind=engine.value, workers=workers, address=ray_address)
-    with _progress_bar() as bar:
+    with contextlib.nullcontext() if as_json else _progress_bar() as bar:
+        events = (
+            IndexEvents(unit_done=lambda unit, entry: emit(
+                "unit", log=unit.log, session=unit.session, topic=unit.topic, part=unit.part,
+                rows=entry["rows"], error=entry.get("report", {}).get("error"),
+            ))
+            if as_json else _index_events(descriptor.value, bar)
+        )  # fmt: skip
         result = index_logs(
             sources,
             out,
@@ -469,9 +603,12 @@ def index(
             session=session,
             engine=settings,
             split_bytes=split_mb * 2**20,
-            events=_index_events(descriptor.value, bar),
+            events=events,
         )
-    _print_index_result(descriptor.value, result)
+    if as_json:
+        emit("summary", **_index_summary(result))
+    else:
+        _print_index_result(descriptor.value, result)
     raise typer.Exit(result.exit_code)
 
 
@@ -593,6 +730,7 @@ def match(
     overwrite: Annotated[
         bool, typer.Option(help="Replace matches that other settings wrote into OUT.")
     ] = False,
+    as_json: JsonFlag = False,
 ) -> None:
     """Find each query scan's nearest database scans (FAISS, squared L2) into Parquet.
 
@@ -612,6 +750,16 @@ def match(
         engine=EngineSettings(kind=engine.value, workers=workers, address=ray_address),
         overwrite=overwrite,
     )  # fmt: skip
+    if as_json:
+        result = match_index(index_dir, stage, on_part=lambda part: emit(
+            "part", query=part.task.query, db=list(part.task.dbs), rows=part.table.num_rows,
+            method=part.method,
+        ))  # fmt: skip
+        emit("summary", out=result.out, method=result.method, queries=len(result.queries),
+             searched=result.searched, already_done=result.already_done, rows=result.rows,
+             recall=result.recall, nodes=sorted(result.nodes), seconds=round(result.seconds, 3),
+             exit_code=0)  # fmt: skip
+        return
     show = _part_printer()
 
     def done(part: Any) -> None:
@@ -642,7 +790,10 @@ def report(
         str | None,
         typer.Option(help="Yaw study: Recall@1 with queries turned by start:stop:step degrees."),
     ] = None,
-    backend: Annotated[Backend, typer.Option(help="The yaw study's model runtime.")] = Backend.auto,
+    backend: Annotated[
+        Backend, typer.Option(help="The yaw study's model runtime.", envvar="CVTSTREAM_BACKEND")
+    ] = Backend.auto,
+    as_json: JsonFlag = False,
 ) -> None:
     """Recall@N, Recall@1%, PR, F1max and AUC per session pair, per session and pooled.
 
@@ -660,8 +811,23 @@ def report(
     stage = ReportStage(out=out, radius=radius, protocol=protocol.value, logg3d=logg3d,
                         rotate_queries=rotate_queries, backend=backend.value)  # fmt: skip
     models = dict(zip(names, zip(index_dir, matches_dir, strict=True), strict=True))
-    reports = report_models(models, stage, on_study=lambda name, pair: console.print(
-        f"yaw study ({name}): {pair['db']} <- {pair['query']}"))  # fmt: skip
+
+    def study(name: str, pair: dict[str, Any]) -> None:
+        if as_json:
+            emit("yaw_study", model=name, db=pair["db"], query=pair["query"])
+        else:
+            console.print(f"yaw study ({name}): {pair['db']} → {pair['query']}")
+
+    reports = report_models(models, stage, on_study=study)
+    if as_json:
+        files = ["report.html", "report.md", "report.json"]
+        emit("summary", out=out, files=[str(out / f) for f in files], models={
+            name: {"pairs": len(rep["pairs"]), "ar1": rep["total"].get("ar1"),
+                   "f1_max": (rep["total"].get("pr") or {}).get("f1_max"),
+                   "auc": (rep["total"].get("pr") or {}).get("auc")}
+            for name, rep in reports.items()
+        }, exit_code=0)  # fmt: skip
+        return
     if len(reports) == 1:
         console.print(render_markdown(next(iter(reports.values()))))
         console.print(f"report: {out / 'report.html'}, {out / 'report.md'}, {out / 'report.json'}")
@@ -687,17 +853,20 @@ def train(
         list[Path] | None, typer.Option(help="Validation logs (Recall@1 picks the best).")
     ] = None,
     epochs: Annotated[int, typer.Option(help="Epochs (a run resumes from OUT.last).")] = 10,
-    preset: Annotated[str, typer.Option(help="Projection preset.")] = "official-nclt",
+    preset: Annotated[Preset, typer.Option(help="Projection preset.")] = OFFICIAL_NCLT,
     weights: Annotated[Path | None, typer.Option(help="Start from these weights.")] = None,
-    labels: Annotated[str, typer.Option(help="distance | overlap")] = "distance",
+    labels: Annotated[Labels, typer.Option(help="Positives by distance or overlap.")] = (
+        Labels.distance
+    ),
     anchors_every: Annotated[int, typer.Option(help="Every N-th scan is an anchor.")] = 5,
     max_steps: Annotated[int | None, typer.Option(help="Tuples per epoch at most.")] = None,
     lr: Annotated[float, typer.Option(help="Adam learning rate.")] = 5e-6,
-    precision: Annotated[str, typer.Option(help="auto | fp32 | bf16 (autocast)")] = "auto",
-    bev_head: Annotated[str, typer.Option(help="released | corrected")] = "released",
+    precision: Annotated[Precision, typer.Option(help="bf16: autocast.")] = Precision.auto,
+    bev_head: Annotated[BevHead, typer.Option(help="BEV branch's NetVLAD.")] = BevHead.released,
     backend: Annotated[
         Backend, typer.Option(help="Runtime of the validation embedding (auto: torch).")
     ] = Backend.auto,
+    as_json: JsonFlag = False,
 ) -> None:
     """Train CVTNet on your logs: labels from their poses, the paper's loss, released format."""
     from rich.progress import Progress
@@ -706,13 +875,19 @@ def train(
     from cvtstream.training.trainer import train as run_training
 
     options: dict[str, Any] = {
-        "sessions": sessions, "out": out, "val": val or [], "epochs": epochs, "preset": preset,
-        "weights": weights, "labels": labels, "anchors_every": anchors_every,
-        "max_steps": max_steps, "lr": lr, "precision": precision, "bev_head": bev_head,
-        "backend": backend.value,
+        "sessions": sessions, "out": out, "val": val or [], "epochs": epochs,
+        "preset": preset.value, "weights": weights, "labels": labels.value,
+        "anchors_every": anchors_every, "max_steps": max_steps, "lr": lr,
+        "precision": precision.value, "bev_head": bev_head.value, "backend": backend.value,
     }  # fmt: skip
-    config = TrainConfig(**options)  # strings checked there, with one-line errors
+    config = TrainConfig(**options)  # checked there, with one-line errors
     check_inputs(config)
+    if as_json:
+        done = run_training(config, on_epoch=lambda record: emit("epoch", **record))
+        emit("summary", out=out, last=f"{out}.last", best_epoch=done.best_epoch,
+             best_recall_at_1=done.best_recall, epochs_run=done.epochs_run,
+             exit_code=0)  # fmt: skip
+        return
     with Progress(console=err_console) as bar:
         task = bar.add_task("training", total=None)
 
@@ -751,24 +926,32 @@ def export(
     console.print(f"wrote {path} ({fmt.value}, {path.stat().st_size / 1e6:.1f} MB)")
 
 
+def _error(message: str, code: int) -> None:
+    """One line on stderr, and with --json the same as an ``error`` object on stdout."""
+    from rich.markup import escape
+
+    err_console.print(f"[red]error:[/] {escape(message)}", highlight=False)
+    if _wants_json():
+        emit("error", message=message, exit_code=code)
+    sys.exit(code)
+
+
 def main() -> None:
     """Console entry point: library errors become one line; exit 2 for usage, 1 for inputs."""
     try:
-        code = app(standalone_mode=False)
+        code = app(prog_name="cvtstream", standalone_mode=False)
     except typer.Abort:  # ^C at a prompt
         sys.exit(130)
     except typer.TyperException as exc:  # usage errors: click's boxed report as one line
         ctx = getattr(exc, "ctx", None)
         where = ctx.command_path if ctx is not None else "cvtstream"
         if exc.format_message():  # empty when the help was shown instead (no arguments)
-            err_console.print(f"[red]error:[/] {exc.format_message()} (see {where} --help)")
+            _error(f"{exc.format_message()} (see {where} --help)", getattr(exc, "exit_code", 2))
         sys.exit(getattr(exc, "exit_code", 2))
     except (ConfigError, InvalidArgumentError) as exc:
-        err_console.print(f"[red]error:[/] {exc}")
-        sys.exit(2)
+        _error(str(exc), 2)
     except CvtstreamError as exc:
-        err_console.print(f"[red]error:[/] {exc}")
-        sys.exit(1)
+        _error(str(exc), 1)
     sys.exit(code if isinstance(code, int) else 0)
 
 

@@ -123,7 +123,10 @@ def test_synth_writes_a_fleet_that_inspect_describes(tmp_path: Path) -> None:
 def test_synth_refuses_an_unknown_sensor_as_a_usage_error(tmp_path: Path) -> None:
     result = _run("synth", "--out", tmp_path, "--sensor", "lidar9000")
     assert result.returncode == 2
-    assert "unknown sensor 'lidar9000'" in result.stderr and len(result.stderr.splitlines()) == 1
+    assert (
+        "'lidar9000' is not one of 'hdl32e'" in result.stderr
+        and len(result.stderr.splitlines()) == 1
+    )
     assert not list(tmp_path.iterdir())
 
 
@@ -167,7 +170,7 @@ def test_make_demo_s_pipeline_runs_and_a_second_run_resumes(tmp_path: Path) -> N
 def test_index_usage_errors_exit_2_with_one_line(tmp_path: Path) -> None:
     result = _run("index", tmp_path, "--out", tmp_path / "o", "--preset", "nope")
     assert result.returncode == 2
-    assert "unknown projection preset 'nope'" in result.stderr
+    assert "'nope' is not one of 'hdl32e', 'hdl64e'" in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1
     missing = _run("index", tmp_path, "--out", tmp_path / "o", "--weights", tmp_path / "w.pth")
     assert missing.returncode == 2 and "does not exist" in missing.stderr
@@ -299,7 +302,10 @@ def test_export_torchscript_runs_like_the_eager_model(tmp_path: Path) -> None:
     [
         (["index", ".", "--out", "o", "--split-mb", "abc"], "Invalid value for '--split-mb'"),
         (["index", ".", "--out", "o", "--batch-size", "0"], "batch_size: Input should be greater"),
-        (["index", ".", "--out", "o", "--precision", "fp8"], "precision: Input should be 'auto'"),
+        (
+            ["index", ".", "--out", "o", "--precision", "fp8"],
+            "'fp8' is not one of 'auto', 'fp32', 'bf16'",
+        ),
         (["index", ".", "--out", "o", "--engine", "spark"], "Invalid value for '--engine'"),
         (["index", ".", "--out", "o", "--frobnicate"], "No such option: --frobnicate"),
         (["match", "--index", "i", "--out", "m"], "Missing option '--query'"),
@@ -317,3 +323,74 @@ def test_bad_values_are_one_line_usage_errors(
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], lines
     assert not list(tmp_path.iterdir())  # refused before anything was written
+
+
+def _events(stdout: str) -> list[dict[str, object]]:
+    """Every stdout line must be one JSON object with an event."""
+    out = [json.loads(line) for line in stdout.splitlines()]
+    assert all(isinstance(e, dict) and "event" in e for e in out), stdout
+    return out
+
+
+def test_version_short_help_and_shell_completion() -> None:
+    from cvtstream import __version__
+
+    version = _run("--version")
+    assert version.returncode == 0 and version.stdout.strip() == f"cvtstream {__version__}"
+    short = _run("index", "-h")
+    assert short.returncode == 0 and "--out" in short.stdout
+    completion = _run("--show-completion", "bash")
+    assert completion.returncode == 0 and "complete" in completion.stdout
+    assert "_CVTSTREAM_COMPLETE" in completion.stdout
+
+
+def test_json_lines_for_scans_index_match_and_report(tmp_path: Path) -> None:
+    a = shared_path("data", "real", "kitti00_sessionA_first_pass.mcap")
+    b = shared_path("data", "real", "kitti00_sessionB_revisit.mcap")
+    scans = _events(_run("scans", a, "--limit", "2", "--json").stdout)
+    assert [e["event"] for e in scans] == ["scan", "scan", "summary"]
+    assert scans[1]["seq"] == 1 and scans[-1]["exit_code"] == 0
+    index = tmp_path / "idx"
+    indexed = _run("index", a, b, "--out", index, "--descriptor", "scancontext", "--json")
+    assert indexed.returncode == 0, indexed.stderr
+    events = _events(indexed.stdout)
+    assert sorted(e["session"] for e in events if e["event"] == "unit") == [
+        "kitti00_sessionA_first_pass", "kitti00_sessionB_revisit"]  # fmt: skip
+    assert events[-1]["event"] == "summary" and events[-1]["scans"] == 11
+    query = ["--query", "kitti00_sessionB_revisit", "--db", "kitti00_sessionA_first_pass"]
+    matched = _run("match", "--index", index, "--out", tmp_path / "m", *query, "--json")
+    parts = _events(matched.stdout)
+    assert [e["event"] for e in parts] == ["part", "summary"] and parts[0]["rows"] == 10
+    reported = _run("report", "--index", index, "--matches", tmp_path / "m", "--out",
+                    tmp_path / "r", "--json")  # fmt: skip
+    (summary,) = _events(reported.stdout)
+    assert summary["models"]["idx"]["ar1"] == 1.0  # type: ignore[index]  # 4501 finds 52
+    assert all(Path(str(f)).is_file() for f in summary["files"])  # type: ignore[attr-defined]
+
+
+def test_errors_are_json_too_and_choices_are_checked(tmp_path: Path) -> None:
+    a = shared_path("data", "real", "kitti00_sessionA_first_pass.mcap")
+    wrong = _run("index", a, "--out", tmp_path / "i", "--precision", "fp16", "--json")
+    (error,) = _events(wrong.stdout)
+    assert wrong.returncode == 2 and error["event"] == "error" and error["exit_code"] == 2
+    assert "'fp16' is not one of 'auto', 'fp32', 'bf16'" in str(error["message"])
+    missing = _run("match", "--index", tmp_path / "none", "--out", tmp_path / "m", "--query",
+                   "a", "--db", "b", "--json")  # fmt: skip
+    (gone,) = _events(missing.stdout)
+    assert gone["event"] == "error" and missing.returncode == gone["exit_code"]
+    env = {**os.environ, "CVTSTREAM_BACKEND": "bogus"}  # per-machine defaults are read
+    bad = subprocess.run([sys.executable, "-m", "cvtstream", "index", str(a), "--out",
+                          str(tmp_path / "j")], capture_output=True, text=True, env=env,
+                         timeout=120)  # fmt: skip
+    assert bad.returncode == 2 and "CVTSTREAM_BACKEND" in bad.stderr
+
+
+def test_train_json_gives_one_object_per_epoch(tmp_path: Path, small_fleet: Path) -> None:
+    log = small_fleet / "00-base.mcap"
+    done = _run("train", "--sessions", log, "--val", small_fleet / "02-lane.mcap", "--out",
+                tmp_path / "m.pth.tar", "--epochs", "1", "--preset", "vlp16", "--anchors-every",
+                "15", "--max-steps", "1", "--precision", "fp32", "--json")  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    epoch, summary = _events(done.stdout)
+    assert epoch["event"] == "epoch" and epoch["epoch"] == 1 and "loss" in epoch
+    assert summary["event"] == "summary" and summary["best_epoch"] == 1
