@@ -132,7 +132,8 @@ def _names_in(data_file: str) -> list[str]:
     return sorted(loaded)
 
 
-Preset = Enum("Preset", {n.replace("-", "_"): n for n in _names_in("projection.yaml")}, type=str)  # type: ignore[misc]
+_PRESETS = {n.replace("-", "_"): n for n in _names_in("projection.yaml")}
+Preset = Enum("Preset", {**_PRESETS, "auto": "auto"}, type=str)  # type: ignore[misc]
 Sensor = Enum("Sensor", {n.replace("-", "_"): n for n in _names_in("sensors.yaml")}, type=str)  # type: ignore[misc]
 OFFICIAL_NCLT = Preset("official-nclt")
 HDL32E = Sensor("hdl32e")
@@ -457,7 +458,8 @@ def _index_events(label: str, bar: Any) -> Any:
                 bar.update(state["task"], total=task.completed + n)  # logs without a summary
             bar.advance(state["task"], n)
 
-    return IndexEvents(planned=planned, advance=advance)
+    return IndexEvents(planned=planned, advance=advance,
+                       preset_chosen=lambda note: err_console.print(note))  # fmt: skip
 
 
 def _progress_bar() -> Any:
@@ -543,7 +545,9 @@ def index(
     out: Annotated[Path, typer.Option("--out", help="Index folder (created or resumed).")],
     session: Annotated[str | None, typer.Option(help="Session name for every log.")] = None,
     topic: Annotated[str | None, typer.Option(help="Point cloud topic (default: all).")] = None,
-    preset: Annotated[Preset, typer.Option(help="Projection preset.")] = OFFICIAL_NCLT,
+    preset: Annotated[
+        Preset, typer.Option(help="Projection preset; auto: the one that fits the scans.")
+    ] = OFFICIAL_NCLT,
     weights: Annotated[Path | None, typer.Option(help="CVTNet checkpoint.")] = None,
     descriptor: Annotated[Descriptor, typer.Option(help="Descriptor model.")] = (Descriptor.cvtnet),
     precision: Annotated[Precision, typer.Option(help="Model precision.")] = Precision.auto,
@@ -592,7 +596,7 @@ def index(
             IndexEvents(unit_done=lambda unit, entry: emit(
                 "unit", log=unit.log, session=unit.session, topic=unit.topic, part=unit.part,
                 rows=entry["rows"], error=entry.get("report", {}).get("error"),
-            ))
+            ), preset_chosen=lambda note: emit("preset", note=note))
             if as_json else _index_events(descriptor.value, bar)
         )  # fmt: skip
         result = index_logs(

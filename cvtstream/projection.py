@@ -65,7 +65,9 @@ from cvtstream.errors import ConfigError, InvalidArgumentError
 
 __all__ = [
     "CHUNK_POINTS",
+    "PresetGuess",
     "ProjectionConfig",
+    "guess_preset",
     "load_presets",
     "preset",
     "project",
@@ -263,6 +265,64 @@ def _presets() -> dict[str, ProjectionConfig]:
 def preset(name: str) -> ProjectionConfig:
     """The named preset; an unknown name is a ConfigError that lists the known ones."""
     return pick(_presets(), name, "projection preset")
+
+
+#: Presets ``guess_preset`` never picks: official-nclt is the released configuration, kept for
+#: the released weights (its FOV is upside down for an upright sensor), not a sensor's.
+_NOT_GUESSED: Final = ("official-nclt",)
+#: A guess further than this (sum of both FOV edges' misses, degrees) is refused.
+GUESS_TOLERANCE_DEG: Final = 6.0
+
+
+@dataclass(frozen=True)
+class PresetGuess:
+    """The preset that fits measured clouds, and what was measured."""
+
+    name: str
+    fov_up_deg: float
+    fov_down_deg: float
+    miss_deg: float  # |up - preset up| + |down - preset down|
+
+    @property
+    def note(self) -> str:
+        return (
+            f"preset auto: {self.name} (measured elevation {self.fov_up_deg:+.1f} to "
+            f"{self.fov_down_deg:+.1f} deg, {self.miss_deg:.1f} deg from the preset)"
+        )
+
+
+def guess_preset(clouds: Sequence[np.ndarray]) -> PresetGuess:
+    """The sensor preset whose vertical FOV fits the clouds' best.
+
+    The beams' elevation range is measured from points 3 m to 60 m out (near points spread
+    past the beam angles when the sensor is not at the frame origin), as the 0.1 and 99.9 %
+    quantiles, and compared with each preset's FOV edges. Presets that project alike (os1-64
+    and os1-128) tie, and the first name is taken. Raises :class:`ConfigError` when no preset
+    comes within :data:`GUESS_TOLERANCE_DEG`.
+    """
+    angles = []
+    for cloud in clouds:
+        xyz = np.asarray(cloud, dtype=np.float64)[:, :3]
+        flat = np.hypot(xyz[:, 0], xyz[:, 1])
+        keep = (flat > 1.0) & (flat < 60.0)
+        angles.append(np.degrees(np.arctan2(xyz[keep, 2], flat[keep])))
+    elevation = np.concatenate(angles) if angles else np.zeros(0)
+    if elevation.size < 1000:
+        raise ConfigError(f"preset auto: {elevation.size} points between 3 and 60 m are too few "
+                          "to tell the sensor; pass --preset")  # fmt: skip
+    up, down = (float(v) for v in np.quantile(elevation, [0.999, 0.001]))
+    scored = sorted(
+        (abs(up - c.fov_up_deg) + abs(down - c.fov_down_deg), name)
+        for name, c in _presets().items()
+        if name not in _NOT_GUESSED
+    )
+    miss, name = scored[0]
+    if miss > GUESS_TOLERANCE_DEG:
+        raise ConfigError(
+            f"preset auto: no preset fits the measured elevation {up:+.1f} to {down:+.1f} deg "
+            f"(nearest {name}, {miss:.1f} deg off); pass --preset, or add one to the presets"
+        )
+    return PresetGuess(name, up, down, miss)
 
 
 def _resolve(config: ProjectionConfig | str) -> ProjectionConfig:

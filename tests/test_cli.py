@@ -394,3 +394,17 @@ def test_train_json_gives_one_object_per_epoch(tmp_path: Path, small_fleet: Path
     epoch, summary = _events(done.stdout)
     assert epoch["event"] == "epoch" and epoch["epoch"] == 1 and "loss" in epoch
     assert summary["event"] == "summary" and summary["best_epoch"] == 1
+
+
+def test_index_preset_auto_says_what_it_chose_and_a_resume_keeps_it(tmp_path: Path) -> None:
+    a = shared_path("data", "real", "kitti00_sessionA_first_pass.mcap")
+    b = shared_path("data", "real", "kitti00_sessionB_revisit.mcap")
+    out = tmp_path / "idx"
+    first = _run("index", a, "--out", out, "--preset", "auto", "--precision", "fp32", "--json")
+    assert first.returncode == 0, first.stderr
+    chosen = [e for e in _events(first.stdout) if e["event"] == "preset"]
+    assert len(chosen) == 1 and "preset auto: hdl64e (measured elevation" in str(chosen[0]["note"])
+    assert json.loads((out / "index.json").read_text())["projection"]["preset"] == "hdl64e"
+    again = _run("index", b, "--out", out, "--preset", "auto", "--precision", "fp32")
+    assert again.returncode == 0, again.stderr
+    assert f"preset auto: hdl64e, as the index in {out} was made" in again.stderr

@@ -642,3 +642,31 @@ def test_presets_file_ships_with_the_package() -> None:
     assert resource.is_file()
     assert "official-nclt:" in resource.read_text("utf-8")
     assert Path(projection.__file__).parent.joinpath("presets", "projection.yaml").is_file()
+
+
+@pytest.mark.parametrize(
+    ("log", "topic", "want"),
+    [
+        ("kitti00_sessionA_first_pass.mcap", "/velodyne_points", "hdl64e"),
+        ("ouster_real_sensor_scans.mcap", "/ouster/os_1_128/points", "os1-128"),
+        ("nebula_real_sensor_scans.mcap", "/hesai/xt32/points", "hesai-xt32"),
+        ("nebula_real_sensor_scans.mcap", "/hesai/xt16/points", "vlp16"),  # +-15 deg, as VLP-16
+        ("ouster_real_sensor_scans.mcap", "/ouster/os_0_32_u1/points", None),  # 90 deg: none
+    ],
+)
+def test_preset_auto_fits_the_real_sensors(log: str, topic: str, want: str | None) -> None:
+    import itertools
+
+    from cvtstream.errors import ConfigError
+    from cvtstream.projection import guess_preset
+    from cvtstream.sources.scans import read_scans
+    from tests.conftest import shared_path
+
+    path = shared_path("data", "real", log)
+    clouds = [s.points for s in itertools.islice(read_scans(path, topic=topic, poses="none"), 5)]
+    if want is None:
+        with pytest.raises(ConfigError, match="no preset fits the measured elevation"):
+            guess_preset(clouds)
+        return
+    guess = guess_preset(clouds)
+    assert guess.name == want and guess.miss_deg < 3.0, guess.note

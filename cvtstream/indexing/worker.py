@@ -62,7 +62,8 @@ class IndexSpec(Settings):
     @field_validator("preset")
     @classmethod
     def _known_preset(cls, name: str) -> str:
-        preset(name)  # ConfigError listing the known presets
+        if name != "auto":  # auto: chosen from the first scans before any work (index_logs)
+            preset(name)  # ConfigError listing the known presets
         return name
 
     def projection(self) -> ProjectionConfig:

@@ -6,6 +6,7 @@ done, run the rest on an engine, write each unit's part file and then its manife
 
 from __future__ import annotations
 
+import itertools
 import os
 import time
 from collections import Counter
@@ -53,6 +54,7 @@ class IndexEvents:
     planned: Callable[[int, int, int], None] | None = None  # units to do, done, scans to do
     advance: Callable[[int], None] | None = None  # scans embedded
     unit_done: Callable[[Unit, dict[str, Any]], None] | None = None
+    preset_chosen: Callable[[str], None] | None = None  # what preset "auto" chose, and why
 
 
 @dataclass
@@ -124,6 +126,36 @@ def _reconcile(index: IndexDir, units: list[Unit]) -> None:
         (index.manifest / f"{meta.get('id')}.json").unlink(missing_ok=True)
 
 
+GUESS_SCANS = 5
+
+
+def _choose_preset(out: Path, units: list[Unit], events: IndexEvents) -> str:
+    """``preset: auto``: the preset of the index being resumed, else the one that fits the
+    first scans of the first log (one index holds one projection)."""
+    from cvtstream.projection import guess_preset
+    from cvtstream.sources.scans import read_scans
+
+    known = IndexDir(out).identity() if (out / "index.json").exists() else None
+    made = ((known or {}).get("projection") or {}).get("preset")
+    if made:
+        name = str(made)
+        note = f"preset auto: {name}, as the index in {out} was made"
+    else:
+        if not units:
+            raise ConfigError("preset auto: no log with point clouds to tell the sensor by")
+        first = units[0]
+        reader = read_scans([first.log], topic=first.topic, poses="none", quiet=True)
+        clouds = [scan.points for scan in itertools.islice(reader, GUESS_SCANS)]
+        try:
+            guess = guess_preset(clouds)
+        except ConfigError as exc:
+            raise ConfigError(f"{first.log}: {exc}") from exc
+        name, note = guess.name, f"{guess.note}, from {len(clouds)} scans of {first.log}"
+    if events.preset_chosen is not None:
+        events.preset_chosen(note)
+    return name
+
+
 def check_session(name: str) -> None:
     """A session names its folder: no separators, no hidden names, and no '=' (which Parquet
     readers would take for a hive partition key)."""
@@ -160,6 +192,8 @@ def index_logs(
         check_session(unit.session)
     result = IndexResult(out=Path(out), failed=list(plan.failed), empty=list(plan.empty))
     result.units = len(plan.units)
+    if spec.preset == "auto":
+        spec = spec.model_copy(update={"preset": _choose_preset(Path(out), plan.units, events)})
     with IndexDir(out) as index:
         job = DescriptorJob.load(spec)  # the identity needs the model (weights hash, ...)
         index.claim(job.identity())
