@@ -546,9 +546,15 @@ def index(
     session: Annotated[str | None, typer.Option(help="Session name for every log.")] = None,
     topic: Annotated[str | None, typer.Option(help="Point cloud topic (default: all).")] = None,
     preset: Annotated[
-        Preset, typer.Option(help="Projection preset; auto: the one that fits the scans.")
-    ] = OFFICIAL_NCLT,
-    weights: Annotated[Path | None, typer.Option(help="CVTNet checkpoint.")] = None,
+        Preset | None,
+        typer.Option(
+            help="Projection preset (default: the named weights', else official-nclt); "
+            "auto: the one that fits the scans."
+        ),
+    ] = None,
+    weights: Annotated[
+        str | None, typer.Option(help="CVTNet checkpoint: a file, or a name (weights list).")
+    ] = None,
     descriptor: Annotated[Descriptor, typer.Option(help="Descriptor model.")] = (Descriptor.cvtnet),
     precision: Annotated[Precision, typer.Option(help="Model precision.")] = Precision.auto,
     backend: Annotated[
@@ -580,16 +586,11 @@ def index(
     from cvtstream.indexing.worker import IndexSpec
     from cvtstream.pipeline import EngineSettings, IndexEvents, index_logs
 
-    spec = IndexSpec(
-        descriptor=descriptor.value,
-        weights=weights,
-        precision=precision.value,
-        backend=backend.value,
-        preset=preset.value,
-        threads=threads,
-        batch_size=batch_size,
-        poses=poses,
-    )
+    spec = IndexSpec.model_validate({
+        "descriptor": descriptor.value, "weights": weights, "precision": precision.value,
+        "backend": backend.value, "preset": None if preset is None else preset.value,
+        "threads": threads, "batch_size": batch_size, "poses": poses,
+    })  # fmt: skip
     settings = EngineSettings(kind=engine.value, workers=workers, address=ray_address)
     with contextlib.nullcontext() if as_json else _progress_bar() as bar:
         events = (
@@ -858,7 +859,9 @@ def train(
     ] = None,
     epochs: Annotated[int, typer.Option(help="Epochs (a run resumes from OUT.last).")] = 10,
     preset: Annotated[Preset, typer.Option(help="Projection preset.")] = OFFICIAL_NCLT,
-    weights: Annotated[Path | None, typer.Option(help="Start from these weights.")] = None,
+    weights: Annotated[
+        str | None, typer.Option(help="Start from these weights: a file, or a name.")
+    ] = None,
     labels: Annotated[Labels, typer.Option(help="Positives by distance or overlap.")] = (
         Labels.distance
     ),
@@ -903,6 +906,54 @@ def train(
     console.print(
         f"best: epoch {result.best_epoch} (Recall@1 {best}) -> {out}; latest -> {out}.last"
     )
+
+
+weights_app = typer.Typer(help="Named CVTNet weights: --weights NAME, checked by sha256.",
+                          no_args_is_help=True)  # fmt: skip
+app.add_typer(weights_app, name="weights")
+
+
+@weights_app.command("list")
+def weights_list(as_json: JsonFlag = False) -> None:
+    """The known names: where each comes from, its preset, and whether it is here."""
+    from cvtstream.models.registry import known_weights, weights_dir
+
+    folder = weights_dir()
+    table = Table("name", "preset", "here", "sha256", "source", box=None, pad_edge=False)
+    for entry in known_weights().values():
+        here = (folder / entry.file).is_file()
+        if as_json:
+            emit("weights", name=entry.name, preset=entry.preset, here=here, sha256=entry.sha256,
+                 source=entry.source, file=str(folder / entry.file))  # fmt: skip
+        else:
+            table.add_row(entry.name, entry.preset, "yes" if here else "no",
+                          (entry.sha256 or "-")[:16], entry.source)  # fmt: skip
+    if not as_json:
+        console.print(table)
+        console.print(f"weights folder: {folder}")
+
+
+@weights_app.command("add")
+def weights_add(
+    name: Annotated[str, typer.Argument(help="The name to give (or a known one).")],
+    file: Annotated[Path, typer.Argument(help="The checkpoint (*.pth.tar).")],
+    preset: Annotated[
+        Preset | None, typer.Option(help="Projection preset it was trained with.")
+    ] = None,
+    source: Annotated[str, typer.Option(help="Where the file comes from.")] = "",
+    as_json: JsonFlag = False,
+) -> None:
+    """Keep a checkpoint under a name: copied into the weights folder, its sha256 recorded."""
+    from cvtstream.models.checkpoints import read_checkpoint
+    from cvtstream.models.registry import add_weights
+
+    read_checkpoint(file)  # a CVTNet checkpoint, or a one-line error now rather than at use
+    entry = add_weights(name, file, preset=None if preset is None else preset.value,
+                        source=source)  # fmt: skip
+    if as_json:
+        emit("summary", name=entry.name, sha256=entry.sha256, preset=entry.preset, exit_code=0)
+        return
+    console.print(f"weights {entry.name}: sha256 {entry.sha256}, preset {entry.preset}")
 
 
 class ExportFormat(str, Enum):

@@ -88,6 +88,11 @@ def _read(filename: str) -> Any:
         raise ConfigError(f"presets/{filename}: not valid YAML: {exc}") from exc
 
 
+def read_preset_file(filename: str) -> Any:
+    """The parsed contents of ``cvtstream/presets/<filename>`` (cached: do not mutate)."""
+    return _read(filename)
+
+
 def load_presets(filename: str, model: type[S]) -> dict[str, S]:
     """Every preset of ``cvtstream/presets/<filename>``, by name, validated as ``model``."""
     data = _read(filename)

@@ -20,12 +20,13 @@ from typing import Any, ClassVar, Literal
 
 import numpy as np
 import pyarrow as pa
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 
 from cvtstream.config import Settings
 from cvtstream.errors import ConfigError, SourceError
 from cvtstream.indexing.plan import Unit
 from cvtstream.models.base import PlaceModel
+from cvtstream.models.registry import resolve_named
 from cvtstream.projection import ProjectionConfig, preset, project_batch, scan_context
 from cvtstream.sources.poses import matrix_to_quat
 from cvtstream.sources.scans import LogReport, Scan, read_scans
@@ -52,11 +53,28 @@ class IndexSpec(Settings):
     poses: str = "auto"
     world_frame: str | None = None
 
+    @model_validator(mode="before")
+    @classmethod
+    def _named_weights(cls, data: Any) -> Any:
+        """``weights: NAME`` (not a file) is a registered name: its checked file, and its
+        preset unless one is given (see :mod:`cvtstream.models.registry`)."""
+        if isinstance(data, dict) and data.get("weights") is not None:
+            named = resolve_named(data["weights"])
+            if named is not None:
+                path, entry = named
+                data = {**data, "weights": path}
+                if data.get("preset") is None:
+                    data["preset"] = entry.preset
+        if isinstance(data, dict) and data.get("preset") is None:
+            data = {k: v for k, v in data.items() if k != "preset"}
+        return data
+
     @field_validator("weights")
     @classmethod
     def _weights_exist(cls, weights: Path | None) -> Path | None:
         if weights is not None and not weights.is_file():
-            raise ValueError(f"weights file {weights} does not exist")
+            raise ValueError(f"weights file {weights} does not exist (and names no weights: "
+                             "see cvtstream weights list)")  # fmt: skip
         return weights
 
     @field_validator("preset")

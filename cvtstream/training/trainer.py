@@ -22,7 +22,7 @@ from typing import Any, ClassVar, Literal
 
 import numpy as np
 import torch
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from cvtstream.config import Settings
 from cvtstream.errors import ConfigError
@@ -35,6 +35,7 @@ from cvtstream.models.embedder import (
     resolve_backend,
     resolve_precision,
 )
+from cvtstream.models.registry import resolve_named
 from cvtstream.projection import preset
 from cvtstream.training.data import ScanCache, build_cache
 from cvtstream.training.tuples import TupleSampler
@@ -71,6 +72,13 @@ class TrainConfig(Settings):
     )
     val_radius_m: float = Field(default=15.0, gt=0)
     seed: int = 0
+
+    @field_validator("weights", mode="before")
+    @classmethod
+    def _named_weights(cls, weights: Any) -> Any:
+        """A registered name (``cvtstream weights list``) is its checked file."""
+        named = resolve_named(weights) if weights is not None else None
+        return weights if named is None else named[0]
 
 
 def tuple_loss(
