@@ -578,6 +578,10 @@ def index(
     engine: Annotated[Engine, typer.Option(help="local | ray")] = Engine.local,
     ray_address: Annotated[str | None, typer.Option(help="Existing Ray cluster.")] = None,
     split_mb: Annotated[int, typer.Option(help="Split logs into parts of this many MB.")] = 256,
+    start_ns: Annotated[
+        int | None, typer.Option(help="Scans from this log time (ns, inclusive).")
+    ] = None,
+    end_ns: Annotated[int | None, typer.Option(help="Scans before this log time (ns).")] = None,
     as_json: JsonFlag = False,
 ) -> None:
     """Index every scan of the logs into Parquet descriptors; re-runs resume where they stopped."""
@@ -609,6 +613,8 @@ def index(
             engine=settings,
             split_bytes=split_mb * 2**20,
             events=events,
+            start_ns=start_ns,
+            end_ns=end_ns,
         )
     if as_json:
         emit("summary", **_index_summary(result))
@@ -852,8 +858,13 @@ def _print_epoch(record: dict[str, Any]) -> None:
 
 @app.command()
 def train(
-    sessions: Annotated[list[Path], typer.Option("--sessions", help="Training logs (repeat).")],
-    out: Annotated[Path, typer.Option("--out", help="Checkpoint to write (*.pth.tar).")],
+    logs: Annotated[
+        list[Path] | None, typer.Argument(help="Training logs (files or folders).")
+    ] = None,
+    out: Annotated[Path | None, typer.Option("--out", help="Checkpoint (*.pth.tar).")] = None,
+    sessions: Annotated[
+        list[Path] | None, typer.Option("--sessions", help="Training logs (older spelling).")
+    ] = None,
     val: Annotated[
         list[Path] | None, typer.Option(help="Validation logs (Recall@1 picks the best).")
     ] = None,
@@ -881,8 +892,13 @@ def train(
     from cvtstream.training.trainer import TrainConfig, check_inputs
     from cvtstream.training.trainer import train as run_training
 
+    if out is None:
+        raise InvalidArgumentError("train needs --out, the checkpoint to write")
+    training = [*(logs or []), *(sessions or [])]
+    if not training:
+        raise InvalidArgumentError("train needs training logs: cvtstream train LOGS... --out M")
     options: dict[str, Any] = {
-        "sessions": sessions, "out": out, "val": val or [], "epochs": epochs,
+        "sessions": training, "out": out, "val": val or [], "epochs": epochs,
         "preset": preset.value, "weights": weights, "labels": labels.value,
         "anchors_every": anchors_every, "max_steps": max_steps, "lr": lr,
         "precision": precision.value, "bev_head": bev_head.value, "backend": backend.value,
@@ -963,9 +979,15 @@ class ExportFormat(str, Enum):
 
 @app.command()
 def export(
-    out: Annotated[Path, typer.Argument(help="File to write (.pt for TorchScript, .onnx).")],
+    out: Annotated[
+        Path | None, typer.Option("--out", help="File to write (.pt for TorchScript, .onnx).")
+    ] = None,
+    target: Annotated[
+        Path | None, typer.Argument(help="The same as --out (the older spelling).")
+    ] = None,
     weights: Annotated[
-        Path | None, typer.Option(help="CVTNet checkpoint (*.pth.tar); none: random weights.")
+        str | None,
+        typer.Option(help="CVTNet checkpoint: a file or a name; none: random weights."),
     ] = None,
     fmt: Annotated[ExportFormat, typer.Option("--format", help="Output format.")] = (
         ExportFormat.torchscript
@@ -976,8 +998,12 @@ def export(
 ) -> None:
     """Export CVTNet for C++ / ROS deployment, checked against the eager model."""
     from cvtstream.models.export import export_model
+    from cvtstream.models.registry import resolve_named
 
-    path = export_model(weights, fmt.value, out, batch=batch)
+    if (out is None) == (target is None):
+        raise InvalidArgumentError("give the file to write once: --out FILE")
+    named = resolve_named(weights) if weights is not None else None
+    path = export_model(named[0] if named else weights, fmt.value, out or target, batch=batch)  # type: ignore[arg-type]
     console.print(f"wrote {path} ({fmt.value}, {path.stat().st_size / 1e6:.1f} MB)")
 
 

@@ -280,7 +280,7 @@ def test_export_torchscript_runs_like_the_eager_model(tmp_path: Path) -> None:
     from cvtstream.models import load_model
 
     out = tmp_path / "cvtnet.pt"
-    result = _run("export", out, "--format", "torchscript")
+    result = _run("export", "--out", out, "--format", "torchscript")
     assert result.returncode == 0, result.stderr
     assert "RANDOMLY INITIALISED" in result.stderr  # no weights: said loudly, once
     assert result.stderr.count("RANDOMLY INITIALISED") == 1
@@ -394,6 +394,14 @@ def test_train_json_gives_one_object_per_epoch(tmp_path: Path, small_fleet: Path
     epoch, summary = _events(done.stdout)
     assert epoch["event"] == "epoch" and epoch["epoch"] == 1 and "loss" in epoch
     assert summary["event"] == "summary" and summary["best_epoch"] == 1
+    # The logs as arguments, as index takes them (--sessions is the older spelling).
+    again = _run("train", log, "--out", tmp_path / "m.pth.tar", "--epochs", "1", "--preset",
+                 "vlp16", "--val", small_fleet / "02-lane.mcap", "--anchors-every", "15",
+                 "--max-steps", "1", "--precision", "fp32", "--json")  # fmt: skip
+    assert again.returncode == 0, again.stderr  # the same settings: found done
+    assert _events(again.stdout)[-1]["epochs_run"] == 0
+    none = _run("train", "--out", tmp_path / "n.pth.tar")
+    assert none.returncode == 2 and "train needs training logs" in none.stderr
 
 
 def test_index_preset_auto_says_what_it_chose_and_a_resume_keeps_it(tmp_path: Path) -> None:

@@ -120,13 +120,17 @@ def plan_units(
     topic: str | None = None,
     session: str | None = None,
     split_bytes: int = DEFAULT_SPLIT_BYTES,
+    start_ns: int | None = None,
+    end_ns: int | None = None,
 ) -> Plan:
-    """The units for files, folders and globs, in input order."""
+    """The units for files, folders and globs, in input order; ``start_ns``/``end_ns`` keep
+    the scans of that log time only (start inclusive, end exclusive), as ``read_scans``."""
     logs, missing = expand_paths(list(paths))
     plan = Plan(units=[], failed=[str(e) for e in missing], empty=[])
+    window = (start_ns, end_ns)
     for logfile in logs:
         try:
-            plan.units.extend(_log_units(logfile, topic, session, split_bytes, plan))
+            plan.units.extend(_log_units(logfile, topic, session, split_bytes, plan, window))
         except CvtstreamError as exc:
             plan.failed.append(str(exc))
         except OSError as exc:
@@ -134,8 +138,22 @@ def plan_units(
     return plan
 
 
+def _within(
+    start: int | None, end: int | None, window: tuple[int | None, int | None]
+) -> tuple[int | None, int | None] | None:
+    """A part's log-time range cut to the window; None when nothing is left."""
+    lo = start if window[0] is None else (window[0] if start is None else max(start, window[0]))
+    hi = end if window[1] is None else (window[1] if end is None else min(end, window[1]))
+    return None if lo is not None and hi is not None and lo >= hi else (lo, hi)
+
+
 def _log_units(
-    logfile: LogFile, topic: str | None, session: str | None, split_bytes: int, plan: Plan
+    logfile: LogFile,
+    topic: str | None,
+    session: str | None,
+    split_bytes: int,
+    plan: Plan,
+    window: tuple[int | None, int | None] = (None, None),
 ) -> list[Unit]:
     path = logfile.path.resolve()
     mcap = McapLog(path)
@@ -156,10 +174,22 @@ def _log_units(
     several = len(topics) > 1
     units = []
     for t in topics:
-        for k, (start, end, spans) in enumerate(splits):
+        for k, (part_start, part_end, spans) in enumerate(splits):
+            cut = _within(part_start, part_end, window)
+            if cut is None or (
+                spans
+                and _within(
+                    min(c.start_ns for c in spans), max(c.end_ns for c in spans) + 1, window
+                )
+                is None
+            ):
+                continue  # this part of the log lies outside the window
+            start, end = cut
+            whole = (start, end) == (part_start, part_end)
             expected = (
-                None if spans is None or t is None else sum(s.messages.get(t, 0) for s in spans)
-            )
+                None if spans is None or t is None or not whole
+                else sum(s.messages.get(t, 0) for s in spans)
+            )  # fmt: skip
             units.append(
                 Unit(
                     id=_unit_id(str(path), t, start, end),

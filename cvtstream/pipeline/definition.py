@@ -53,6 +53,8 @@ class IndexStage(Settings):
     out: Path
     session: str | None = None
     topic: str | None = None
+    start_ns: int | None = Field(default=None, description="log time, inclusive")
+    end_ns: int | None = Field(default=None, description="log time, exclusive")
     split_mb: int = Field(default=DEFAULT_SPLIT_BYTES // 2**20, ge=1)
     engine: EngineSettings = EngineSettings()
     models: dict[str, IndexSpec] = Field(default_factory=lambda: {"cvtnet": IndexSpec()})
@@ -180,6 +182,8 @@ def run_pipeline(
             session=stage_i.session,
             engine=stage_i.engine,
             split_bytes=stage_i.split_mb * 2**20,
+            start_ns=stage_i.start_ns,
+            end_ns=stage_i.end_ns,
             events=events(name) if events is not None else None,
         )
     if config.match is None:

@@ -174,8 +174,13 @@ def index_logs(
     engine: EngineSettings | None = None,
     split_bytes: int = DEFAULT_SPLIT_BYTES,
     events: IndexEvents | None = None,
+    start_ns: int | None = None,
+    end_ns: int | None = None,
 ) -> IndexResult:
     """Index every point cloud of ``sources`` into the descriptor table at ``out``.
+
+    ``start_ns``/``end_ns`` keep the scans of that log time only; the index then holds each
+    log's scans of the last window asked for (as a log cut into other units does).
 
     Re-runs skip what is done (same unit, same input fingerprint); a run killed at any moment
     and run again ends with exactly the rows of a clean run. Logs that cannot be read, or are
@@ -187,7 +192,8 @@ def index_logs(
     events = events or IndexEvents()
     if session is not None:
         check_session(session)
-    plan = plan_units(sources, topic=topic, session=session, split_bytes=split_bytes)
+    plan = plan_units(sources, topic=topic, session=session, split_bytes=split_bytes,
+                      start_ns=start_ns, end_ns=end_ns)  # fmt: skip
     for unit in plan.units:
         check_session(unit.session)
     result = IndexResult(out=Path(out), failed=list(plan.failed), empty=list(plan.empty))

@@ -65,3 +65,24 @@ def test_the_fingerprint_follows_the_content(tmp_path: Path, small_fleet: Path) 
         f.seek(-100, 2)
         f.write(b"\0" * 10)
     assert fingerprint(a) != before
+
+
+def test_a_time_window_indexes_those_scans_numbered_as_in_the_whole_log(tmp_path: Path) -> None:
+    import pyarrow.parquet as pq
+
+    from cvtstream.indexing.worker import IndexSpec
+    from cvtstream.pipeline import index_logs
+    from cvtstream.sources.scans import read_scans
+    from tests.conftest import shared_path
+
+    log = shared_path("data", "real", "kitti00_sessionA_first_pass.mcap")
+    every = list(read_scans(log, poses="none"))
+    start, end = every[2].log_time_ns, every[7].log_time_ns  # scans 2..6
+    out = tmp_path / "idx"
+    spec = IndexSpec(descriptor="scancontext")
+    result = index_logs([log], out, spec, start_ns=start, end_ns=end)
+    assert result.exit_code == 0 and result.rows_written == 5
+    assert sorted(pq.read_table(out / "descriptors").column("seq").to_pylist()) == [2, 3, 4, 5, 6]
+    (unit,) = plan_units([log], start_ns=start, end_ns=end).units
+    assert (unit.start_ns, unit.end_ns, unit.expected_scans) == (start, end, None)
+    assert plan_units([log], start_ns=end * 2).units == []  # after the log: nothing to do
