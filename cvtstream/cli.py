@@ -19,6 +19,7 @@ from rich.console import Console
 from rich.table import Table
 
 from cvtstream.errors import ConfigError, CvtstreamError, InvalidArgumentError
+from cvtstream.models.base import DESCRIPTORS
 
 app = typer.Typer(
     name="cvtstream",
@@ -429,9 +430,8 @@ class Engine(str, Enum):
     ray = "ray"
 
 
-class Descriptor(str, Enum):
-    cvtnet = "cvtnet"
-    scancontext = "scancontext"
+Descriptor = Enum("Descriptor", {name: name for name in DESCRIPTORS}, type=str)  # type: ignore[misc]
+CVTNET = Descriptor("cvtnet")
 
 
 class Backend(str, Enum):
@@ -555,7 +555,7 @@ def index(
     weights: Annotated[
         str | None, typer.Option(help="CVTNet checkpoint: a file, or a name (weights list).")
     ] = None,
-    descriptor: Annotated[Descriptor, typer.Option(help="Descriptor model.")] = (Descriptor.cvtnet),
+    descriptor: Annotated[Descriptor, typer.Option(help="Descriptor model.")] = CVTNET,
     precision: Annotated[Precision, typer.Option(help="Model precision.")] = Precision.auto,
     backend: Annotated[
         Backend,

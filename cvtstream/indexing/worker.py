@@ -25,7 +25,7 @@ from pydantic import Field, field_validator, model_validator
 from cvtstream.config import Settings
 from cvtstream.errors import ConfigError, SourceError
 from cvtstream.indexing.plan import Unit
-from cvtstream.models.base import PlaceModel
+from cvtstream.models.base import Descriptor, PlaceModel
 from cvtstream.models.registry import resolve_named
 from cvtstream.projection import ProjectionConfig, preset, project_batch, scan_context
 from cvtstream.sources.poses import matrix_to_quat
@@ -33,8 +33,6 @@ from cvtstream.sources.scans import LogReport, Scan, read_scans
 from cvtstream.store.schema import SCHEMA_VERSION, table_schema
 
 __all__ = ["DescriptorJob", "IndexSpec", "UnitOutput", "embed_unit"]
-
-Descriptor = Literal["cvtnet", "scancontext"]
 
 
 class IndexSpec(Settings):
