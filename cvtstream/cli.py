@@ -291,7 +291,11 @@ def scans(
             break
     code = 1 if reader.report.failed or any(r.damage for r in reader.report.logs) else 0
     if as_json:
-        emit("summary", logs=[_log_report(r) for r in reader.report.logs],
+        from cvtstream.indexing.worker import UnitReport
+
+        logs = [{"path": r.path, "session": r.session, **UnitReport.of(r).model_dump()}
+                for r in reader.report.logs]  # fmt: skip
+        emit("summary", logs=logs,
              failed=reader.report.failed, stopped_at_limit=stopped, exit_code=code)  # fmt: skip
         raise typer.Exit(code)
     console.print(table)
@@ -299,15 +303,6 @@ def scans(
     if stopped:
         console.print(f"stopped after {limit} scans (--limit 0 reads every scan)")
     raise typer.Exit(code)
-
-
-def _log_report(report: Any) -> dict[str, Any]:
-    return {
-        "path": report.path, "session": report.session, "mode": report.mode,
-        "scans": report.scans, "skipped": dict(report.skipped),
-        "without_pose": dict(report.without_pose), "damage": [str(d) for d in report.damage],
-        "error": report.error,
-    }  # fmt: skip
 
 
 def _print_read_report(report: Any) -> None:

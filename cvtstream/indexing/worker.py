@@ -219,24 +219,37 @@ class UnitOutput:
 
     unit: Unit
     table: pa.Table
-    report: dict[str, Any]
+    report: UnitReport
 
 
-def _report(report: LogReport | None) -> dict[str, Any]:
-    if report is None:
-        return {"error": "log was not read"}
-    return {
-        "mode": report.mode,
-        "scans": report.scans,
-        "skipped": dict(report.skipped),
-        "problems": list(report.problems),
-        "damage": [str(d) for d in report.damage],
-        "without_pose": dict(report.without_pose),
-        "pose_sources": dict(report.pose_sources),
-        "nonfinite_points": report.nonfinite_points,
-        "no_return_points": report.no_return_points,
-        "error": report.error,
-    }
+class UnitReport(Settings):
+    """What reading one unit's log found: typed from the reader to the manifest (as JSON) and
+    back, so the index run's summary and the CLI read the same fields."""
+
+    what: ClassVar[str] = "unit report"
+
+    mode: str | None = None
+    scans: int = 0
+    skipped: dict[str, int] = Field(default_factory=dict)
+    problems: list[str] = Field(default_factory=list)
+    damage: list[str] = Field(default_factory=list)
+    without_pose: dict[str, int] = Field(default_factory=dict)
+    pose_sources: dict[str, int] = Field(default_factory=dict)
+    nonfinite_points: int = 0
+    no_return_points: int = 0
+    error: str | None = None
+
+    @classmethod
+    def of(cls, report: LogReport | None) -> UnitReport:
+        if report is None:
+            return cls(error="log was not read")
+        return cls(
+            mode=report.mode, scans=report.scans, skipped=dict(report.skipped),
+            problems=list(report.problems), damage=[str(d) for d in report.damage],
+            without_pose=dict(report.without_pose), pose_sources=dict(report.pose_sources),
+            nonfinite_points=report.nonfinite_points, no_return_points=report.no_return_points,
+            error=report.error,
+        )  # fmt: skip
 
 
 _END = object()
@@ -375,4 +388,4 @@ def embed_unit(
     table = pa.concat_tables(tables) if tables else schema.empty_table()
     report = reader.report.logs[0] if reader.report.logs else None
     release_memory()
-    return UnitOutput(unit, table, _report(report))
+    return UnitOutput(unit, table, UnitReport.of(report))

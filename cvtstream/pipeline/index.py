@@ -22,7 +22,7 @@ from pydantic import Field
 from cvtstream.config import Settings
 from cvtstream.errors import ConfigError
 from cvtstream.indexing.plan import DEFAULT_SPLIT_BYTES, Unit, plan_units
-from cvtstream.indexing.worker import DescriptorJob, IndexSpec, UnitOutput
+from cvtstream.indexing.worker import DescriptorJob, IndexSpec, UnitOutput, UnitReport
 from cvtstream.store.index_dir import IndexDir
 from cvtstream.store.parquet import PartWriter
 
@@ -230,7 +230,7 @@ def index_logs(
                 "unit": unit.as_dict(),
                 "rows": output.table.num_rows,
                 "part": part,
-                "report": output.report,
+                "report": output.report.model_dump(),
                 "finished_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
             }
             index.finish(unit.id, entry)
@@ -275,13 +275,13 @@ def index_logs(
             summary = result.logs.setdefault(meta["log"], LogSummary(meta["log"], []))
             if meta["session"] not in summary.sessions:
                 summary.sessions.append(meta["session"])
-            report = entry.get("report", {})
+            report = UnitReport.model_validate(entry.get("report") or {})
             summary.scans += int(entry.get("rows", 0))
-            summary.skipped.update(report.get("skipped", {}))
-            summary.without_pose += sum(report.get("without_pose", {}).values())
-            summary.damage.extend(d for d in report.get("damage", []) if d not in summary.damage)
-            summary.problems.extend(report.get("problems", []))
-            if report.get("error"):
-                result.failed.append(f"{meta['log']}: {report['error']}")
+            summary.skipped.update(report.skipped)
+            summary.without_pose += sum(report.without_pose.values())
+            summary.damage.extend(d for d in report.damage if d not in summary.damage)
+            summary.problems.extend(report.problems)
+            if report.error:
+                result.failed.append(f"{meta['log']}: {report.error}")
     result.seconds = time.perf_counter() - clock
     return result
