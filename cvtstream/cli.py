@@ -82,22 +82,26 @@ JsonFlag = Annotated[
 ]  # fmt: skip
 
 
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, Path):
-        return str(value)
-    if isinstance(value, set | frozenset | tuple):
-        return list(value)
-    if hasattr(value, "item"):  # numpy scalars
-        return value.item()
-    if isinstance(value, float) and value != value:  # NaN: JSON has none
+def _plain(value: Any) -> Any:
+    """``value`` as JSON can hold it, all the way down: NaN (a metric with nothing to judge
+    by) becomes null, paths text, tuples and sets lists, numpy scalars numbers."""
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, list | tuple | set | frozenset):
+        return [_plain(v) for v in value]
+    if hasattr(value, "item") and not isinstance(value, str | bytes):  # numpy scalars
+        value = value.item()
+    if isinstance(value, float) and value != value:
         return None
+    if value is None or isinstance(value, bool | int | float | str):
+        return value
     return str(value)
 
 
 def emit(event: str, **fields: Any) -> None:
     """One JSON object on one line of stdout, flushed (a reader sees it as it happens)."""
-    clean = {k: (None if isinstance(v, float) and v != v else v) for k, v in fields.items()}
-    sys.stdout.write(json.dumps({"event": event, **clean}, default=_jsonable) + "\n")
+    line = json.dumps(_plain({"event": event, **fields}), allow_nan=False)
+    sys.stdout.write(line + "\n")
     sys.stdout.flush()
 
 
@@ -138,6 +142,49 @@ Preset = Enum("Preset", {**_PRESETS, "auto": "auto"}, type=str)  # type: ignore[
 Sensor = Enum("Sensor", {n.replace("-", "_"): n for n in _names_in("sensors.yaml")}, type=str)  # type: ignore[misc]
 OFFICIAL_NCLT = Preset("official-nclt")
 HDL32E = Sensor("hdl32e")
+
+
+class DatasetKind(str, Enum):
+    kitti = "kitti"
+    nclt = "nclt"
+    pcd = "pcd"
+
+
+class Engine(str, Enum):
+    local = "local"
+    ray = "ray"
+
+
+class Backend(str, Enum):
+    auto = "auto"
+    torch = "torch"
+    openvino = "openvino"
+
+
+class SearchMethod(str, Enum):
+    auto = "auto"
+    exact = "exact"
+    ivfpq = "ivfpq"
+
+
+class Against(str, Enum):
+    each = "each"
+    all_others = "all-others"
+
+
+class EvalProtocol(str, Enum):
+    nclt = "nclt"
+    oxford = "oxford"
+    kitti = "kitti"
+
+
+class ExportFormat(str, Enum):
+    torchscript = "torchscript"
+    onnx = "onnx"
+
+
+Descriptor = Enum("Descriptor", {name: name for name in DESCRIPTORS}, type=str)  # type: ignore[misc]
+CVTNET = Descriptor("cvtnet")
 
 
 def _ns_to_s(ns: int | None) -> str:
@@ -335,12 +382,6 @@ def _print_read_report(report: Any) -> None:
     console.print(summary)  # missing paths were already logged, one line each
 
 
-class DatasetKind(str, Enum):
-    kitti = "kitti"
-    nclt = "nclt"
-    pcd = "pcd"
-
-
 @app.command()
 def convert(
     kind: Annotated[DatasetKind, typer.Argument(help="Dataset layout of SRC.")],
@@ -418,21 +459,6 @@ def synth(
             start.strftime("%Y-%m-%d %H:%M:%S"),
         )
     console.print(table)
-
-
-class Engine(str, Enum):
-    local = "local"
-    ray = "ray"
-
-
-Descriptor = Enum("Descriptor", {name: name for name in DESCRIPTORS}, type=str)  # type: ignore[misc]
-CVTNET = Descriptor("cvtnet")
-
-
-class Backend(str, Enum):
-    auto = "auto"
-    torch = "torch"
-    openvino = "openvino"
 
 
 def _index_events(label: str, bar: Any) -> Any:
@@ -651,23 +677,6 @@ def run(
             f"[bold green]report:[/] {out / 'report.html'} and {out / 'report.md'}{several}"
         )
     raise typer.Exit(max((r.exit_code for r in results.index.values()), default=0))
-
-
-class SearchMethod(str, Enum):
-    auto = "auto"
-    exact = "exact"
-    ivfpq = "ivfpq"
-
-
-class Against(str, Enum):
-    each = "each"
-    all_others = "all-others"
-
-
-class EvalProtocol(str, Enum):
-    nclt = "nclt"
-    oxford = "oxford"
-    kitti = "kitti"
 
 
 def _part_printer() -> Any:
@@ -965,11 +974,6 @@ def weights_add(
         emit("summary", name=entry.name, sha256=entry.sha256, preset=entry.preset, exit_code=0)
         return
     console.print(f"weights {entry.name}: sha256 {entry.sha256}, preset {entry.preset}")
-
-
-class ExportFormat(str, Enum):
-    torchscript = "torchscript"
-    onnx = "onnx"
 
 
 @app.command()

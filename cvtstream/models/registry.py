@@ -91,7 +91,7 @@ def resolve_weights(name: str) -> tuple[Path, NamedWeights] | None:
             f"weights {name!r} ({entry.source}) are not in {weights_dir()}: get the file and run "
             f"cvtstream weights add {name} FILE"
         )
-    recorded = entry.sha256 or _added().get(name, {}).get("sha256")
+    recorded = entry.sha256  # an added entry, over a packaged one, holds the hash it recorded
     if recorded is None:
         raise ConfigError(f"weights {name!r}: no sha256 to check {path} against; run "
                           f"cvtstream weights add {name} FILE")  # fmt: skip

@@ -135,8 +135,7 @@ def _choose_preset(out: Path, units: list[Unit], events: IndexEvents) -> str:
     from cvtstream.projection import guess_preset
     from cvtstream.sources.scans import read_scans
 
-    known = IndexDir(out).identity() if (out / "index.json").exists() else None
-    made = ((known or {}).get("projection") or {}).get("preset")
+    made = ((IndexDir(out).identity() or {}).get("projection") or {}).get("preset")
     if made:
         name = str(made)
         note = f"preset auto: {name}, as the index in {out} was made"
