@@ -18,6 +18,7 @@ import numpy as np
 import pyarrow as pa
 
 from cvtstream.retrieval import SessionScans, load_sessions
+from cvtstream.retrieval.matches import upgrade
 from cvtstream.store.schema import table_schema
 
 __all__ = ["per_query_search"]
@@ -122,4 +123,4 @@ def _rows(
             cols["geo_distance_m"].append(gap if known else None)
             cols["is_true"].append(gap <= radius_m if known else None)
             rank += 1
-    return pa.Table.from_pydict(cols, schema=table_schema("matches"))
+    return upgrade(pa.Table.from_pydict(cols, schema=table_schema("matches", version=1)))

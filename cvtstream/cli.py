@@ -172,6 +172,11 @@ class Against(str, Enum):
     all_others = "all-others"
 
 
+class VerifyInit(str, Enum):
+    yaw = "yaw"
+    prior = "prior"
+
+
 class EvalProtocol(str, Enum):
     nclt = "nclt"
     oxford = "oxford"
@@ -689,9 +694,23 @@ def _part_printer() -> Any:
         named = ", ".join(dbs) if len(dbs) <= 5 else f"{len(dbs)} sessions"
         if shown[0] <= 20:
             console.print(f"{done.task.query}: {done.table.num_rows} matches against {named} "
-                          f"({done.method})")  # fmt: skip
+                          f"({done.method}){_verified_note(done.table)}")  # fmt: skip
 
     return show
+
+
+def _verify_counts(table: Any) -> dict[str, int]:
+    """How many candidates of a matches table verification verified, rejected or could not
+    check (empty when it was not verified)."""
+    status = [s for s in table.column("verify_status").to_pylist() if s is not None]
+    return {k: status.count(k) for k in ("verified", "rejected", "unverifiable")} if status else {}
+
+
+def _verified_note(table: Any) -> str:
+    counts = _verify_counts(table)
+    if not counts:
+        return ""
+    return "; " + ", ".join(f"{n} {k}" for k, n in counts.items())
 
 
 def _print_match_result(result: Any) -> None:
@@ -740,14 +759,38 @@ def match(
     nprobe: Annotated[int, typer.Option(help="ivfpq: cells visited per query.")] = 8,
     candidates: Annotated[int, typer.Option(help="ivfpq: codes re-ranked exactly.")] = 400,
     engine: Annotated[Engine, typer.Option(help="local | ray")] = Engine.local,
-    workers: Annotated[int | None, typer.Option(help="Ray actors (default: one a node).")] = None,
+    workers: Annotated[
+        int | None,
+        typer.Option(
+            help="Ray actors (default: one a node); local: verifying processes "
+            "(default: one a CPU)."
+        ),
+    ] = None,
     ray_address: Annotated[str | None, typer.Option(help="Existing Ray cluster.")] = None,
     overwrite: Annotated[
         bool, typer.Option(help="Replace matches that other settings wrote into OUT.")
     ] = False,
+    verify: Annotated[
+        bool, typer.Option(help="Register each query's best candidates against their scans.")
+    ] = False,
+    verify_top: Annotated[int, typer.Option(help="Verify: ranks registered per search.")] = 1,
+    verify_init: Annotated[
+        VerifyInit, typer.Option(help="Verify: start from the estimated yaw, or the poses.")
+    ] = VerifyInit.yaw,
+    voxel: Annotated[float, typer.Option(help="Verify: downsampling voxel (m).")] = 0.5,
+    min_inlier_ratio: Annotated[
+        float, typer.Option(help="Verify: share of points within 1 m after registration.")
+    ] = 0.6,
+    max_fitness: Annotated[
+        float, typer.Option(help="Verify: RMS distance of those points (m) at most.")
+    ] = 0.6,
     as_json: JsonFlag = False,
 ) -> None:
     """Find each query scan's nearest database scans (FAISS, squared L2) into Parquet.
+
+    With --verify, each query's best candidates are registered (small_gicp GICP) against the
+    database scans, read back from their logs, starting from the estimated yaw: the matches
+    then say which are verified and give the relative pose (matches schema v2).
 
     Resumable: a re-run with the same settings skips the query sessions already written; one
     with other settings (another --db, say) is refused rather than mixed, unless --overwrite.
@@ -756,19 +799,24 @@ def match(
 
     from cvtstream.pipeline import EngineSettings, MatchStage, match_index
     from cvtstream.retrieval import IvfPqSettings
+    from cvtstream.verification import VerifySettings
 
+    checks = VerifySettings(
+        top=verify_top, init=verify_init.value, voxel_m=voxel,
+        min_inlier_ratio=min_inlier_ratio, max_fitness_m=max_fitness,
+    )  # fmt: skip
     stage = MatchStage(
         out=out, queries=query, db=db or [], against=against.value, top_k=top_k,
         method=method.value, loop=loop, exclude_frames=exclude_frames,
         exclude_seconds=exclude_seconds, radius=radius, yaw_top=yaw_top,
         exact_limit_gb=exact_limit_gb, ivfpq=IvfPqSettings(nprobe=nprobe, candidates=candidates),
         engine=EngineSettings(kind=engine.value, workers=workers, address=ray_address),
-        overwrite=overwrite,
+        overwrite=overwrite, verify=checks if verify else None,
     )  # fmt: skip
     if as_json:
         result = match_index(index_dir, stage, on_part=lambda part: emit(
             "part", query=part.task.query, db=list(part.task.dbs), rows=part.table.num_rows,
-            method=part.method,
+            method=part.method, **_verify_counts(part.table),
         ))  # fmt: skip
         emit("summary", out=result.out, method=result.method, queries=len(result.queries),
              searched=result.searched, already_done=result.already_done, rows=result.rows,

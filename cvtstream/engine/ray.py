@@ -188,22 +188,31 @@ def _cluster(address: str | None, num_cpus: int | None) -> Iterator[None]:
 
 
 class _QueryMatcher:
-    """A Ray actor: opens the search index once, matches one query session per call."""
+    """A Ray actor: opens the search index once, matches one query session per call (and
+    verifies its candidates, when asked, where it searched them)."""
 
-    def __init__(self, index_dir: str, settings: dict[str, Any], method: str) -> None:
+    def __init__(
+        self, index_dir: str, settings: dict[str, Any], method: str, verify: dict[str, Any] | None
+    ) -> None:
         from cvtstream.retrieval import FleetIndex, MatchSettings
+        from cvtstream.verification import VerifySettings
+        from cvtstream.verification.verify import Verifier
 
         self.fleet = FleetIndex.open(index_dir, update=False)
         self.settings = MatchSettings(**settings)
         self.method = method
         self.index = self.fleet.ivfpq(self.settings.ivfpq) if method == "ivfpq" else None
+        self.verify = None if verify is None else Verifier(index_dir, VerifySettings(**verify))
 
     def run(self, task: Any, sample: Any) -> tuple[Any, str]:
         import ray
 
         from cvtstream.retrieval import run_task
 
-        result = run_task(self.fleet, task, self.settings, self.method, self.index, sample)
+        each = self.verify.settings.top if self.verify is not None else 0
+        result = run_task(self.fleet, task, self.settings, self.method, self.index, sample, each)
+        if self.verify is not None:
+            result.table = self.verify(result.table)
         return result, ray.get_runtime_context().get_node_id()
 
 
@@ -227,6 +236,8 @@ def run_ray_matching(
     from cvtstream.retrieval import MatchSettings
 
     fields = settings.model_dump(mode="json", include=set(MatchSettings.model_fields))
+    verify = getattr(settings, "verify", None)
+    verify_fields = verify.model_dump(mode="json") if verify is not None else None
     with _cluster(address, num_cpus):
         import ray
         from ray.util import ActorPool
@@ -235,7 +246,7 @@ def run_ray_matching(
         count = max(1, min(workers or len(nodes), len(todo)))
         actor = ray.remote(num_cpus=1, scheduling_strategy="SPREAD")(_QueryMatcher)
         pool = ActorPool([
-            actor.remote(str(index_dir), fields, method)
+            actor.remote(str(index_dir), fields, method, verify_fields)
             for _ in range(count)
         ])  # fmt: skip
         seen: set[str] = set()

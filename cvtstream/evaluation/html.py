@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from cvtstream.atomic import write_text_atomic
+from cvtstream.evaluation import verification
 from cvtstream.evaluation.report import NA, judged, plotted_pairs, pr_cells, recall_cell
 
 __all__ = ["render_html", "write_html"]
@@ -403,6 +404,7 @@ def render_html(reports: dict[str, dict[str, Any]]) -> str:
         + ".</p>",
         "<h2>Summary</h2>",
         *_pairs_table(reports),
+        *verification.html_table(reports),
         *_sessions_table(reports),
         "<h2>Recall@N</h2>",
         _recall_plot(reports),

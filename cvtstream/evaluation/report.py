@@ -23,6 +23,7 @@ import pyarrow as pa
 
 from cvtstream.atomic import write_text_atomic
 from cvtstream.errors import ConfigError
+from cvtstream.evaluation import verification
 from cvtstream.evaluation.ground_truth import SpatialIndex
 from cvtstream.evaluation.metrics import PRCurve, pr_curve
 from cvtstream.retrieval import iter_parts, loop_limits
@@ -40,9 +41,14 @@ CURVE_POINTS = 100  # PR points kept per pair in report.json (the F1max point al
 PLOTTED = 2  # per model: the worst and the best pairs get maps and histograms
 BACKGROUND_POINTS = 20_000  # database scans drawn behind an all-others map at most
 ALL_OTHERS = "(all others)"
-PART_COLUMNS = ["query_seq", "db_session", "db_seq", "rank", "distance", "geo_distance_m"]
+PART_COLUMNS = ["query_seq", "db_session", "db_seq", "rank", "distance", "geo_distance_m",
+                *verification.COLUMNS]  # fmt: skip
 
 REPORT_FIELDS = {
+    "pairs[].verification": "with match --verify: the top-1s put to registration, before and "
+    "after (precision, recall, F1max), the share of true top-1s kept, and the relative-pose "
+    "error of verified true top-1s (median, p90, histogram); null when not verified; "
+    "total.verification pools them",
     "radius_m": "true-match radius (3-D, metres)",
     "protocol": "nclt | oxford | kitti: sets the default radius",
     "pairs[]": "one per (db, query) pair searched: db (a session, or '(all others)'), query, "
@@ -300,6 +306,11 @@ def _columns(table: pa.Table) -> dict[str, Any]:
         "db_seq": table.column("db_seq").to_numpy(),
         "db_code": db.indices.to_numpy(zero_copy_only=False),
         "db_names": db.dictionary.to_pylist(),
+        "verify_status": np.array(table.column("verify_status").to_pylist(), dtype=object),
+        **{
+            c: table.column(c).to_numpy(zero_copy_only=False).astype(np.float64)
+            for c in ("pose_error_m", "pose_error_deg")
+        },
     }
 
 
@@ -343,6 +354,7 @@ def build_report(
     pairs: list[dict[str, Any]] = []
     sessions: list[dict[str, Any]] = []
     pooled = _Pooled()
+    verified = verification.VerifyPool()
     search = None
     for meta, table in iter_parts(matches_dir, columns=PART_COLUMNS):
         search = search or meta.get("search")
@@ -365,6 +377,7 @@ def build_report(
             size = len(q) if mode == "loop" else sum(len(fleet.rows(d)) for d in dbs)
             pr = _pr(g, has, logg3d and mode == "loop", near3)
             pr["rule"] = pr["rule"] or f"within {radius:g} m"
+            checks = verification.Top1Checks.of(len(q), q.rows_of(c["query_seq"]), c)
             pairs.append(
                 {
                     "db": label,
@@ -374,9 +387,11 @@ def build_report(
                     "search": meta["search"],
                     **_summary(g, has, k, size),
                     "pr": pr,
+                    "verification": verification.numbers(g.top1_d, g.top1_true, has, checks),
                 }
             )
             pooled.add(g, has, k)
+            verified.add(g.top1_d, g.top1_true, has, checks)
             groups.append(g)
         g = _merged(groups, k, radius) if len(groups) > 1 else groups[0]
         databases = len(meta["db_sessions"])
@@ -401,7 +416,7 @@ def build_report(
         "search": {**(search or {}), **run.get("recall", {})} if search else None,
         "pairs": pairs,
         "sessions": sessions,
-        "total": pooled.numbers(pairs),
+        "total": {**pooled.numbers(pairs), "verification": verified.numbers()},
         "ar1_matrix": {"db": dbs, "query": queries, "values": values},
         "fields": REPORT_FIELDS,
     }
@@ -543,6 +558,7 @@ def render_markdown(report: dict[str, Any]) -> str:
         for p in turned:
             cells = " | ".join(_pct(v) for v in p["rotation"]["recall_at_1"])
             lines.append(f"| {p['db']} | {p['query']} | {cells} |")
+    lines += verification.markdown_lines(report, shown)
     m = report["ar1_matrix"]
     if m["db"] and len(m["query"]) <= 30:
         unjudged = {(p["db"], p["query"]) for p in pairs if not judged(p)}
@@ -588,6 +604,10 @@ def side_by_side(reports: dict[str, dict[str, Any]]) -> str:
     f1 = [pr_cells(r["total"])[0] if r["total"].get("pr") else "–"
           for r in reports.values()]  # fmt: skip
     lines.append("| **all pairs, F1max** | | " + " | ".join(f1) + " |")
+    checked = [r["total"].get("verification") for r in reports.values()]
+    if any(checked):
+        cells = ["–" if v is None else f"{verification.cell(v)}" for v in checked]
+        lines.append("| **verified: precision / kept %** | | " + " | ".join(cells) + " |")
     radius = {r["radius_m"] for r in reports.values()}
     lines += ["", f"True match within {', '.join(f'{x:g}' for x in sorted(radius))} m."]
     return "\n".join(lines) + "\n"

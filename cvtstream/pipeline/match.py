@@ -7,12 +7,17 @@ memory holds one query session's matches at a time. Resumable: a query session w
 made with the same settings from the same search index is not searched again, so a run that
 was killed and run again ends with exactly a clean run's output. ``OUT/match.json`` records
 the run: settings, method, and the recall of the compressed index against exact search.
+
+With ``verify``, each query session's candidates are then registered against their database
+scans, read back from the logs (:mod:`cvtstream.verification`), before its part is written:
+locally in a pool of worker processes, or on the Ray actor that searched it.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -20,7 +25,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, ClassVar
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from cvtstream.atomic import output_error, write_text_atomic
 from cvtstream.errors import ConfigError, CvtstreamError
@@ -39,6 +44,8 @@ from cvtstream.retrieval import (
 from cvtstream.retrieval.matches import HIVE_PREFIX
 from cvtstream.store.index_dir import IndexDir, plain_partitions
 from cvtstream.store.parquet import part_metadata
+from cvtstream.verification import VerifySettings
+from cvtstream.verification.verify import Verifier
 
 __all__ = ["MatchResult", "MatchStage", "match_index"]
 
@@ -53,6 +60,24 @@ class MatchStage(MatchSettings):
     overwrite: bool = Field(
         default=False, description="replace parts that other match settings wrote into out"
     )
+    verify: VerifySettings | None = Field(
+        default=None, description="register each query's best candidates (matches v2 columns)"
+    )
+
+    @model_validator(mode="after")
+    def _verified_ranks_have_a_yaw(self) -> MatchStage:
+        if self.verify is not None and self.verify.init == "yaw" and self.yaw_top < 1:
+            raise ValueError("verify starts from the estimated yaw: yaw_top must be at least 1 "
+                             "(or verify.init: prior)")  # fmt: skip
+        return self
+
+
+def verify_metadata(settings: VerifySettings) -> dict[str, Any]:
+    """What a verified part records of how it was verified."""
+    import importlib.metadata
+
+    return {**settings.model_dump(mode="json"), "library": "small_gicp",
+            "library_version": importlib.metadata.version("small_gicp")}  # fmt: skip
 
 
 @dataclass
@@ -74,6 +99,8 @@ def _task_settings(run: Prepared, task: QueryTask) -> dict[str, Any]:
     """What a query session's part answers: its databases and the match settings."""
     settings = run.settings.model_dump(mode="json", exclude={"queries", "db"})
     kept = {k: v for k, v in settings.items() if k not in ("out", "engine", "overwrite")}
+    if kept.get("verify") is None:  # parts from before verification existed stay comparable
+        kept.pop("verify", None)
     return {**kept, "query": task.query, "db": list(task.dbs)}
 
 
@@ -131,8 +158,10 @@ def match_index(
     stage: MatchStage,
     *,
     on_part: Callable[[TaskResult], None] | None = None,
+    on_verified: Callable[[int], None] | None = None,
 ) -> MatchResult:
-    """Match ``stage``'s query sessions of ``index_dir`` into ``stage.out``."""
+    """Match ``stage``'s query sessions of ``index_dir`` into ``stage.out`` (``on_verified``
+    hears how many candidates each verified batch held)."""
     clock = time.perf_counter()
     root = Path(index_dir)
     run = prepare(root, stage)
@@ -162,6 +191,8 @@ def match_index(
 
     def write(done: TaskResult) -> None:
         meta = run.metadata(done.task, done.recall)
+        if stage.verify is not None:
+            meta["verify"] = verify_metadata(stage.verify)
         meta["search"]["recall_counts"] = vars(done.recall)
         meta.update(index=index_meta, run_key=keys[done.task.query],
                     task_settings=_task_settings(run, done.task))  # fmt: skip
@@ -173,6 +204,7 @@ def match_index(
             on_part(done)
 
     engine = stage.engine
+    yaw_each = stage.verify.top if stage.verify is not None else 0
     if engine.kind == "ray":
         from cvtstream.engine.ray import run_ray_matching
 
@@ -181,9 +213,14 @@ def match_index(
             workers=engine.workers, address=engine.address, num_cpus=engine.num_cpus,
         )  # fmt: skip
     else:
-        for task in todo:
-            write(run_task(run.fleet, task, stage, run.method, run.index,
-                           run.sample.get(task.query)))  # fmt: skip
+        workers = engine.workers or os.cpu_count() or 1
+        with Verifier(root, stage.verify or VerifySettings(), workers) as verify:
+            for task in todo:
+                searched = run_task(run.fleet, task, stage, run.method, run.index,
+                                run.sample.get(task.query), yaw_each)  # fmt: skip
+                if stage.verify is not None:
+                    searched.table = verify(searched.table, on_verified)
+                write(searched)
     result.recall = recall.as_dict() if run.method != "exact" else {}
     summary = {
         "settings": stage.model_dump(mode="json", exclude={"out", "engine", "overwrite"}),

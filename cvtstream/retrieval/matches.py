@@ -1,7 +1,8 @@
 """The matches table on disk: one part per query session, written whole or not at all.
 
 ``OUT/matches/NAME/part-0.parquet`` holds the query session's rows (columns of
-``schemas/matches-v1.json``) and, in its metadata, how they were searched. ``OUT/match.json``
+``schemas/matches-v2.json``; parts of v1, without the verification columns, are read with
+those columns null) and, in its metadata, how they were searched. ``OUT/match.json``
 says what the last run did as a whole (settings, method, recall against exact search). The
 folders are named plainly, as the index's are (see :mod:`cvtstream.store.index_dir`); the
 hive-style ``query_session=NAME`` of earlier runs is still read, and renamed by the next run.
@@ -17,10 +18,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from cvtstream.errors import SourceError
-from cvtstream.store.parquet import PartWriter, part_metadata, read_table
-from cvtstream.store.schema import SCHEMA_VERSION, table_schema
+from cvtstream.store.parquet import PartWriter, part_metadata
+from cvtstream.store.schema import SCHEMA_VERSIONS, table_schema
 
-__all__ = ["HIVE_PREFIX", "iter_parts", "part_path", "read_matches", "write_part"]
+__all__ = ["HIVE_PREFIX", "iter_parts", "part_path", "read_matches", "upgrade", "write_part"]
 
 ROW_GROUP = 1 << 17
 #: How query session folders were named before the plain layout.
@@ -34,7 +35,7 @@ def part_path(out: str | Path, query: str) -> Path:
 def write_part(out: str | Path, query: str, table: pa.Table, metadata: dict[str, Any]) -> Path:
     """One query session's matches (replacing an earlier run's), fsynced and renamed."""
     path = part_path(out, query)
-    meta = {"schema": {"table": "matches", "version": SCHEMA_VERSION}, **metadata}
+    meta = {"schema": {"table": "matches", "version": SCHEMA_VERSIONS["matches"]}, **metadata}
     with PartWriter(path, table_schema("matches"), meta) as writer:
         for batch in table.combine_chunks().to_batches(max_chunksize=ROW_GROUP):
             writer.write(pa.Table.from_batches([batch], schema=table.schema))
@@ -56,10 +57,31 @@ def iter_parts(
     for query, path in parts:
         if only is not None and query not in only:
             continue
-        schema = table_schema("matches")
-        yield part_metadata(path), pq.read_table(path, schema=schema, columns=columns)
+        yield part_metadata(path), _read_part(path, columns)
+
+
+def upgrade(table: pa.Table) -> pa.Table:
+    """A matches table of any version with the current schema's columns (new ones null)."""
+    schema = table_schema("matches")
+    columns = [
+        table.column(f.name).cast(f.type) if f.name in table.column_names
+        else pa.nulls(table.num_rows, f.type)
+        for f in schema
+    ]  # fmt: skip
+    return pa.Table.from_arrays(columns, schema=schema)
+
+
+def _read_part(path: Path, columns: list[str] | None) -> pa.Table:
+    have = set(pq.read_schema(path).names)
+    wanted = [f.name for f in table_schema("matches")] if columns is None else columns
+    table = upgrade(pq.read_table(path, columns=[c for c in wanted if c in have]))
+    return table.select(wanted)
 
 
 def read_matches(folder: str | Path) -> pa.Table:
     """Every query session's matches as one table (small runs; reports stream the parts)."""
-    return read_table(Path(folder) / "matches", table_schema("matches"))
+    root = Path(folder) / "matches"
+    if not root.is_dir():
+        raise SourceError(root, "no such table folder")
+    parts = [table for _, table in iter_parts(folder)]
+    return pa.concat_tables(parts) if parts else table_schema("matches").empty_table()

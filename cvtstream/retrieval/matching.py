@@ -31,6 +31,7 @@ from cvtstream.errors import ConfigError
 from cvtstream.retrieval import knn
 from cvtstream.retrieval.fleet_index import FleetIndex, SessionRange
 from cvtstream.retrieval.ivfpq import IvfPqSettings
+from cvtstream.retrieval.matches import upgrade
 from cvtstream.retrieval.yaw import match_yaw, spectra
 from cvtstream.store.schema import table_schema
 
@@ -308,8 +309,11 @@ def run_task(
     method: str,
     index: Any = None,
     sample: npt.NDArray[np.int64] | None = None,
+    yaw_each: int = 0,
 ) -> TaskResult:
-    """Search one query session; ``sample`` rows are also searched exactly (recall)."""
+    """Search one query session; ``sample`` rows are also searched exactly (recall). Besides
+    each query's ``yaw_top`` best matches, the ``yaw_each`` best of every search get a yaw
+    (what verification starts from)."""
     q = fleet.session(task.query)
     queries = np.ascontiguousarray(fleet.descriptors[q.start : q.stop])
     recall = RecallSample()
@@ -331,7 +335,8 @@ def run_task(
             recall.add(knn.Found(found.distance[sample], found.ids[sample]), truth)
     distance = np.stack([found.distance for _, found in groups])  # [searches, Q, k]
     ids = np.stack([found.ids for _, found in groups])
-    table = _table(fleet, q, distance, ids, _yaw(fleet, q, ids, distance, settings), settings)
+    yaw = _yaw(fleet, q, ids, distance, settings.yaw_top, yaw_each)
+    table = _table(fleet, q, distance, ids, yaw, settings)
     fleet.release()
     return TaskResult(task, table, method, recall)
 
@@ -341,17 +346,22 @@ def _yaw(
     q: SessionRange,
     ids: npt.NDArray[np.int64],
     distance: npt.NDArray[np.float32],
-    settings: MatchSettings,
+    top: int,
+    each: int = 0,
 ) -> npt.NDArray[np.float32]:
-    """[searches, Q, k] relative yaw of each query's ``yaw_top`` nearest matches over all its
-    searches (NaN elsewhere): its best matches get one, wherever they were found."""
+    """[searches, Q, k] relative yaw of each query's ``top`` nearest matches over all its
+    searches, and of the ``each`` nearest of every search (NaN elsewhere)."""
     yaw = np.full(ids.shape, np.nan, dtype=np.float32)
-    if fleet.signatures is None or not settings.yaw_top:
+    if fleet.signatures is None or not (top or each):
         return yaw
     searches, queries, k = ids.shape
     flat_ids = ids.transpose(1, 0, 2).reshape(queries, searches * k)  # by search, then rank
     flat_d = distance.transpose(1, 0, 2).reshape(queries, searches * k)
-    best = np.argsort(flat_d, axis=1, kind="stable")[:, : settings.yaw_top]
+    best = np.argsort(flat_d, axis=1, kind="stable")[:, :top]
+    if each:
+        per_search = (np.arange(searches)[:, None] * k + np.arange(min(each, k))).reshape(-1)
+        # a position in both lists gets its yaw twice, the same both times
+        best = np.hstack([best, np.broadcast_to(per_search, (queries, len(per_search)))])
     chosen = np.take_along_axis(flat_ids, best, axis=1)
     found = match_yaw(spectra(fleet.signatures[q.start : q.stop]), fleet.signatures, chosen)
     rows = np.broadcast_to(np.arange(queries)[:, None], best.shape)
@@ -394,4 +404,4 @@ def _table(
         "geo_distance_m": pa.array(gap, mask=~known),
         "is_true": pa.array(gap <= settings.radius, mask=~known),
     }
-    return pa.Table.from_pydict(columns, schema=table_schema("matches"))
+    return upgrade(pa.Table.from_pydict(columns, schema=table_schema("matches", version=1)))

@@ -15,9 +15,11 @@ import pyarrow as pa
 
 from cvtstream.errors import ConfigError
 
-__all__ = ["SCHEMA_VERSION", "schema_document", "table_schema"]
+__all__ = ["SCHEMA_VERSION", "SCHEMA_VERSIONS", "schema_document", "table_schema"]
 
-SCHEMA_VERSION = 1
+#: The version each table is written in now; older versions stay readable.
+SCHEMA_VERSIONS = {"descriptors": 1, "matches": 2}
+SCHEMA_VERSION = SCHEMA_VERSIONS["descriptors"]
 
 _TYPES: dict[str, pa.DataType] = {
     "string": pa.string(),
@@ -31,8 +33,9 @@ _TYPES: dict[str, pa.DataType] = {
 
 
 @functools.cache
-def schema_document(table: str, version: int = SCHEMA_VERSION) -> dict[str, Any]:
-    """The parsed ``schemas/<table>-v<version>.json``."""
+def schema_document(table: str, version: int | None = None) -> dict[str, Any]:
+    """The parsed ``schemas/<table>-v<version>.json`` (the version written now by default)."""
+    version = SCHEMA_VERSIONS.get(table, 1) if version is None else version
     name = f"{table}-v{version}.json"
     try:
         text = importlib.resources.files("cvtstream.schemas").joinpath(name).read_text("utf-8")
@@ -49,7 +52,7 @@ def table_schema(
     *,
     dim: int | None = None,
     signature: int | None = None,
-    version: int = SCHEMA_VERSION,
+    version: int | None = None,
 ) -> pa.Schema:
     """The Arrow schema of ``table``; ``dim`` and ``signature`` size the fixed-size list
     fields whose size the file names so."""
