@@ -836,6 +836,108 @@ def match(
 
 
 @app.command()
+def posegraph(
+    index_dir: Annotated[Path, typer.Option("--index", help="Descriptor index folder.")],
+    matches_dir: Annotated[
+        Path, typer.Option("--matches", help="Matches folder made with match --verify.")
+    ],
+    out: Annotated[Path, typer.Option("--out", help="The g2o file to write.")],
+    session: Annotated[
+        list[str] | None, typer.Option(help="Sessions in the graph (names or globs; repeat).")
+    ] = None,
+    optimize: Annotated[
+        bool, typer.Option(help="Solve it with GTSAM; write a TUM file per session.")
+    ] = False,
+    anchor: Annotated[
+        str | None, typer.Option(help="--optimize: the session whose frame is kept.")
+    ] = None,
+    tum_dir: Annotated[
+        Path | None, typer.Option(help="--optimize: folder for SESSION.tum (default OUT's).")
+    ] = None,
+    as_json: JsonFlag = False,
+) -> None:
+    """Write the pose graph of an index and its verified loop closures as g2o.
+
+    A vertex per posed scan (VERTEX_SE3:QUAT), odometry edges between a session's consecutive
+    scans and a loop edge per verified match (EDGE_SE3:QUAT, information from the fitness).
+    With --optimize (pip install 'cvtstream[optimize]'), the sessions are merged into the
+    anchor's frame through their loop edges and solved; the optimised poses are written as
+    g2o values and a TUM file per session.
+    """
+    from cvtstream.posegraph import build_graph, write_g2o, write_tum
+    from cvtstream.posegraph import optimize as solve
+
+    graph = build_graph(index_dir, matches_dir, sessions=session)
+    facts: dict[str, Any] = {
+        "out": str(out), "sessions": graph.sessions, "vertices": graph.num_vertices,
+        "odometry_edges": len(graph.odometry), "loop_edges": len(graph.loops),
+        "skipped": graph.skipped,
+    }  # fmt: skip
+    if optimize:
+        solved = solve(graph, anchor=anchor)
+        folder = tum_dir or out.parent / f"{out.stem}-tum"
+        write_g2o(graph, out, values=solved.poses)
+        tums = write_tum(solved, folder)
+        facts.update(optimized=True, merged=solved.merged, unconnected=solved.unconnected,
+                     iterations=solved.iterations, initial_error=solved.initial_error,
+                     final_error=solved.final_error, tum=[str(p) for p in tums])  # fmt: skip
+    else:
+        write_g2o(graph, out)
+    if as_json:
+        emit("summary", **facts, exit_code=0)
+        return
+    edges = f"{facts['odometry_edges']} odometry and {facts['loop_edges']} loop edges"
+    console.print(f"{out}: {facts['vertices']} vertices in {len(graph.sessions)} sessions, {edges}")
+    for reason, n in graph.skipped.items():
+        console.print(f"  skipped {n}: {reason}")
+    if optimize:
+        console.print(f"optimised in {facts['iterations']} iterations (error "
+                      f"{facts['initial_error']:.4g} -> {facts['final_error']:.4g}); merged into "
+                      f"{facts['merged'][0]}'s frame: {', '.join(facts['merged'])}; TUM files in "
+                      f"{folder}")  # fmt: skip
+        if facts["unconnected"]:
+            alone = ", ".join(facts["unconnected"])
+            console.print("[yellow]not linked to the anchor by any verified loop closure "
+                          f"(left in their own frames): {alone}")  # fmt: skip
+
+
+@app.command()
+def foxglove(
+    index_dir: Annotated[Path, typer.Option("--index", help="Descriptor index folder.")],
+    matches_dir: Annotated[Path, typer.Option("--matches", help="Its matches folder.")],
+    out: Annotated[Path, typer.Option("--out", help="The MCAP file to write.")],
+    clouds: Annotated[
+        bool, typer.Option(help="Add the matched scans' point clouds, read from the logs.")
+    ] = False,
+    max_clouds: Annotated[int, typer.Option(help="--clouds: at most this many.")] = 200,
+    session: Annotated[
+        list[str] | None, typer.Option(help="Sessions shown (names or globs; repeat).")
+    ] = None,
+    as_json: JsonFlag = False,
+) -> None:
+    """Write a Foxglove view of an index and its matches: one MCAP to open in Foxglove.
+
+    Each session's trajectory, and a line per match coloured by what it is (verified, true,
+    false, unknown), as foxglove.SceneUpdate; with --clouds the matched scans as
+    foxglove.PointCloud in the map frame.
+    """
+    from cvtstream.visualization import write_view
+
+    view = write_view(index_dir, matches_dir, out, clouds=clouds, max_clouds=max_clouds,
+                      sessions=session)  # fmt: skip
+    if as_json:
+        emit("summary", out=str(view.out), sessions=view.sessions, lines=view.lines,
+             clouds=view.clouds, skipped_clouds=view.skipped_clouds,
+             skipped_sessions=view.skipped_sessions,
+             lines_without_pose=view.lines_without_pose, exit_code=0)  # fmt: skip
+        return
+    console.print(f"{view.out}: {len(view.sessions)} trajectories, {view.lines} match lines, "
+                  f"{view.clouds} clouds")  # fmt: skip
+    for reason in [*view.skipped_sessions, *view.skipped_clouds][:20]:
+        err_console.print(f"[yellow]skipped: {reason}")
+
+
+@app.command()
 def report(
     index_dir: Annotated[
         list[Path], typer.Option("--index", help="Descriptor index (repeat: side by side).")

@@ -138,6 +138,19 @@ def _finished(meta: dict[str, Any] | None, key: str) -> RecallSample | None:
     return RecallSample(**meta.get("search", {}).get("recall_counts", {}))
 
 
+def _changes(then: dict[str, Any], now: dict[str, Any], prefix: str = "") -> list[str]:
+    """What differs, field by field where both sides hold nested settings (so a change
+    names the one field that changed, and a section added or removed is named once)."""
+    out = []
+    for key in sorted(then.keys() | now.keys()):
+        a, b = then.get(key), now.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += _changes(a, b, f"{prefix}{key}.")
+        elif a != b:
+            out.append(f"{prefix}{key}: {a!r} then, {b!r} now")
+    return out
+
+
 def _refuse_other_settings(out: Path, task: QueryTask, meta: dict[str, Any] | None,
                            now: dict[str, Any]) -> None:  # fmt: skip
     """A part another run's settings wrote is that run's result: replaced only when asked.
@@ -145,8 +158,7 @@ def _refuse_other_settings(out: Path, task: QueryTask, meta: dict[str, Any] | No
     before = (meta or {}).get("task_settings")
     if before is None or before == now:
         return
-    changed = sorted(k for k in before.keys() | now.keys() if before.get(k) != now.get(k))
-    what = "; ".join(f"{k}: {before.get(k)!r} then, {now.get(k)!r} now" for k in changed)
+    what = "; ".join(_changes(before, now))
     raise ConfigError(
         f"{out}: already holds matches of query session {task.query} made with other settings "
         f"({what}); use another --out, or --overwrite to replace them"

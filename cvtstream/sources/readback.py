@@ -97,11 +97,11 @@ def _read_log(path: str, topic: str, refs: Sequence[ScanRef]) -> list[Points | U
     except (CvtstreamError, OSError) as exc:
         reason = str(exc) if str(exc).startswith(path) else f"{path}: {exc}"
         return [f if f is not None else Unreadable(reason) for f in found]
+    why = (f"the log is damaged ({mcap.damage[0]})" if mcap.damage
+           else "the log changed since it was indexed")  # fmt: skip
     return [
-        f if f is not None else Unreadable(
-            f"{path}: no {topic} scan at log time {r.log_time_ns} (#{r.seq}): the log changed "
-            "since it was indexed"
-        )
+        f if f is not None
+        else Unreadable(f"{path}: no {topic} scan at log time {r.log_time_ns} (#{r.seq}): {why}")
         for f, r in zip(found, refs, strict=True)
     ]  # fmt: skip
 

@@ -53,8 +53,12 @@ class VerifySettings(Settings):
     min_range_m: float = Field(default=2.0, ge=0, description="the vehicle itself is dropped")
     inlier_m: float = Field(default=1.0, gt=0, description="GICP's correspondence distance")
     coarse_m: float = Field(
-        default=4.0, gt=0, description="a first GICP pass's correspondence distance (0: none)"
+        default=4.0, gt=0, description="a first, wide GICP pass's correspondence distance"
     )
+    coarse_voxel_m: float = Field(
+        default=1.5, gt=0, description="the query's downsampling voxel in the wide pass"
+    )
+    coarse_iterations: int = Field(default=15, ge=1, le=500)
     search_m: float = Field(
         default=16.0, ge=0, description="how far the bird's-eye correlation looks for the offset"
     )
@@ -78,6 +82,13 @@ class VerifySettings(Settings):
     max_offset_m: float = Field(
         default=15.0, gt=0, description="a registration farther apart is not a revisit"
     )
+    max_tilt_deg: float = Field(
+        default=5.0,
+        gt=0,
+        le=180,
+        description="the two sensors' up axes at most this far apart: a vehicle revisiting a "
+        "place stands on the same road (GICP can trade pitch for fit in a street canyon)",
+    )
     min_inlier_ratio: float = Field(default=0.6, ge=0, le=1)
     max_fitness_m: float = Field(default=0.6, gt=0)
     threads: int = Field(default=1, ge=1, le=256, description="small_gicp threads per worker")
@@ -95,13 +106,25 @@ class Registration:
 
 
 class Cloud:
-    """A scan ready to register: downsampled, with covariances and a k-d tree (small_gicp's)."""
+    """A scan ready to register: downsampled, with covariances and a k-d tree (small_gicp's),
+    and its coarser copy for a wide first pass, made when it is first a source."""
 
-    def __init__(self, points: Any, tree: Any) -> None:
+    def __init__(self, points: Any, tree: Any, cropped: Matrix, settings: VerifySettings) -> None:
         self.points = points
         self.tree = tree
         self.xyz: Matrix = np.asarray(points.points())[:, :3]
+        self._cropped = cropped
+        self._settings = settings
+        self._coarse: Any = None
         self._plan: npt.NDArray[np.complex128] | None = None
+
+    def coarse(self) -> Any:
+        if self._coarse is None:
+            s = self._settings
+            self._coarse, _ = _gicp().preprocess_points(
+                self._cropped, downsampling_resolution=s.coarse_voxel_m, num_threads=s.threads
+            )
+        return self._coarse
 
     @property
     def size(self) -> int:
@@ -170,7 +193,7 @@ def prepare(xyz: npt.ArrayLike, settings: VerifySettings) -> Cloud:
     cloud, tree = _gicp().preprocess_points(
         pts, downsampling_resolution=settings.voxel_m, num_threads=settings.threads
     )
-    return Cloud(cloud, tree)
+    return Cloud(cloud, tree, pts, settings)
 
 
 def yaw_transform(yaw_deg: float) -> Matrix:
@@ -183,17 +206,21 @@ def yaw_transform(yaw_deg: float) -> Matrix:
 
 def register(target: Cloud, source: Cloud, init: Matrix, settings: VerifySettings) -> Registration:
     """GICP from ``init`` (its rotation kept, its translation searched for when ``search_m``
-    is set): a wide pass, then a fine one. Fitness and inlier ratio are measured on the
-    result, not taken from the solver's cost, so that they mean the same for every pair."""
+    is set): a wide pass with the query's coarse copy, then a fine one. Fitness and inlier
+    ratio are measured on the result, not taken from the solver's cost, so that they mean the
+    same for every pair."""
     if target.size < 10 or source.size < 10:
         raise ValueError(f"too few points after downsampling ({source.size} and {target.size})")
     guess = offset_guess(target, source, np.asarray(init, dtype=np.float64), settings.search_m)
-    passes = [settings.coarse_m] if settings.coarse_m > settings.inlier_m else []
-    for distance in [*passes, settings.inlier_m]:
+    passes = [(source.coarse(), settings.coarse_m, settings.coarse_iterations),
+              (source.points, settings.inlier_m, settings.max_iterations)]  # fmt: skip
+    if settings.coarse_m <= settings.inlier_m:
+        passes = passes[1:]
+    for points, distance, iterations in passes:
         result = _gicp().align(
-            target.points, source.points, target.tree, guess, registration_type="GICP",
+            target.points, points, target.tree, guess, registration_type="GICP",
             max_correspondence_distance=distance, num_threads=settings.threads,
-            max_iterations=settings.max_iterations,
+            max_iterations=iterations,
         )  # fmt: skip
         guess = np.asarray(result.T_target_source, dtype=np.float64)
     transform = guess
@@ -218,6 +245,9 @@ def accepted(reg: Registration, settings: VerifySettings) -> str | None:
     offset = float(np.linalg.norm(reg.transform[:3, 3]))
     if offset > settings.max_offset_m:
         return f"registered {offset:.1f} m apart > {settings.max_offset_m:g} m"
+    tilt = math.degrees(math.acos(max(-1.0, min(1.0, float(reg.transform[2, 2])))))
+    if tilt > settings.max_tilt_deg:
+        return f"up axes {tilt:.1f} deg apart > {settings.max_tilt_deg:g} deg"
     if reg.inlier_ratio < settings.min_inlier_ratio:
         return f"inlier ratio {reg.inlier_ratio:.2f} < {settings.min_inlier_ratio:g}"
     if reg.fitness > settings.max_fitness_m:

@@ -44,7 +44,8 @@ from cvtstream.verification.registration import (
 
 __all__ = ["ScanBook", "Verifier", "candidates", "verify_table"]
 
-BATCH = 32  # candidates per batch: a few dozen prepared scans held at a time
+BATCH = 32  # candidates per batch at most: a few dozen prepared scans held at a time
+POOL_FROM = 48  # candidates a table needs before worker processes pay for their start
 _BOOK_COLUMNS = ["seq", "log", "topic", "stamp_ns", "log_time_ns", "x", "y", "z",
                  "qx", "qy", "qz", "qw"]  # fmt: skip
 
@@ -213,7 +214,7 @@ class Verifier:
             self._pool = None
 
     def _map(self, batches: list[list[Pair]]) -> Iterator[list[Outcome]]:
-        if self.workers <= 1 or len(batches) <= 1:
+        if self.workers <= 1 or sum(map(len, batches)) < POOL_FROM:
             yield from (verify_batch(b, self.settings) for b in batches)
             return
         if self._pool is None:
@@ -221,7 +222,7 @@ class Verifier:
         yield from self._pool.map(verify_batch, batches, [self.settings] * len(batches))
 
     def __call__(self, table: pa.Table, progress: Callable[[int], None] | None = None) -> pa.Table:
-        return verify_table(table, self.book, self.settings, self._map, progress)
+        return verify_table(table, self.book, self.settings, self._map, progress, self.workers)
 
 
 @dataclass
@@ -289,6 +290,7 @@ def verify_table(
     settings: VerifySettings,
     run: Callable[[list[list[Pair]]], Iterator[list[Outcome]]] | None = None,
     progress: Callable[[int], None] | None = None,
+    workers: int = 1,
 ) -> pa.Table:
     """``table`` (matches v2) with its candidates verified."""
     rows = candidates(table, settings)
@@ -296,7 +298,8 @@ def verify_table(
         return table
     pairs, known = _pairs(table, rows, book, settings)
     order = sorted(range(len(pairs)), key=lambda i: (pairs[i].db.log, pairs[i].db.log_time_ns))
-    batches = [[pairs[i] for i in order[k : k + BATCH]] for k in range(0, len(order), BATCH)]
+    size = min(BATCH, max(8, -(-len(order) // (4 * max(workers, 1)))))  # ~4 batches a worker
+    batches = [[pairs[i] for i in order[k : k + size]] for k in range(0, len(order), size)]
     outcomes: dict[int, Outcome] = {}
     for done in (run or (lambda b: (verify_batch(x, settings) for x in b)))(batches):
         outcomes.update((o.row, o) for o in done)
