@@ -15,9 +15,9 @@ revisit is verified too when ../shared is there.
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import shutil
+import statistics
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -29,20 +29,40 @@ from cvtstream.evaluation.report import build_report
 from cvtstream.indexing.worker import IndexSpec
 from cvtstream.pipeline.index import index_logs
 from cvtstream.pipeline.match import MatchStage, match_index
-from cvtstream.retrieval import read_matches
+from cvtstream.retrieval import iter_parts, read_matches
+from cvtstream.store.descriptors import read_session
+from cvtstream.store.index_dir import IndexDir
 from cvtstream.synth import FleetConfig, write_fleet
 from cvtstream.verification import VerifySettings
+from cvtstream.verification.verify import Verifier
 
 REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
 DEMO_WEIGHTS = REPO / "demo-output" / "model" / "cvtnet.pth.tar"
 KITTI = REPO.parent / "shared" / "data" / "real"
 
 
-def _cpu() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return platform.processor()
+def _cost(index: Path, plain: Path, workers: int, repeats: int = 3) -> tuple[float, int]:
+    """Median seconds to verify every query session's candidates from the plain matches, log
+    to pose (reading, preparing, registering, the pool's start included), and how many."""
+    tables = [t for _, t in iter_parts(plain)]
+    times = []
+    for _ in range(repeats):
+        clock = time.perf_counter()
+        with Verifier(index, VerifySettings(), workers) as verify:
+            for t in tables:
+                verify(t)
+        times.append(time.perf_counter() - clock)
+    n = sum(int(pc.sum(pc.equal(t.column("rank"), 0)).as_py()) for t in tables)
+    return statistics.median(times), n
+
+
+def _points(index: Path) -> int:
+    parts = IndexDir(index).sessions()
+    counts = np.concatenate([read_session(p, ["num_points"]).column("num_points").to_numpy()
+                             for p in parts.values()])  # fmt: skip
+    return int(np.median(counts))
 
 
 def _specs(weights: Path | None, preset: str) -> dict[str, IndexSpec]:
@@ -94,13 +114,16 @@ def main() -> None:
     parser.add_argument("--weights", type=Path, default=DEMO_WEIGHTS if DEMO_WEIGHTS.is_file()
                         else None)  # fmt: skip
     args = parser.parse_args()
+    from benchmarks.common import machine
+
     root = Path(tempfile.mkdtemp(prefix="bench-verify-"))
     try:
         write_fleet(root / "fleet", FleetConfig(sessions=3, scans_per_session=args.scans,
                                                 sensor=args.sensor, seed=args.seed))  # fmt: skip
         logs = sorted((root / "fleet").glob("*.mcap"))
-        print(f"{_cpu()}, {os.cpu_count()} CPUs; fleet seed {args.seed}, {args.scans} "
-              f"{args.sensor} scans a session; weights {args.weights}")  # fmt: skip
+        print(machine("small_gicp", "faiss-cpu"))
+        print(f"fleet seed {args.seed}, {args.scans} {args.sensor} scans a session; weights "
+              f"{args.weights}")  # fmt: skip
         print("\n| model | pair | top-1s | verified | precision % before → after | true kept % "
               "| pose error median |\n|---|---|---|---|---|---|---|")  # fmt: skip
         sweeps = {}
@@ -115,10 +138,12 @@ def main() -> None:
                 print(_row(name, f"{p['db']} → {p['query']}", p["verification"]))
             total = report["total"]["verification"]
             print(_row(name, "all pairs", total))
-            points = read_matches(root / "verified" / name).num_rows
-            cost = (checked - plain) / max(total["candidates"], 1) * 1e3
-            print(f"|  | cost: {cost:.1f} ms a candidate ({total['candidates']} candidates, "
-                  f"{points} rows) | | | | | |")  # fmt: skip
+            whole = (checked - plain) / max(total["candidates"], 1) * 1e3
+            costs = {w: _cost(index, root / "plain" / name, w) for w in (1, 2)}
+            said = ", ".join(f"{w} worker{'s' * (w > 1)} {s / n * 1e3:.1f}"
+                             for w, (s, n) in costs.items())  # fmt: skip
+            print(f"|  | cost, ms a candidate (median of 3, {_points(index)} points a scan): "
+                  f"{said}; in the match run {whole:.1f} | | | | | |")  # fmt: skip
             sweeps[name] = _sweep(root / "verified" / name)
         print("\nInlier-ratio bound swept (rank-0 registrations; fitness bound kept):")
         for name, lines in sweeps.items():

@@ -780,7 +780,7 @@ def match(
     voxel: Annotated[float, typer.Option(help="Verify: downsampling voxel (m).")] = 0.5,
     min_inlier_ratio: Annotated[
         float, typer.Option(help="Verify: share of points within 1 m after registration.")
-    ] = 0.6,
+    ] = 0.7,
     max_fitness: Annotated[
         float, typer.Option(help="Verify: RMS distance of those points (m) at most.")
     ] = 0.6,

@@ -1,6 +1,6 @@
 # The demo job (`make demo`): simulate a small fleet, train CVTNet briefly on its first
 # session, index every session with it and with the Scan Context baseline, match every session
-# against every other and write the report. Relative paths are relative to where you run.
+# against every other, verify each top-1 by registering the two scans, and write the report. Relative paths are relative to where you run.
 #
 #   cvtstream run pipelines/demo.yaml
 synth:
@@ -40,6 +40,7 @@ match:                     # every session against every other, with each model
   db: ["*"]                # names or globs; a session is never its own database
   queries: ["*"]
   top_k: 25
+  verify: {}               # register each top-1 (small_gicp): verified loop closures, poses
 
 report:                    # demo-output/report/report.md: the models side by side
   out: demo-output/report

@@ -159,7 +159,10 @@ def test_make_demo_s_pipeline_runs_and_a_second_run_resumes(tmp_path: Path) -> N
     cvt = json.loads((tmp_path / "demo-output" / "index" / "cvtnet" / "index.json").read_text())
     assert cvt["descriptor"]["weights_sha256"]  # indexed with the trained checkpoint
     assert "report: demo-output/report/report.html" in result.stdout
-    assert (tmp_path / "demo-output" / "report" / "cvtnet" / "report.json").exists()
+    report = json.loads(
+        (tmp_path / "demo-output" / "report" / "cvtnet" / "report.json").read_text()
+    )
+    assert report["total"]["verification"]["candidates"] == 6 * 12  # every pair's top-1s
     again = _run("run", pipeline, cwd=tmp_path)
     assert again.returncode == 0 and "writing the simulated fleet" not in again.stdout
     assert "epoch 1: loss" not in again.stdout  # training is done: nothing more to train
@@ -416,3 +419,37 @@ def test_index_preset_auto_says_what_it_chose_and_a_resume_keeps_it(tmp_path: Pa
     again = _run("index", b, "--out", out, "--preset", "auto", "--precision", "fp32")
     assert again.returncode == 0, again.stderr
     assert f"preset auto: hdl64e, as the index in {out} was made" in again.stderr
+
+
+def test_match_verify_posegraph_and_foxglove_chain_on_the_command_line(
+    tmp_path: Path, context_index: Path
+) -> None:
+    import shutil
+
+    index = tmp_path / "index"
+    shutil.copytree(context_index, index, ignore=shutil.ignore_patterns("search", ".lock"))
+    out = tmp_path / "run"
+    matched = _run("match", "--index", index, "--out", out, "--db", "00-base", "--query",
+                   "02-lane", "--verify", "--workers", "1", "--json")  # fmt: skip
+    assert matched.returncode == 0, matched.stderr
+    events = [json.loads(line) for line in matched.stdout.splitlines()]
+    (part,) = [e for e in events if e["event"] == "part"]
+    assert part["verified"] + part["rejected"] + part["unverifiable"] == 30 and part["verified"]
+    graph = _run("posegraph", "--index", index, "--matches", out, "--out", out / "graph.g2o",
+                 "--optimize", "--json")  # fmt: skip
+    assert graph.returncode == 0, graph.stderr
+    (summary,) = [json.loads(line) for line in graph.stdout.splitlines()]
+    assert summary["loop_edges"] == part["verified"] and summary["vertices"] == 90
+    assert summary["merged"][:1] == ["00-base"] and "02-lane" in summary["merged"]
+    lines = (out / "graph.g2o").read_text().splitlines()
+    assert sum(x.startswith("VERTEX_SE3:QUAT") for x in lines) == 90
+    assert sum(x.startswith("EDGE_SE3:QUAT") for x in lines) == 87 + part["verified"]
+    tum = (out / "graph-tum" / "02-lane.tum").read_text().splitlines()
+    assert len(tum) == 30 and len(tum[0].split()) == 8
+    view = _run("foxglove", "--index", index, "--matches", out, "--out", out / "view.mcap",
+                "--json")  # fmt: skip
+    assert view.returncode == 0, view.stderr
+    (shown,) = [json.loads(line) for line in view.stdout.splitlines()]
+    assert shown["lines"] == 30 and (out / "view.mcap").stat().st_size > 0
+    text = _run("posegraph", "--index", index, "--matches", out, "--out", out / "plain.g2o")
+    assert text.returncode == 0 and "loop edges" in text.stdout

@@ -386,7 +386,8 @@ def _pose_from(topic: str, what: str, position: Any, orientation: Any) -> Matrix
     return m
 
 
-def _is_static_topic(topic: str) -> bool:
+def is_static_topic(topic: str) -> bool:
+    """A tf topic whose transforms hold for all time (the ROS convention)."""
     return topic == "tf_static" or topic.endswith("/tf_static")
 
 
@@ -401,7 +402,7 @@ def samples_from_message(schema_name: str, topic: str, msg: Any) -> list[Sample]
     """
     try:
         if schema_name in _TF_SCHEMAS:
-            static = _is_static_topic(topic)
+            static = is_static_topic(topic)
             out: list[Sample] = []
             for tf in _field(msg, "transforms"):
                 header = _field(tf, "header")

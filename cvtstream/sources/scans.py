@@ -25,6 +25,7 @@ from cvtstream.sources.poses import (
     LookupStatus,
     PoseTracker,
     Sample,
+    is_static_topic,
     samples_from_message,
 )
 
@@ -172,6 +173,8 @@ class _LogScans:
         start = self._read_from(mcap, margin)
         end = None if self.end_ns is None else self.end_ns + margin
         try:
+            if self.tracker is not None and start is not None:
+                self._static_before(mcap, start, decoder)
             for msg in mcap.messages(start_ns=start, end_ns=end):
                 self.report.messages += 1
                 schema = msg.schema.name if msg.schema is not None else ""
@@ -228,6 +231,15 @@ class _LogScans:
         return (f"{pf.path} has {len(pf.by_index)} poses without times, matched to scans by "
                 f"their order, but the log holds other numbers of scans ({held}), so which "
                 f"pose is whose cannot be told; {fix}")  # fmt: skip
+
+    def _static_before(self, mcap: McapLog, start: int, decoder: MessageDecoder) -> None:
+        """A window read from mid-log still needs the static transforms (base_link to the
+        sensor) that recorders write once, at the start: read those first."""
+        static = [t for t in (c.topic for c in mcap.topics().values()) if is_static_topic(t)]
+        for msg in mcap.messages(topics=static, end_ns=start) if static else ():
+            schema = msg.schema.name if msg.schema is not None else ""
+            if schema in POSE_SCHEMAS:
+                self._on_pose(msg, schema, decoder)
 
     def _read_from(self, mcap: McapLog, margin: int) -> int | None:
         """Where reading starts so that ``seq`` still counts from the start of the log.

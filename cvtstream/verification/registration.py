@@ -1,9 +1,11 @@
 """Registering two scans with small_gicp's GICP, and judging whether the result is a match.
 
-Why small_gicp: it is a maintained library made for this (downsampling, covariance estimation,
-k-d trees and GICP in one package, on PyPI with wheels), and GICP's plane-to-plane residual
-converges from a coarse initial yaw where kiss-icp's point-to-point ICP, tuned for consecutive
-frames of one drive, does not (``benchmarks/bench_registration.py`` measures both).
+Why small_gicp: a maintained library made for this (downsampling, covariances, k-d trees and
+GICP in one package, with wheels). Measured against kiss-icp's registration from the same
+yaw-only starts (``benchmarks/bench_registration.py``): GICP alone converges less often than
+kiss-icp's wide correspondence search, but with the bird's-eye offset search and a wide first
+pass below it succeeds as often or more, with half kiss-icp's rotation error and less CPU time
+per true pair; kiss-icp gives up on false pairs sooner.
 
 Conventions: the *target* is the database scan and the *source* the query scan, so the result
 ``T`` is the query sensor's pose in the database sensor's frame (``T_db_query``): a query
@@ -89,7 +91,7 @@ class VerifySettings(Settings):
         description="the two sensors' up axes at most this far apart: a vehicle revisiting a "
         "place stands on the same road (GICP can trade pitch for fit in a street canyon)",
     )
-    min_inlier_ratio: float = Field(default=0.6, ge=0, le=1)
+    min_inlier_ratio: float = Field(default=0.7, ge=0, le=1)
     max_fitness_m: float = Field(default=0.6, gt=0)
     threads: int = Field(default=1, ge=1, le=256, description="small_gicp threads per worker")
 

@@ -93,7 +93,7 @@ def test_other_verify_settings_are_refused_naming_the_change_unless_overwrite(
     match_index(small_index, _stage(out))
     part = part_path(out, "02-lane")
     before = part.read_bytes()
-    with pytest.raises(ConfigError, match=r"other settings \(verify\.min_inlier_ratio: 0\.6 "
+    with pytest.raises(ConfigError, match=r"other settings \(verify\.min_inlier_ratio: 0\.7 "
                        r"then, 0\.9 now\)") as refused:  # fmt: skip
         match_index(small_index, _stage(out, min_inlier_ratio=0.9))
     message = str(refused.value)

@@ -612,3 +612,23 @@ def test_indexed_log_without_poses_is_not_held_back(tmp_path: Path) -> None:
     assert first.pose is None and first.seq == 0
     assert len(list(reader)) == 4
     assert reader.report.logs[0].without_pose == {"log has no pose source": 5}
+
+
+def test_a_window_from_mid_log_still_gets_the_static_transforms_its_poses_need(
+    tmp_path: Path,
+) -> None:
+    # /odom gives base_link in odom; the sensor's pose needs base_link -> sensor from the
+    # /tf_static written once at the start, which a window from mid-log used to miss
+    from cvtstream.synth import FleetConfig, write_fleet
+
+    (written,) = write_fleet(tmp_path, FleetConfig(sessions=1, scans_per_session=70,
+                                                   sensor="vlp16", seed=4))  # fmt: skip
+    whole = list(read_scans(written.path, poses="topic:/odom"))
+    assert len(whole) == 70 and all(s.pose is not None for s in whole)
+    start = whole[60].log_time_ns  # 6 s in: past the pose margin and the first chunks
+    assert McapLog(written.path).chunk_spans()[0].end_ns < start - 2_000_000_000
+    window = list(read_scans(written.path, poses="topic:/odom", start_ns=start))
+    assert [s.seq for s in window] == [s.seq for s in whole[60:]]
+    for got, want in zip(window, whole[60:], strict=True):
+        assert got.pose is not None and want.pose is not None
+        np.testing.assert_allclose(got.pose, want.pose, atol=1e-9)

@@ -162,10 +162,10 @@ def _reg(
 def test_accepted_says_why_a_registration_does_not_verify() -> None:
     assert accepted(_reg(), SETTINGS) is None
     assert accepted(_reg(converged=False), SETTINGS) == "did not converge in 7 iterations"
-    assert accepted(_reg(inliers=0.42), SETTINGS) == "inlier ratio 0.42 < 0.6"
+    assert accepted(_reg(inliers=0.42), SETTINGS) == "inlier ratio 0.42 < 0.7"
     assert accepted(_reg(fitness=0.75), SETTINGS) == "fitness 0.75 m > 0.6 m"
     assert accepted(_reg(fitness=math.inf), SETTINGS) is not None
     assert accepted(_reg(offset_m=20.0), SETTINGS) == "registered 20.0 m apart > 15 m"
     assert accepted(_reg(offset_m=20.0), VerifySettings(max_offset_m=25.0)) is None
     # the thresholds themselves are inclusive
-    assert accepted(_reg(inliers=0.6, fitness=0.6), SETTINGS) is None
+    assert accepted(_reg(inliers=0.7, fitness=0.6), SETTINGS) is None

@@ -1,0 +1,383 @@
+"""A pose graph built from an index (the scans' poses) and a matches folder (verified loops).
+
+Why: the index's poses are odometry, which drifts, and every session's odometry starts at its
+own origin; verified matches say where two scans really were relative to each other. The
+graph holds both, for g2o files (:mod:`.g2o`) and for GTSAM (:mod:`.optimize`).
+
+Conventions (those of :mod:`cvtstream.sources.poses`): poses are 4x4 float64
+``world_from_sensor`` in metres, each in the world frame of its own session's pose source;
+quaternions are ``(x, y, z, w)``. An edge from vertex ``i`` to vertex ``j`` measures
+``T_ij = inv(P_i) @ P_j`` (j's pose in i's frame), as g2o's EDGE_SE3:QUAT does. Information
+matrices are 6x6 in g2o's order: translation (x, y, z, m) first, then rotation (a rotation
+vector, rad), which is how GTSAM's g2o reader takes them.
+
+Vertex ids are consecutive integers over the sessions (in the index's order, or the order
+asked for), each session's scans in ``seq`` order.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from cvtstream.errors import ConfigError, CvtstreamError, SourceError
+from cvtstream.retrieval.matches import iter_parts
+from cvtstream.retrieval.matching import select
+from cvtstream.sources.poses import quat_to_matrix
+from cvtstream.store.descriptors import read_session
+from cvtstream.store.index_dir import IndexDir
+
+__all__ = [
+    "Edges",
+    "NoiseModel",
+    "PoseGraph",
+    "Trajectory",
+    "build_graph",
+    "inverse",
+    "loop_information",
+    "odometry_information",
+    "read_trajectories",
+]
+
+F64 = npt.NDArray[np.float64]
+I64 = npt.NDArray[np.int64]
+
+POSE_COLUMNS = ["seq", "stamp_ns", "x", "y", "z", "qx", "qy", "qz", "qw"]
+MATCH_COLUMNS = [
+    "query_session",
+    "query_seq",
+    "db_session",
+    "db_seq",
+    "verified",
+    "fitness",
+    "rel_x",
+    "rel_y",
+    "rel_z",
+    "rel_qx",
+    "rel_qy",
+    "rel_qz",
+    "rel_qw",
+]
+
+
+@dataclass(frozen=True)
+class NoiseModel:
+    """How sure each edge is (standard deviations, per axis).
+
+    Odometry: a fixed ``odometry_sigma_m`` per axis and ``odometry_sigma_deg`` per axis for
+    every step between consecutive scans (defaults: 5 cm and 0.2 degrees a step, loose enough
+    for 1 % wheel-odometry scale error at 10 Hz and a few metres a second).
+
+    Loops: the registration's fitness (RMS inlier distance, m) sets the translation sigma,
+    ``sigma_t = max(fitness, loop_floor_m)``; the rotation sigma is the angle that moves a
+    point ``loop_lever_m`` away by that much, ``sigma_r = sigma_t / loop_lever_m`` rad. A
+    verified row without a fitness gets ``loop_missing_m``.
+    """
+
+    odometry_sigma_m: float = 0.05
+    odometry_sigma_deg: float = 0.2
+    loop_floor_m: float = 0.05
+    loop_lever_m: float = 10.0
+    loop_missing_m: float = 0.5
+
+    def __post_init__(self) -> None:
+        for name in (
+            "odometry_sigma_m",
+            "odometry_sigma_deg",
+            "loop_floor_m",
+            "loop_lever_m",
+            "loop_missing_m",
+        ):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ConfigError(f"noise model: {name} must be positive, got {value}")
+
+
+def odometry_information(noise: NoiseModel) -> F64:
+    """The 6x6 information (g2o order) of every odometry edge."""
+    sigmas = [noise.odometry_sigma_m] * 3 + [math.radians(noise.odometry_sigma_deg)] * 3
+    return np.diag(1.0 / np.square(sigmas))
+
+
+def loop_information(fitness: npt.ArrayLike, noise: NoiseModel) -> F64:
+    """[E, 6, 6] information (g2o order) of loop edges from their fitness (m; NaN: none)."""
+    f = np.asarray(fitness, dtype=np.float64).reshape(-1)
+    sigma_t = np.where(np.isfinite(f), np.maximum(f, noise.loop_floor_m), noise.loop_missing_m)
+    sigma_r = sigma_t / noise.loop_lever_m
+    sigmas = np.concatenate(
+        [np.repeat(sigma_t[:, None], 3, 1), np.repeat(sigma_r[:, None], 3, 1)], axis=1
+    )
+    out = np.zeros((len(f), 6, 6))
+    out[:, range(6), range(6)] = 1.0 / np.square(sigmas)
+    return out
+
+
+def inverse(poses: F64) -> F64:
+    """Inverse of rigid transforms ([..., 4, 4]) without a general matrix inverse."""
+    r = np.swapaxes(poses[..., :3, :3], -1, -2)
+    out = np.zeros_like(poses)
+    out[..., :3, :3] = r
+    out[..., :3, 3] = -np.einsum("...ij,...j->...i", r, poses[..., :3, 3])
+    out[..., 3, 3] = 1.0
+    return out
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """One session's posed scans in ``seq`` order: ``poses`` [N, 4, 4] world_from_sensor."""
+
+    session: str
+    seq: I64
+    stamp_ns: I64
+    poses: F64
+
+    def __len__(self) -> int:
+        return int(self.seq.shape[0])
+
+    @property
+    def positions(self) -> F64:
+        """[N, 3] sensor positions, m."""
+        return self.poses[:, :3, 3]
+
+    def with_poses(self, poses: F64) -> Trajectory:
+        return Trajectory(self.session, self.seq, self.stamp_ns, poses)
+
+
+_EDGE_FIELDS = ("source", "target", "measurement", "information", "fitness")
+
+
+@dataclass(frozen=True)
+class Edges:
+    """Edges as arrays: ``measurement`` [E, 4, 4] is T_source_target, ``information``
+    [E, 6, 6] in g2o order, ``fitness`` [E] the registration's (NaN for odometry)."""
+
+    source: I64
+    target: I64
+    measurement: F64
+    information: F64
+    fitness: F64
+
+    def __len__(self) -> int:
+        return int(self.source.shape[0])
+
+    def subset(self, which: npt.ArrayLike) -> Edges:
+        """The edges ``which`` (a boolean mask or indices) selects."""
+        keep = np.asarray(which)
+        return Edges(*(getattr(self, name)[keep] for name in _EDGE_FIELDS))
+
+    @staticmethod
+    def empty() -> Edges:
+        return Edges(
+            np.zeros(0, np.int64),
+            np.zeros(0, np.int64),
+            np.zeros((0, 4, 4)),
+            np.zeros((0, 6, 6)),
+            np.zeros(0),
+        )
+
+    @staticmethod
+    def concat(parts: Sequence[Edges]) -> Edges:
+        if not parts:
+            return Edges.empty()
+        return Edges(*(np.concatenate([getattr(p, n) for p in parts]) for n in _EDGE_FIELDS))
+
+
+@dataclass
+class PoseGraph:
+    """Vertices (each session's posed scans), odometry edges and loop edges.
+
+    ``skipped`` counts what did not become part of the graph, by reason (scans without a pose,
+    verified matches naming a scan or session outside the graph, or without a relative pose).
+    """
+
+    vertices: dict[str, Trajectory]
+    odometry: Edges
+    loops: Edges
+    noise: NoiseModel = field(default_factory=NoiseModel)
+    skipped: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def sessions(self) -> list[str]:
+        return list(self.vertices)
+
+    @property
+    def first_id(self) -> dict[str, int]:
+        """Each session's first vertex id."""
+        out, at = {}, 0
+        for name, trajectory in self.vertices.items():
+            out[name] = at
+            at += len(trajectory)
+        return out
+
+    @property
+    def num_vertices(self) -> int:
+        return sum(len(t) for t in self.vertices.values())
+
+    def owner(self) -> I64:
+        """[V] the index (in :attr:`sessions`) of each vertex's session."""
+        counts = [len(t) for t in self.vertices.values()]
+        return np.repeat(np.arange(len(counts), dtype=np.int64), counts)
+
+    def pose_array(self) -> F64:
+        """[V, 4, 4] every vertex's pose from the index, each in its own session's frame."""
+        if not self.vertices:
+            return np.zeros((0, 4, 4))
+        return np.concatenate([t.poses for t in self.vertices.values()])
+
+    def vertex_ids(self, session: str, seq: npt.ArrayLike) -> I64:
+        """The vertex id of each of ``session``'s ``seq`` (-1 where the graph has none)."""
+        wanted = np.asarray(seq, dtype=np.int64).reshape(-1)
+        trajectory = self.vertices.get(session)
+        if trajectory is None or not len(trajectory):
+            return np.full(wanted.shape, -1, dtype=np.int64)
+        at = np.clip(np.searchsorted(trajectory.seq, wanted), 0, len(trajectory) - 1)
+        found = trajectory.seq[at] == wanted
+        ids: I64 = np.where(found, at + self.first_id[session], -1).astype(np.int64)
+        return ids
+
+
+def _pose_matrices(table: pa.Table, prefix: str = "") -> tuple[F64, npt.NDArray[np.bool_]]:
+    """[N, 4, 4] poses from the x..qw columns (named ``prefix + x``...), and which rows had one
+    (all seven values finite and a usable quaternion)."""
+    names = ["x", "y", "z", "qx", "qy", "qz", "qw"]
+    values = np.stack(
+        [table.column(prefix + n).to_numpy(zero_copy_only=False).astype(np.float64) for n in names],
+        axis=1,
+    ).reshape(-1, 7)
+    ok = np.isfinite(values).all(axis=1)
+    poses = np.tile(np.eye(4), (len(values), 1, 1))
+    for i in np.flatnonzero(ok):
+        try:
+            poses[i] = quat_to_matrix(values[i, 3:], values[i, :3])
+        except CvtstreamError:  # a zero quaternion stands for no rotation: no pose
+            ok[i] = False
+    return poses, ok
+
+
+def read_trajectories(
+    index_dir: str | Path,
+    sessions: Sequence[str] | None = None,
+    *,
+    skipped: dict[str, int] | None = None,
+) -> dict[str, Trajectory]:
+    """Each session's posed scans from an index, in seq order (the descriptors are never read);
+    ``sessions`` takes names or globs, kept in the index's order.
+
+    Scans without a pose are left out (and counted in ``skipped`` when given); a session with
+    no posed scan at all is a :class:`ConfigError`: it was indexed without a pose source.
+    """
+    root = Path(index_dir)
+    parts = IndexDir(root).sessions()
+    out: dict[str, Trajectory] = {}
+    chosen = list(parts) if sessions is None else select(list(parts), sessions, str(root))
+    for name in chosen:
+        table = read_session(parts[name], columns=POSE_COLUMNS)
+        poses, ok = _pose_matrices(table)
+        if not ok.any():
+            raise ConfigError(
+                f"session {name} of {root} has no scan poses: index it with a "
+                "pose source (--poses) to build a pose graph"
+            )
+        seq = table.column("seq").to_numpy().astype(np.int64)[ok]
+        stamp = table.column("stamp_ns").to_numpy().astype(np.int64)[ok]
+        order = np.argsort(seq, kind="stable")
+        if len(order) > 1 and (np.diff(seq[order]) == 0).any():
+            raise SourceError(
+                root,
+                f"session {name} holds one seq twice; a pose graph needs "
+                "each scan once (one topic per session)",
+            )
+        if skipped is not None and not ok.all():
+            skipped["scan without a pose"] = skipped.get("scan without a pose", 0) + int(
+                (~ok).sum()
+            )
+        out[name] = Trajectory(name, seq[order], stamp[order], poses[ok][order])
+    return out
+
+
+def _odometry(vertices: Mapping[str, Trajectory], noise: NoiseModel) -> Edges:
+    """inv(P_i) @ P_{i+1} between consecutive scans of each session."""
+    info = odometry_information(noise)
+    parts, at = [], 0
+    for trajectory in vertices.values():
+        n = len(trajectory)
+        if n > 1:
+            p = trajectory.poses
+            ids = np.arange(at, at + n - 1, dtype=np.int64)
+            parts.append(
+                Edges(
+                    ids,
+                    ids + 1,
+                    inverse(p[:-1]) @ p[1:],
+                    np.repeat(info[None], n - 1, 0),
+                    np.full(n - 1, np.nan),
+                )
+            )
+        at += n
+    return Edges.concat(parts)
+
+
+def _count(skipped: dict[str, int], reason: str, n: int) -> None:
+    if n:
+        skipped[reason] = skipped.get(reason, 0) + n
+
+
+def _loops(graph: PoseGraph, matches_dir: str | Path, noise: NoiseModel) -> Edges:
+    """Verified matches as edges from the database scan to the query scan (T_db_query)."""
+    only = set(graph.sessions)
+    parts = []
+    for _, table in iter_parts(matches_dir, only=only, columns=MATCH_COLUMNS):
+        table = table.filter(pc.fill_null(table.column("verified"), False))
+        if not table.num_rows:
+            continue
+        relative, has = _pose_matrices(table, "rel_")
+        _count(graph.skipped, "verified match without a relative pose", int((~has).sum()))
+        queries, dbs = table.column("query_session"), table.column("db_session")
+        q_seq = table.column("query_seq").to_numpy().astype(np.int64)
+        d_seq = table.column("db_seq").to_numpy().astype(np.int64)
+        source = np.full(table.num_rows, -1, dtype=np.int64)
+        target = np.full(table.num_rows, -1, dtype=np.int64)
+        for name in set(pc.unique(queries).to_pylist()) | set(pc.unique(dbs).to_pylist()):
+            is_query = pc.equal(queries, name).to_numpy(zero_copy_only=False)
+            is_db = pc.equal(dbs, name).to_numpy(zero_copy_only=False)
+            target[is_query] = graph.vertex_ids(name, q_seq[is_query])
+            source[is_db] = graph.vertex_ids(name, d_seq[is_db])
+        known = (source >= 0) & (target >= 0)
+        _count(graph.skipped, "verified match outside the graph", int((has & ~known).sum()))
+        same = known & (source == target)
+        _count(graph.skipped, "verified match of a scan with itself", int((has & same).sum()))
+        keep = has & known & ~same
+        fitness = pc.fill_null(table.column("fitness").cast(pa.float64()), math.nan)
+        f = fitness.to_numpy(zero_copy_only=False)[keep]
+        parts.append(
+            Edges(source[keep], target[keep], relative[keep], loop_information(f, noise), f)
+        )
+    return Edges.concat(parts)
+
+
+def build_graph(
+    index_dir: str | Path,
+    matches_dir: str | Path,
+    *,
+    sessions: Sequence[str] | None = None,
+    noise: NoiseModel | None = None,
+) -> PoseGraph:
+    """The pose graph of ``sessions`` (all the index's by default): a vertex per posed scan,
+    odometry edges between consecutive scans, a loop edge per verified match.
+
+    Matches of other sessions are ignored (counted in ``skipped``); ``matches_dir`` is the
+    folder ``cvtstream match --out`` wrote (holding ``matches/``).
+    """
+    noise = noise or NoiseModel()
+    skipped: dict[str, int] = {}
+    vertices = read_trajectories(index_dir, sessions, skipped=skipped)
+    graph = PoseGraph(vertices, _odometry(vertices, noise), Edges.empty(), noise, skipped)
+    graph.loops = _loops(graph, matches_dir, noise)
+    return graph

@@ -1,0 +1,392 @@
+"""Pose-graph optimisation with GTSAM: loop closures pull drifting odometry straight, and
+sessions recorded on other days into one frame, the anchor session's.
+
+Why the merge first: each session's odometry starts at its own origin, so the initial values
+of two drives of the same street can be kilometres and half a turn apart, far outside where
+Levenberg-Marquardt converges. Walking outward from the anchor over the sessions that
+verified loops connect, each newly reached session is moved rigidly into the anchor's frame
+by the consensus of its loop edges (a false verified edge disagrees with the others and is
+outvoted). Sessions that no loop reaches keep their own frame, are held by a weak prior on
+their first vertex and are reported as unconnected.
+
+Factors: a BetweenFactorPose3 per edge (loop edges under a robust kernel, Cauchy by default,
+so that one false verified loop cannot bend the map), a PriorFactorPose3 on the anchor's first
+vertex. After a solve, loops left far outside their noise are dropped and the rest solved
+again (see :class:`OptimizeSettings`). GTSAM's Pose3 tangent is rotation first, then
+translation; the graph's information matrices (g2o order, translation first) are permuted on
+the way in. Errors are GTSAM's: 0.5 * the sum of each factor's (robust) squared whitened
+residual.
+
+TUM output: ``stamp x y z qx qy qz qw`` per line, stamp in seconds (from ``stamp_ns``, exact
+to the nanosecond), positions in m, in the anchor's frame (or the session's own for an
+unconnected one).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from cvtstream.atomic import atomic_file
+from cvtstream.errors import ConfigError, InvalidArgumentError
+from cvtstream.posegraph.g2o import pose_fields
+from cvtstream.posegraph.graph import Edges, PoseGraph, Trajectory, inverse
+
+__all__ = ["OptimizeSettings", "OptimizedGraph", "merge_sessions", "optimize", "write_tum"]
+
+F64 = npt.NDArray[np.float64]
+
+#: g2o order (t, r) -> GTSAM's Pose3 tangent order (r, t).
+_TO_GTSAM = np.array([3, 4, 5, 0, 1, 2])
+_CANDIDATES = 256
+
+
+@dataclass(frozen=True)
+class OptimizeSettings:
+    """How the graph is solved.
+
+    ``kernel`` and ``kernel_width`` (in whitened units: sigmas) shape the loop edges' robust
+    loss; ``merge_inlier_m`` is how far (m) a loop edge's implied position may be from the
+    consensus placement of its session and still vote for it; ``anchor_sigma`` and
+    ``free_sigma`` (m and rad alike) are the priors on the anchor's first vertex and on the
+    first vertex of each unconnected group of sessions.
+
+    ``reject_chi2``: after a solve, loop edges whose squared Mahalanobis distance (without
+    the kernel) exceeds it are dropped and the rest solved again, up to ``reject_rounds``
+    times. The kernel alone keeps a few false loops from bending the map, but a run of false
+    loops along an aliased street (facades alike tens of metres further on, each registering
+    well) still pulls a little each; at the first solution they stand out by tens of sigmas
+    (``benchmarks/bench_posegraph.py``: all 177 false loops of three fleets dropped, no true
+    one). The default is the chi-square 99.9 % point of 6 degrees of freedom; None keeps
+    every loop.
+    """
+
+    kernel: Literal["cauchy", "huber", "none"] = "cauchy"
+    kernel_width: float = 1.0
+    max_iterations: int = 100
+    relative_error_tol: float = 1e-6
+    merge_inlier_m: float = 5.0
+    anchor_sigma: float = 1e-4
+    free_sigma: float = 1e3
+    reject_chi2: float | None = 22.458
+    reject_rounds: int = 3
+
+    def __post_init__(self) -> None:
+        for name in (
+            "kernel_width",
+            "relative_error_tol",
+            "merge_inlier_m",
+            "anchor_sigma",
+            "free_sigma",
+        ):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ConfigError(f"optimize: {name} must be positive, got {value}")
+        if self.reject_chi2 is not None and not self.reject_chi2 > 0:
+            raise ConfigError(f"optimize: reject_chi2 must be positive, got {self.reject_chi2}")
+        if self.reject_rounds < 0:
+            raise ConfigError(
+                f"optimize: reject_rounds must be at least 0, got {self.reject_rounds}"
+            )
+        if self.max_iterations < 1:
+            raise ConfigError(
+                f"optimize: max_iterations must be at least 1, got {self.max_iterations}"
+            )
+
+
+@dataclass
+class OptimizedGraph:
+    """What :func:`optimize` found.
+
+    ``poses`` and ``initial`` (session -> [N, 4, 4] world_from_sensor) are the optimised and
+    the merged initial values; ``merged`` lists the sessions in the anchor's frame (the anchor
+    first), ``unconnected`` those no verified loop links to it (each still in its own frame,
+    or its group's). ``rejected`` holds the indices (into ``graph.loops``) of the loop edges
+    dropped as outliers (see :class:`OptimizeSettings`). Errors are GTSAM's (see the module
+    docstring): ``initial_error`` of the whole graph at the merged initial values,
+    ``final_error`` of the graph without the rejected loops at the solution; ``iterations``
+    counts every solve's; ``seconds`` is the whole of :func:`optimize`.
+    """
+
+    graph: PoseGraph
+    anchor: str
+    poses: dict[str, F64]
+    initial: dict[str, F64]
+    merged: list[str]
+    unconnected: list[str]
+    iterations: int
+    initial_error: float
+    final_error: float
+    seconds: float
+    settings: OptimizeSettings = field(default_factory=OptimizeSettings)
+    rejected: npt.NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
+
+    def trajectories(self, *, initial: bool = False) -> dict[str, Trajectory]:
+        """The optimised (or merged initial) poses as trajectories, for ATE and plots."""
+        source = self.initial if initial else self.poses
+        return {s: t.with_poses(source[s]) for s, t in self.graph.vertices.items()}
+
+
+def _chordal_mean(rotations: F64) -> F64:
+    """The rotation closest (Frobenius) to the mean of ``rotations`` [K, 3, 3]."""
+    u, _, vt = np.linalg.svd(rotations.sum(axis=0))
+    d = np.diag([1.0, 1.0, float(np.sign(np.linalg.det(u @ vt)) or 1.0)])
+    out: F64 = u @ d @ vt
+    return out
+
+
+def _placement(implied: F64, own: F64, fitness: F64, inlier_m: float) -> F64:
+    """world_from_own for a session: its loop edges say where some of its vertices are in the
+    world (``implied`` [E, 4, 4]) and where they are in its own frame (``own``). The
+    candidate (one edge's transform) most other edges agree with, refined over those."""
+    per_edge = implied @ inverse(own)
+    order = np.argsort(np.where(np.isfinite(fitness), fitness, np.inf), kind="stable")
+    candidates = per_edge[order[:_CANDIDATES]]
+    p, w = own[:, :3, 3], implied[:, :3, 3]
+    moved = np.einsum("cij,ej->cei", candidates[:, :3, :3], p) + candidates[:, None, :3, 3]
+    residual = np.linalg.norm(moved - w[None], axis=2)  # [C, E]
+    votes = (residual < inlier_m).sum(axis=1)
+    best = int(np.lexsort((np.median(residual, axis=1), -votes))[0])
+    inliers = residual[best] < inlier_m
+    if not inliers.any():
+        out: F64 = candidates[best]
+        return out
+    r = _chordal_mean(per_edge[inliers][:, :3, :3])
+    placed = np.eye(4)
+    placed[:3, :3] = r
+    placed[:3, 3] = (w[inliers] - p[inliers] @ r.T).mean(axis=0)
+    return placed
+
+
+def merge_sessions(
+    graph: PoseGraph, anchor: str, inlier_m: float = 5.0
+) -> tuple[dict[str, F64], list[str], list[str], list[str]]:
+    """Move sessions rigidly into the anchor's frame over their loop edges (breadth first).
+
+    Returns (world_from_own per session, merged sessions in the order reached, unconnected
+    sessions, the first session of each group not reached from the anchor).
+    """
+    names = graph.sessions
+    owner = graph.owner()
+    own = graph.pose_array()
+    loops: Edges = graph.loops
+    s_src, s_tgt = owner[loops.source], owner[loops.target]
+    cross = s_src != s_tgt
+    neighbours: dict[int, set[int]] = {i: set() for i in range(len(names))}
+    for a, b in zip(s_src[cross].tolist(), s_tgt[cross].tolist(), strict=True):
+        neighbours[a].add(b)
+        neighbours[b].add(a)
+    placement: dict[int, F64] = {}
+    roots: list[int] = []
+    reached: list[int] = []
+    for root in [names.index(anchor), *range(len(names))]:
+        if root in placement:
+            continue
+        placement[root] = np.eye(4)
+        roots.append(root)
+        reached.append(root)
+        queue = deque([root])
+        while queue:
+            here = queue.popleft()
+            for there in sorted(neighbours[here]):
+                if there in placement:
+                    continue
+                placement[there] = _place(graph, own, owner, placement, there, inlier_m)
+                reached.append(there)
+                queue.append(there)
+    anchor_group = _group(reached, roots, 0)
+    merged = [names[i] for i in anchor_group]
+    unconnected = [names[i] for i in reached if i not in set(anchor_group)]
+    return (
+        {names[i]: placement[i] for i in range(len(names))},
+        merged,
+        unconnected,
+        [names[r] for r in roots[1:]],
+    )
+
+
+def _group(reached: list[int], roots: list[int], k: int) -> list[int]:
+    """The sessions of the ``k``-th group (reached lists groups one after the other)."""
+    start = reached.index(roots[k])
+    end = reached.index(roots[k + 1]) if k + 1 < len(roots) else len(reached)
+    return reached[start:end]
+
+
+def _place(
+    graph: PoseGraph,
+    own: F64,
+    owner: npt.NDArray[np.int64],
+    placement: dict[int, F64],
+    session: int,
+    inlier_m: float,
+) -> F64:
+    """world_from_own of ``session`` from its loop edges to sessions placed already."""
+    loops = graph.loops
+    placed = np.array(sorted(placement))
+    s_src, s_tgt = owner[loops.source], owner[loops.target]
+    forward = (s_tgt == session) & np.isin(s_src, placed)  # placed db -> this query
+    backward = (s_src == session) & np.isin(s_tgt, placed)
+    src_f, tgt_b = loops.source[forward], loops.target[backward]
+
+    def world(ids: npt.NDArray[np.int64]) -> F64:
+        """Placed vertices' poses in the anchor's (or the group root's) frame."""
+        frames = np.array([placement[int(s)] for s in owner[ids]]).reshape(-1, 4, 4)
+        out: F64 = frames @ own[ids]
+        return out
+
+    implied_f = world(src_f) @ loops.measurement[forward]
+    implied_b = world(tgt_b) @ inverse(loops.measurement[backward])
+    implied = np.concatenate([implied_f, implied_b])
+    mine = np.concatenate([own[loops.target[forward]], own[loops.source[backward]]])
+    fitness = np.concatenate([loops.fitness[forward], loops.fitness[backward]])
+    return _placement(implied, mine, fitness, inlier_m)
+
+
+def _gtsam() -> Any:
+    try:
+        import gtsam
+    except ImportError as exc:
+        raise ConfigError(
+            "pose-graph optimisation needs GTSAM, which is not installed: "
+            "pip install 'cvtstream[optimize]'"
+        ) from exc
+    return gtsam
+
+
+def _information(info: F64) -> F64:
+    out: F64 = info[np.ix_(_TO_GTSAM, _TO_GTSAM)]
+    return out
+
+
+def _robust(gtsam: Any, base: Any, settings: OptimizeSettings) -> Any:
+    estimators = gtsam.noiseModel.mEstimator
+    if settings.kernel == "none":
+        return base
+    kernel = (estimators.Cauchy if settings.kernel == "cauchy" else estimators.Huber).Create(
+        settings.kernel_width
+    )
+    return gtsam.noiseModel.Robust.Create(kernel, base)
+
+
+def optimize(
+    graph: PoseGraph,
+    *,
+    anchor: str | None = None,
+    settings: OptimizeSettings | None = None,
+) -> OptimizedGraph:
+    """Merge the sessions into ``anchor``'s frame (the first session by default) and solve the
+    graph with Levenberg-Marquardt. Needs GTSAM (``pip install 'cvtstream[optimize]'``)."""
+    settings = settings or OptimizeSettings()
+    if not graph.vertices:
+        raise InvalidArgumentError("the pose graph has no vertices")
+    anchor = anchor if anchor is not None else graph.sessions[0]
+    if anchor not in graph.vertices:
+        raise ConfigError(
+            f"anchor session {anchor} is not in the pose graph (sessions: "
+            f"{', '.join(graph.sessions)})"
+        )
+    gtsam = _gtsam()
+    clock = time.perf_counter()
+    placement, merged, unconnected, free_roots = merge_sessions(
+        graph, anchor, settings.merge_inlier_m
+    )
+    first = graph.first_id
+    initial = {s: placement[s] @ t.poses for s, t in graph.vertices.items()}
+    values = gtsam.Values()
+    for s in graph.sessions:
+        for k, pose in enumerate(initial[s]):
+            values.insert(first[s] + k, gtsam.Pose3(pose))
+    fixed = gtsam.NonlinearFactorGraph()  # priors and odometry: never rejected
+    tight = gtsam.noiseModel.Isotropic.Sigma(6, settings.anchor_sigma)
+    loose = gtsam.noiseModel.Isotropic.Sigma(6, settings.free_sigma)
+    fixed.add(gtsam.PriorFactorPose3(first[anchor], gtsam.Pose3(initial[anchor][0]), tight))
+    for s in free_roots:
+        fixed.add(gtsam.PriorFactorPose3(first[s], gtsam.Pose3(initial[s][0]), loose))
+    for factor in _between(gtsam, graph.odometry):
+        fixed.add(factor)
+    loops = _between(gtsam, graph.loops)
+    robust = [f.cloneWithNewNoiseModel(_robust(gtsam, f.noiseModel(), settings)) for f in loops]
+    active = np.arange(len(loops))
+    rejected: list[int] = []
+    iterations, start = 0, values
+    initial_error = math.nan
+    for _ in range(settings.reject_rounds + 1):
+        factors = gtsam.NonlinearFactorGraph(fixed)
+        for k in active.tolist():
+            factors.add(robust[k])
+        if math.isnan(initial_error):
+            initial_error = float(factors.error(values))
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(settings.max_iterations)
+        params.setRelativeErrorTol(settings.relative_error_tol)
+        optimizer = gtsam.LevenbergMarquardtOptimizer(factors, start, params)
+        result = optimizer.optimize()
+        iterations += int(optimizer.iterations())
+        if settings.reject_chi2 is None:
+            break
+        # Squared Mahalanobis distance of each loop at the solution (without the kernel).
+        d2 = np.array([2.0 * loops[k].error(result) for k in active.tolist()])
+        out = d2 > settings.reject_chi2
+        if not out.any():
+            break
+        rejected += active[out].tolist()
+        active, start = active[~out], result
+    poses = {
+        s: np.array([result.atPose3(first[s] + k).matrix() for k in range(len(t))]).reshape(
+            -1, 4, 4
+        )
+        for s, t in graph.vertices.items()
+    }
+    return OptimizedGraph(
+        graph=graph,
+        anchor=anchor,
+        poses=poses,
+        initial=initial,
+        merged=merged,
+        unconnected=unconnected,
+        iterations=iterations,
+        initial_error=initial_error,
+        final_error=float(factors.error(result)),
+        seconds=time.perf_counter() - clock,
+        settings=settings,
+        rejected=np.array(sorted(rejected), dtype=np.int64),
+    )
+
+
+def _between(gtsam: Any, edges: Edges) -> list[Any]:
+    """A BetweenFactorPose3 per edge, Gaussian, information permuted to GTSAM's order."""
+    out = []
+    for k in range(len(edges)):
+        noise = gtsam.noiseModel.Gaussian.Information(_information(edges.information[k]))
+        z = gtsam.Pose3(edges.measurement[k])
+        out.append(gtsam.BetweenFactorPose3(int(edges.source[k]), int(edges.target[k]), z, noise))
+    return out
+
+
+def _stamp(ns: int) -> str:
+    sec, nsec = divmod(int(ns), 1_000_000_000)
+    return f"{sec}.{nsec:09d}"
+
+
+def write_tum(optimized: OptimizedGraph, folder: str | Path) -> list[Path]:
+    """One ``SESSION.tum`` per session in ``folder``, each whole or not at all."""
+    root = Path(folder)
+    paths = []
+    for session, trajectory in optimized.graph.vertices.items():
+        path = root / f"{session}.tum"
+        poses = optimized.poses[session]
+        with atomic_file(path) as f:
+            text = "".join(
+                f"{_stamp(ns)} {pose_fields(pose)}\n"
+                for ns, pose in zip(trajectory.stamp_ns.tolist(), poses, strict=True)
+            )
+            f.write(text.encode("ascii"))
+        paths.append(path)
+    return paths
