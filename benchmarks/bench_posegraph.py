@@ -71,9 +71,6 @@ from cvtstream.verification import VerifySettings  # noqa: E402
 
 ODOMETRY = "topic:/odom"
 TRUTH = "topic:/ground_truth/pose"
-#: Each log one unit of work: a unit that starts mid-log does not see the log's /tf_static
-#: (base_link -> sensor), which the /odom poses need (found here: 21 of 300 scans a session).
-ONE_UNIT = 1 << 40
 SWEEP_M = (0.02, 0.05, 0.1, 0.2, 0.3, 0.5)
 FALSE_M = 2.0  # a loop edge this far from the truth's relative pose is a false one
 
@@ -166,15 +163,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         seconds["simulate (reused)"] = seconds.pop("simulate")
     for name, poses in (("odometry", ODOMETRY), ("truth", TRUTH)):
         spec = IndexSpec(descriptor="scancontext", poses=poses)
-        result = _timed(
-            f"index ({name})",
-            seconds,
-            index_logs,
-            [out / "fleet"],
-            out / name,
-            spec,
-            split_bytes=ONE_UNIT,
-        )
+        result = _timed(f"index ({name})", seconds, index_logs, [out / "fleet"], out / name, spec)
         if result.exit_code != 0:
             raise SystemExit(f"indexing with {poses} failed (exit code {result.exit_code})")
     stage = MatchStage(

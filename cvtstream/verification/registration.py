@@ -33,6 +33,7 @@ __all__ = [
     "offset_guess",
     "prepare",
     "register",
+    "start",
     "yaw_transform",
 ]
 
@@ -78,8 +79,9 @@ class VerifySettings(Settings):
     )
     flip: bool = Field(
         default=True,
-        description="when the start is rejected, try it turned by 180 deg: a yaw from a polar "
-        "grid can mistake a street driven one way for the other",
+        description="also weigh the start turned by 180 deg, and register whichever the "
+        "bird's-eye images agree with more: a yaw from a polar grid can mistake a street "
+        "driven one way for the other",
     )
     max_offset_m: float = Field(
         default=15.0, gt=0, description="a registration farther apart is not a revisit"
@@ -161,14 +163,16 @@ def _structure(xyz: Matrix) -> npt.NDArray[np.float64]:
     return image
 
 
-def offset_guess(target: Cloud, source: Cloud, rotation: Matrix, search_m: float) -> Matrix:
+def offset_guess(
+    target: Cloud, source: Cloud, rotation: Matrix, search_m: float
+) -> tuple[Matrix, float]:
     """``rotation`` with the translation that best lays the source's standing structure over
-    the target's, by cross-correlating bird's-eye images (one FFT pair): registration then
-    starts within a metre or so wherever the revisit passed, not only where it drove over
-    the same spot."""
+    the target's, by cross-correlating bird's-eye images (one FFT pair), and how well they
+    agree there: registration then starts within a metre or so wherever the revisit passed,
+    not only where it drove over the same spot."""
     guess = np.array(rotation, dtype=np.float64)
     if search_m <= 0 or source.size == 0 or target.size == 0:
-        return guess
+        return guess, 0.0
     turned = source.xyz @ guess[:3, :3].T
     corr = np.fft.irfft2(target.plan() * np.conj(np.fft.rfft2(_structure(turned))), s=(_PAD, _PAD))
     reach = int(search_m / _CELL_M)
@@ -178,7 +182,17 @@ def offset_guess(target: Cloud, source: Cloud, rotation: Matrix, search_m: float
     i, j = np.unravel_index(int(np.argmax(window)), window.shape)
     guess[0, 3] = shifts[near][i] * _CELL_M
     guess[1, 3] = shifts[near][j] * _CELL_M
-    return guess
+    return guess, float(window[i, j])
+
+
+def start(target: Cloud, source: Cloud, init: Matrix, settings: VerifySettings) -> Matrix:
+    """Where GICP starts: ``init``'s rotation (or, with ``flip``, it turned by 180 degrees,
+    whichever the bird's-eye images agree with more) and the offset found for it."""
+    best = offset_guess(target, source, init, settings.search_m)
+    if settings.flip and settings.search_m > 0:
+        turned = offset_guess(target, source, init @ yaw_transform(180.0), settings.search_m)
+        best = max(best, turned, key=lambda g: g[1])
+    return best[0]
 
 
 def _gicp() -> Any:
@@ -207,13 +221,14 @@ def yaw_transform(yaw_deg: float) -> Matrix:
 
 
 def register(target: Cloud, source: Cloud, init: Matrix, settings: VerifySettings) -> Registration:
-    """GICP from ``init`` (its rotation kept, its translation searched for when ``search_m``
-    is set): a wide pass with the query's coarse copy, then a fine one. Fitness and inlier
+    """GICP from ``init`` (its rotation, or that turned by 180 degrees, kept; its translation
+    searched for when ``search_m`` is set): a wide pass with the query's coarse copy, then a
+    fine one. Fitness and inlier
     ratio are measured on the result, not taken from the solver's cost, so that they mean the
     same for every pair."""
     if target.size < 10 or source.size < 10:
         raise ValueError(f"too few points after downsampling ({source.size} and {target.size})")
-    guess = offset_guess(target, source, np.asarray(init, dtype=np.float64), settings.search_m)
+    guess = start(target, source, np.asarray(init, dtype=np.float64), settings)
     passes = [(source.coarse(), settings.coarse_m, settings.coarse_iterations),
               (source.points, settings.inlier_m, settings.max_iterations)]  # fmt: skip
     if settings.coarse_m <= settings.inlier_m:

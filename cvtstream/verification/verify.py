@@ -183,10 +183,6 @@ def _register(p: Pair, query: Cloud | str, db: Cloud | str, settings: VerifySett
     try:
         reg = register(db, query, p.init, settings)
         why = accepted(reg, settings)
-        if why is not None and settings.flip:
-            turned = register(db, query, p.init @ yaw_transform(180.0), settings)
-            if accepted(turned, settings) is None:
-                reg, why = turned, None
     except (ValueError, RuntimeError) as exc:
         return Outcome(p.row, "rejected", f"registration failed: {exc}")
     return Outcome(

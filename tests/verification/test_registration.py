@@ -21,6 +21,7 @@ from cvtstream.verification.registration import (
     offset_guess,
     prepare,
     register,
+    start,
     yaw_transform,
 )
 from cvtstream.verification.verify import pose_error
@@ -68,13 +69,19 @@ def test_the_kitti08_reverse_revisit_verifies_from_its_yaw_within_2_degrees(
     np.testing.assert_allclose(rot @ rot.T, np.eye(3), atol=1e-9)
 
 
-def test_the_kitti08_reverse_revisit_does_not_verify_from_identity_so_the_yaw_is_needed(
+def test_the_kitti08_reverse_revisit_does_not_verify_from_a_wrong_yaw_so_the_yaw_is_needed(
     kitti08: RealPair,
 ) -> None:
-    reg = register(kitti08.db, kitti08.query, np.eye(4), SETTINGS)
-    why = accepted(reg, SETTINGS)
-    assert why is not None
+    straight = VerifySettings(flip=False)
+    reg = register(kitti08.db, kitti08.query, np.eye(4), straight)
+    assert accepted(reg, straight) is not None
     assert pose_error(kitti08.truth, reg.transform)[1] > 90  # it stayed the wrong way round
+    # turned a quarter off the truth, neither that start nor its half turn verifies
+    truth_yaw = np.degrees(np.arctan2(kitti08.truth[1, 0], kitti08.truth[0, 0]))
+    off = register(kitti08.db, kitti08.query, yaw_transform(truth_yaw + 90.0), SETTINGS)
+    assert accepted(off, SETTINGS) is not None
+    # nor from identity, whose half turn (31 degrees off the truth) is weighed too
+    assert accepted(register(kitti08.db, kitti08.query, np.eye(4), SETTINGS), SETTINGS)
 
 
 @pytest.fixture(scope="module")
@@ -119,13 +126,18 @@ def test_offset_guess_recovers_a_known_planar_offset_from_the_true_rotation(
     truth[:2, 3] = (3.0, -2.0)
     scan = fleet_scans[0].points
     target, source = prepare(_moved(scan, truth), SETTINGS), prepare(scan, SETTINGS)
-    guess = offset_guess(target, source, yaw_transform(30.0), SETTINGS.search_m)
+    guess, score = offset_guess(target, source, yaw_transform(30.0), SETTINGS.search_m)
+    _, turned = offset_guess(target, source, yaw_transform(210.0), SETTINGS.search_m)
+    assert score > turned  # the right way round agrees more than the wrong one
     np.testing.assert_allclose(guess[:3, :3], truth[:3, :3])  # the rotation is kept
     assert np.linalg.norm(guess[:2, 3] - truth[:2, 3]) <= 1.0
     assert guess[2, 3] == 0.0
     # no search: the rotation as given
-    np.testing.assert_array_equal(offset_guess(target, source, yaw_transform(30.0), 0.0),
+    np.testing.assert_array_equal(offset_guess(target, source, yaw_transform(30.0), 0.0)[0],
                                   yaw_transform(30.0))  # fmt: skip
+    # the start weighs the turned rotation too, and keeps the right one
+    np.testing.assert_allclose(start(target, source, yaw_transform(210.0), SETTINGS)[:3, :3],
+                               truth[:3, :3], atol=1e-9)  # fmt: skip
     # and registering from the rotation alone finds the whole pose
     reg = register(target, source, yaw_transform(30.0), SETTINGS)
     assert accepted(reg, SETTINGS) is None

@@ -180,7 +180,7 @@ def test_verify_table_turns_too_few_points_into_rejected_candidates(verified: Ru
         assert r["verify_reason"].startswith("registration failed: too few points")
 
 
-def test_the_180_degree_retry_verifies_reverse_revisits_whose_yaw_came_out_forward(
+def test_weighing_the_start_turned_verifies_reverse_revisits_whose_yaw_came_out_forward(
     verified: Run,
 ) -> None:
     table = read_matches(verified.out).sort_by(ORDER)
