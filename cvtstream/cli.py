@@ -880,7 +880,8 @@ def posegraph(
         tums = write_tum(solved, folder)
         facts.update(optimized=True, merged=solved.merged, unconnected=solved.unconnected,
                      iterations=solved.iterations, initial_error=solved.initial_error,
-                     final_error=solved.final_error, tum=[str(p) for p in tums])  # fmt: skip
+                     final_error=solved.final_error, tum=[str(p) for p in tums],
+                     outlier_loops=len(solved.rejected))  # fmt: skip
     else:
         write_g2o(graph, out)
     if as_json:
@@ -892,7 +893,8 @@ def posegraph(
         console.print(f"  skipped {n}: {reason}")
     if optimize:
         console.print(f"optimised in {facts['iterations']} iterations (error "
-                      f"{facts['initial_error']:.4g} -> {facts['final_error']:.4g}); merged into "
+                      f"{facts['initial_error']:.4g} -> {facts['final_error']:.4g}; "
+                      f"{facts['outlier_loops']} loop edges dropped as outliers); merged into "
                       f"{facts['merged'][0]}'s frame: {', '.join(facts['merged'])}; TUM files in "
                       f"{folder}")  # fmt: skip
         if facts["unconnected"]:

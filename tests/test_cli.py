@@ -441,6 +441,7 @@ def test_match_verify_posegraph_and_foxglove_chain_on_the_command_line(
     (summary,) = [json.loads(line) for line in graph.stdout.splitlines()]
     assert summary["loop_edges"] == part["verified"] and summary["vertices"] == 90
     assert summary["merged"][:1] == ["00-base"] and "02-lane" in summary["merged"]
+    assert summary["outlier_loops"] == 0
     lines = (out / "graph.g2o").read_text().splitlines()
     assert sum(x.startswith("VERTEX_SE3:QUAT") for x in lines) == 90
     assert sum(x.startswith("EDGE_SE3:QUAT") for x in lines) == 87 + part["verified"]
