@@ -30,6 +30,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 from scipy.spatial.transform import Rotation
 
+from cvtstream.errors import ConfigError
 from cvtstream.sources.readback import ScanRef, Unreadable, read_back
 from cvtstream.store.descriptors import read_session
 from cvtstream.store.index_dir import IndexDir
@@ -84,6 +85,7 @@ class ScanBook:
     small columns, read once per session as it is first needed (never the descriptors)."""
 
     def __init__(self, index_dir: str | Path) -> None:
+        self.index_dir = Path(index_dir)
         self.parts = IndexDir(index_dir).sessions()
         self._sessions: dict[str, _Session] = {}
 
@@ -107,8 +109,18 @@ class ScanBook:
     ) -> tuple[list[ScanRef], npt.NDArray[Any], npt.NDArray[Any]]:
         """The refs, poses [n, 4, 4] and motions from stamp to mid-sweep [n, 4, 4] (identity
         for ``middle``; NaN unknown) of ``seq`` in ``session``."""
+        if session not in self.parts:
+            raise ConfigError(f"{self.index_dir}: no session {session} (the matches name it; "
+                              "were they made from another index?)")  # fmt: skip
         s = self._session(session)
-        at = np.searchsorted(s.seq, np.asarray(seq, dtype=np.int64))
+        wanted = np.asarray(seq, dtype=np.int64)
+        at = np.minimum(np.searchsorted(s.seq, wanted), max(len(s.seq) - 1, 0))
+        missing = wanted[s.seq[at] != wanted] if len(s.seq) else wanted
+        if len(missing):
+            raise ConfigError(
+                f"{self.index_dir}: session {session} holds no scan #{int(missing[0])} (the "
+                "matches name it; were they made from another index?)"
+            )
         if stamp_in_sweep == "middle":
             motion = np.broadcast_to(np.eye(4), (len(at), 4, 4)).copy()
         else:

@@ -17,6 +17,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pytest
 
+from cvtstream.errors import ConfigError
 from cvtstream.indexing.worker import IndexSpec
 from cvtstream.pipeline import EngineSettings, MatchStage, index_logs, match_index
 from cvtstream.pipeline.match import MatchResult
@@ -323,3 +324,13 @@ def test_verify_on_the_ray_engine_gives_the_local_verify_status(
     b = local.select(REL).to_pandas().to_numpy(dtype=np.float64)
     np.testing.assert_allclose(a, b, atol=1e-6)
     assert part_metadata(tmp_path / "ray" / "matches" / "02-lane" / "part-0.parquet")["verify"]
+
+
+def test_matches_naming_scans_the_index_does_not_hold_are_refused_in_one_line(
+    verified: Run,
+) -> None:
+    book = ScanBook(verified.index)
+    with pytest.raises(ConfigError, match=r"no session 99-nowhere \(the matches name it"):
+        book.locate("99-nowhere", [0])
+    with pytest.raises(ConfigError, match=r"session 00-base holds no scan #100000 "):
+        book.locate("00-base", [0, 100000])
