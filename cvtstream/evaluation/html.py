@@ -200,10 +200,14 @@ def _matrix_plot(model: str, rep: dict[str, Any]) -> str | None:
         for (i, j), v in np.ndenumerate(values):
             if np.isfinite(v):
                 ax.text(j, i, f"{v:.0f}", ha="center", va="center", color="w" if v < 60 else "k")
-    ax.set(title=f"{model}: AR@1 (%), {rows} databases x {cols} queries", xlabel="query",
-           ylabel="database")  # fmt: skip
+    shape = f"{_count(rows, 'database')} x {_count(cols, 'query', 'queries')}"
+    ax.set(title=f"{model}: AR@1 (%), {shape}", xlabel="query", ylabel="database")
     fig.colorbar(image, ax=ax, fraction=0.05)
-    return _png(fig, f"{model}: heat map of AR@1 (%) over {rows} databases x {cols} queries")
+    return _png(fig, f"{model}: heat map of AR@1 (%) over {shape}")
+
+
+def _count(n: int, one: str, many: str | None = None) -> str:
+    return f"{n} {one if n == 1 else many or one + 's'}"
 
 
 MAP_SIDES = 3.0  # a map's long side against its short one at most: no sliver of a straight route

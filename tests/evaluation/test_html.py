@@ -247,7 +247,8 @@ def test_every_image_says_what_it_shows_and_for_which_model(straight_html: Path)
     assert len(set(alts)) == len(alts)  # each tells its plot apart from the others
     for model in MODELS:
         mine = [alt for alt in alts if alt.startswith(f"{model}: ")]
-        assert sum("heat map of AR@1" in alt for alt in mine) == 1
+        (heat,) = [alt for alt in mine if "heat map of AR@1" in alt]
+        assert heat.endswith("over 1 database x 10 queries")  # not "1 databases"
         pairs = [alt for alt in mine if "trajectory map" in alt or "→" in alt]
         assert {a.split(":")[1].split(",")[0].split(" of ")[-1].strip() for a in pairs} == {
             "base → lap1",
