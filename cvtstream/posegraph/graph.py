@@ -27,11 +27,10 @@ import numpy.typing as npt
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from cvtstream.errors import ConfigError, CvtstreamError, SourceError
+from cvtstream.errors import ConfigError, SourceError
 from cvtstream.retrieval.matches import iter_parts
 from cvtstream.retrieval.matching import select
-from cvtstream.sources.poses import quat_to_matrix
-from cvtstream.store.descriptors import read_session
+from cvtstream.store.descriptors import pose_matrices, read_session
 from cvtstream.store.index_dir import IndexDir
 
 __all__ = [
@@ -243,24 +242,6 @@ class PoseGraph:
         return ids
 
 
-def _pose_matrices(table: pa.Table, prefix: str = "") -> tuple[F64, npt.NDArray[np.bool_]]:
-    """[N, 4, 4] poses from the x..qw columns (named ``prefix + x``...), and which rows had one
-    (all seven values finite and a usable quaternion)."""
-    names = ["x", "y", "z", "qx", "qy", "qz", "qw"]
-    values = np.stack(
-        [table.column(prefix + n).to_numpy(zero_copy_only=False).astype(np.float64) for n in names],
-        axis=1,
-    ).reshape(-1, 7)
-    ok = np.isfinite(values).all(axis=1)
-    poses = np.tile(np.eye(4), (len(values), 1, 1))
-    for i in np.flatnonzero(ok):
-        try:
-            poses[i] = quat_to_matrix(values[i, 3:], values[i, :3])
-        except CvtstreamError:  # a zero quaternion stands for no rotation: no pose
-            ok[i] = False
-    return poses, ok
-
-
 def read_trajectories(
     index_dir: str | Path,
     sessions: Sequence[str] | None = None,
@@ -279,7 +260,7 @@ def read_trajectories(
     chosen = list(parts) if sessions is None else select(list(parts), sessions, str(root))
     for name in chosen:
         table = read_session(parts[name], columns=POSE_COLUMNS)
-        poses, ok = _pose_matrices(table)
+        poses, ok = pose_matrices(table)
         if not ok.any():
             raise ConfigError(
                 f"session {name} of {root} has no scan poses: index it with a "
@@ -337,7 +318,7 @@ def _loops(graph: PoseGraph, matches_dir: str | Path, noise: NoiseModel) -> Edge
         table = table.filter(pc.fill_null(table.column("verified"), False))
         if not table.num_rows:
             continue
-        relative, has = _pose_matrices(table, "rel_")
+        relative, has = pose_matrices(table, "rel_")
         _count(graph.skipped, "verified match without a relative pose", int((~has).sum()))
         queries, dbs = table.column("query_session"), table.column("db_session")
         q_seq = table.column("query_seq").to_numpy().astype(np.int64)

@@ -25,6 +25,7 @@ __all__ = [
     "TIME_ORDER",
     "SessionRows",
     "descriptor_matrix",
+    "pose_matrices",
     "read_session",
     "session_rows",
     "signature_array",
@@ -104,3 +105,25 @@ def signature_array(table: pa.Table, shape: tuple[int, int]) -> npt.NDArray[np.u
     """[N, rows, columns] uint8 yaw signatures."""
     flat = table.column("yaw_signature").combine_chunks().flatten().to_numpy()
     return np.ascontiguousarray(flat.reshape(len(table), *shape), dtype=np.uint8)
+
+
+def pose_matrices(
+    table: pa.Table, prefix: str = ""
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.bool_]]:
+    """[N, 4, 4] poses from the ``x y z qx qy qz qw`` columns (named ``prefix + x``...), the
+    identity where a row has none, and which rows have one: all seven values finite and a
+    quaternion that is not zero (normalised here)."""
+    from scipy.spatial.transform import Rotation
+
+    names = ["x", "y", "z", "qx", "qy", "qz", "qw"]
+    values = np.stack(
+        [table.column(prefix + n).to_numpy(zero_copy_only=False).astype(np.float64) for n in names],
+        axis=1,
+    ).reshape(-1, 7)
+    ok = np.isfinite(values).all(axis=1)
+    ok[ok] = np.linalg.norm(values[ok, 3:], axis=1) > 0
+    poses = np.tile(np.eye(4), (len(values), 1, 1))
+    if ok.any():
+        poses[ok, :3, :3] = Rotation.from_quat(values[ok, 3:]).as_matrix()
+        poses[ok, :3, 3] = values[ok, :3]
+    return poses, ok

@@ -32,7 +32,7 @@ from scipy.spatial.transform import Rotation
 
 from cvtstream.errors import ConfigError
 from cvtstream.sources.readback import ScanRef, Unreadable, read_back
-from cvtstream.store.descriptors import read_session
+from cvtstream.store.descriptors import pose_matrices, read_session
 from cvtstream.store.index_dir import IndexDir
 from cvtstream.verification.registration import (
     Cloud,
@@ -93,7 +93,7 @@ class ScanBook:
         if name not in self._sessions:
             t = read_session(self.parts[name], _BOOK_COLUMNS).sort_by("seq")
             cols = {c: t.column(c).to_pylist() for c in ("log", "topic")}
-            num = {c: t.column(c).to_numpy(zero_copy_only=False) for c in _BOOK_COLUMNS[3:]}
+            num = {c: t.column(c).to_numpy() for c in ("stamp_ns", "log_time_ns")}
             seq = t.column("seq").to_numpy().astype(np.int64)
             refs = [
                 ScanRef(log, topic, int(s), int(st), int(lt))
@@ -101,7 +101,7 @@ class ScanBook:
                                                  num["stamp_ns"], num["log_time_ns"], strict=True)
             ]  # fmt: skip
             stamps = num["stamp_ns"].astype(np.int64)
-            self._sessions[name] = _Session(seq, stamps, refs, _poses(num))
+            self._sessions[name] = _Session(seq, stamps, refs, _nan_where_none(*pose_matrices(t)))
         return self._sessions[name]
 
     def locate(
@@ -128,16 +128,10 @@ class ScanBook:
         return [s.refs[i] for i in at.tolist()], s.poses[at], motion
 
 
-def _poses(num: dict[str, Any]) -> npt.NDArray[np.float64]:
-    xyz = np.stack([num[c].astype(np.float64) for c in "xyz"], axis=1)
-    quat = np.stack([num[c].astype(np.float64) for c in ("qx", "qy", "qz", "qw")], axis=1)
-    out = np.full((len(xyz), 4, 4), np.nan)
-    ok = np.isfinite(xyz).all(axis=1) & np.isfinite(quat).all(axis=1)
-    ok &= np.linalg.norm(np.where(np.isfinite(quat), quat, 0), axis=1) > 0
-    if ok.any():
-        out[ok] = np.eye(4)
-        out[ok, :3, :3] = Rotation.from_quat(quat[ok]).as_matrix()
-        out[ok, :3, 3] = xyz[ok]
+def _nan_where_none(
+    poses: npt.NDArray[np.float64], ok: npt.NDArray[np.bool_]
+) -> npt.NDArray[np.float64]:
+    out: npt.NDArray[np.float64] = np.where(ok[:, None, None], poses, np.nan)
     return out
 
 
