@@ -25,6 +25,13 @@ says are false (more than 2 m off). Also: loop edges and how far each is from th
 relative pose, which loops the optimiser dropped, times of every step, and the optimised ATE
 for other odometry sigmas. Goal: optimised ATE at most half the odometry's.
 
+**With ``--gnss``** the fleet also records ``/gnss/fix`` (a fix 10 times a second: 0.4 m of
+white noise on a bias that wanders with a 5 s time constant, 0.5 m a side; see
+``cvtstream/synth/fleet.py``), written to ``OUT`` = ``benchmarks/out/posegraph-gnss`` by
+default. Two more rows: the graph held by GNSS priors (``GnssSettings()``: one a second, the
+fixes' published covariance, Huber kernel) without the loops, and with them. Also the ATE
+for other spacings of the priors.
+
 Run ``.venv/bin/python benchmarks/bench_posegraph.py`` (about 3 min on 2 cores, most of it
 simulating and verifying; steps already done in ``--out`` are reused). Results:
 ``OUT/posegraph_results.md`` and ``.json``.
@@ -55,11 +62,14 @@ from cvtstream.indexing.worker import IndexSpec  # noqa: E402
 from cvtstream.pipeline import index_logs  # noqa: E402
 from cvtstream.pipeline.match import MatchStage, match_index  # noqa: E402
 from cvtstream.posegraph import (  # noqa: E402
+    Edges,
+    GnssSettings,
     NoiseModel,
     OptimizeSettings,
     PoseGraph,
     TrajectoryError,
     build_graph,
+    gnss_priors,
     optimize,
     read_trajectories,
     trajectory_error,
@@ -72,6 +82,7 @@ from cvtstream.verification import VerifySettings  # noqa: E402
 ODOMETRY = "topic:/odom"
 TRUTH = "topic:/ground_truth/pose"
 SWEEP_M = (0.02, 0.05, 0.1, 0.2, 0.3, 0.5)
+EVERY_S = (0.1, 0.5, 1.0, 2.0, 5.0)  # --gnss: seconds between priors
 FALSE_M = 2.0  # a loop edge this far from the truth's relative pose is a false one
 
 
@@ -156,7 +167,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     seconds: dict[str, float] = {}
-    config = FleetConfig(sessions=args.sessions, scans_per_session=args.scans, seed=args.seed)
+    config = FleetConfig(
+        sessions=args.sessions, scans_per_session=args.scans, seed=args.seed, gnss=args.gnss
+    )
     reused = (out / "fleet" / "config.json").exists()
     logs = _timed("simulate", seconds, _fleet, out / "fleet", config)
     if reused and seconds["simulate"] < 1.0:  # an earlier run's logs: no time to report
@@ -171,7 +184,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         against="all-others",
         top_k=args.top_k,
         out=out / "matches",
-        verify=VerifySettings(),
+        verify=VerifySettings(top=args.verify_top),
     )
     _timed("match + verify", seconds, match_index, out / "odometry", stage)
     graph = _timed("build graph", seconds, build_graph, out / "odometry", out / "matches")
@@ -195,6 +208,22 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "neither": neither.trajectories(),
         "oracle": oracle.trajectories(),
     }
+    gnss: dict[str, Any] = {}
+    if args.gnss:
+        priors = _timed("read GNSS", seconds, gnss_priors, graph, out / "odometry")
+        with_gnss = _timed("optimize with GNSS", seconds, optimize, graph, gnss=priors)
+        no_loops = dataclasses.replace(graph, loops=Edges.empty())
+        ate["gnss_loops"] = with_gnss.trajectories()
+        ate["gnss_only"] = optimize(no_loops, gnss=priors).trajectories()
+        gnss = {
+            "priors": with_gnss.gnss_priors,
+            "problems": priors.problems,
+            "datum": priors.datum,
+            "iterations": with_gnss.iterations,
+            "rejected": len(with_gnss.rejected),
+            "solve_s": round(with_gnss.seconds, 3),
+            "every_s_sweep": _every_sweep(graph, no_loops, out, truth),
+        }
     return {
         "machine": machine("gtsam", "small_gicp", "numpy"),
         "fleet": {**config.model_dump(mode="json"), "logs": logs},
@@ -220,15 +249,34 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         },
         "ate_m": {name: _ate(trajectory_error(t, truth)) for name, t in ate.items()},
         "odometry_sigma_sweep": _sweep(out, truth),
+        "gnss": gnss,
         "seconds": seconds,
     }
+
+
+def _every_sweep(
+    graph: PoseGraph, no_loops: PoseGraph, out: Path, truth: dict[str, Any]
+) -> dict[str, dict[str, float]]:
+    """Pooled and joint ATE with GNSS priors this many seconds apart, with and without loops."""
+    sweep = {}
+    for every in EVERY_S:
+        priors = gnss_priors(graph, out / "odometry", GnssSettings(every_s=every))
+        row = {"priors": float(len(priors))}
+        for name, g in (("loops", graph), ("no_loops", no_loops)):
+            err = trajectory_error(optimize(g, gnss=priors).trajectories(), truth)
+            row[f"{name}_pooled"] = round(err.separate, 3)
+            row[f"{name}_joint"] = round(err.joint, 3)
+        sweep[f"{every}"] = row
+    return sweep
 
 
 def _sweep(out: Path, truth: dict[str, Any]) -> dict[str, dict[str, float]]:
     """Pooled and joint ATE of the optimised graph for other odometry sigmas (m a step)."""
     sweep = {}
     for sigma in SWEEP_M:
-        graph = build_graph(out / "odometry", out / "matches", noise=NoiseModel(sigma))
+        graph = build_graph(
+            out / "odometry", out / "matches", noise=NoiseModel(odometry_sigma_m=sigma)
+        )
         err = trajectory_error(optimize(graph).trajectories(), truth)
         sweep[f"{sigma}"] = {"pooled": round(err.separate, 3), "joint": round(err.joint, 3)}
     return sweep
@@ -245,7 +293,10 @@ def markdown(results: dict[str, Any]) -> str:
         ("optimised, Cauchy kernel only", "kernel_only"),
         ("optimised, neither", "neither"),
         ("optimised, the false loops removed by the truth (oracle)", "oracle"),
+        ("GNSS priors only (no loops), one a second", "gnss_only"),
+        ("optimised with loops and GNSS priors (one a second)", "gnss_loops"),
     ]
+    rows = [(label, key) for label, key in rows if key in ate]
     lines = [
         f"Measured {m['date_utc']} UTC on `{m['cpu_model']}`, {m['cores']} cores, cvtstream "
         f"`{m['git_head']}`{' (changed)' if m['cvtstream_changed_vs_head'] else ''}, "
@@ -287,6 +338,23 @@ def markdown(results: dict[str, Any]) -> str:
         )
         + ".",
     ]
+    if results["gnss"]:
+        g = results["gnss"]
+        with_gnss = ate["gnss_loops"]["pooled"] / before["pooled"] if before["pooled"] else math.nan
+        lines += [
+            f"- GNSS: {g['priors']} priors from `/gnss/fix`, {g['iterations']} iterations, "
+            f"{g['solve_s']:.2f} s, {g['rejected']} loops dropped; problems: "
+            f"{g['problems'] or 'none'}. Optimised with GNSS / odometry, pooled: "
+            f"{with_gnss:.2f} (goal: at most 0.5).",
+            "- Seconds between GNSS priors against the ATE (priors; pooled / joint with loops; "
+            "pooled / joint without, m): "
+            + ", ".join(
+                f"{k} s: {int(v['priors'])}; {v['loops_pooled']:.2f} / {v['loops_joint']:.2f}; "
+                f"{v['no_loops_pooled']:.2f} / {v['no_loops_joint']:.2f}"
+                for k, v in g["every_s_sweep"].items()
+            )
+            + ".",
+        ]
     return "\n".join(lines) + "\n"
 
 
@@ -296,8 +364,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scans", type=int, default=300)
     parser.add_argument("--seed", type=int, default=13)
     parser.add_argument("--top-k", type=int, default=5)
-    parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "out" / "posegraph")
+    parser.add_argument("--verify-top", type=int, default=1, help="candidates verified a query")
+    parser.add_argument("--gnss", action="store_true", help="record /gnss/fix and use it")
+    parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args(argv)
+    if args.out is None:
+        args.out = REPO / "benchmarks" / "out" / ("posegraph-gnss" if args.gnss else "posegraph")
     results = run(args)
     (args.out / "posegraph_results.json").write_text(json.dumps(results, indent=1))
     text = markdown(results)

@@ -854,6 +854,20 @@ def posegraph(
     tum_dir: Annotated[
         Path | None, typer.Option(help="--optimize: folder for SESSION.tum (default OUT's).")
     ] = None,
+    gnss: Annotated[
+        str | None,
+        typer.Option(help="--optimize: anchor the graph to this NavSatFix topic's fixes."),
+    ] = None,
+    gnss_every: Annotated[
+        float, typer.Option(help="--gnss: one prior per this many seconds of a session.")
+    ] = 1.0,
+    gnss_sigma: Annotated[
+        float | None, typer.Option(help="--gnss: sigma (m) instead of the fixes' covariance.")
+    ] = None,
+    datum: Annotated[
+        str | None,
+        typer.Option(help="--gnss: the ENU origin LAT,LON,ALT (default: the first prior)."),
+    ] = None,
     as_json: JsonFlag = False,
 ) -> None:
     """Write the pose graph of an index and its verified loop closures as g2o.
@@ -862,26 +876,39 @@ def posegraph(
     scans and a loop edge per verified match (EDGE_SE3:QUAT, information from the fitness).
     With --optimize (pip install 'cvtstream[optimize]'), the sessions are merged into the
     anchor's frame through their loop edges and solved; the optimised poses are written as
-    g2o values and a TUM file per session.
+    g2o values and a TUM file per session. With --gnss, fixes read from the logs hold the
+    graph instead of the anchor, and the poses are east-north-up metres from the datum.
     """
-    from cvtstream.posegraph import build_graph, write_g2o, write_tum
+    from cvtstream.posegraph import GnssSettings, build_graph, gnss_priors, write_g2o, write_tum
     from cvtstream.posegraph import optimize as solve
 
+    if gnss is None and (datum is not None or gnss_sigma is not None):
+        raise ConfigError("--datum and --gnss-sigma need --gnss TOPIC")
+    if gnss is not None and not optimize:
+        raise ConfigError("--gnss needs --optimize: the g2o file holds no GNSS priors")
     graph = build_graph(index_dir, matches_dir, sessions=session)
     facts: dict[str, Any] = {
         "out": str(out), "sessions": graph.sessions, "vertices": graph.num_vertices,
         "odometry_edges": len(graph.odometry), "loop_edges": len(graph.loops),
         "skipped": graph.skipped,
     }  # fmt: skip
+    priors = None
+    if gnss is not None:
+        settings = GnssSettings(topic=gnss, every_s=gnss_every, sigma_m=gnss_sigma,
+                                datum=_datum(datum) if datum else None)  # fmt: skip
+        priors = gnss_priors(graph, index_dir, settings)
+        facts.update(gnss_priors=len(priors), gnss_sessions=priors.sessions,
+                     gnss_problems=priors.problems)  # fmt: skip
     if optimize:
-        solved = solve(graph, anchor=anchor)
+        solved = solve(graph, anchor=anchor, gnss=priors)
         folder = tum_dir or out.parent / f"{out.stem}-tum"
         write_g2o(graph, out, values=solved.poses)
         tums = write_tum(solved, folder)
         facts.update(optimized=True, merged=solved.merged, unconnected=solved.unconnected,
                      iterations=solved.iterations, initial_error=solved.initial_error,
                      final_error=solved.final_error, tum=[str(p) for p in tums],
-                     outlier_loops=len(solved.rejected))  # fmt: skip
+                     outlier_loops=len(solved.rejected), datum=solved.datum,
+                     gnss_priors_used=solved.gnss_priors)  # fmt: skip
     else:
         write_g2o(graph, out)
     if as_json:
@@ -891,16 +918,32 @@ def posegraph(
     console.print(f"{out}: {facts['vertices']} vertices in {len(graph.sessions)} sessions, {edges}")
     for reason, n in graph.skipped.items():
         console.print(f"  skipped {n}: {reason}")
+    for name, problem in facts.get("gnss_problems", {}).items():
+        console.print(f"[yellow]{name}: {problem}")
     if optimize:
+        frame = (f"east-north-up from {', '.join(f'{v:.7g}' for v in facts['datum'])} "
+                 f"({facts['gnss_priors_used']} GNSS priors)" if facts["datum"]
+                 else f"{facts['merged'][0]}'s frame")  # fmt: skip
         console.print(f"optimised in {facts['iterations']} iterations (error "
                       f"{facts['initial_error']:.4g} -> {facts['final_error']:.4g}; "
                       f"{facts['outlier_loops']} loop edges dropped as outliers); merged into "
-                      f"{facts['merged'][0]}'s frame: {', '.join(facts['merged'])}; TUM files in "
+                      f"{frame}: {', '.join(facts['merged'])}; TUM files in "
                       f"{folder}")  # fmt: skip
         if facts["unconnected"]:
             alone = ", ".join(facts["unconnected"])
             console.print("[yellow]not linked to the anchor by any verified loop closure "
                           f"(left in their own frames): {alone}")  # fmt: skip
+
+
+def _datum(text: str) -> tuple[float, float, float]:
+    """LAT,LON,ALT (degrees, degrees, m) from the command line."""
+    try:
+        lat, lon, alt = (float(v) for v in text.split(","))
+    except ValueError:
+        raise ConfigError(
+            f"--datum {text!r}: expected LAT,LON,ALT, e.g. 48.137,11.575,520"
+        ) from None
+    return lat, lon, alt
 
 
 @app.command()

@@ -454,3 +454,46 @@ def test_match_verify_posegraph_and_foxglove_chain_on_the_command_line(
     assert shown["lines"] == 30 and (out / "view.mcap").stat().st_size > 0
     text = _run("posegraph", "--index", index, "--matches", out, "--out", out / "plain.g2o")
     assert text.returncode == 0 and "loop edges" in text.stdout
+
+
+def test_posegraph_gnss_puts_a_fleet_in_the_datums_frame(tmp_path: Path) -> None:
+    pytest.importorskip("gtsam")
+    import numpy as np
+
+    from cvtstream.sources.poses import PoseSample
+    from cvtstream.sources.scans import iter_pose_samples
+
+    fleet, index, run = tmp_path / "fleet", tmp_path / "idx", tmp_path / "run"
+    made = _run("synth", "--out", fleet, "--sessions", "2", "--scans-per-session", "20",
+                "--sensor", "vlp16", "--seed", "5", "--gnss")  # fmt: skip
+    assert made.returncode == 0, made.stderr
+    indexed = _run("index", fleet, "--out", index, "--descriptor", "scancontext",
+                   "--poses", "topic:/odom")  # fmt: skip
+    assert indexed.returncode == 0, indexed.stderr
+    matched = _run("match", "--index", index, "--out", run, "--db", "00-base", "--query",
+                   "01-reverse")  # fmt: skip
+    assert matched.returncode == 0, matched.stderr
+    graph = run / "graph.g2o"
+    base = ("posegraph", "--index", index, "--matches", run, "--out", graph)
+    refused = _run(*base, "--gnss", "/gnss/fix")
+    assert refused.returncode == 2 and "--gnss needs --optimize" in refused.stderr
+    assert len(refused.stderr.strip().splitlines()) == 1 and not graph.exists()
+    bad = _run(*base, "--optimize", "--gnss", "/gnss/fix", "--datum", "48.1,11.5")
+    assert bad.returncode == 2 and "LAT,LON,ALT" in bad.stderr
+    solved = _run(*base, "--optimize", "--gnss", "/gnss/fix", "--datum", "48.1374,11.5755,520",
+                  "--json")  # fmt: skip
+    assert solved.returncode == 0, solved.stderr
+    (summary,) = [json.loads(line) for line in solved.stdout.splitlines()]
+    assert summary["gnss_sessions"] == ["00-base", "01-reverse"] and not summary["gnss_problems"]
+    assert summary["gnss_priors_used"] == summary["gnss_priors"] == 4  # 2 s each, one a second
+    assert summary["datum"] == [48.1374, 11.5755, 520.0] and summary["loop_edges"] == 0
+    # The synthetic town's map frame starts at that datum: the TUM files are its coordinates.
+    for name in ("00-base", "01-reverse"):
+        tum = np.loadtxt(run / "graph-tum" / f"{name}.tum")
+        truth = np.array([
+            s.matrix[:3, 3] for s in iter_pose_samples(fleet / f"{name}.mcap")
+            if isinstance(s, PoseSample) and s.source == "/ground_truth/pose"
+        ])  # fmt: skip
+        assert tum.shape == (20, 8) and len(truth) == 20
+        assert np.linalg.norm(tum[:, 1:3] - truth[:, :2], axis=1).mean() < 1.5
+        assert np.linalg.norm(truth[0, :2]) > 20  # far from the datum: not true by accident

@@ -116,7 +116,8 @@ SIGNATURE_STEP_M = 0.05
 
 def _quantize(heights: np.ndarray) -> np.ndarray:
     """Heights above the ground to uint8 steps of 5 cm (0 to 12.75 m)."""
-    return np.clip(np.round(heights / SIGNATURE_STEP_M), 0, 255).astype(np.uint8)
+    steps: np.ndarray = np.clip(np.round(heights / SIGNATURE_STEP_M), 0, 255).astype(np.uint8)
+    return steps
 
 
 @dataclass

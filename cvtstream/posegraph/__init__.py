@@ -8,6 +8,7 @@ extra ``cvtstream[optimize]`` and is imported when first needed.
 """
 
 from cvtstream.posegraph.g2o import write_g2o
+from cvtstream.posegraph.gnss import GnssPriors, GnssSettings, gnss_priors
 from cvtstream.posegraph.graph import (
     Edges,
     NoiseModel,
@@ -26,6 +27,8 @@ from cvtstream.posegraph.trajectory_error import (
 
 __all__ = [
     "Edges",
+    "GnssPriors",
+    "GnssSettings",
     "NoiseModel",
     "OptimizeSettings",
     "OptimizedGraph",
@@ -34,6 +37,7 @@ __all__ = [
     "TrajectoryError",
     "ate_rmse",
     "build_graph",
+    "gnss_priors",
     "optimize",
     "read_trajectories",
     "rigid_alignment",

@@ -21,12 +21,15 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 import numpy.typing as npt
 import pyarrow as pa
 import pyarrow.compute as pc
+from pydantic import Field
 
+from cvtstream.config import Settings
 from cvtstream.errors import ConfigError, SourceError
 from cvtstream.retrieval.matches import iter_parts
 from cvtstream.retrieval.matching import select
@@ -66,8 +69,7 @@ MATCH_COLUMNS = [
 ]
 
 
-@dataclass(frozen=True)
-class NoiseModel:
+class NoiseModel(Settings):
     """How sure each edge is (standard deviations, per axis).
 
     Odometry: a fixed ``odometry_sigma_m`` per axis and ``odometry_sigma_deg`` per axis for
@@ -80,23 +82,13 @@ class NoiseModel:
     verified row without a fitness gets ``loop_missing_m``.
     """
 
-    odometry_sigma_m: float = 0.05
-    odometry_sigma_deg: float = 0.2
-    loop_floor_m: float = 0.05
-    loop_lever_m: float = 10.0
-    loop_missing_m: float = 0.5
+    what: ClassVar[str] = "noise model"
 
-    def __post_init__(self) -> None:
-        for name in (
-            "odometry_sigma_m",
-            "odometry_sigma_deg",
-            "loop_floor_m",
-            "loop_lever_m",
-            "loop_missing_m",
-        ):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise ConfigError(f"noise model: {name} must be positive, got {value}")
+    odometry_sigma_m: float = Field(default=0.05, gt=0.0)
+    odometry_sigma_deg: float = Field(default=0.2, gt=0.0)
+    loop_floor_m: float = Field(default=0.05, gt=0.0)
+    loop_lever_m: float = Field(default=10.0, gt=0.0)
+    loop_missing_m: float = Field(default=0.5, gt=0.0)
 
 
 def odometry_information(noise: NoiseModel) -> F64:

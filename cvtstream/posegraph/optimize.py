@@ -27,19 +27,30 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 import numpy.typing as npt
+from pydantic import Field
 
 from cvtstream.atomic import atomic_file
+from cvtstream.config import Settings
 from cvtstream.errors import ConfigError, InvalidArgumentError
 from cvtstream.posegraph.g2o import pose_fields
+from cvtstream.posegraph.gnss import GnssPriors
 from cvtstream.posegraph.graph import Edges, PoseGraph, Trajectory, inverse
 
-__all__ = ["OptimizeSettings", "OptimizedGraph", "merge_sessions", "optimize", "write_tum"]
+__all__ = [
+    "OptimizeSettings",
+    "OptimizedGraph",
+    "gnss_placement",
+    "merge_sessions",
+    "optimize",
+    "write_tum",
+]
 
 F64 = npt.NDArray[np.float64]
 
@@ -48,8 +59,7 @@ _TO_GTSAM = np.array([3, 4, 5, 0, 1, 2])
 _CANDIDATES = 256
 
 
-@dataclass(frozen=True)
-class OptimizeSettings:
+class OptimizeSettings(Settings):
     """How the graph is solved.
 
     ``kernel`` and ``kernel_width`` (in whitened units: sigmas) shape the loop edges' robust
@@ -68,37 +78,17 @@ class OptimizeSettings:
     every loop.
     """
 
-    kernel: Literal["cauchy", "huber", "none"] = "cauchy"
-    kernel_width: float = 1.0
-    max_iterations: int = 100
-    relative_error_tol: float = 1e-6
-    merge_inlier_m: float = 5.0
-    anchor_sigma: float = 1e-4
-    free_sigma: float = 1e3
-    reject_chi2: float | None = 22.458
-    reject_rounds: int = 3
+    what: ClassVar[str] = "optimize settings"
 
-    def __post_init__(self) -> None:
-        for name in (
-            "kernel_width",
-            "relative_error_tol",
-            "merge_inlier_m",
-            "anchor_sigma",
-            "free_sigma",
-        ):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise ConfigError(f"optimize: {name} must be positive, got {value}")
-        if self.reject_chi2 is not None and not self.reject_chi2 > 0:
-            raise ConfigError(f"optimize: reject_chi2 must be positive, got {self.reject_chi2}")
-        if self.reject_rounds < 0:
-            raise ConfigError(
-                f"optimize: reject_rounds must be at least 0, got {self.reject_rounds}"
-            )
-        if self.max_iterations < 1:
-            raise ConfigError(
-                f"optimize: max_iterations must be at least 1, got {self.max_iterations}"
-            )
+    kernel: Literal["cauchy", "huber", "none"] = "cauchy"
+    kernel_width: float = Field(default=1.0, gt=0.0)
+    max_iterations: int = Field(default=100, ge=1)
+    relative_error_tol: float = Field(default=1e-6, gt=0.0)
+    merge_inlier_m: float = Field(default=5.0, gt=0.0)
+    anchor_sigma: float = Field(default=1e-4, gt=0.0)
+    free_sigma: float = Field(default=1e3, gt=0.0)
+    reject_chi2: float | None = Field(default=22.458, gt=0.0)
+    reject_rounds: int = Field(default=3, ge=0)
 
 
 @dataclass
@@ -112,7 +102,9 @@ class OptimizedGraph:
     dropped as outliers (see :class:`OptimizeSettings`). Errors are GTSAM's (see the module
     docstring): ``initial_error`` of the whole graph at the merged initial values,
     ``final_error`` of the graph without the rejected loops at the solution; ``iterations``
-    counts every solve's; ``seconds`` is the whole of :func:`optimize`.
+    counts every solve's; ``seconds`` is the whole of :func:`optimize`. With GNSS priors,
+    ``datum`` (latitude, longitude, altitude) is the origin of the east-north-up frame the
+    merged sessions are in, and ``gnss_priors`` counts the priors used.
     """
 
     graph: PoseGraph
@@ -127,6 +119,8 @@ class OptimizedGraph:
     seconds: float
     settings: OptimizeSettings = field(default_factory=OptimizeSettings)
     rejected: npt.NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
+    datum: tuple[float, float, float] | None = None
+    gnss_priors: int = 0
 
     def trajectories(self, *, initial: bool = False) -> dict[str, Trajectory]:
         """The optimised (or merged initial) poses as trajectories, for ATE and plots."""
@@ -166,12 +160,17 @@ def _placement(implied: F64, own: F64, fitness: F64, inlier_m: float) -> F64:
 
 
 def merge_sessions(
-    graph: PoseGraph, anchor: str, inlier_m: float = 5.0
+    graph: PoseGraph,
+    anchor: str,
+    inlier_m: float = 5.0,
+    placed: Mapping[str, F64] | None = None,
 ) -> tuple[dict[str, F64], list[str], list[str], list[str]]:
-    """Move sessions rigidly into the anchor's frame over their loop edges (breadth first).
+    """Move sessions rigidly into one frame over their loop edges (breadth first): the
+    anchor's, or, when ``placed`` gives some sessions' world_from_own already (from GNSS),
+    theirs.
 
     Returns (world_from_own per session, merged sessions in the order reached, unconnected
-    sessions, the first session of each group not reached from the anchor).
+    sessions, the first session of each group not reached from the first).
     """
     names = graph.sessions
     owner = graph.owner()
@@ -183,16 +182,14 @@ def merge_sessions(
     for a, b in zip(s_src[cross].tolist(), s_tgt[cross].tolist(), strict=True):
         neighbours[a].add(b)
         neighbours[b].add(a)
-    placement: dict[int, F64] = {}
+    placement = {names.index(s): p for s, p in (placed or {}).items()}
     roots: list[int] = []
     reached: list[int] = []
-    for root in [names.index(anchor), *range(len(names))]:
-        if root in placement:
-            continue
-        placement[root] = np.eye(4)
-        roots.append(root)
-        reached.append(root)
-        queue = deque([root])
+
+    def grow(group: list[int]) -> None:
+        roots.append(group[0])
+        reached.extend(group)
+        queue = deque(group)
         while queue:
             here = queue.popleft()
             for there in sorted(neighbours[here]):
@@ -201,6 +198,13 @@ def merge_sessions(
                 placement[there] = _place(graph, own, owner, placement, there, inlier_m)
                 reached.append(there)
                 queue.append(there)
+
+    if placement:
+        grow(sorted(placement))
+    for root in [names.index(anchor), *range(len(names))]:
+        if root not in placement:
+            placement[root] = np.eye(4)
+            grow([root])
     anchor_group = _group(reached, roots, 0)
     merged = [names[i] for i in anchor_group]
     unconnected = [names[i] for i in reached if i not in set(anchor_group)]
@@ -280,9 +284,14 @@ def optimize(
     *,
     anchor: str | None = None,
     settings: OptimizeSettings | None = None,
+    gnss: GnssPriors | None = None,
 ) -> OptimizedGraph:
     """Merge the sessions into ``anchor``'s frame (the first session by default) and solve the
-    graph with Levenberg-Marquardt. Needs GTSAM (``pip install 'cvtstream[optimize]'``)."""
+    graph with Levenberg-Marquardt. Needs GTSAM (``pip install 'cvtstream[optimize]'``).
+
+    With ``gnss`` priors, the sessions they place (and those loops join to them) are solved
+    in the priors' east-north-up frame instead, held by the priors rather than the anchor.
+    """
     settings = settings or OptimizeSettings()
     if not graph.vertices:
         raise InvalidArgumentError("the pose graph has no vertices")
@@ -294,8 +303,9 @@ def optimize(
         )
     gtsam = _gtsam()
     clock = time.perf_counter()
+    placed = gnss_placement(graph, gnss) if gnss is not None else {}
     placement, merged, unconnected, free_roots = merge_sessions(
-        graph, anchor, settings.merge_inlier_m
+        graph, anchor, settings.merge_inlier_m, placed
     )
     first = graph.first_id
     initial = {s: placement[s] @ t.poses for s, t in graph.vertices.items()}
@@ -306,7 +316,11 @@ def optimize(
     fixed = gtsam.NonlinearFactorGraph()  # priors and odometry: never rejected
     tight = gtsam.noiseModel.Isotropic.Sigma(6, settings.anchor_sigma)
     loose = gtsam.noiseModel.Isotropic.Sigma(6, settings.free_sigma)
-    fixed.add(gtsam.PriorFactorPose3(first[anchor], gtsam.Pose3(initial[anchor][0]), tight))
+    used = 0
+    if placed and gnss is not None:
+        used = _add_gnss(gtsam, fixed, graph, gnss, merged)
+    else:
+        fixed.add(gtsam.PriorFactorPose3(first[anchor], gtsam.Pose3(initial[anchor][0]), tight))
     for s in free_roots:
         fixed.add(gtsam.PriorFactorPose3(first[s], gtsam.Pose3(initial[s][0]), loose))
     for factor in _between(gtsam, graph.odometry):
@@ -357,7 +371,54 @@ def optimize(
         seconds=time.perf_counter() - clock,
         settings=settings,
         rejected=np.array(sorted(rejected), dtype=np.int64),
+        datum=gnss.datum if placed and gnss is not None else None,
+        gnss_priors=used,
     )
+
+
+def gnss_placement(graph: PoseGraph, gnss: GnssPriors, min_extent_m: float = 5.0) -> dict[str, F64]:
+    """world_from_own (the datum's ENU frame) of each session whose priors fix it: a yaw and a
+    translation fitted (least squares) from its antennas' odometry positions to their fixes.
+    A session whose priors span less than ``min_extent_m`` (the diagonal of their box) is not
+    placed by them (its heading is not determined) and is merged over its loops instead."""
+    owner, own = graph.owner(), graph.pose_array()
+    out: dict[str, F64] = {}
+    for i, session in enumerate(graph.sessions):
+        mine = owner[gnss.vertex] == i
+        if mine.sum() < 2:
+            continue
+        p = own[gnss.vertex[mine]]
+        a = np.einsum("kij,kj->ki", p[:, :3, :3], gnss.lever_m[mine]) + p[:, :3, 3]
+        b = gnss.enu[mine]
+        ca, cb = a.mean(axis=0), b.mean(axis=0)
+        if np.linalg.norm(np.ptp(b[:, :2], axis=0)) < min_extent_m:
+            continue
+        h = (a - ca)[:, :2].T @ (b - cb)[:, :2]
+        yaw = math.atan2(h[0, 1] - h[1, 0], h[0, 0] + h[1, 1])
+        placed = np.eye(4)
+        placed[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
+        placed[:3, 3] = cb - placed[:3, :3] @ ca
+        out[session] = placed
+    return out
+
+
+def _add_gnss(
+    gtsam: Any,
+    factors: Any,
+    graph: PoseGraph,
+    gnss: GnssPriors,
+    merged: list[str],
+) -> int:
+    """A GPSFactorArm per prior of the sessions in the priors' frame (Huber kernel)."""
+    owner = graph.owner()
+    inside = np.isin(owner[gnss.vertex], [graph.sessions.index(s) for s in merged])
+    kernel = gtsam.noiseModel.mEstimator.Huber.Create(gnss.settings.kernel_width)
+    for k in np.flatnonzero(inside).tolist():
+        noise = gtsam.noiseModel.Robust.Create(
+            kernel, gtsam.noiseModel.Diagonal.Sigmas(gnss.sigma_m[k])
+        )
+        factors.add(gtsam.GPSFactorArm(int(gnss.vertex[k]), gnss.enu[k], gnss.lever_m[k], noise))
+    return int(inside.sum())
 
 
 def _between(gtsam: Any, edges: Edges) -> list[Any]:

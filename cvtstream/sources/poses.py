@@ -78,7 +78,11 @@ class PoseSample:
 
 @dataclass(frozen=True)
 class FixSample:
-    """One sensor_msgs/NavSatFix: degrees and metres as published; ``status`` < 0 is no fix."""
+    """One sensor_msgs/NavSatFix: degrees and metres as published; ``status`` < 0 is no fix.
+
+    ``variance_enu`` is the diagonal of the published position covariance (m^2, east, north,
+    up), None when the message says its covariance is unknown (type 0) or it is not finite.
+    """
 
     source: str
     frame: str
@@ -87,6 +91,7 @@ class FixSample:
     longitude: float
     altitude: float
     status: int
+    variance_enu: tuple[float, float, float] | None = None
 
 
 Sample = TransformSample | PoseSample | FixSample
@@ -97,11 +102,11 @@ _POSE_STAMPED_SCHEMAS = frozenset({"geometry_msgs/msg/PoseStamped", "geometry_ms
 _POSE_COV_SCHEMAS = frozenset(
     {"geometry_msgs/msg/PoseWithCovarianceStamped", "geometry_msgs/PoseWithCovarianceStamped"}
 )
-_FIX_SCHEMAS = frozenset({"sensor_msgs/msg/NavSatFix", "sensor_msgs/NavSatFix"})
+FIX_SCHEMAS = frozenset({"sensor_msgs/msg/NavSatFix", "sensor_msgs/NavSatFix"})
 _POSE_MSG_SCHEMAS = _ODOM_SCHEMAS | _POSE_STAMPED_SCHEMAS | _POSE_COV_SCHEMAS
 """Messages carrying one stamped pose (the pose of PoseStamped, pose.pose of the others)."""
 
-POSE_SCHEMAS: frozenset[str] = _TF_SCHEMAS | _POSE_MSG_SCHEMAS | _FIX_SCHEMAS
+POSE_SCHEMAS: frozenset[str] = _TF_SCHEMAS | _POSE_MSG_SCHEMAS | FIX_SCHEMAS
 """Schema names :func:`samples_from_message` understands (ROS 2 and ROS 1 spellings)."""
 
 
@@ -386,6 +391,19 @@ def _pose_from(topic: str, what: str, position: Any, orientation: Any) -> Matrix
     return m
 
 
+def _fix_variance(msg: Any) -> tuple[float, float, float] | None:
+    """The diagonal of a NavSatFix's position covariance, when it says it has one."""
+    if not _has(msg, "position_covariance_type") or not int(
+        _field(msg, "position_covariance_type")
+    ):
+        return None
+    cov = [float(v) for v in _field(msg, "position_covariance")]
+    diag = (cov[0], cov[4], cov[8]) if len(cov) == 9 else ()
+    if len(diag) != 3 or not all(math.isfinite(v) and v > 0 for v in diag):
+        return None
+    return diag
+
+
 def is_static_topic(topic: str) -> bool:
     """A tf topic whose transforms hold for all time (the ROS convention)."""
     return topic == "tf_static" or topic.endswith("/tf_static")
@@ -445,7 +463,7 @@ def samples_from_message(schema_name: str, topic: str, msg: Any) -> list[Sample]
                     matrix,
                 )
             ]
-        if schema_name in _FIX_SCHEMAS:
+        if schema_name in FIX_SCHEMAS:
             header = _field(msg, "header")
             status = _field(msg, "status")
             return [
@@ -457,6 +475,7 @@ def samples_from_message(schema_name: str, topic: str, msg: Any) -> list[Sample]
                     float(_field(msg, "longitude")),
                     float(_field(msg, "altitude")),
                     int(_field(status, "status")),
+                    _fix_variance(msg),
                 )
             ]
     except MessageDecodeError:
