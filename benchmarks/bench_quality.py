@@ -33,6 +33,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--lr", type=float, default=5e-5, help="Adam rate (paper: 5e-6)")
     parser.add_argument("--angles", default="0:360:60")
     parser.add_argument("--seed", type=int, default=11)
+    parser.add_argument("--mining", choices=["random", "hard"], default="random")
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "out" / "quality")
     args = parser.parse_args(argv)
 
@@ -56,7 +57,8 @@ def main(argv: list[str] | None = None) -> int:
     model = out / "model" / "cvtnet.pth.tar"
     trained = train(
         TrainConfig(sessions=[base], val=[lane], out=model, epochs=args.epochs,
-                    preset="vlp16", anchors_every=args.anchors_every, lr=args.lr),
+                    preset="vlp16", anchors_every=args.anchors_every, lr=args.lr,
+                    mining=args.mining),
         on_epoch=lambda r: print("epoch", r),
     )  # fmt: skip
     train_s = time.perf_counter() - clock
@@ -83,7 +85,8 @@ def main(argv: list[str] | None = None) -> int:
         f"Measured {info['date_utc']} UTC on `{info['cpu_model']}`, {info['cores']} cores, "
         f"torch {info['torch']}, cvtstream `{info['git_head']}`. Fleet: 3 simulated VLP-16 "
         f"sessions x {args.scans} scans (seed {args.seed}); CVTNet trained on 00-base for "
-        f"{args.epochs} epoch(s) at lr {args.lr:g} (every {args.anchors_every}rd scan an anchor, "
+        f"{args.epochs} epoch(s) at lr {args.lr:g}, {args.mining} negatives (every "
+        f"{args.anchors_every}rd scan an anchor, "
         f"{train_s / 60:.0f} min); best epoch {trained.best_epoch}, validation Recall@1 "
         f"{trained.best_recall}. True match within 15 m.",
         "",

@@ -122,6 +122,11 @@ class Labels(str, Enum):
     overlap = "overlap"
 
 
+class Mining(str, Enum):
+    random = "random"
+    hard = "hard"
+
+
 class BevHead(str, Enum):
     released = "released"
     corrected = "corrected"
@@ -1075,6 +1080,9 @@ def train(
     labels: Annotated[Labels, typer.Option(help="Positives by distance or overlap.")] = (
         Labels.distance
     ),
+    mining: Annotated[
+        Mining, typer.Option(help="Negatives: random, or half the hardest (each epoch).")
+    ] = Mining.random,
     anchors_every: Annotated[int, typer.Option(help="Every N-th scan is an anchor.")] = 5,
     max_steps: Annotated[int | None, typer.Option(help="Tuples per epoch at most.")] = None,
     lr: Annotated[float, typer.Option(help="Adam learning rate.")] = 5e-6,
@@ -1083,6 +1091,9 @@ def train(
     backend: Annotated[
         Backend, typer.Option(help="Runtime of the validation embedding (auto: torch).")
     ] = Backend.auto,
+    patience: Annotated[
+        int | None, typer.Option(help="Stop after N epochs without a better --val Recall@1.")
+    ] = None,
     as_json: JsonFlag = False,
 ) -> None:
     """Train CVTNet on your logs: labels from their poses, the paper's loss, released format."""
@@ -1101,6 +1112,7 @@ def train(
         "preset": preset.value, "weights": weights, "labels": labels.value,
         "anchors_every": anchors_every, "max_steps": max_steps, "lr": lr,
         "precision": precision.value, "bev_head": bev_head.value, "backend": backend.value,
+        "patience": patience, "mining": mining.value,
     }  # fmt: skip
     config = TrainConfig(**options)  # checked there, with one-line errors
     check_inputs(config)
@@ -1108,6 +1120,7 @@ def train(
         done = run_training(config, on_epoch=lambda record: emit("epoch", **record))
         emit("summary", out=out, last=f"{out}.last", best_epoch=done.best_epoch,
              best_recall_at_1=done.best_recall, epochs_run=done.epochs_run,
+             stopped_early=done.stopped_early, without_positives=done.without_positives,
              exit_code=0)  # fmt: skip
         return
     with Progress(console=err_console) as bar:
@@ -1117,9 +1130,16 @@ def train(
             bar.update(task, completed=done, total=total, description=f"loss {loss:.3f}")
 
         result = run_training(config, on_step=step, on_epoch=_print_epoch)
+    if result.without_positives:
+        console.print("[yellow]no scan of these sessions has a positive within "
+                      f"{config.positive_m} m (they gave negatives only): "
+                      f"{', '.join(result.without_positives)}")  # fmt: skip
     best = "-" if result.best_recall is None else f"{100 * result.best_recall:.1f} %"
+    stopped = (
+        f"; stopped: {patience} epochs without a better Recall@1" if result.stopped_early else ""
+    )
     console.print(
-        f"best: epoch {result.best_epoch} (Recall@1 {best}) -> {out}; latest -> {out}.last"
+        f"best: epoch {result.best_epoch} (Recall@1 {best}) -> {out}; latest -> {out}.last{stopped}"
     )
 
 

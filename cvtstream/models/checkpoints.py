@@ -188,8 +188,10 @@ def save_checkpoint(
     *,
     epoch: int = 0,
     optimizer: torch.optim.Optimizer | Mapping[str, Any] | None = None,
+    training: Mapping[str, Any] | None = None,
 ) -> Path:
-    """Write ``model`` in the release's layout plus the ``'cvtstream'`` block, atomically.
+    """Write ``model`` in the release's layout plus the ``'cvtstream'`` block, atomically
+    (with ``training``, how it was trained: the schedule, why it stopped).
 
     The state_dict is saved fp32 and contiguous. A model whose weights were cast to bf16 for
     inference is refused: saving it would keep the rounding.
@@ -219,6 +221,7 @@ def save_checkpoint(
             "input_height": model.input_height,
             "version": __version__,
             "format": FORMAT,
+            **({"training": dict(training)} if training is not None else {}),
         },
     }
     out = Path(path)

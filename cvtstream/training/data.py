@@ -55,6 +55,7 @@ def build_cache(
         if meta.get("key") == key:
             return _open(meta, data_path, config)
     positions, sessions, stamps = [], [], []
+    unposed: dict[str, int] = {}  # session -> scans without a pose
     out = AtomicFile(data_path)
     try:
         pending: list[np.ndarray] = []
@@ -65,6 +66,7 @@ def build_cache(
 
         for scan in read_scans(sources):
             if scan.pose is None:
+                unposed[scan.session] = unposed.get(scan.session, 0) + 1
                 continue  # no pose, no label
             pending.append(scan.points)
             positions.append(scan.pose[:3, 3])
@@ -74,6 +76,13 @@ def build_cache(
                 flush()
         if pending:
             flush()
+        blind = sorted(set(unposed) - set(sessions))
+        if blind:
+            raise ConfigError(
+                "training sessions without poses: "
+                + ", ".join(f"{s} ({unposed[s]} scans, none posed)" for s in blind)
+                + "; labels come from the poses: give the logs a pose source or leave them out"
+            )
         out.commit()
     except BaseException:
         out.abort()

@@ -4,8 +4,10 @@ One step is one tuple, as released: the query, its positives and its negatives i
 of 13. Loss (margin 0.5 on squared distances): the hardest positive against each negative,
 hinges summed. Adam (lr 5e-6), the learning rate times 0.9 every 5 epochs. After every epoch
 Recall@1 on the validation sessions (against the training scans) decides which checkpoint is
-the best; ``OUT`` holds the best, ``OUT.last`` the latest with its optimiser, from which a
-run resumes. bf16 autocast where the CPU does bf16 natively; a CUDA GPU when there is one.
+the best (and, with ``patience``, when to stop); ``OUT`` holds the best, ``OUT.last`` the
+latest with its optimiser, from which a run resumes; both record the schedule. Negatives are
+random as released, or with ``mining="hard"`` half the hardest by the descriptors of each
+epoch's start. bf16 autocast where the CPU does bf16 natively; a CUDA GPU when there is one.
 Validation embeds with a CPU copy of the network as ``index`` does (bf16 weights where native,
 torch or OpenVINO by ``backend``): 2.7x faster than the fp32 eager pass it replaced.
 """
@@ -22,7 +24,7 @@ from typing import Any, ClassVar, Literal
 
 import numpy as np
 import torch
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 
 from cvtstream.config import Settings
 from cvtstream.errors import ConfigError
@@ -56,6 +58,9 @@ class TrainConfig(Settings):
     weights: Path | None = None
     bev_head: Literal["released", "corrected"] = "released"
     labels: Literal["distance", "overlap"] = "distance"
+    mining: Literal["random", "hard"] = Field(
+        default="random", description="negatives: random (as released), or half the hardest"
+    )
     positive_m: float = Field(default=10.0, gt=0)
     negative_m: float = Field(default=25.0, gt=0)
     positives: int = Field(default=6, ge=1)
@@ -71,7 +76,16 @@ class TrainConfig(Settings):
         default="auto", description="runtime of the validation embedding (auto: torch)"
     )
     val_radius_m: float = Field(default=15.0, gt=0)
+    patience: int | None = Field(
+        default=None, ge=1, description="stop after this many epochs without a better Recall@1"
+    )
     seed: int = 0
+
+    @model_validator(mode="after")
+    def _patience_needs_validation(self) -> TrainConfig:
+        if self.patience is not None and not self.val:
+            raise ValueError("patience stops by validation Recall@1: give validation sessions")
+        return self
 
     @field_validator("weights", mode="before")
     @classmethod
@@ -93,32 +107,35 @@ def tuple_loss(
 
 @dataclass
 class TrainResult:
+    """The validation history; ``stopped_early`` when ``patience`` ended the run, and the
+    training sessions none of whose scans had a positive (they gave only negatives)."""
+
     best_recall: float | None
     best_epoch: int | None
     epochs_run: int
     history: list[dict[str, Any]] = field(default_factory=list)
+    stopped_early: bool = False
+    without_positives: list[str] = field(default_factory=list)
+
+
+def _embed(net: CVTNet, cache: ScanCache, config: TrainConfig) -> np.ndarray:
+    """Every scan of ``cache`` embedded by a CPU copy of ``net``, as ``index`` would."""
+    model = CVTNetModel(
+        copy.deepcopy(net).cpu(), precision=resolve_precision(config.precision),
+        checkpoint=None, backend=_validation_backend(config.backend), cached=False,
+    )  # fmt: skip
+    steps = range(0, len(cache), model.max_batch)
+    return np.concatenate(
+        [model.embed(cache.batch(range(s, min(s + model.max_batch, len(cache))))) for s in steps]
+    )
 
 
 def _recall_at_1(
     net: CVTNet, db: ScanCache, queries: ScanCache, radius: float, config: TrainConfig
 ) -> float | None:
     """Recall@1 of the validation scans against the training scans (queries with a true
-    match within ``radius`` only), embedded by a CPU copy of ``net`` as ``index`` would."""
-    model = CVTNetModel(
-        copy.deepcopy(net).cpu(), precision=resolve_precision(config.precision),
-        checkpoint=None, backend=_validation_backend(config.backend), cached=False,
-    )  # fmt: skip
-
-    def embed(cache: ScanCache) -> np.ndarray:
-        steps = range(0, len(cache), model.max_batch)
-        return np.concatenate(
-            [
-                model.embed(cache.batch(range(s, min(s + model.max_batch, len(cache)))))
-                for s in steps
-            ]
-        )
-
-    a, b = embed(db), embed(queries)
+    match within ``radius`` only)."""
+    a, b = _embed(net, db, config), _embed(net, queries, config)
     d2 = (b**2).sum(1)[:, None] - 2 * b @ a.T + (a**2).sum(1)[None]
     top1 = np.argmin(d2, axis=1)
     geo = np.linalg.norm(queries.position[:, None] - db.position[None], axis=2)
@@ -136,9 +153,9 @@ def _validation_backend(backend: str) -> Backend:
 
 
 def _resumable_settings(config: TrainConfig) -> dict[str, Any]:
-    """What must not change between a run and its resumption: everything but the epochs and
-    the validation runtime (whose descriptors agree within the precision bound)."""
-    settings = config.model_dump(mode="json", exclude={"epochs", "out", "backend"})
+    """What must not change between a run and its resumption: everything but the epochs, when
+    to stop and the validation runtime (whose descriptors agree within the precision bound)."""
+    settings = config.model_dump(mode="json", exclude={"epochs", "out", "backend", "patience"})
     for key in ("sessions", "val"):
         settings[key] = [str(Path(p).resolve()) for p in settings[key]]
     if settings["weights"] is not None:
@@ -182,6 +199,7 @@ def train(
     out.parent.mkdir(parents=True, exist_ok=True)
     last = out.with_name(out.name + ".last")
     start_epoch = 0
+    stopped = False  # a run that patience ended stays ended while patience is asked for
     opt_state: dict[str, Any] | None = None
     best: list[Any] = [None, None]  # recall, epoch
     settings = _resumable_settings(config)
@@ -189,6 +207,7 @@ def train(
         ckpt = read_checkpoint(last)
         net, _ = build_network(last)
         start_epoch = ckpt.epoch or 0
+        stopped = bool(ckpt.meta.get("training", {}).get("stopped_early"))
         opt_state = torch.load(last, map_location="cpu", weights_only=True).get("optimizer")
         if opt_state:
             best = list(opt_state.pop("cvtstream_best", best))
@@ -211,20 +230,27 @@ def train(
         config.labels, config.seed,
     )  # fmt: skip
     anchors = sampler.anchors(config.anchors_every)
+    barren = _without_positives(cache, anchors)
     if not anchors:
         raise ConfigError(
-            f"no scan has another within {config.positive_m} m: the sessions give no positives"
+            f"no scan has another within {config.positive_m} m: the sessions give no positives "
+            f"({', '.join(barren)})"
         )
     bf16 = device.type == "cpu" and resolve_precision(config.precision) == "bf16"
-    result = TrainResult(best_recall=best[0], best_epoch=best[1], epochs_run=0)
+    result = TrainResult(best_recall=best[0], best_epoch=best[1], epochs_run=0,
+                         without_positives=barren,
+                         stopped_early=stopped and config.patience is not None)  # fmt: skip
     rng = np.random.default_rng(config.seed + start_epoch)
-    for epoch in range(start_epoch, config.epochs):
+    for epoch in range(start_epoch, config.epochs if not result.stopped_early else 0):
         for group in optimizer.param_groups:  # StepLR, computed: exact on resume too
             group["lr"] = config.lr * config.lr_gamma ** (epoch // config.lr_step_epochs)
+        clock = time.perf_counter()
+        if config.mining == "hard":  # descriptors of this epoch's start, for its negatives
+            sampler.refresh(_embed(net, cache, config))
+        mined = time.perf_counter() - clock
         net.train()
         order = rng.permutation(anchors)[: config.max_steps]
         losses = []
-        clock = time.perf_counter()
         for step, anchor in enumerate(order.tolist()):
             q, pos, neg = sampler.tuple(anchor)
             rows = [q, *pos, *neg]
@@ -247,21 +273,43 @@ def train(
             "recall_at_1": recall,
             "lr": optimizer.param_groups[0]["lr"],
             "seconds": time.perf_counter() - clock,
+            "mining_seconds": mined,
         }
         improved = recall is not None and (
             result.best_recall is None or recall > result.best_recall
         )
+        stale = epoch + 1 - (result.best_epoch or 0) if not improved else 0
+        stop = config.patience is not None and stale >= config.patience
         if improved or (val is None):
             result.best_recall, result.best_epoch = recall, epoch + 1
-            save_checkpoint(net.cpu(), out, epoch=epoch + 1)
+            save_checkpoint(net.cpu(), out, epoch=epoch + 1, training=_schedule(config, result))
             net.to(device)
         state = optimizer.state_dict()
         state["cvtstream_best"] = [result.best_recall, result.best_epoch]
         state["cvtstream_settings"] = settings
-        save_checkpoint(net.cpu(), last, epoch=epoch + 1, optimizer=state)
+        schedule = _schedule(config, result, stop)
+        save_checkpoint(net.cpu(), last, epoch=epoch + 1, optimizer=state, training=schedule)
         net.to(device)
         result.history.append(record)
         result.epochs_run += 1
         if on_epoch is not None:
             on_epoch(record)
+        if stop:
+            result.stopped_early = True
+            break
     return result
+
+
+def _schedule(config: TrainConfig, result: TrainResult, stopped: bool = False) -> dict[str, Any]:
+    """What a checkpoint records of how it was trained."""
+    return {
+        "lr": config.lr, "lr_step_epochs": config.lr_step_epochs, "lr_gamma": config.lr_gamma,
+        "patience": config.patience, "best_epoch": result.best_epoch,
+        "best_recall_at_1": result.best_recall, "stopped_early": stopped,
+    }  # fmt: skip
+
+
+def _without_positives(cache: ScanCache, anchors: list[int]) -> list[str]:
+    """Training sessions none of whose scans is an anchor (no scan within positive_m)."""
+    having = set(cache.session[anchors].tolist()) if anchors else set()
+    return sorted(set(cache.session.tolist()) - having)

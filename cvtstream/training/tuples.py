@@ -16,6 +16,7 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
+from cvtstream.errors import InvalidArgumentError
 from cvtstream.training.data import ScanCache
 
 __all__ = ["TupleSampler", "overlap"]
@@ -35,7 +36,14 @@ def overlap(a: npt.NDArray[np.floating], b: npt.NDArray[np.floating]) -> float:
 
 @dataclass
 class TupleSampler:
-    """Draws (query, positives, negatives) rows of a :class:`ScanCache`."""
+    """Draws (query, positives, negatives) rows of a :class:`ScanCache`.
+
+    Negatives are drawn at random among the scans beyond ``negative_m``, as released. After
+    :meth:`refresh` with every scan's current descriptor, half of them (rounded down) are
+    instead the hardest: the negatives nearest the query in descriptor space, as LoGG3D-Net
+    and MinkLoc mine them; the other half stay random, so that a few confusable places do
+    not make up the whole signal.
+    """
 
     cache: ScanCache
     positives: int = 6
@@ -47,6 +55,7 @@ class TupleSampler:
 
     def __post_init__(self) -> None:
         self._rng = np.random.default_rng(self.seed)
+        self._descriptors: npt.NDArray[np.float32] | None = None
         xy = self.cache.position[:, :2]
         self._cells: dict[tuple[int, int], list[int]] = defaultdict(list)
         for i, (cx, cy) in enumerate(np.floor(xy / self.negative_m).astype(int).tolist()):
@@ -82,11 +91,27 @@ class TupleSampler:
             dtype=np.int64,
         )
 
+    def refresh(self, descriptors: npt.NDArray[np.float32]) -> None:
+        """Every scan's descriptor [N, D] by the current network: hard negatives from now."""
+        if descriptors.shape[0] != len(self.cache):
+            raise InvalidArgumentError(
+                f"{descriptors.shape[0]} descriptors for {len(self.cache)} scans"
+            )
+        self._descriptors = np.asarray(descriptors, dtype=np.float32)
+
+    def _hardest(self, d: npt.NDArray[np.float32], i: int, count: int) -> list[int]:
+        far = np.linalg.norm(self.cache.position - self.cache.position[i], axis=1) > self.negative_m
+        rows = np.flatnonzero(far)
+        dist = ((d[rows] - d[i]) ** 2).sum(axis=1)
+        return [int(j) for j in rows[np.argsort(dist, kind="stable")[:count]]]
+
     def tuple(self, i: int) -> tuple[int, list[int], list[int]]:
         """Anchor ``i``, up to ``positives`` positives and exactly ``negatives`` negatives."""
         pos = self._positives(i)
         chosen = self._rng.choice(pos, size=min(self.positives, len(pos)), replace=False)
         negs: list[int] = []
+        if self._descriptors is not None:
+            negs = self._hardest(self._descriptors, i, self.negatives // 2)
         n = len(self.cache)
         for _ in range(100 * self.negatives):
             j = int(self._rng.integers(n))

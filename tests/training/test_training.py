@@ -147,3 +147,94 @@ def test_training_runs_on_the_real_kitti_sessions(tmp_path: Path) -> None:
     # (frame 4501) has frame 52 within 15 m.
     assert result.epochs_run == 1 and result.history[0]["recall_at_1"] in (0.0, 1.0)
     assert load_model(out, precision="fp32").metadata["epoch"] == 1
+
+
+def _log(path: Path, poses: list[np.ndarray] | None, count: int = 2) -> Path:
+    """A log of ``count`` small scans, posed by ``poses`` (world_from_sensor) or not at all."""
+    from cvtstream.sources.session_writer import SessionWriter
+
+    rng = np.random.default_rng(0)
+    with SessionWriter(path, lidar_topic="/points", frame_id="lidar") as w:
+        for k in range(count):
+            points = rng.uniform(-20, 20, (2000, 4)).astype(np.float32)
+            w.write_scan(
+                1_772_438_400 * 10**9 + k * 10**8, points, None if poses is None else poses[k]
+            )
+    return path
+
+
+def test_a_session_without_poses_is_refused_in_one_line(tmp_path: Path, small_fleet: Path) -> None:
+    blind = _log(tmp_path / "blind.mcap", None)
+    with pytest.raises(
+        ConfigError, match=r"training sessions without poses: blind \(2 scans, none posed\)"
+    ) as err:
+        build_cache([small_fleet / "00-base.mcap", blind], tmp_path / "c", preset("vlp16"))
+    assert "\n" not in str(err.value)
+    assert not (tmp_path / "c.f16").exists()  # nothing half-written left behind
+
+
+def test_sessions_that_give_no_positives_are_named(tmp_path: Path, small_fleet: Path) -> None:
+    far = [np.eye(4), np.eye(4)]
+    far[0][:3, 3], far[1][:3, 3] = (5000.0, 0.0, 0.0), (5100.0, 0.0, 0.0)  # 100 m apart
+    lonely = _log(tmp_path / "lonely.mcap", far)
+    config = TrainConfig(sessions=[small_fleet / "00-base.mcap", lonely],
+                         out=tmp_path / "m.pth.tar", preset="vlp16", epochs=1, max_steps=1,
+                         precision="fp32")  # fmt: skip
+    assert train(config).without_positives == ["lonely"]
+    only = config.model_copy(update={"sessions": [lonely], "out": tmp_path / "o.pth.tar"})
+    with pytest.raises(ConfigError, match=r"give no positives \(lonely\)"):
+        train(only)
+
+
+def test_patience_stops_by_validation_and_the_checkpoint_records_the_schedule(
+    tmp_path: Path, small_fleet: Path
+) -> None:
+    out = tmp_path / "model.pth.tar"
+    # A learning rate too small to change Recall@1: the first epoch stays the best.
+    config = TrainConfig(
+        sessions=[small_fleet / "00-base.mcap"], val=[small_fleet / "02-lane.mcap"], out=out,
+        epochs=6, preset="vlp16", anchors_every=10, max_steps=1, precision="fp32", lr=1e-12,
+        patience=2,
+    )  # fmt: skip
+    done = train(config)
+    assert done.stopped_early and done.epochs_run == 3 and done.best_epoch == 1
+    best = torch.load(out, weights_only=True)["cvtstream"]["training"]
+    assert best["best_epoch"] == 1 and best["lr"] == 1e-12 and best["lr_gamma"] == 0.9
+    assert best["patience"] == 2 and not best["stopped_early"]
+    last = torch.load(out.with_name(out.name + ".last"), weights_only=True)
+    assert last["epoch"] == 3 and last["cvtstream"]["training"]["stopped_early"]
+    again = train(config)  # an ended run stays ended: a pipeline re-run changes nothing
+    assert again.epochs_run == 0 and again.stopped_early
+    more = train(config.model_copy(update={"patience": None}))  # without patience it goes on
+    assert more.epochs_run == 3 and not more.stopped_early
+    with pytest.raises(ConfigError, match="patience stops by validation"):
+        TrainConfig(sessions=[small_fleet / "00-base.mcap"], out=out, patience=1)
+
+
+def test_hard_negatives_are_the_nearest_far_scans_in_descriptor_space(cache) -> None:  # type: ignore[no-untyped-def]
+    from cvtstream.errors import InvalidArgumentError
+
+    sampler = TupleSampler(cache, positive_m=5.0, negative_m=20.0, negatives=6)
+    q = sampler.anchors()[0]
+    far = np.flatnonzero(np.linalg.norm(cache.position - cache.position[q], axis=1) > 20.0)
+    assert len(far) >= 6
+    descriptors = np.ones((len(cache), 4), np.float32)
+    descriptors[q] = 0.0
+    chosen = far[[-1, -2, 0]]  # three far scans made to look like the query, nearest first
+    descriptors[chosen] = np.array([[0.01], [0.02], [0.03]], np.float32)
+    sampler.refresh(descriptors)
+    _, _, negatives = sampler.tuple(q)
+    assert negatives[:3] == chosen.tolist() and len(set(negatives)) == 6
+    assert all(np.linalg.norm(cache.position[j] - cache.position[q]) > 20.0 for j in negatives)
+    with pytest.raises(InvalidArgumentError, match="3 descriptors for 30 scans"):
+        sampler.refresh(descriptors[:3])
+
+
+def test_hard_mining_refreshes_every_epoch(tmp_path: Path, small_fleet: Path) -> None:
+    config = TrainConfig(sessions=[small_fleet / "00-base.mcap"], out=tmp_path / "m.pth.tar",
+                         preset="vlp16", epochs=2, anchors_every=10, max_steps=1,
+                         precision="fp32", mining="hard")  # fmt: skip
+    done = train(config)
+    assert [r["mining_seconds"] > 0 for r in done.history] == [True, True]
+    plain = train(config.model_copy(update={"mining": "random", "out": tmp_path / "r.pth.tar"}))
+    assert [r["mining_seconds"] < 0.01 for r in plain.history] == [True, True]
