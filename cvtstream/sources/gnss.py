@@ -43,7 +43,7 @@ class Fixes:
     (NaN where a message says its covariance is unknown). ``frame`` is the antenna's frame
     (the first fix's ``frame_id``); ``statics`` the log's static transforms, parent_from_child
     by (parent, child), for the lever arm. ``dropped`` counts the fixes left out: no fix
-    (status < 0) or a non-finite value.
+    (status < 0), a non-finite value, or a message that does not decode.
     """
 
     log: str
@@ -128,8 +128,9 @@ def read_fixes(path: str | Path, topic: str) -> Fixes:
         schema = msg.schema.name if msg.schema is not None else ""
         try:
             samples = samples_from_message(schema, msg.topic, decoder.decode(msg))
-        except MessageDecodeError as exc:
-            raise SourceError(path, f"{msg.topic} at log time {msg.log_time}: {exc}") from exc
+        except MessageDecodeError:
+            dropped += msg.topic == topic  # one bad fix costs that fix, not the log's others
+            continue
         for s in samples:
             if isinstance(s, TransformSample) and s.static:
                 edges[(s.parent, s.child)] = s.matrix

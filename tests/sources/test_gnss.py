@@ -10,9 +10,12 @@ from typing import Any
 
 import numpy as np
 import pytest
+from mcap.reader import make_reader
+from mcap.writer import Writer
 
 from cvtstream.errors import SourceError
 from cvtstream.sources.gnss import read_fixes
+from cvtstream.sources.ros2_msgdefs import MSGDEFS
 from cvtstream.sources.session_writer import SessionWriter
 
 _T0 = 1_772_438_400 * 10**9
@@ -111,3 +114,25 @@ def test_every_way_a_log_cannot_give_fixes_is_one_line_naming_it(tmp_path: Path)
     with pytest.raises(SourceError, match=r"cut\.mcap: damaged while reading /gnss/fix") as err:
         read_fixes(cut, "/gnss/fix")
     assert "\n" not in str(err.value)
+
+
+def test_a_fix_that_does_not_decode_is_dropped_not_the_log(tmp_path: Path) -> None:
+    path = tmp_path / "bad.mcap"
+    with path.open("wb") as f:
+        w = Writer(f)
+        w.start(profile="ros2")
+        schema = w.register_schema(
+            "sensor_msgs/msg/NavSatFix", "ros2msg", MSGDEFS["sensor_msgs/msg/NavSatFix"].encode()
+        )
+        channel = w.register_channel("/gnss/fix", "cdr", schema)
+        good = _log(tmp_path / "good.mcap", [_fix(_T0 + k * 10**8, _LAT, _LON) for k in range(3)])
+        with good.open("rb") as g:
+            raw = [m.data for _, _, m in make_reader(g).iter_messages(topics=["/gnss/fix"])]
+        for k, data in enumerate(raw):
+            w.add_message(channel, log_time=_T0 + k * 10**8, data=data, publish_time=_T0)
+        w.add_message(
+            channel, log_time=_T0 + 5 * 10**8, data=b"\x00\x01\x00\x00\x07", publish_time=_T0
+        )
+        w.finish()
+    fixes = read_fixes(path, "/gnss/fix")
+    assert len(fixes) == 3 and fixes.dropped == 1
