@@ -193,20 +193,20 @@ def test_patience_stops_by_validation_and_the_checkpoint_records_the_schedule(
     # A learning rate too small to change Recall@1: the first epoch stays the best.
     config = TrainConfig(
         sessions=[small_fleet / "00-base.mcap"], val=[small_fleet / "02-lane.mcap"], out=out,
-        epochs=6, preset="vlp16", anchors_every=10, max_steps=1, precision="fp32", lr=1e-12,
-        patience=2,
+        epochs=3, preset="vlp16", anchors_every=10, max_steps=1, precision="fp32", lr=1e-12,
+        patience=1,
     )  # fmt: skip
     done = train(config)
-    assert done.stopped_early and done.epochs_run == 3 and done.best_epoch == 1
+    assert done.stopped_early and done.epochs_run == 2 and done.best_epoch == 1
     best = torch.load(out, weights_only=True)["cvtstream"]["training"]
     assert best["best_epoch"] == 1 and best["lr"] == 1e-12 and best["lr_gamma"] == 0.9
-    assert best["patience"] == 2 and not best["stopped_early"]
+    assert best["patience"] == 1 and not best["stopped_early"]
     last = torch.load(out.with_name(out.name + ".last"), weights_only=True)
-    assert last["epoch"] == 3 and last["cvtstream"]["training"]["stopped_early"]
+    assert last["epoch"] == 2 and last["cvtstream"]["training"]["stopped_early"]
     again = train(config)  # an ended run stays ended: a pipeline re-run changes nothing
     assert again.epochs_run == 0 and again.stopped_early
     more = train(config.model_copy(update={"patience": None}))  # without patience it goes on
-    assert more.epochs_run == 3 and not more.stopped_early
+    assert more.epochs_run == 1 and not more.stopped_early
     with pytest.raises(ConfigError, match="patience stops by validation"):
         TrainConfig(sessions=[small_fleet / "00-base.mcap"], out=out, patience=1)
 
@@ -232,9 +232,10 @@ def test_hard_negatives_are_the_nearest_far_scans_in_descriptor_space(cache) -> 
 
 def test_hard_mining_refreshes_every_epoch(tmp_path: Path, small_fleet: Path) -> None:
     config = TrainConfig(sessions=[small_fleet / "00-base.mcap"], out=tmp_path / "m.pth.tar",
-                         preset="vlp16", epochs=2, anchors_every=10, max_steps=1,
+                         preset="vlp16", epochs=1, anchors_every=10, max_steps=1,
                          precision="fp32", mining="hard")  # fmt: skip
-    done = train(config)
-    assert [r["mining_seconds"] > 0 for r in done.history] == [True, True]
+    assert train(config).history[0]["mining_seconds"] > 0
+    resumed = train(config.model_copy(update={"epochs": 2}))  # and again the next epoch
+    assert resumed.history[0]["epoch"] == 2 and resumed.history[0]["mining_seconds"] > 0
     plain = train(config.model_copy(update={"mining": "random", "out": tmp_path / "r.pth.tar"}))
-    assert [r["mining_seconds"] < 0.01 for r in plain.history] == [True, True]
+    assert plain.history[0]["mining_seconds"] < 0.01
