@@ -45,8 +45,8 @@ class GnssSettings(Settings):
     ``sigma_m`` replaces the fixes' own covariance when given; ``unknown_sigma_m`` is used for
     fixes that publish none (covariance type 0). ``kernel_width`` (in sigmas) is the Huber
     kernel's, so that a multipath jump of tens of metres cannot drag a session. ``datum``
-    (latitude, longitude, altitude) is the ENU origin; by default the first fix of the first
-    session that has fixes.
+    (latitude, longitude, altitude) is the ENU origin; by default the first prior's fix (of
+    the first session that has priors).
     """
 
     what: ClassVar[str] = "gnss settings"

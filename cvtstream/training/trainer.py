@@ -118,16 +118,20 @@ class TrainResult:
     without_positives: list[str] = field(default_factory=list)
 
 
-def _embed(net: CVTNet, cache: ScanCache, config: TrainConfig) -> np.ndarray:
-    """Every scan of ``cache`` embedded by a CPU copy of ``net``, as ``index`` would."""
+def _embed(net: CVTNet, caches: list[ScanCache], config: TrainConfig) -> list[np.ndarray]:
+    """Every scan of each cache embedded by one CPU copy of ``net``, as ``index`` would (one
+    copy, so OpenVINO converts the weights once)."""
     model = CVTNetModel(
         copy.deepcopy(net).cpu(), precision=resolve_precision(config.precision),
         checkpoint=None, backend=_validation_backend(config.backend), cached=False,
     )  # fmt: skip
-    steps = range(0, len(cache), model.max_batch)
-    return np.concatenate(
-        [model.embed(cache.batch(range(s, min(s + model.max_batch, len(cache))))) for s in steps]
-    )
+    step = model.max_batch
+    return [
+        np.concatenate(
+            [model.embed(c.batch(range(s, min(s + step, len(c))))) for s in range(0, len(c), step)]
+        )
+        for c in caches
+    ]
 
 
 def _recall_at_1(
@@ -135,7 +139,7 @@ def _recall_at_1(
 ) -> float | None:
     """Recall@1 of the validation scans against the training scans (queries with a true
     match within ``radius`` only)."""
-    a, b = _embed(net, db, config), _embed(net, queries, config)
+    a, b = _embed(net, [db, queries], config)
     d2 = (b**2).sum(1)[:, None] - 2 * b @ a.T + (a**2).sum(1)[None]
     top1 = np.argmin(d2, axis=1)
     geo = np.linalg.norm(queries.position[:, None] - db.position[None], axis=2)
@@ -246,7 +250,7 @@ def train(
             group["lr"] = config.lr * config.lr_gamma ** (epoch // config.lr_step_epochs)
         clock = time.perf_counter()
         if config.mining == "hard":  # descriptors of this epoch's start, for its negatives
-            sampler.refresh(_embed(net, cache, config))
+            sampler.refresh(_embed(net, [cache], config)[0])
         mined = time.perf_counter() - clock
         net.train()
         order = rng.permutation(anchors)[: config.max_steps]
