@@ -1,15 +1,19 @@
-"""Quality benchmark: trained CVTNet against Scan Context and the random-initialised CVTNet.
+"""Quality benchmark: trained CVTNet against Scan Context and the random-initialised CVTNet, on
+sessions and on a whole fleet that training never saw.
 
-A simulated fleet (``--scans`` per session, VLP-16): a database session (``00-base``), a query
-session driven the other way (``01-reverse``) and one a lane over (``02-lane``). CVTNet is
-trained on the database session for ``--epochs`` (validated on the lane session), then the
-three models index every session, the queries are matched against the database, and the
-report gives AR@1/5/20 per pair and Recall@1 with the queries turned by each of ``--angles``
-(the paper's yaw study). The paper's claims to check: CVTNet above Scan Context on AR@1, and
-Recall@1 flat under rotation.
+A simulated fleet (``--world``, ``--scans`` per session, VLP-16, ``--seed``) of five sessions:
+``00-base``, ``01-reverse`` (the other way), ``02-lane`` (a lane over), ``03-partial`` (joins
+the base route half-way) and ``04-repeat`` (same way, another day). CVTNet is trained on
+``00-base`` and ``03-partial`` with ``02-lane`` held out for validation (the best epoch by its
+Recall@1 is kept), once per ``--variants`` entry (``random``: released random negatives;
+``hard``: half the hardest; ``+augment``: augmentation). Then every model indexes the fleet and
+a second fleet of another seed (``--unseen-seed``, another town), the queries ``01-reverse``,
+``02-lane`` and ``04-repeat`` are matched against each fleet's ``00-base``, and the report gives
+AR@1/5/20 per pair and, on the home fleet, Recall@1 with the queries turned by each of
+``--angles`` (the paper's yaw study). Scan Context is the baseline to beat on every pair.
 
 Run ``.venv/bin/python benchmarks/bench_quality.py``; everything is written under ``--out``
-(default ``benchmarks/out/quality``); the table goes to ``quality_results.md``.
+(default ``benchmarks/out/quality-<world>``); the table goes to ``quality_results.md``.
 """
 
 from __future__ import annotations
@@ -19,22 +23,35 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 REPO = Path(__file__).resolve().parent.parent
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
+QUERIES = ("01-reverse", "02-lane", "04-repeat")
+
+
+def _fleet(folder: Path, world: str, scans: int, seed: int) -> None:
+    from cvtstream.synth import FleetConfig, write_fleet
+
+    if len(list(folder.glob("*.mcap"))) != 5:
+        write_fleet(folder, FleetConfig(sessions=5, scans_per_session=scans, sensor="vlp16",
+                                        seed=seed, world=world))  # fmt: skip
+
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--scans", type=int, default=300)
-    parser.add_argument("--epochs", type=int, default=2)
+    parser.add_argument("--world", choices=["classic", "realistic"], default="classic")
+    parser.add_argument("--scans", type=int, default=150)
+    parser.add_argument("--epochs", type=int, default=3)
     parser.add_argument("--anchors-every", type=int, default=3)
     parser.add_argument("--lr", type=float, default=5e-5, help="Adam rate (paper: 5e-6)")
-    parser.add_argument("--angles", default="0:360:60")
+    parser.add_argument("--variants", default="random,hard+augment")
+    parser.add_argument("--angles", default="0:360:90")
     parser.add_argument("--seed", type=int, default=11)
-    parser.add_argument("--mining", choices=["random", "hard"], default="random")
-    parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "out" / "quality")
+    parser.add_argument("--unseen-seed", type=int, default=23)
+    parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args(argv)
 
     from benchmarks.common import machine
@@ -43,74 +60,94 @@ def main(argv: list[str] | None = None) -> int:
     from cvtstream.pipeline import index_logs
     from cvtstream.retrieval import search, write_matches
     from cvtstream.studies import parse_angles, rotation_study
-    from cvtstream.synth import FleetConfig, write_fleet
+    from cvtstream.training.augment import Augmentation
     from cvtstream.training.trainer import TrainConfig, train
 
     info = machine("torch", "numpy")
-    out = args.out
-    fleet = out / "fleet"
-    clock = time.perf_counter()
-    if len(list(fleet.glob("*.mcap"))) != 3:
-        write_fleet(fleet, FleetConfig(sessions=3, scans_per_session=args.scans,
-                                       sensor="vlp16", seed=args.seed))  # fmt: skip
-    base, _, lane = (fleet / f"{n}.mcap" for n in ("00-base", "01-reverse", "02-lane"))
-    model = out / "model" / "cvtnet.pth.tar"
-    trained = train(
-        TrainConfig(sessions=[base], val=[lane], out=model, epochs=args.epochs,
-                    preset="vlp16", anchors_every=args.anchors_every, lr=args.lr,
-                    mining=args.mining),
-        on_epoch=lambda r: print("epoch", r),
-    )  # fmt: skip
-    train_s = time.perf_counter() - clock
-    specs = {
-        "cvtnet-trained": IndexSpec(weights=model, preset="vlp16"),
-        "cvtnet-random": IndexSpec(preset="vlp16"),
-        "scancontext": IndexSpec(descriptor="scancontext"),
-    }
+    out = args.out or REPO / "benchmarks" / "out" / f"quality-{args.world}"
+    fleets = {"home": out / "fleet", "unseen": out / "fleet-unseen"}
+    _fleet(fleets["home"], args.world, args.scans, args.seed)
+    _fleet(fleets["unseen"], args.world, args.scans, args.unseen_seed)
+    home = fleets["home"]
+    specs: dict[str, Any] = {}
+    training: dict[str, Any] = {}
+    for variant in args.variants.split(","):
+        mining, _, extra = variant.partition("+")
+        model = out / "model" / variant / "cvtnet.pth.tar"
+        clock = time.perf_counter()
+        done = train(
+            TrainConfig(sessions=[home / "00-base.mcap", home / "03-partial.mcap"],
+                        val=[home / "02-lane.mcap"], out=model, epochs=args.epochs,
+                        preset="vlp16", anchors_every=args.anchors_every, lr=args.lr,
+                        mining=mining, augment=Augmentation() if extra == "augment" else None),
+            on_epoch=lambda r: print("epoch", r, flush=True),
+        )  # fmt: skip
+        training[variant] = {"best_epoch": done.best_epoch, "best_recall": done.best_recall,
+                             "minutes": (time.perf_counter() - clock) / 60,
+                             "history": done.history}  # fmt: skip
+        specs[f"cvtnet-{variant}"] = IndexSpec(weights=model, preset="vlp16")
+    specs["cvtnet-random-init"] = IndexSpec(preset="vlp16")
+    specs["scancontext"] = IndexSpec(descriptor="scancontext")
     angles = parse_angles(args.angles)
-    reports = {}
+    reports: dict[str, dict[str, Any]] = {}
     for name, spec in specs.items():
-        index = out / "index" / name
-        assert index_logs([fleet], index, spec).exit_code == 0
-        found = search(index, queries=["01-reverse", "02-lane"], db=["00-base"], k=25)
-        write_matches(out / "matches" / name, found, {})
-        report = build_report(index, out / "matches" / name, radius=15.0)
-        for pair in report["pairs"]:
-            pair["rotation"] = rotation_study(index, db=pair["db"], query=pair["query"],
-                                              angles=angles, radius=15.0)  # fmt: skip
-        write_report(report, out / "report" / name, name)
-        reports[name] = report
-        print(name, "done", round(time.perf_counter() - clock), "s")
-    lines = [
+        for where, fleet in fleets.items():
+            index = out / "index" / where / name
+            assert index_logs([fleet], index, spec).exit_code == 0
+            found = search(index, queries=list(QUERIES), db=["00-base"], k=25)
+            write_matches(out / "matches" / where / name, found, {})
+            report = build_report(index, out / "matches" / where / name, radius=15.0)
+            if where == "home":
+                for pair in report["pairs"]:
+                    pair["rotation"] = rotation_study(index, db=pair["db"], query=pair["query"],
+                                                      angles=angles, radius=15.0)  # fmt: skip
+            write_report(report, out / "report" / where / name, name)
+            reports[f"{where}/{name}"] = report
+            print(name, where, "done", flush=True)
+    head = (
         f"Measured {info['date_utc']} UTC on `{info['cpu_model']}`, {info['cores']} cores, "
-        f"torch {info['torch']}, cvtstream `{info['git_head']}`. Fleet: 3 simulated VLP-16 "
-        f"sessions x {args.scans} scans (seed {args.seed}); CVTNet trained on 00-base for "
-        f"{args.epochs} epoch(s) at lr {args.lr:g}, {args.mining} negatives (every "
-        f"{args.anchors_every}rd scan an anchor, "
-        f"{train_s / 60:.0f} min); best epoch {trained.best_epoch}, validation Recall@1 "
-        f"{trained.best_recall}. True match within 15 m.",
-        "",
-        "| model | query | AR@1 % | AR@5 % | AR@20 % | Recall@1 % at "
-        + ", ".join(f"{a:g}°" for a in angles)
-        + " |",
-        "|---|---|---|---|---|---|",
-    ]
-    for name, report in reports.items():
-        for p in report["pairs"]:
-            rot = " / ".join(
-                "–" if v is None else f"{100 * v:.0f}" for v in p["rotation"]["recall_at_1"]
-            )
-            lines.append(
-                f"| {name} | {p['query']} | {100 * p['ar1']:.1f} | {100 * p['ar5']:.1f} "
-                f"| {100 * p['ar20']:.1f} | {rot} |"
-            )
+        f"torch {info['torch']}, cvtstream `{info['git_head']}`. Fleets: 5 simulated VLP-16 "
+        f"sessions x {args.scans} scans, world `{args.world}`, seed {args.seed} (home) and "
+        f"{args.unseen_seed} (unseen). Trained on home 00-base + 03-partial for {args.epochs} "
+        f"epoch(s) at lr {args.lr:g}, every {args.anchors_every}rd scan an anchor, validated "
+        "on home 02-lane; "
+        + "; ".join(
+            f"{v}: best epoch {t['best_epoch']} (validation Recall@1 "
+            f"{100 * (t['best_recall'] or 0):.1f} %), {t['minutes']:.0f} min"
+            for v, t in training.items()
+        )
+        + ". True match within 15 m."
+    )
+    lines = [head, "", "| fleet | query | " + " | ".join(specs) + " |",
+             "|---|---|" + "---|" * len(specs)]  # fmt: skip
+    for where in fleets:
+        for query in QUERIES:
+            cells = []
+            for name in specs:
+                pair = next(p for p in reports[f"{where}/{name}"]["pairs"] if p["query"] == query)
+                cells.append(
+                    f"{100 * pair['ar1']:.1f} / {100 * pair['ar5']:.1f} / {100 * pair['ar20']:.1f}"
+                )
+            lines.append(f"| {where} | {query} | " + " | ".join(cells) + " |")
+    turns = ", ".join(f"{a:g}°" for a in angles)
+    lines += ["", f"AR@1 / AR@5 / AR@20 %. Yaw study (home fleet), Recall@1 % at {turns}:", ""]
+    lines += ["| model | " + " | ".join(QUERIES) + " |", "|---|" + "---|" * len(QUERIES)]
+    for name in specs:
+        rots = []
+        for query in QUERIES:
+            pair = next(p for p in reports[f"home/{name}"]["pairs"] if p["query"] == query)
+            rots.append(" / ".join("–" if v is None else f"{100 * v:.0f}"
+                                   for v in pair["rotation"]["recall_at_1"]))  # fmt: skip
+        lines.append(f"| {name} | " + " | ".join(rots) + " |")
     table = "\n".join(lines)
     print(table)
-    (out / "quality_results.md").write_text(table + "\n\n" + side_by_side(reports))
+    (out / "quality_results.md").write_text(
+        table + "\n\n" + side_by_side({k: v for k, v in reports.items() if k.startswith("home/")})
+    )
     (out / "quality_results.json").write_text(json.dumps(
-        {"machine": info, "training": trained.history,
+        {"machine": info, "training": training,
          "reports": {k: {kk: vv for kk, vv in v.items() if not kk.startswith("_")}
-                     for k, v in reports.items()}}, indent=1))  # fmt: skip
+                     for k, v in reports.items()}}, indent=1, default=str))  # fmt: skip
     return 0
 
 

@@ -12,7 +12,7 @@ import sys
 import warnings
 from enum import Enum
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import typer
 from rich.console import Console
@@ -433,6 +433,13 @@ def synth(
     blocks: Annotated[
         int | None, typer.Option(help="Town size in blocks a side (default: by route length).")
     ] = None,
+    world: Annotated[
+        Literal["classic", "realistic"],
+        typer.Option(
+            help="classic: the clean town; realistic: traffic, people, irregular facades, "
+            "gardens, road works, a sensor mount per vehicle."
+        ),
+    ] = "classic",
 ) -> None:
     """Simulate a fleet: sessions driving one procedural town, written as ROS 2 MCAP logs.
 
@@ -450,6 +457,7 @@ def synth(
         seed=seed,
         gnss=gnss,
         blocks=blocks,
+        world=world,
     )
     columns = (*Progress.get_default_columns()[:1], BarColumn(), MofNCompleteColumn())
     with Progress(*columns, TimeRemainingColumn(), console=err_console) as bar:
@@ -1083,6 +1091,10 @@ def train(
     mining: Annotated[
         Mining, typer.Option(help="Negatives: random, or half the hardest (each epoch).")
     ] = Mining.random,
+    augment: Annotated[
+        bool,
+        typer.Option(help="Range noise, dropout, mount height/pitch, occlusion, per image."),
+    ] = False,
     anchors_every: Annotated[int, typer.Option(help="Every N-th scan is an anchor.")] = 5,
     max_steps: Annotated[int | None, typer.Option(help="Tuples per epoch at most.")] = None,
     lr: Annotated[float, typer.Option(help="Adam learning rate.")] = 5e-6,
@@ -1112,7 +1124,7 @@ def train(
         "preset": preset.value, "weights": weights, "labels": labels.value,
         "anchors_every": anchors_every, "max_steps": max_steps, "lr": lr,
         "precision": precision.value, "bev_head": bev_head.value, "backend": backend.value,
-        "patience": patience, "mining": mining.value,
+        "patience": patience, "mining": mining.value, "augment": {} if augment else None,
     }  # fmt: skip
     config = TrainConfig(**options)  # checked there, with one-line errors
     check_inputs(config)

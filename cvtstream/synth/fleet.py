@@ -13,11 +13,31 @@ sensor topic              10 Hz   sensor_msgs/PointCloud2 in the driver's layout
                                   is the ground truth at each sweep stamp)
 ``/odom``                 50 Hz   nav_msgs/Odometry, drifting like wheel odometry
 ``/ground_truth/pose``    10 Hz   geometry_msgs/PoseStamped: the sensor's pose in map
+                                  (heading and mount: see below)
 ``/gnss/fix``             10 Hz   sensor_msgs/NavSatFix, with ``gnss=True`` only
 ========================  ======  =====================================================
 
 The map frame is the town's frame (x east, y north, z up, ground at z = 0). Same config and
 seed, same bytes. Memory stays bounded: a sweep is written before the next is cast.
+
+Two worlds (``FleetConfig.world``):
+
+* ``classic``: the town of :mod:`~cvtstream.synth.town` (parked cars, trees and buildings
+  changing between days), every session with the sensor level at ``mount_height``. The
+  ground-truth orientation is the heading alone.
+* ``realistic``: the same town with what real drives have besides (moving traffic and people,
+  :mod:`~cvtstream.synth.traffic`; irregular facades, front gardens and road works changing
+  between days, :mod:`~cvtstream.synth.streetscape`), and each session recorded by another
+  vehicle (:mod:`~cvtstream.synth.vehicle`): its own mount height (``mount_height`` - 0.18 to
+  + 0.32 m), a static mount pitch (+-2 degrees) and roll (+-1 degree) written into
+  ``/tf_static`` as a full quaternion, and its own roof and bonnet hiding the lowest beams.
+  The ground-truth pose is map -> sensor exactly as the tf tree composes it: position at that
+  session's mount height, orientation the heading times the mount's pitch and roll (the
+  readers, :mod:`cvtstream.sources.poses`, take any rotation).
+
+In both worlds the body's own pitch and roll on the road (slopes, braking, cornering) tilt
+the beams but are in neither the tf tree nor the ground truth, as with a real vehicle whose
+localiser reports a planar pose.
 """
 
 from __future__ import annotations
@@ -28,7 +48,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Literal, get_args
 
 import numpy as np
 from pydantic import Field, field_validator
@@ -39,10 +59,14 @@ from cvtstream.sources.session_writer import SessionWriter
 from cvtstream.synth.motion import wheel_odometry
 from cvtstream.synth.raycast import cast_sweep
 from cvtstream.synth.routes import SessionKind, SessionPlan, plan_sessions
+from cvtstream.synth.scene import Cylinders, Ellipsoids, Prisms, Scene
 from cvtstream.synth.sensors import SensorModel, sensor, sensors
+from cvtstream.synth.streetscape import Streetscape, generate_streetscape
 from cvtstream.synth.town import Town, generate_town
+from cvtstream.synth.traffic import generate_traffic
+from cvtstream.synth.vehicle import Mount, draw_mount
 
-__all__ = ["GROUND_TRUTH_TOPIC", "FleetConfig", "SessionLog", "write_fleet"]
+__all__ = ["GROUND_TRUTH_TOPIC", "WORLDS", "FleetConfig", "SessionLog", "World", "write_fleet"]
 
 _EPOCH_NS = 1_772_438_400 * 1_000_000_000  # 2026-03-02 08:00 UTC: the fleet's first day
 _DAY_NS = 86_400 * 1_000_000_000
@@ -51,6 +75,8 @@ _DATUM = (48.1374, 11.5755, 520.0)  # lat, lon, alt of the map origin
 _GNSS_HEIGHT = 1.9
 _RECEIPT_NS = 3_000_000  # driver + transport latency before the recorder logs a sweep
 GROUND_TRUTH_TOPIC = "/ground_truth/pose"
+World = Literal["classic", "realistic"]
+WORLDS: tuple[str, ...] = get_args(World)
 
 
 class FleetConfig(Settings):
@@ -67,6 +93,18 @@ class FleetConfig(Settings):
     blocks: int | None = Field(
         default=None, ge=3, le=40, description="town size in blocks a side (default: by route)"
     )
+    world: World = Field(
+        default="classic",
+        description="classic: the clean town; realistic: with traffic, people, irregular "
+        "facades, gardens, road works and a mount of its own per vehicle",
+    )
+
+    @field_validator("world", mode="before")
+    @classmethod
+    def _known_world(cls, name: object) -> object:
+        if name not in WORLDS:
+            raise ValueError(f"unknown world {name!r}; known: {', '.join(WORLDS)}")
+        return name
 
     @field_validator("sensor")
     @classmethod
@@ -103,16 +141,38 @@ def _quat_z(yaw: float) -> dict[str, float]:
     return {"x": 0.0, "y": 0.0, "z": math.sin(yaw / 2), "w": math.cos(yaw / 2)}
 
 
+def _merge(a: Scene, b: Scene) -> Scene:
+    return Scene(
+        prisms=Prisms.concat([a.prisms, b.prisms]),
+        cylinders=Cylinders.concat([a.cylinders, b.cylinders]),
+        ellipsoids=Ellipsoids.concat([a.ellipsoids, b.ellipsoids]),
+        ground_reflectivity=a.ground_reflectivity,
+    )
+
+
 def _stamp(ns: int) -> dict[str, int]:
     sec, nanosec = divmod(ns, 1_000_000_000)
     return {"sec": sec, "nanosec": nanosec}
 
 
-def _transform(parent: str, child: str, ns: int, x: float, y: float, z: float, yaw: float) -> Any:
+def _transform(
+    parent: str,
+    child: str,
+    ns: int,
+    x: float,
+    y: float,
+    z: float,
+    yaw: float,
+    rotation: dict[str, float] | None = None,
+) -> Any:
+    """A TransformStamped; ``rotation`` (a quaternion) replaces the yaw-only one if given."""
     return {
         "header": {"stamp": _stamp(ns), "frame_id": parent},
         "child_frame_id": child,
-        "transform": {"translation": {"x": x, "y": y, "z": z}, "rotation": _quat_z(yaw)},
+        "transform": {
+            "translation": {"x": x, "y": y, "z": z},
+            "rotation": _quat_z(yaw) if rotation is None else rotation,
+        },
     }
 
 
@@ -144,9 +204,20 @@ def _write_session(
     config: FleetConfig,
     start_ns: int,
     progress: Callable[[int], None] | None,
+    streetscape: Streetscape | None = None,
 ) -> int:
     model = config.sensor_model()
-    scene = town.scene(plan.index)
+    mount: Mount | None = None
+    if streetscape is None:  # the classic world
+        scene = town.scene(plan.index)
+        height = config.mount_height
+    else:
+        scene = streetscape.scene(plan.index)
+        traffic = generate_traffic(town.grid, config.seed, plan)
+        mount = draw_mount(config.seed, plan.index, config.mount_height)
+        height = mount.height
+        directions = mount.directions(model)
+        own_body = mount.blocked(model)
     rng = np.random.default_rng([config.seed, 4, plan.index])
     sweep_s = 1.0 / model.rate_hz
     scans = config.scans_per_session
@@ -163,7 +234,18 @@ def _write_session(
         path, lidar_topic=model.topic, frame_id=model.frame_id, pose_topic=GROUND_TRUTH_TOPIC
     ) as writer:
         out = _Ordered(writer)
-        statics = [_transform("base_link", model.frame_id, start_ns, 0, 0, config.mount_height, 0)]
+        statics = [
+            _transform(
+                "base_link",
+                model.frame_id,
+                start_ns,
+                0,
+                0,
+                height,
+                0,
+                None if mount is None else mount.quaternion(),
+            )
+        ]
         if config.gnss:
             statics.append(_transform("base_link", "gnss", start_ns, 0, 0, _GNSS_HEIGHT, 0))
         out.put(start_ns, "/tf_static", "tf2_msgs/msg/TFMessage", {"transforms": statics})
@@ -199,12 +281,10 @@ def _write_session(
                 {
                     "header": {"stamp": _stamp(stamp), "frame_id": "map"},
                     "pose": {
-                        "position": {
-                            "x": float(gx[i]),
-                            "y": float(gy[i]),
-                            "z": config.mount_height,
-                        },
-                        "orientation": _quat_z(float(gyaw[i])),
+                        "position": {"x": float(gx[i]), "y": float(gy[i]), "z": height},
+                        "orientation": _quat_z(float(gyaw[i]))
+                        if mount is None
+                        else mount.quaternion(float(gyaw[i])),
                     },
                 },
             )
@@ -221,17 +301,37 @@ def _write_session(
             # The sweep: every column from where the sensor was when it fired.
             sx, sy, syaw = plan.drive.pose(t0 + col_t)
             pitch, roll = _attitude(plan, town, t0 + sweep_s / 2)
-            sweep = cast_sweep(
-                scene,
-                model,
-                np.stack([sx, sy], 1),
-                syaw,
-                config.mount_height,
-                rng,
-                pitch=pitch,
-                roll=roll,
-            )
-            cloud = model.cloud(sweep.ranges, sweep.intensity)
+            if mount is None:
+                sweep = cast_sweep(
+                    scene,
+                    model,
+                    np.stack([sx, sy], 1),
+                    syaw,
+                    config.mount_height,
+                    rng,
+                    pitch=pitch,
+                    roll=roll,
+                )
+                cloud = model.cloud(sweep.ranges, sweep.intensity)
+            else:
+                # Static town near the car plus that moment's traffic, cast with the mount's
+                # tilt on top of the body's; rays ending on the car itself return nothing.
+                reach = model.max_range + 20.0
+                mx, my = float(np.mean(sx)), float(np.mean(sy))
+                live = _merge(scene.near(mx, my, reach), traffic.at(t0 + sweep_s / 2, reach))
+                sweep = cast_sweep(
+                    live,
+                    model,
+                    np.stack([sx, sy], 1),
+                    syaw,
+                    height,
+                    rng,
+                    pitch=pitch + mount.pitch,
+                    roll=roll + mount.roll,
+                )
+                ranges = np.where(own_body, np.float32(0.0), sweep.ranges)
+                intensity = np.where(own_body, np.uint8(0), sweep.intensity)
+                cloud = model.cloud(ranges, intensity, directions=directions)
             out.put(
                 stamp + round(sweep_s * 1e9) + _RECEIPT_NS, model.topic, "cloud", (stamp, cloud)
             )
@@ -315,6 +415,7 @@ def write_fleet(
     folder.mkdir(parents=True, exist_ok=True)
     blocks = config.town_blocks()
     town = generate_town(config.seed, blocks, blocks)
+    streetscape = generate_streetscape(town) if config.world == "realistic" else None
     duration = config.scans_per_session / model.rate_hz
     plans = plan_sessions(town.grid, config.seed, config.sessions, duration)
     rng = np.random.default_rng([config.seed, 5])
@@ -322,7 +423,7 @@ def write_fleet(
     for plan in plans:
         start_ns = _EPOCH_NS + plan.index * _DAY_NS + int(rng.integers(0, 10 * 3600)) * 10**9
         path = folder / f"{plan.index:02d}-{plan.kind}.mcap"
-        scans = _write_session(path, plan, town, config, start_ns, progress)
+        scans = _write_session(path, plan, town, config, start_ns, progress, streetscape)
         logs.append(
             SessionLog(
                 index=plan.index,

@@ -114,19 +114,28 @@ class SensorModel(Settings):
         return math.pi - 2.0 * math.pi * np.arange(n, dtype=np.float64) / n
 
     def cloud(
-        self, ranges: npt.NDArray[np.float32], intensity: npt.NDArray[np.uint8]
+        self,
+        ranges: npt.NDArray[np.float32],
+        intensity: npt.NDArray[np.uint8],
+        *,
+        directions: npt.NDArray[np.float64] | None = None,
     ) -> npt.NDArray[np.void]:
         """The driver's point array for a [beams, azimuth_steps] sweep (range 0 = no return).
 
-        1-D (unorganized) for velodyne, 2-D [beams, steps] (organized) for ouster.
+        1-D (unorganized) for velodyne, 2-D [beams, steps] (organized) for ouster. Points lie
+        along the beams' nominal directions, or along ``directions`` [3, beams, steps] (unit
+        vectors in the sensor frame) where given.
         """
-        e = np.radians(self.elevations_deg)[:, None]
-        a = self.azimuths[None, :]
         r = ranges.astype(np.float64)
-        horiz = r * np.cos(e)
-        x = horiz * np.cos(a)
-        y = horiz * np.sin(a)
-        z = r * np.sin(e)
+        if directions is None:
+            e = np.radians(self.elevations_deg)[:, None]
+            a = self.azimuths[None, :]
+            horiz = r * np.cos(e)
+            x = horiz * np.cos(a)
+            y = horiz * np.sin(a)
+            z = r * np.sin(e)
+        else:
+            x, y, z = r * directions[0], r * directions[1], r * directions[2]
         col_s = np.arange(self.azimuth_steps, dtype=np.float64) / (
             self.azimuth_steps * self.rate_hz
         )

@@ -99,6 +99,14 @@ class Town:
             return self.buildings
         return _rebuild(self.buildings, self.building_group, self._rng(session, 1))
 
+    def building_changes(self, session: int) -> tuple[npt.NDArray[np.bool_], F64]:
+        """Per building group on that day: torn down, and the height scale of the rest (1 =
+        as generated), as :meth:`buildings_in` applies them."""
+        groups = int(self.building_group.max()) + 1 if len(self.building_group) else 0
+        if session == 0:
+            return np.zeros(groups, dtype=np.bool_), np.ones(groups)
+        return _changes(groups, self._rng(session, 1))
+
     def trees_in(self, session: int) -> tuple[Cylinders, Ellipsoids]:
         """Trunks and crowns on that day (session 0: as generated)."""
         if session == 0:
@@ -253,12 +261,18 @@ def _parked_cars(slots: F64, rng: np.random.Generator) -> Prisms:
     return Prisms.concat([body, cab])
 
 
+def _changes(groups: int, rng: np.random.Generator) -> tuple[npt.NDArray[np.bool_], F64]:
+    """Per building group: torn down, and the height scale of the rest (1 = unchanged)."""
+    changed = rng.random(groups) < 0.03
+    gone = changed & (rng.random(groups) < 0.35)
+    return gone, np.where(changed & ~gone, rng.uniform(0.5, 1.6, groups), 1.0)
+
+
 def _rebuild(buildings: Prisms, group: npt.NDArray[np.int64], rng: np.random.Generator) -> Prisms:
     """About 3 % of buildings changed: a third torn down, the rest rebuilt higher or lower."""
     groups = int(group.max()) + 1 if len(group) else 0
-    changed = rng.random(groups) < 0.03
-    gone = changed & (rng.random(groups) < 0.35)
-    scale = np.where(changed & ~gone, rng.uniform(0.5, 1.6, groups), 1.0)[group]
+    gone, scales = _changes(groups, rng)
+    scale = scales[group]
     zmax = buildings.zmin + (buildings.zmax - buildings.zmin) * scale
     moved = Prisms(
         buildings.cx,

@@ -1,15 +1,17 @@
 """Training CVTNet: the paper's loss and schedule, released-format checkpoints, resumable.
 
-One step is one tuple, as released: the query, its positives and its negatives in one batch
-of 13. Loss (margin 0.5 on squared distances): the hardest positive against each negative,
-hinges summed. Adam (lr 5e-6), the learning rate times 0.9 every 5 epochs. After every epoch
-Recall@1 on the validation sessions (against the training scans) decides which checkpoint is
-the best (and, with ``patience``, when to stop); ``OUT`` holds the best, ``OUT.last`` the
-latest with its optimiser, from which a run resumes; both record the schedule. Negatives are
-random as released, or with ``mining="hard"`` half the hardest by the descriptors of each
-epoch's start. bf16 autocast where the CPU does bf16 natively; a CUDA GPU when there is one.
-Validation embeds with a CPU copy of the network as ``index`` does (bf16 weights where native,
-torch or OpenVINO by ``backend``): 2.7x faster than the fp32 eager pass it replaced.
+One step is one tuple, as released: the query, its positives and its negatives, 13 images.
+Loss (margin 0.5 on squared distances): the hardest positive against each negative, hinges
+summed, back-propagated through the images it reaches only (:mod:`.step`). Adam (lr 5e-6), the
+learning rate times 0.9 every 5 epochs. After every epoch Recall@1 on the validation sessions
+(against the training scans) decides which checkpoint is the best (and, with ``patience``, when
+to stop); ``OUT`` holds the best, ``OUT.last`` the latest with its optimiser, from which a run
+resumes; both record the schedule. Negatives are random as released, or with ``mining="hard"``
+half the hardest by the descriptors of each epoch's start. With ``augment`` every image of a
+tuple is projected anew from its points, changed as another drive might have seen them
+(:mod:`.augment`). bf16 autocast where the CPU does bf16 natively; a CUDA GPU when there is
+one. Validation embeds with a CPU copy of the network as ``index`` does (bf16 weights where
+native, torch or OpenVINO by ``backend``): 2.7x faster than the fp32 eager pass it replaced.
 """
 
 from __future__ import annotations
@@ -38,11 +40,13 @@ from cvtstream.models.embedder import (
     resolve_precision,
 )
 from cvtstream.models.registry import resolve_named
-from cvtstream.projection import preset
+from cvtstream.projection import preset, project_batch
+from cvtstream.training.augment import Augmentation, augment_points
 from cvtstream.training.data import ScanCache, build_cache
+from cvtstream.training.step import tuple_step
 from cvtstream.training.tuples import TupleSampler
 
-__all__ = ["TrainConfig", "TrainResult", "check_inputs", "train", "tuple_loss"]
+__all__ = ["TrainConfig", "TrainResult", "check_inputs", "train"]
 
 
 class TrainConfig(Settings):
@@ -60,6 +64,9 @@ class TrainConfig(Settings):
     labels: Literal["distance", "overlap"] = "distance"
     mining: Literal["random", "hard"] = Field(
         default="random", description="negatives: random (as released), or half the hardest"
+    )
+    augment: Augmentation | None = Field(
+        default=None, description="project each image anew from changed points (None: off)"
     )
     positive_m: float = Field(default=10.0, gt=0)
     negative_m: float = Field(default=25.0, gt=0)
@@ -95,20 +102,11 @@ class TrainConfig(Settings):
         return weights if named is None else named[0]
 
 
-def tuple_loss(
-    query: torch.Tensor, positives: torch.Tensor, negatives: torch.Tensor, margin: float = 0.5
-) -> torch.Tensor:
-    """The paper's loss: sum over negatives of max(0, margin + d(q, p*) - d(q, n)), with
-    squared L2 distances and p* the hardest (farthest) positive."""
-    d_pos = ((positives - query) ** 2).sum(dim=-1).max()
-    d_neg = ((negatives - query) ** 2).sum(dim=-1)
-    return torch.clamp(margin + d_pos - d_neg, min=0.0).sum()
-
-
 @dataclass
 class TrainResult:
-    """The validation history; ``stopped_early`` when ``patience`` ended the run, and the
-    training sessions none of whose scans had a positive (they gave only negatives)."""
+    """The validation history; ``stopped_early`` when ``patience`` ended the run, the
+    training sessions none of whose scans had a positive (they gave only negatives), and the
+    device the steps ran on."""
 
     best_recall: float | None
     best_epoch: int | None
@@ -116,6 +114,7 @@ class TrainResult:
     history: list[dict[str, Any]] = field(default_factory=list)
     stopped_early: bool = False
     without_positives: list[str] = field(default_factory=list)
+    device: str = "cpu"
 
 
 def _embed(net: CVTNet, caches: list[ScanCache], config: TrainConfig) -> list[np.ndarray]:
@@ -218,7 +217,8 @@ def train(
             _check_same_settings(last, opt_state.pop("cvtstream_settings", settings), settings)
     else:
         net, _ = build_network(config.weights, bev_head=config.bev_head)
-    cache = build_cache(config.sessions, out.with_name(out.name + ".train-cache"), projection)
+    cache = build_cache(config.sessions, out.with_name(out.name + ".train-cache"), projection,
+                        points=config.augment is not None)  # fmt: skip
     val = (
         build_cache(config.val, out.with_name(out.name + ".val-cache"), projection)
         if config.val
@@ -242,7 +242,7 @@ def train(
         )
     bf16 = device.type == "cpu" and resolve_precision(config.precision) == "bf16"
     result = TrainResult(best_recall=best[0], best_epoch=best[1], epochs_run=0,
-                         without_positives=barren,
+                         without_positives=barren, device=device.type,
                          stopped_early=stopped and config.patience is not None)  # fmt: skip
     rng = np.random.default_rng(config.seed + start_epoch)
     for epoch in range(start_epoch, config.epochs if not result.stopped_early else 0):
@@ -254,18 +254,20 @@ def train(
         mined = time.perf_counter() - clock
         net.train()
         order = rng.permutation(anchors)[: config.max_steps]
-        losses = []
+        losses, active = [], []
         for step, anchor in enumerate(order.tolist()):
             q, pos, neg = sampler.tuple(anchor)
             rows = [q, *pos, *neg]
-            images = torch.from_numpy(cache.batch(rows)).to(device)
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-                desc = net(images).float()
-            loss = tuple_loss(desc[0], desc[1 : 1 + len(pos)], desc[1 + len(pos) :], config.margin)
-            optimizer.zero_grad()
-            loss.backward()  # type: ignore[no-untyped-call]
-            optimizer.step()
-            losses.append(float(loss.detach()))
+            if config.augment is None:
+                batch = cache.batch(rows)
+            else:
+                clouds = [augment_points(cache.points(r), config.augment, rng,
+                                         projection.bev_height_offset) for r in rows]  # fmt: skip
+                batch = project_batch(clouds, projection)
+            images = torch.from_numpy(batch).to(device)
+            done = tuple_step(net, optimizer, images, len(pos), config.margin, bf16=bf16)
+            losses.append(done.loss)
+            active.append(done.active_negatives)
             if on_step is not None:
                 on_step(step + 1, len(order), float(np.mean(losses)))
         recall = (
@@ -278,6 +280,7 @@ def train(
             "lr": optimizer.param_groups[0]["lr"],
             "seconds": time.perf_counter() - clock,
             "mining_seconds": mined,
+            "active_negatives": float(np.mean(active)) if active else math.nan,
         }
         improved = recall is not None and (
             result.best_recall is None or recall > result.best_recall

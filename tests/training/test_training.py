@@ -14,7 +14,8 @@ from cvtstream.errors import ConfigError
 from cvtstream.models import load_model
 from cvtstream.projection import preset
 from cvtstream.training.data import ScanCache, build_cache
-from cvtstream.training.trainer import TrainConfig, _recall_at_1, train, tuple_loss
+from cvtstream.training.step import tuple_loss
+from cvtstream.training.trainer import TrainConfig, _recall_at_1, train
 from cvtstream.training.tuples import TupleSampler, overlap
 
 
@@ -125,10 +126,14 @@ def test_train_on_the_command_line(tmp_path: Path, small_fleet: Path) -> None:
     log = str(small_fleet / "00-base.mcap")
     run = [sys.executable, "-m", "cvtstream", "train", "--sessions", log, "--out", str(out)]
     run += ["--epochs", "1", "--preset", "vlp16", "--anchors-every", "15", "--max-steps", "1"]
-    run += ["--precision", "fp32"]
+    run += ["--precision", "fp32", "--augment"]
     done = subprocess.run(run, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
     assert "epoch 1: loss" in done.stdout and out.exists()
+    # augmented: the points were cached beside the projections, and the checkpoint says so
+    assert out.with_name(out.name + ".train-cache.xyz").stat().st_size > 0
+    settings = torch.load(out.with_name(out.name + ".last"), weights_only=True)["optimizer"]
+    assert settings["cvtstream_settings"]["augment"]["dropout"] == 0.2
     bad_run = [*run[:4], "--sessions", "x.mcap", "--out", str(out), "--labels", "vibes"]
     bad = subprocess.run(bad_run, capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "labels" in bad.stderr
