@@ -1133,7 +1133,7 @@ def train(
         emit("summary", out=out, last=f"{out}.last", best_epoch=done.best_epoch,
              best_recall_at_1=done.best_recall, epochs_run=done.epochs_run,
              stopped_early=done.stopped_early, without_positives=done.without_positives,
-             exit_code=0)  # fmt: skip
+             device=done.device, exit_code=0)  # fmt: skip
         return
     with Progress(console=err_console) as bar:
         task = bar.add_task("training", total=None)

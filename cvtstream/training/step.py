@@ -3,11 +3,12 @@ gradient.
 
 The loss is ``sum_n max(0, margin + d(q, p*) - d(q, n))`` with p* the farthest positive. Its
 gradient reaches the query, p* and the negatives whose hinge is open, and nothing else: the
-other positives lose the max, closed hinges are flat. The released code still runs the backward
-pass through all 13 images of a tuple; here each image is a graph of its own, so the backward
-pass (two thirds of a step) runs through the images that matter only. The weights move exactly
-as with the full backward pass, up to float rounding: when every hinge is closed the gradient
-is zero for the same parameters, and Adam still takes its (momentum) step on them.
+other positives lose the max, closed hinges are flat. The released code runs the backward pass
+(two thirds of a step) through all 13 images of a tuple. Here a forward pass without autograd
+over all 13 finds p* and the open hinges, and the forward and backward passes with autograd
+run over those images only, in one batch: the gradient is the full pass's up to float
+rounding. When every hinge is closed the gradient is zero, on the same parameters the full
+pass would reach (Adam still takes its momentum step on them).
 """
 
 from __future__ import annotations
@@ -50,29 +51,20 @@ def tuple_step(
 ) -> StepResult:
     """One step on ``images`` = [query, ``positives`` positives, negatives] (a [B, C, H, W]
     batch on the network's device). ``bf16``: CPU autocast."""
-    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-        desc = [net(images[i : i + 1]).float()[0] for i in range(images.shape[0])]
-    with torch.no_grad():
-        every = torch.stack(desc)
-        query, pos, neg = every[0], every[1 : 1 + positives], every[1 + positives :]
-        d_pos = ((pos - query) ** 2).sum(dim=-1)
-        hardest = int(torch.argmax(d_pos))
-        slack = margin + d_pos[hardest] - ((neg - query) ** 2).sum(dim=-1)
-        active = torch.nonzero(slack > 0).flatten().tolist()
-        loss = float(torch.clamp(slack, min=0.0).sum())
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        every = net(images).float()
+    query, pos, neg = every[0], every[1 : 1 + positives], every[1 + positives :]
+    d_pos = ((pos - query) ** 2).sum(dim=-1)
+    hardest = int(torch.argmax(d_pos))
+    slack = margin + d_pos[hardest] - ((neg - query) ** 2).sum(dim=-1)
+    active = torch.nonzero(slack > 0).flatten().tolist()
+    loss = float(torch.clamp(slack, min=0.0).sum())
+    rows = [0, 1 + hardest, *(1 + positives + j for j in active)] if active else [0]
     optimizer.zero_grad()
-    if active:
-        graph = tuple_loss(
-            desc[0],
-            desc[1 + hardest][None],
-            torch.stack([desc[1 + positives + j] for j in active]),
-            margin,
-        )
-        images_back = 2 + len(active)
-    else:  # every hinge closed: zero gradients, on the parameters the full pass would reach
-        graph = desc[0].sum() * 0.0
-        images_back = 1
-    del desc, every
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        desc = net(images[rows]).float()
+    # Every hinge closed: zero gradients, on the parameters the full pass would reach.
+    graph = tuple_loss(desc[0], desc[1:2], desc[2:], margin) if active else desc.sum() * 0.0
     graph.backward()  # type: ignore[no-untyped-call]
     optimizer.step()
-    return StepResult(loss=loss, active_negatives=len(active), backward_images=images_back)
+    return StepResult(loss=loss, active_negatives=len(active), backward_images=len(rows))

@@ -1,5 +1,6 @@
 """The step back-propagates through the images the loss reaches only, and its gradient is the
-full backward pass's through all of them (so any optimiser moves the weights alike)."""
+released full backward pass's through all of them (so any optimiser moves the weights
+alike)."""
 
 from __future__ import annotations
 
@@ -27,17 +28,12 @@ def setup() -> tuple[CVTNet, torch.Tensor, torch.Tensor]:
 
 
 def _full(
-    net: CVTNet, images: torch.Tensor, margin: float, per_image: bool
+    net: CVTNet, images: torch.Tensor, margin: float, positives: int = POSITIVES
 ) -> tuple[float, dict[str, torch.Tensor | None]]:
-    """The released step: one backward pass through every image (batched as released, or
-    one image at a time as the step computes them)."""
+    """The released step: one batch, one backward pass through every image."""
     net.zero_grad()
-    desc = (
-        torch.cat([net(images[i : i + 1]) for i in range(len(images))])
-        if per_image
-        else net(images)
-    )
-    loss = tuple_loss(desc[0], desc[1 : 1 + POSITIVES], desc[1 + POSITIVES :], margin)
+    desc = net(images)
+    loss = tuple_loss(desc[0], desc[1 : 1 + positives], desc[1 + positives :], margin)
     loss.backward()  # type: ignore[no-untyped-call]
     return float(loss), _grads(net)
 
@@ -52,8 +48,7 @@ def test_the_step_s_gradient_is_the_full_pass_s(
     gaps = sorted((((desc[1 + POSITIVES :] - q) ** 2).sum(-1) - d_pos).tolist())
     # a margin between the negatives' gaps opens some hinges; one below them all opens none
     margin = (gaps[0] + gaps[1]) / 2 if opened == "some" else gaps[0] - 1.0
-    loss, batched = _full(net, images, margin, per_image=False)
-    _, expected = _full(net, images, margin, per_image=True)
+    loss, released = _full(net, images, margin)
     frozen = torch.optim.SGD(net.parameters(), lr=0.0)  # reads the gradient, moves nothing
     done = tuple_step(net, frozen, images, POSITIVES, margin)
     got = _grads(net)
@@ -62,13 +57,21 @@ def test_the_step_s_gradient_is_the_full_pass_s(
         assert loss > 0 and done.active_negatives == 1 and done.backward_images == 3
     else:
         assert loss == 0 and done.active_negatives == 0 and done.backward_images == 1
-    assert expected.keys() == got.keys() == batched.keys()
-    for name, want in expected.items():
-        have, released = got[name], batched[name]
-        assert (want is None) == (have is None) == (released is None), name  # same parameters
-        if want is None or have is None or released is None:
+    assert released.keys() == got.keys()
+    for name, want in released.items():
+        have = got[name]
+        assert (want is None) == (have is None), name  # the same parameters take a step
+        if want is None or have is None:
             continue
-        assert torch.equal(want, have), name  # bit-identical to the full pass, image by image
-        # and to the batched pass up to fp32 summation order (measured: 2.5e-3 at most)
-        error = float(torch.linalg.vector_norm(released - have))
-        assert error <= 1e-2 * float(torch.linalg.vector_norm(released)) + 1e-12, name
+        # equal up to fp32 summation order, which batching changes (measured: 2.5e-3 at most,
+        # on parameters whose gradient is itself 1e-7)
+        error = float(torch.linalg.vector_norm(want - have))
+        assert error <= 1e-2 * float(torch.linalg.vector_norm(want)) + 1e-12, name
+    if opened == "some":  # and bit-identical to the released pass over the images it reaches
+        d_neg = ((desc[1 + POSITIVES :] - q) ** 2).sum(-1)
+        reached = [0, 1 + int(((desc[1 : 1 + POSITIVES] - q) ** 2).sum(-1).argmax())]
+        reached.append(1 + POSITIVES + int(d_neg.argmin()))
+        _, subset = _full(net, images[reached], margin, positives=1)
+        for name, want in subset.items():
+            have = got[name]
+            assert (want is None) == (have is None) and (want is None or torch.equal(want, have))

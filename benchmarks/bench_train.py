@@ -1,0 +1,150 @@
+"""Training step speed: the released step (one batch of 13 images, the backward pass through all
+of them) against cvtstream's (the backward pass through the images the loss reaches only), side
+by side on the same tuples of a simulated fleet.
+
+Two copies of one network start from the same weights; each tuple is stepped on both, in
+alternating order, so both see the same machine load. Both use bf16 autocast where the CPU has
+native bf16, as training does. Reported per mining mode (random negatives as released, and
+half the hardest after a refresh of every descriptor): seconds per tuple (median, min-max),
+the ratio, how many negatives had an open hinge, and how far apart the two copies' weights
+ended (they follow the same gradients up to float rounding). ``--compile`` adds the released
+step under ``torch.compile`` (its compile time is reported apart).
+
+Run ``.venv/bin/python benchmarks/bench_train.py``; results go to ``benchmarks/out/train-step``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parent.parent
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scans", type=int, default=120)
+    parser.add_argument("--tuples", type=int, default=20, help="per mining mode")
+    parser.add_argument("--seed", type=int, default=11)
+    parser.add_argument("--compile", action="store_true")
+    parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "out" / "train-step")
+    args = parser.parse_args(argv)
+
+    import numpy as np
+    import torch
+
+    from benchmarks.common import machine
+    from cvtstream.models.embedder import build_network, resolve_precision
+    from cvtstream.projection import preset
+    from cvtstream.synth import FleetConfig, write_fleet
+    from cvtstream.training.data import build_cache
+    from cvtstream.training.step import tuple_loss, tuple_step
+    from cvtstream.training.trainer import TrainConfig, _embed
+    from cvtstream.training.tuples import TupleSampler
+
+    info = machine("torch", "numpy")
+    fleet = args.out / "fleet"
+    if len(list(fleet.glob("*.mcap"))) != 2:
+        write_fleet(fleet, FleetConfig(sessions=2, scans_per_session=args.scans, sensor="vlp16",
+                                       seed=args.seed))  # fmt: skip
+    logs = sorted(fleet.glob("*.mcap"))
+    cache = build_cache(logs, args.out / "cache", preset("vlp16"))
+    bf16 = resolve_precision("auto") == "bf16"
+    torch.manual_seed(0)
+    start, _ = build_network(None)
+
+    def released(net: Any, opt: Any, images: Any, n_pos: int) -> None:
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            desc = net(images).float()
+        loss = tuple_loss(desc[0], desc[1 : 1 + n_pos], desc[1 + n_pos :], 0.5)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    rows: list[dict[str, Any]] = []
+    for mining in ("random", "hard"):
+        sampler = TupleSampler(cache, seed=1)
+        if mining == "hard":
+            config = TrainConfig(sessions=logs, out=args.out / "unused.pth.tar")
+            sampler.refresh(_embed(start, [cache], config)[0])
+        nets = {"released": copy.deepcopy(start).train(), "cvtstream": copy.deepcopy(start).train()}
+        if args.compile:
+            nets["released, torch.compile"] = copy.deepcopy(start).train()
+        opts = {k: torch.optim.Adam(n.parameters(), lr=5e-5) for k, n in nets.items()}
+        compiled = {k: torch.compile(n) for k, n in nets.items() if "compile" in k}
+        times: dict[str, list[float]] = {k: [] for k in nets}
+        active: list[int] = []
+        compile_s = None
+        anchors = sampler.anchors(3)
+        order = np.random.default_rng(2).permutation(anchors)[: args.tuples + 1]
+        for n, anchor in enumerate(order.tolist()):
+            q, pos, neg = sampler.tuple(anchor)
+            images = torch.from_numpy(cache.batch([q, *pos, *neg]))
+            names = list(nets) if n % 2 else list(reversed(nets))
+            for name in names:
+                clock = time.perf_counter()
+                if name == "cvtstream":
+                    done = tuple_step(nets[name], opts[name], images, len(pos), 0.5, bf16=bf16)
+                    if n:
+                        active.append(done.active_negatives)
+                else:
+                    released(compiled.get(name, nets[name]), opts[name], images, len(pos))
+                took = time.perf_counter() - clock
+                if n:  # the first tuple warms up (and compiles)
+                    times[name].append(took)
+                elif "compile" in name:
+                    compile_s = took
+        base = statistics.median(times["released"])
+        gap = max(
+            float((a - b).abs().max() / (a.abs().max() + 1e-12))
+            for a, b in zip(
+                nets["released"].state_dict().values(),
+                nets["cvtstream"].state_dict().values(),
+                strict=True,
+            )
+            if a.is_floating_point()
+        )
+        for name, ts in times.items():
+            med = statistics.median(ts)
+            rows.append({"mining": mining, "step": name, "median_s": med, "min_s": min(ts),
+                         "max_s": max(ts), "speedup": base / med,
+                         "active_negatives": statistics.mean(active) if name == "cvtstream"
+                         else None, "compile_s": compile_s if "compile" in name else None,
+                         "weight_gap": gap if name == "cvtstream" else None})  # fmt: skip
+            print(rows[-1], flush=True)
+    lines = [
+        f"Measured {info['date_utc']} UTC on `{info['cpu_model']}`, {info['cores']} cores, "
+        f"torch {info['torch']}, cvtstream `{info['git_head']}`, bf16 autocast {bf16}; "
+        f"{args.tuples} tuples of 13 images per mining mode after one warm-up, 2 VLP-16 "
+        f"sessions x {args.scans} scans (seed {args.seed}).",
+        "",
+        "| negatives | step | s/tuple, median (min-max) | x released | open hinges of 6 "
+        "| weights apart after |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        hinges = "" if r["active_negatives"] is None else f"{r['active_negatives']:.1f}"
+        apart = "" if r["weight_gap"] is None else f"{r['weight_gap']:.1e}"
+        extra = "" if r["compile_s"] is None else f" (+{r['compile_s']:.0f} s compiling)"
+        lines.append(
+            f"| {r['mining']} | {r['step']}{extra} | {r['median_s']:.2f} ({r['min_s']:.2f}-"
+            f"{r['max_s']:.2f}) | {r['speedup']:.2f} | {hinges} | {apart} |"
+        )
+    table = "\n".join(lines)
+    print(table)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "train_step.md").write_text(table + "\n")
+    (args.out / "train_step.json").write_text(json.dumps({"machine": info, "rows": rows}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
