@@ -7,8 +7,11 @@ alternating order, so both see the same machine load. Both use bf16 autocast whe
 native bf16, as training does. Reported per mining mode (random negatives as released, and
 half the hardest after a refresh of every descriptor): seconds per tuple (median, min-max),
 the ratio, how many negatives had an open hinge, and how far apart the two copies' weights
-ended (they follow the same gradients up to float rounding). ``--compile`` adds the released
-step under ``torch.compile`` (its compile time is reported apart).
+ended (they follow the same gradients up to float rounding). ``--per-image`` adds the design
+tried first: every image its own autograd graph, the backward pass through the reached ones
+only. ``--compile`` adds the released step under ``torch.compile`` (its compile time is
+reported apart). ``--weights`` starts from a checkpoint instead of random weights (fewer
+hinges are open in a network that has trained a while).
 
 Run ``.venv/bin/python benchmarks/bench_train.py``; results go to ``benchmarks/out/train-step``.
 """
@@ -35,6 +38,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--tuples", type=int, default=20, help="per mining mode")
     parser.add_argument("--seed", type=int, default=11)
     parser.add_argument("--compile", action="store_true")
+    parser.add_argument("--per-image", action="store_true")
+    parser.add_argument("--weights", type=Path, default=None)
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "out" / "train-step")
     args = parser.parse_args(argv)
 
@@ -59,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     cache = build_cache(logs, args.out / "cache", preset("vlp16"))
     bf16 = resolve_precision("auto") == "bf16"
     torch.manual_seed(0)
-    start, _ = build_network(None)
+    start, _ = build_network(args.weights)
 
     def released(net: Any, opt: Any, images: Any, n_pos: int) -> None:
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
@@ -69,6 +74,22 @@ def main(argv: list[str] | None = None) -> int:
         loss.backward()
         opt.step()
 
+    def per_image(net: Any, opt: Any, images: Any, n_pos: int) -> None:
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            desc = [net(images[i : i + 1]).float()[0] for i in range(images.shape[0])]
+        with torch.no_grad():
+            every = torch.stack(desc)
+            d_pos = ((every[1 : 1 + n_pos] - every[0]) ** 2).sum(-1)
+            hardest = 1 + int(d_pos.argmax())
+            slack = 0.5 + d_pos.max() - ((every[1 + n_pos :] - every[0]) ** 2).sum(-1)
+            active = [1 + n_pos + j for j in torch.nonzero(slack > 0).flatten().tolist()]
+        opt.zero_grad()
+        used = torch.stack([desc[i] for i in [0, hardest, *active]])
+        graph = tuple_loss(used[0], used[1:2], used[2:], 0.5) if active else used[0].sum() * 0
+        del desc
+        graph.backward()
+        opt.step()
+
     rows: list[dict[str, Any]] = []
     for mining in ("random", "hard"):
         sampler = TupleSampler(cache, seed=1)
@@ -76,6 +97,8 @@ def main(argv: list[str] | None = None) -> int:
             config = TrainConfig(sessions=logs, out=args.out / "unused.pth.tar")
             sampler.refresh(_embed(start, [cache], config)[0])
         nets = {"released": copy.deepcopy(start).train(), "cvtstream": copy.deepcopy(start).train()}
+        if args.per_image:
+            nets["image by image"] = copy.deepcopy(start).train()
         if args.compile:
             nets["released, torch.compile"] = copy.deepcopy(start).train()
         opts = {k: torch.optim.Adam(n.parameters(), lr=5e-5) for k, n in nets.items()}
@@ -95,6 +118,8 @@ def main(argv: list[str] | None = None) -> int:
                     done = tuple_step(nets[name], opts[name], images, len(pos), 0.5, bf16=bf16)
                     if n:
                         active.append(done.active_negatives)
+                elif name == "image by image":
+                    per_image(nets[name], opts[name], images, len(pos))
                 else:
                     released(compiled.get(name, nets[name]), opts[name], images, len(pos))
                 took = time.perf_counter() - clock
@@ -124,7 +149,8 @@ def main(argv: list[str] | None = None) -> int:
         f"Measured {info['date_utc']} UTC on `{info['cpu_model']}`, {info['cores']} cores, "
         f"torch {info['torch']}, cvtstream `{info['git_head']}`, bf16 autocast {bf16}; "
         f"{args.tuples} tuples of 13 images per mining mode after one warm-up, 2 VLP-16 "
-        f"sessions x {args.scans} scans (seed {args.seed}).",
+        f"sessions x {args.scans} scans (seed {args.seed}), starting from "
+        f"{args.weights.name if args.weights else 'random weights'}.",
         "",
         "| negatives | step | s/tuple, median (min-max) | x released | open hinges of 6 "
         "| weights apart after |",
@@ -141,8 +167,11 @@ def main(argv: list[str] | None = None) -> int:
     table = "\n".join(lines)
     print(table)
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "train_step.md").write_text(table + "\n")
-    (args.out / "train_step.json").write_text(json.dumps({"machine": info, "rows": rows}, indent=1))
+    tag = "random" if args.weights is None else args.weights.name.split(".")[0]
+    (args.out / f"train_step-{tag}.md").write_text(table + "\n")
+    (args.out / f"train_step-{tag}.json").write_text(
+        json.dumps({"machine": info, "rows": rows}, indent=1)
+    )
     return 0
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
 import subprocess
 import sys
 import warnings
@@ -342,8 +343,13 @@ def test_version_short_help_and_shell_completion() -> None:
     assert version.returncode == 0 and version.stdout.strip() == f"cvtstream {__version__}"
     short = _run("index", "-h")
     assert short.returncode == 0 and "--out" in short.stdout
-    completion = _run("--show-completion", "bash")
-    assert completion.returncode == 0 and "complete" in completion.stdout
+    # The completion script is for the shell that runs the command (found from the process
+    # tree, whatever shell runs the tests): run it from bash ("exit" keeps bash from exec-ing).
+    completion = subprocess.run(
+        ["bash", "-c", f"{shlex.quote(sys.executable)} -m cvtstream --show-completion; exit $?"],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert completion.returncode == 0 and "complete" in completion.stdout, completion.stderr
     assert "_CVTSTREAM_COMPLETE" in completion.stdout
 
 
