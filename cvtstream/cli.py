@@ -1062,6 +1062,9 @@ def report(
 def _print_epoch(record: dict[str, Any]) -> None:
     recall = record["recall_at_1"]
     shown = "-" if recall is None else f"{100 * recall:.1f} %"
+    if record["epoch"] == 0:  # validation of the starting weights, before any step
+        console.print(f"start: Recall@1 {shown}, {record['seconds']:.0f} s")
+        return
     console.print(
         f"epoch {record['epoch']}: loss {record['loss']:.4f}, Recall@1 {shown}, "
         f"lr {record['lr']:.2e}, {record['seconds']:.0f} s"
@@ -1150,9 +1153,10 @@ def train(
     stopped = (
         f"; stopped: {patience} epochs without a better Recall@1" if result.stopped_early else ""
     )
-    console.print(
-        f"best: epoch {result.best_epoch} (Recall@1 {best}) -> {out}; latest -> {out}.last{stopped}"
-    )
+    which = f"epoch {result.best_epoch}"
+    if result.best_epoch == 0:
+        which = "the start: no epoch beat it"
+    console.print(f"best: {which} (Recall@1 {best}) -> {out}; latest -> {out}.last{stopped}")
 
 
 weights_app = typer.Typer(help="Named CVTNet weights: --weights NAME, checked by sha256.",

@@ -400,9 +400,11 @@ def test_train_json_gives_one_object_per_epoch(tmp_path: Path, small_fleet: Path
                 tmp_path / "m.pth.tar", "--epochs", "1", "--preset", "vlp16", "--anchors-every",
                 "15", "--max-steps", "1", "--precision", "fp32", "--json")  # fmt: skip
     assert done.returncode == 0, done.stderr
-    epoch, summary = _events(done.stdout)
-    assert epoch["event"] == "epoch" and epoch["epoch"] == 1 and "loss" in epoch
-    assert summary["event"] == "summary" and summary["best_epoch"] == 1
+    start, epoch, summary = _events(done.stdout)
+    assert start["event"] == "epoch" and start["epoch"] == 0 and start["loss"] is None
+    assert epoch["event"] == "epoch" and epoch["epoch"] == 1 and epoch["loss"] >= 0
+    better = epoch["recall_at_1"] > start["recall_at_1"]  # else the start stays the best
+    assert summary["event"] == "summary" and summary["best_epoch"] == (1 if better else 0)
     # The logs as arguments, as index takes them (--sessions is the older spelling).
     again = _run("train", log, "--out", tmp_path / "m.pth.tar", "--epochs", "1", "--preset",
                  "vlp16", "--val", small_fleet / "02-lane.mcap", "--anchors-every", "15",

@@ -3,11 +3,14 @@
 One step is one tuple, as released: the query, its positives and its negatives, 13 images.
 Loss (margin 0.5 on squared distances): the hardest positive against each negative, hinges
 summed, back-propagated through the images it reaches only (:mod:`.step`). Adam (lr 5e-6), the
-learning rate times 0.9 every 5 epochs. After every epoch Recall@1 on the validation sessions
-(against the training scans) decides which checkpoint is the best (and, with ``patience``, when
-to stop); ``OUT`` holds the best, ``OUT.last`` the latest with its optimiser, from which a run
-resumes; both record the schedule. Negatives are random as released, or with ``mining="hard"``
-half the hardest by the descriptors of each epoch's start. With ``augment`` every image of a
+learning rate times 0.9 every 5 epochs. Recall@1 on the validation sessions (against the
+training scans), measured on the starting weights as epoch 0 and after every epoch, decides
+which checkpoint is the best (and, with ``patience``, when to stop): an epoch is kept only if
+it beats the start, so training never hands back a network worse on validation than the one
+it began with. ``OUT`` holds the best, ``OUT.last`` the latest with its optimiser, from which a
+run resumes; both record the schedule. Negatives are random as released, or with
+``mining="hard"`` half the hardest by the descriptors of each epoch's start (the validation's
+own embedding of the training scans, when there is one). With ``augment`` every image of a
 tuple is projected anew from its points, changed as another drive might have seen them
 (:mod:`.augment`). bf16 autocast where the CPU does bf16 natively; a CUDA GPU when there is
 one. Validation embeds with a CPU copy of the network as ``index`` does (bf16 weights where
@@ -133,19 +136,20 @@ def _embed(net: CVTNet, caches: list[ScanCache], config: TrainConfig) -> list[np
     ]
 
 
-def _recall_at_1(
+def _validate(
     net: CVTNet, db: ScanCache, queries: ScanCache, radius: float, config: TrainConfig
-) -> float | None:
+) -> tuple[float | None, np.ndarray]:
     """Recall@1 of the validation scans against the training scans (queries with a true
-    match within ``radius`` only)."""
+    match within ``radius`` only; None when none has one), and the training scans'
+    descriptors, which hard mining reuses: the next epoch starts from these weights."""
     a, b = _embed(net, [db, queries], config)
     d2 = (b**2).sum(1)[:, None] - 2 * b @ a.T + (a**2).sum(1)[None]
     top1 = np.argmin(d2, axis=1)
     geo = np.linalg.norm(queries.position[:, None] - db.position[None], axis=2)
     has = (geo <= radius).any(axis=1)
     if not has.any():
-        return None
-    return float((geo[np.arange(len(top1)), top1] <= radius)[has].mean())
+        return None, a
+    return float((geo[np.arange(len(top1)), top1] <= radius)[has].mean()), a
 
 
 def _validation_backend(backend: str) -> Backend:
@@ -245,12 +249,27 @@ def train(
                          without_positives=barren, device=device.type,
                          stopped_early=stopped and config.patience is not None)  # fmt: skip
     rng = np.random.default_rng(config.seed + start_epoch)
+    descriptors = None  # the training scans' under the current weights, once validation has them
+    if val is not None and start_epoch == 0:  # the start is the bar every epoch must clear
+        clock = time.perf_counter()
+        recall, descriptors = _validate(net, cache, val, config.val_radius_m, config)
+        record = {"epoch": 0, "loss": None, "recall_at_1": recall, "lr": None,
+                  "seconds": time.perf_counter() - clock, "mining_seconds": 0.0,
+                  "active_negatives": None}  # fmt: skip
+        if recall is not None:
+            result.best_recall, result.best_epoch = recall, 0
+            save_checkpoint(net.cpu(), out, epoch=0, training=_schedule(config, result))
+            net.to(device)
+        result.history.append(record)
+        if on_epoch is not None:
+            on_epoch(record)
     for epoch in range(start_epoch, config.epochs if not result.stopped_early else 0):
         for group in optimizer.param_groups:  # StepLR, computed: exact on resume too
             group["lr"] = config.lr * config.lr_gamma ** (epoch // config.lr_step_epochs)
         clock = time.perf_counter()
         if config.mining == "hard":  # descriptors of this epoch's start, for its negatives
-            sampler.refresh(_embed(net, [cache], config)[0])
+            sampler.refresh(descriptors if descriptors is not None
+                            else _embed(net, [cache], config)[0])  # fmt: skip
         mined = time.perf_counter() - clock
         net.train()
         order = rng.permutation(anchors)[: config.max_steps]
@@ -270,8 +289,10 @@ def train(
             active.append(done.active_negatives)
             if on_step is not None:
                 on_step(step + 1, len(order), float(np.mean(losses)))
-        recall = (
-            _recall_at_1(net, cache, val, config.val_radius_m, config) if val is not None else None
+        recall, descriptors = (
+            _validate(net, cache, val, config.val_radius_m, config)
+            if val is not None
+            else (None, None)
         )
         record = {
             "epoch": epoch + 1,
@@ -282,12 +303,12 @@ def train(
             "mining_seconds": mined,
             "active_negatives": float(np.mean(active)) if active else math.nan,
         }
-        improved = recall is not None and (
-            result.best_recall is None or recall > result.best_recall
-        )
+        # Without a validation Recall@1 (no sessions, or no query near a training scan) the
+        # latest is the best, as it is without validation.
+        improved = recall is None or result.best_recall is None or recall > result.best_recall
         stale = epoch + 1 - (result.best_epoch or 0) if not improved else 0
         stop = config.patience is not None and stale >= config.patience
-        if improved or (val is None):
+        if improved:
             result.best_recall, result.best_epoch = recall, epoch + 1
             save_checkpoint(net.cpu(), out, epoch=epoch + 1, training=_schedule(config, result))
             net.to(device)

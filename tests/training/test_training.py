@@ -15,7 +15,7 @@ from cvtstream.models import load_model
 from cvtstream.projection import preset
 from cvtstream.training.data import ScanCache, build_cache
 from cvtstream.training.step import tuple_loss
-from cvtstream.training.trainer import TrainConfig, _recall_at_1, train
+from cvtstream.training.trainer import TrainConfig, _validate, train
 from cvtstream.training.tuples import TupleSampler, overlap
 
 
@@ -52,11 +52,12 @@ def test_validation_embeds_a_copy_alike_on_either_runtime_and_caches_nothing(
     before = {k: v.clone() for k, v in net.state_dict().items()}
     config = TrainConfig(sessions=[small_fleet / "00-base.mcap"], out=tmp_path / "m.pth.tar",
                          precision="fp32", backend="torch")  # fmt: skip
-    on_torch = _recall_at_1(net, cache, val, 15.0, config)
-    on_openvino = _recall_at_1(
+    on_torch, descriptors = _validate(net, cache, val, 15.0, config)
+    on_openvino, _ = _validate(
         net, cache, val, 15.0, config.model_copy(update={"backend": "openvino"})
     )
     assert on_torch is not None and on_torch == on_openvino
+    assert descriptors.shape == (len(cache), 768)  # the training scans', for hard mining
     # the network in training is left as it was: fp32, train mode, the same weights
     assert net.training and all(torch.equal(before[k], v) for k, v in net.state_dict().items())
     # weights that change every epoch are converted in memory, not into the model cache
@@ -96,10 +97,13 @@ def test_a_short_run_checkpoints_in_the_released_format_and_resumes(
         epochs=1, preset="vlp16", anchors_every=10, max_steps=2, precision="fp32",
     )  # fmt: skip
     first = train(config)
-    assert first.epochs_run == 1 and first.best_epoch == 1
-    assert first.best_recall is not None and 0.0 <= first.best_recall <= 1.0
+    start, epoch = first.history
+    assert first.epochs_run == 1 and start["epoch"] == 0 and start["loss"] is None
+    # The start is validated too, and epoch 1 is the best only if it beats it.
+    assert first.best_epoch == (1 if epoch["recall_at_1"] > start["recall_at_1"] else 0)
+    assert first.best_recall == max(start["recall_at_1"], epoch["recall_at_1"])
     model = load_model(out, precision="fp32")  # the released strict load accepts it
-    assert model.metadata["epoch"] == 1 and not model.random_init
+    assert model.metadata["epoch"] == first.best_epoch and not model.random_init
     payload = torch.load(out.with_name(out.name + ".last"), weights_only=True)
     assert set(payload) >= {"epoch", "state_dict", "optimizer"}
     before = {k: v.clone() for k, v in payload["state_dict"].items()}
@@ -151,7 +155,7 @@ def test_training_runs_on_the_real_kitti_sessions(tmp_path: Path) -> None:
     # Session A's frames 0/5, 94/95 and 198/199 are each other's positives; B's one scan
     # (frame 4501) has frame 52 within 15 m.
     assert result.epochs_run == 1 and result.history[0]["recall_at_1"] in (0.0, 1.0)
-    assert load_model(out, precision="fp32").metadata["epoch"] == 1
+    assert load_model(out, precision="fp32").metadata["epoch"] == result.best_epoch
 
 
 def _log(path: Path, poses: list[np.ndarray] | None, count: int = 2) -> Path:
@@ -195,23 +199,26 @@ def test_patience_stops_by_validation_and_the_checkpoint_records_the_schedule(
     tmp_path: Path, small_fleet: Path
 ) -> None:
     out = tmp_path / "model.pth.tar"
-    # A learning rate too small to change Recall@1: the first epoch stays the best.
+    # A learning rate too small to change Recall@1: no epoch beats the start, which stays
+    # the best, and patience 1 stops after the first epoch.
     config = TrainConfig(
         sessions=[small_fleet / "00-base.mcap"], val=[small_fleet / "02-lane.mcap"], out=out,
         epochs=3, preset="vlp16", anchors_every=10, max_steps=1, precision="fp32", lr=1e-12,
         patience=1,
     )  # fmt: skip
     done = train(config)
-    assert done.stopped_early and done.epochs_run == 2 and done.best_epoch == 1
-    best = torch.load(out, weights_only=True)["cvtstream"]["training"]
-    assert best["best_epoch"] == 1 and best["lr"] == 1e-12 and best["lr_gamma"] == 0.9
-    assert best["patience"] == 1 and not best["stopped_early"]
+    assert done.stopped_early and done.epochs_run == 1 and done.best_epoch == 0
+    assert done.history[0]["recall_at_1"] == done.history[1]["recall_at_1"] == done.best_recall
+    saved = torch.load(out, weights_only=True)
+    best = saved["cvtstream"]["training"]
+    assert saved["epoch"] == 0 and best["best_epoch"] == 0 and best["lr"] == 1e-12
+    assert best["lr_gamma"] == 0.9 and best["patience"] == 1 and not best["stopped_early"]
     last = torch.load(out.with_name(out.name + ".last"), weights_only=True)
-    assert last["epoch"] == 2 and last["cvtstream"]["training"]["stopped_early"]
+    assert last["epoch"] == 1 and last["cvtstream"]["training"]["stopped_early"]
     again = train(config)  # an ended run stays ended: a pipeline re-run changes nothing
-    assert again.epochs_run == 0 and again.stopped_early
+    assert again.epochs_run == 0 and again.stopped_early and not again.history
     more = train(config.model_copy(update={"patience": None}))  # without patience it goes on
-    assert more.epochs_run == 1 and not more.stopped_early
+    assert more.epochs_run == 2 and not more.stopped_early and more.best_epoch == 0
     with pytest.raises(ConfigError, match="patience stops by validation"):
         TrainConfig(sessions=[small_fleet / "00-base.mcap"], out=out, patience=1)
 
@@ -244,3 +251,27 @@ def test_hard_mining_refreshes_every_epoch(tmp_path: Path, small_fleet: Path) ->
     assert resumed.history[0]["epoch"] == 2 and resumed.history[0]["mining_seconds"] > 0
     plain = train(config.model_copy(update={"mining": "random", "out": tmp_path / "r.pth.tar"}))
     assert plain.history[0]["mining_seconds"] < 0.01
+
+
+def test_hard_mining_reuses_the_validation_embedding(
+    tmp_path: Path, small_fleet: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    refreshed: list[np.ndarray] = []
+    original = TupleSampler.refresh
+
+    def spy(self: TupleSampler, descriptors: np.ndarray) -> None:
+        refreshed.append(descriptors)
+        original(self, descriptors)
+
+    monkeypatch.setattr(TupleSampler, "refresh", spy)
+    config = TrainConfig(sessions=[small_fleet / "00-base.mcap"],
+                         val=[small_fleet / "02-lane.mcap"], out=tmp_path / "m.pth.tar",
+                         preset="vlp16", epochs=2, anchors_every=10, max_steps=2,
+                         precision="fp32", mining="hard", lr=1e-3)  # fmt: skip
+    done = train(config)
+    assert done.history[1]["loss"] > 0
+    # Each epoch's negatives come from the embedding validation made of the weights it
+    # starts with (the start's, then epoch 1's), not from a second embedding.
+    assert len(refreshed) == 2 and all(d.shape == (30, 768) for d in refreshed)
+    assert not np.array_equal(refreshed[0], refreshed[1])  # epoch 1 changed the weights
+    assert all(r["mining_seconds"] < 0.05 for r in done.history)
