@@ -5,8 +5,9 @@ A simulated fleet (``--world``, ``--scans`` per session, VLP-16, ``--seed``) of 
 ``00-base``, ``01-reverse`` (the other way), ``02-lane`` (a lane over), ``03-partial`` (joins
 the base route half-way) and ``04-repeat`` (same way, another day). CVTNet is trained on
 ``00-base`` and ``03-partial`` with ``02-lane`` held out for validation (the best epoch by its
-Recall@1 is kept), once per ``--variants`` entry (``random``: released random negatives;
-``hard``: half the hardest; ``+augment``: augmentation). Then every model indexes the fleet and
+Recall@1 is kept, the start included), once per ``--variants`` entry (``random``: released
+random negatives; ``hard``: half the hardest; ``+augment``: augmentation; ``@RATE``: this Adam
+rate instead of ``--lr``, as in ``hard+augment@2e-5``). Then every model indexes the fleet and
 a second fleet of another seed (``--unseen-seed``, another town), the queries ``01-reverse``,
 ``02-lane`` and ``04-repeat`` are matched against each fleet's ``00-base``, and the report gives
 AR@1/5/20 per pair and, on the home fleet, Recall@1 with the queries turned by each of
@@ -72,17 +73,20 @@ def main(argv: list[str] | None = None) -> int:
     specs: dict[str, Any] = {}
     training: dict[str, Any] = {}
     for variant in args.variants.split(","):
-        mining, _, extra = variant.partition("+")
+        recipe, _, rate = variant.partition("@")
+        mining, _, extra = recipe.partition("+")
+        lr = float(rate) if rate else args.lr
         model = out / "model" / variant / "cvtnet.pth.tar"
         clock = time.perf_counter()
         done = train(
             TrainConfig(sessions=[home / "00-base.mcap", home / "03-partial.mcap"],
                         val=[home / "02-lane.mcap"], out=model, epochs=args.epochs,
-                        preset="vlp16", anchors_every=args.anchors_every, lr=args.lr,
+                        preset="vlp16", anchors_every=args.anchors_every, lr=lr,
                         mining=mining, augment=Augmentation() if extra == "augment" else None),
             on_epoch=lambda r: print("epoch", r, flush=True),
         )  # fmt: skip
-        training[variant] = {"best_epoch": done.best_epoch, "best_recall": done.best_recall,
+        training[variant] = {"lr": lr, "best_epoch": done.best_epoch,
+                             "best_recall": done.best_recall,
                              "minutes": (time.perf_counter() - clock) / 60,
                              "history": done.history}  # fmt: skip
         specs[f"cvtnet-{variant}"] = IndexSpec(weights=model, preset="vlp16")
@@ -109,10 +113,10 @@ def main(argv: list[str] | None = None) -> int:
         f"torch {info['torch']}, cvtstream `{info['git_head']}`. Fleets: 5 simulated VLP-16 "
         f"sessions x {args.scans} scans, world `{args.world}`, seed {args.seed} (home) and "
         f"{args.unseen_seed} (unseen). Trained on home 00-base + 03-partial for {args.epochs} "
-        f"epoch(s) at lr {args.lr:g}, every {args.anchors_every}rd scan an anchor, validated "
-        "on home 02-lane; "
+        f"epoch(s), every {args.anchors_every}rd scan an anchor, validated on home 02-lane "
+        "(epoch 0: the start); "
         + "; ".join(
-            f"{v}: best epoch {t['best_epoch']} (validation Recall@1 "
+            f"{v}: lr {t['lr']:g}, best epoch {t['best_epoch']} (validation Recall@1 "
             f"{100 * (t['best_recall'] or 0):.1f} %), {t['minutes']:.0f} min"
             for v, t in training.items()
         )
