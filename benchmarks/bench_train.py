@@ -10,8 +10,10 @@ the ratio, how many negatives had an open hinge, and how far apart the two copie
 ended (they follow the same gradients up to float rounding). ``--per-image`` adds the design
 tried first: every image its own autograd graph, the backward pass through the reached ones
 only. ``--compile`` adds the released step under ``torch.compile`` (its compile time is
-reported apart). ``--weights`` starts from a checkpoint instead of random weights (fewer
-hinges are open in a network that has trained a while).
+reported apart). ``--bf16-weights`` adds each step (but the compiled one) again with the
+network's weights in bf16 and fp32 master weights in the optimiser, which saves autocast's
+casts. ``--weights`` starts from a checkpoint instead of random weights (fewer hinges are open
+in a network that has trained a while).
 
 Run ``.venv/bin/python benchmarks/bench_train.py``; results go to ``benchmarks/out/train-step``.
 """
@@ -39,6 +41,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=11)
     parser.add_argument("--compile", action="store_true")
     parser.add_argument("--per-image", action="store_true")
+    parser.add_argument("--bf16-weights", action="store_true")
     parser.add_argument("--weights", type=Path, default=None)
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "out" / "train-step")
     args = parser.parse_args(argv)
@@ -90,6 +93,27 @@ def main(argv: list[str] | None = None) -> int:
         graph.backward()
         opt.step()
 
+    class MasterAdam:
+        """Adam on fp32 master copies of a bf16 network's weights: gradients come up in
+        bf16, the step is taken in fp32 and written back rounded."""
+
+        def __init__(self, net: Any, lr: float) -> None:
+            self.params = list(net.parameters())
+            self.master = [p.detach().float().clone().requires_grad_() for p in self.params]
+            self.adam = torch.optim.Adam(self.master, lr=lr)
+
+        def zero_grad(self) -> None:
+            for p in self.params:
+                p.grad = None
+
+        def step(self) -> None:
+            for m, p in zip(self.master, self.params, strict=True):
+                m.grad = None if p.grad is None else p.grad.float()
+            self.adam.step()
+            with torch.no_grad():
+                for m, p in zip(self.master, self.params, strict=True):
+                    p.copy_(m)
+
     rows: list[dict[str, Any]] = []
     for mining in ("random", "hard"):
         sampler = TupleSampler(cache, seed=1)
@@ -101,7 +125,13 @@ def main(argv: list[str] | None = None) -> int:
             nets["image by image"] = copy.deepcopy(start).train()
         if args.compile:
             nets["released, torch.compile"] = copy.deepcopy(start).train()
-        opts = {k: torch.optim.Adam(n.parameters(), lr=5e-5) for k, n in nets.items()}
+        if args.bf16_weights:
+            for name in [k for k in nets if "compile" not in k]:
+                nets[f"{name}, bf16 weights"] = copy.deepcopy(start).to(torch.bfloat16).train()
+        opts = {
+            k: MasterAdam(n, 5e-5) if "bf16" in k else torch.optim.Adam(n.parameters(), lr=5e-5)
+            for k, n in nets.items()
+        }
         compiled = {k: torch.compile(n) for k, n in nets.items() if "compile" in k}
         times: dict[str, list[float]] = {k: [] for k in nets}
         active: list[int] = []
@@ -114,14 +144,16 @@ def main(argv: list[str] | None = None) -> int:
             names = list(nets) if n % 2 else list(reversed(nets))
             for name in names:
                 clock = time.perf_counter()
-                if name == "cvtstream":
-                    done = tuple_step(nets[name], opts[name], images, len(pos), 0.5, bf16=bf16)
-                    if n:
+                given = images.to(torch.bfloat16) if "bf16" in name else images
+                if name.startswith("cvtstream"):
+                    done = tuple_step(nets[name], opts[name], given, len(pos), 0.5,  # type: ignore[arg-type]
+                                      bf16=bf16)  # fmt: skip
+                    if n and name == "cvtstream":
                         active.append(done.active_negatives)
-                elif name == "image by image":
-                    per_image(nets[name], opts[name], images, len(pos))
+                elif name.startswith("image by image"):
+                    per_image(nets[name], opts[name], given, len(pos))
                 else:
-                    released(compiled.get(name, nets[name]), opts[name], images, len(pos))
+                    released(compiled.get(name, nets[name]), opts[name], given, len(pos))
                 took = time.perf_counter() - clock
                 if n:  # the first tuple warms up (and compiles)
                     times[name].append(took)

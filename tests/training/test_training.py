@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -130,10 +131,11 @@ def test_train_on_the_command_line(tmp_path: Path, small_fleet: Path) -> None:
     log = str(small_fleet / "00-base.mcap")
     run = [sys.executable, "-m", "cvtstream", "train", "--sessions", log, "--out", str(out)]
     run += ["--epochs", "1", "--preset", "vlp16", "--anchors-every", "15", "--max-steps", "1"]
-    run += ["--precision", "fp32", "--augment"]
+    run += ["--precision", "fp32", "--augment", "--val", str(small_fleet / "02-lane.mcap")]
     done = subprocess.run(run, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
-    assert "epoch 1: loss" in done.stdout and out.exists()
+    assert "start: Recall@1" in done.stdout and "epoch 1: loss" in done.stdout and out.exists()
+    assert re.search(r"best: (epoch 1|the start: no epoch beat it) \(Recall@1", done.stdout)
     # augmented: the points were cached beside the projections, and the checkpoint says so
     assert out.with_name(out.name + ".train-cache.xyz").stat().st_size > 0
     settings = torch.load(out.with_name(out.name + ".last"), weights_only=True)["optimizer"]
