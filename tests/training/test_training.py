@@ -244,18 +244,7 @@ def test_hard_negatives_are_the_nearest_far_scans_in_descriptor_space(cache) -> 
         sampler.refresh(descriptors[:3])
 
 
-def test_hard_mining_refreshes_every_epoch(tmp_path: Path, small_fleet: Path) -> None:
-    config = TrainConfig(sessions=[small_fleet / "00-base.mcap"], out=tmp_path / "m.pth.tar",
-                         preset="vlp16", epochs=1, anchors_every=10, max_steps=1,
-                         precision="fp32", mining="hard")  # fmt: skip
-    assert train(config).history[0]["mining_seconds"] > 0
-    resumed = train(config.model_copy(update={"epochs": 2}))  # and again the next epoch
-    assert resumed.history[0]["epoch"] == 2 and resumed.history[0]["mining_seconds"] > 0
-    plain = train(config.model_copy(update={"mining": "random", "out": tmp_path / "r.pth.tar"}))
-    assert plain.history[0]["mining_seconds"] < 0.01
-
-
-def test_hard_mining_reuses_the_validation_embedding(
+def test_hard_mining_refreshes_every_epoch_from_the_validation_embedding(
     tmp_path: Path, small_fleet: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     refreshed: list[np.ndarray] = []
@@ -271,9 +260,16 @@ def test_hard_mining_reuses_the_validation_embedding(
                          preset="vlp16", epochs=2, anchors_every=10, max_steps=2,
                          precision="fp32", mining="hard", lr=1e-3)  # fmt: skip
     done = train(config)
-    assert done.history[1]["loss"] > 0
+    assert done.history[1]["loss"] > 0  # epoch 1 had a gradient
     # Each epoch's negatives come from the embedding validation made of the weights it
     # starts with (the start's, then epoch 1's), not from a second embedding.
     assert len(refreshed) == 2 and all(d.shape == (30, 768) for d in refreshed)
     assert not np.array_equal(refreshed[0], refreshed[1])  # epoch 1 changed the weights
     assert all(r["mining_seconds"] < 0.05 for r in done.history)
+    # A resumed run has no embedding of its start yet: it makes one.
+    resumed = train(config.model_copy(update={"epochs": 3}))
+    assert resumed.history[0]["epoch"] == 3 and resumed.history[0]["mining_seconds"] > 0
+    assert len(refreshed) == 3
+    plain = train(config.model_copy(update={"mining": "random", "out": tmp_path / "r.pth.tar",
+                                            "val": [], "epochs": 1}))  # fmt: skip
+    assert plain.history[0]["mining_seconds"] < 0.01 and len(refreshed) == 3
