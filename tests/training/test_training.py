@@ -119,6 +119,19 @@ def test_a_short_run_checkpoints_in_the_released_format_and_resumes(
     assert third.epochs_run == 1 and third.history[0]["epoch"] == 3
 
 
+def test_validation_without_a_true_match_keeps_the_latest(
+    tmp_path: Path, small_fleet: Path
+) -> None:
+    out = tmp_path / "m.pth.tar"
+    config = TrainConfig(sessions=[small_fleet / "00-base.mcap"],
+                         val=[small_fleet / "02-lane.mcap"], out=out, epochs=1, preset="vlp16",
+                         anchors_every=10, max_steps=1, precision="fp32",
+                         val_radius_m=0.001)  # fmt: skip
+    done = train(config)  # no lane scan lies within 1 mm of a training scan: nothing to measure
+    assert [r["recall_at_1"] for r in done.history] == [None, None]
+    assert done.best_epoch == 1 and torch.load(out, weights_only=True)["epoch"] == 1
+
+
 def test_no_positives_is_a_clear_error(tmp_path: Path, small_fleet: Path) -> None:
     config = TrainConfig(sessions=[small_fleet / "00-base.mcap"], out=tmp_path / "m.pth.tar",
                          preset="vlp16", positive_m=0.01, epochs=1)  # fmt: skip
