@@ -258,8 +258,7 @@ def train(
                   "active_negatives": None}  # fmt: skip
         if recall is not None:
             result.best_recall, result.best_epoch = recall, 0
-            save_checkpoint(net.cpu(), out, epoch=0, training=_schedule(config, result))
-            net.to(device)
+            _save(net, out, device, epoch=0, training=_schedule(config, result))
         result.history.append(record)
         if on_epoch is not None:
             on_epoch(record)
@@ -310,14 +309,12 @@ def train(
         stop = config.patience is not None and stale >= config.patience
         if improved:
             result.best_recall, result.best_epoch = recall, epoch + 1
-            save_checkpoint(net.cpu(), out, epoch=epoch + 1, training=_schedule(config, result))
-            net.to(device)
+            _save(net, out, device, epoch=epoch + 1, training=_schedule(config, result))
         state = optimizer.state_dict()
         state["cvtstream_best"] = [result.best_recall, result.best_epoch]
         state["cvtstream_settings"] = settings
         schedule = _schedule(config, result, stop)
-        save_checkpoint(net.cpu(), last, epoch=epoch + 1, optimizer=state, training=schedule)
-        net.to(device)
+        _save(net, last, device, epoch=epoch + 1, optimizer=state, training=schedule)
         result.history.append(record)
         result.epochs_run += 1
         if on_epoch is not None:
@@ -326,6 +323,13 @@ def train(
             result.stopped_early = True
             break
     return result
+
+
+def _save(net: CVTNet, path: Path, device: torch.device, **fields: Any) -> None:
+    """A checkpoint written from the CPU (a GPU-trained one loads anywhere); training goes on
+    on ``device``."""
+    save_checkpoint(net.cpu(), path, **fields)
+    net.to(device)
 
 
 def _schedule(config: TrainConfig, result: TrainResult, stopped: bool = False) -> dict[str, Any]:
