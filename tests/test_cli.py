@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 
 from tests.conftest import shared_path
+from tests.tolerances import cvtnet_atol
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -298,7 +299,7 @@ def test_export_torchscript_runs_like_the_eager_model(tmp_path: Path) -> None:
         model = load_model(None, precision="fp32")
     want = model.embed(images)
     assert got.shape == (2, 768)
-    np.testing.assert_allclose(got, want, atol=1e-4)
+    np.testing.assert_allclose(got, want, atol=cvtnet_atol(np.float32))
 
 
 @pytest.mark.parametrize(

@@ -21,6 +21,7 @@ from cvtstream.indexing.worker import IndexSpec
 from cvtstream.pipeline import EngineSettings, index_logs, load_pipeline, run_pipeline
 from cvtstream.store.parquet import part_metadata, read_table
 from tests.conftest import shared_path
+from tests.tolerances import cvtnet_atol
 
 REPO = Path(__file__).resolve().parents[1]
 CONTEXT = IndexSpec(descriptor="scancontext")
@@ -184,7 +185,7 @@ def test_kitti_real_logs_give_the_released_descriptors(
                        (("kitti00_sessionB_revisit", 0), "kitti00_004501")):  # fmt: skip
         released = reference_io["descriptors"][names.index(frame)]
         ours = np.asarray(rows[key]["descriptor"], dtype=np.float32)
-        np.testing.assert_allclose(ours, released, atol=2e-5)
+        np.testing.assert_allclose(ours, released, atol=cvtnet_atol(np.float32))
         assert rows[key]["x"] is not None
 
 

@@ -13,9 +13,13 @@ import torch
 from cvtstream import hardware
 from cvtstream.models.cvtnet import CVTNet, prepare_for_inference
 from cvtstream.models.embedder import build_network
+from tests.tolerances import cvtnet_atol, network_terms, reordered_sum_atol
 
-#: Measured here: 4.9e-7 (fp32, batch of 5). The bound leaves room for other BLAS builds.
-PARITY_ATOL = 2e-5
+#: Rounding alone separates two fp32 runs of the network (measured 4.9e-7 against the
+#: fixtures on one machine); the bound comes from the dtype and the network's sums.
+ATOL = cvtnet_atol(np.float32)
+#: A norm of 256 values, computed twice (by the network, then here).
+NORM_ATOL = reordered_sum_atol(np.float32, 2 * 256)
 
 
 def test_state_dict_is_the_released_one(manifest: dict[str, list[int]]) -> None:
@@ -44,7 +48,7 @@ def test_fp32_matches_the_released_descriptors(
     fp32_descriptors: np.ndarray, reference_io: dict[str, Any]
 ) -> None:
     diff = np.abs(fp32_descriptors - reference_io["descriptors"]).max()
-    assert diff <= PARITY_ATOL, f"max abs diff {diff:.3g}"
+    assert diff <= ATOL, f"max abs diff {diff:.3g}"
 
 
 def test_yaw_turned_scan_gives_the_same_descriptor(
@@ -52,12 +56,12 @@ def test_yaw_turned_scan_gives_the_same_descriptor(
 ) -> None:
     names = list(reference_io["names"])
     a, b = names.index("kitti00_000052"), names.index("kitti00_000052_yaw90")
-    assert np.abs(fp32_descriptors[a] - fp32_descriptors[b]).max() <= 1e-6
+    assert np.abs(fp32_descriptors[a] - fp32_descriptors[b]).max() <= ATOL
 
 
 def test_each_block_has_unit_norm(fp32_descriptors: np.ndarray) -> None:
     blocks = fp32_descriptors.reshape(5, 3, 256)
-    np.testing.assert_allclose(np.linalg.norm(blocks, axis=2), 1.0, atol=1e-5)
+    np.testing.assert_allclose(np.linalg.norm(blocks, axis=2), 1.0, atol=NORM_ATOL)
     assert fp32_descriptors.dtype == np.float32 and fp32_descriptors.shape == (5, 768)
 
 
@@ -65,7 +69,7 @@ def test_batch_and_single_scan_agree(
     fp32_model: Any, fp32_descriptors: np.ndarray, reference_io: dict[str, Any]
 ) -> None:
     single = np.concatenate([fp32_model.embed(reference_io["inputs"][i : i + 1]) for i in (0, 3)])
-    assert np.abs(single - fp32_descriptors[[0, 3]]).max() < 1e-5
+    assert np.abs(single - fp32_descriptors[[0, 3]]).max() <= ATOL
 
 
 def test_plain_ops_match_fused_ops(
@@ -76,7 +80,7 @@ def test_plain_ops_match_fused_ops(
     prepare_for_inference(net, torch.float32, fused=False)
     with torch.inference_mode():
         plain = net(torch.from_numpy(reference_io["inputs"])).numpy()
-    assert np.abs(plain - fp32_descriptors).max() < 1e-5
+    assert np.abs(plain - fp32_descriptors).max() <= ATOL
 
 
 def test_untouched_module_in_eval_mode_matches_too(
@@ -87,7 +91,7 @@ def test_untouched_module_in_eval_mode_matches_too(
     net.eval()
     with torch.no_grad():
         out = net(torch.from_numpy(reference_io["inputs"][:2])).numpy()
-    assert np.abs(out - reference_io["descriptors"][:2]).max() <= PARITY_ATOL
+    assert np.abs(out - reference_io["descriptors"][:2]).max() <= ATOL
 
 
 def _top1(desc: np.ndarray, names: np.ndarray) -> list[str]:
@@ -116,7 +120,7 @@ def test_bf16_keeps_cosine_and_top1(
     names = reference_io["names"]
     assert _top1(got, names) == _top1(fp32_descriptors, names)
     assert _top1(fp32_descriptors, names) == _top1(reference_io["descriptors"], names)
-    np.testing.assert_allclose(np.linalg.norm(got.reshape(5, 3, 256), axis=2), 1.0, atol=1e-5)
+    np.testing.assert_allclose(np.linalg.norm(got.reshape(5, 3, 256), axis=2), 1.0, atol=NORM_ATOL)
 
 
 def test_released_bev_head_uses_net_vlad_ri(
@@ -131,7 +135,7 @@ def test_released_bev_head_uses_net_vlad_ri(
     prepare_for_inference(released)
     with torch.inference_mode():
         a, b = released(x), corrected(x)
-    assert torch.allclose(a[:, :512], b[:, :512], atol=1e-6)  # RIV and fused blocks
+    assert torch.allclose(a[:, :512], b[:, :512], atol=ATOL)  # RIV and fused blocks
     assert not torch.allclose(a[:, 512:], b[:, 512:], atol=1e-3)  # BEV block differs
     # corrected = net_vlad_bev applied where the release applies net_vlad_ri
     swapped = CVTNet(bev_head="released")
@@ -139,7 +143,7 @@ def test_released_bev_head_uses_net_vlad_ri(
     swapped.net_vlad_ri.load_state_dict(corrected.net_vlad_bev.state_dict())
     prepare_for_inference(swapped)
     with torch.inference_mode():
-        assert torch.allclose(swapped(x)[:, 512:], b[:, 512:], atol=1e-6)
+        assert torch.allclose(swapped(x)[:, 512:], b[:, 512:], atol=ATOL)
 
 
 def test_the_last_two_rows_never_reach_the_output(reference_io: dict[str, Any]) -> None:
@@ -161,7 +165,9 @@ def test_the_last_two_rows_never_reach_the_output(reference_io: dict[str, Any]) 
         full, cropped = stack(x), stack(x[:, :, :30])
         assert torch.equal(stack(changed), full)
     assert full.shape == cropped.shape == (1, 128, 1, 900)
-    torch.testing.assert_close(cropped, full, rtol=1e-5, atol=1e-6)  # other GEMM blocking
+    # Other GEMM blocking on 30 rows: rounding of the stack's sums, at the size of its outputs.
+    bound = reordered_sum_atol(np.float32, network_terms(fe, 0), scale=float(full.abs().max()))
+    torch.testing.assert_close(cropped, full, rtol=0, atol=bound)
 
 
 @pytest.mark.parametrize("head", ["released", "corrected"])

@@ -17,6 +17,7 @@ from cvtstream import hardware
 from cvtstream.errors import InvalidArgumentError, ModelError
 from cvtstream.models import CVTNetModel, PlaceModel, ScanContextModel, load_model
 from cvtstream.models.embedder import resolve_precision
+from tests.tolerances import cvtnet_atol
 
 
 def _cpu(
@@ -90,7 +91,7 @@ def test_embed_edge_batches(
     finally:
         fp32_model.max_batch = 16
     assert out.dtype == np.float32
-    assert np.abs(out - fp32_descriptors).max() < 1e-5
+    assert np.abs(out - fp32_descriptors).max() <= cvtnet_atol(np.float32)
 
 
 def test_random_init_warns_loudly() -> None:

@@ -14,6 +14,7 @@ from cvtstream.models import load_model
 from cvtstream.models import openvino_runtime as ovr
 from cvtstream.models.embedder import resolve_backend
 from tests.conftest import shared_path
+from tests.tolerances import cvtnet_atol
 
 pytest.importorskip("openvino")
 NATIVE_BF16 = hardware.detect().native_bf16
@@ -57,7 +58,9 @@ def test_f32_equals_torch_fp32(
     model = load_model(reference_weights, precision="fp32", backend="openvino")
     assert model.backend == "openvino" and model.precision == "fp32"
     for images in [reference_io["inputs"], *kitti_images.values()]:
-        np.testing.assert_allclose(model.embed(images), torch_fp32.embed(images), atol=1e-5)
+        np.testing.assert_allclose(
+            model.embed(images), torch_fp32.embed(images), atol=cvtnet_atol(np.float32)
+        )
 
 
 @pytest.mark.skipif(not NATIVE_BF16, reason="this CPU has neither AMX nor AVX512-BF16")
