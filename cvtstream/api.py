@@ -103,9 +103,8 @@ class Index:
         without one), ``distance`` and ``yaw_deg`` (the query's heading relative to the hit,
         from the yaw signatures; null for descriptor queries).
         """
-        from cvtstream.retrieval import knn
         from cvtstream.retrieval.fleet_index import FleetIndex
-        from cvtstream.retrieval.matching import select
+        from cvtstream.retrieval.matching import nearest, select
         from cvtstream.retrieval.yaw import match_yaw, spectra
 
         if isinstance(k, bool) or not isinstance(k, int) or k < 1:
@@ -122,10 +121,11 @@ class Index:
                 f"descriptors of dimension {descriptors.shape[1]} given; {self.root} holds "
                 f"{fleet.dim}"
             )
-        found = knn.exact(fleet, descriptors, k, fleet.ranges(names))
-        yaw = np.full(found.ids.shape, np.nan, dtype=np.float32)
+        found, shifted = nearest(fleet, descriptors, k, fleet.ranges(names))
+        yaw = np.full(found.ids.shape, np.nan, dtype=np.float32) if shifted is None else shifted
         shape = fleet.signature_shape
-        if signatures is not None and fleet.signatures is not None and shape is not None:
+        if shifted is None and signatures is not None and fleet.signatures is not None \
+                and shape is not None:  # fmt: skip
             grids = signatures.reshape(len(signatures), *shape)  # rows are stored flat
             yaw = match_yaw(spectra(grids), fleet.signatures, found.ids)
         return self._rows(fleet, found.ids, found.distance, yaw)

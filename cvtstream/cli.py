@@ -172,6 +172,11 @@ class SearchMethod(str, Enum):
     ivfpq = "ivfpq"
 
 
+class ShiftSearch(str, Enum):
+    all = "all"
+    sector_key = "sector-key"
+
+
 class Against(str, Enum):
     each = "each"
     all_others = "all-others"
@@ -771,6 +776,19 @@ def match(
     ] = 2.0,
     nprobe: Annotated[int, typer.Option(help="ivfpq: cells visited per query.")] = 8,
     candidates: Annotated[int, typer.Option(help="ivfpq: codes re-ranked exactly.")] = 400,
+    rerank_candidates: Annotated[
+        int, typer.Option(help="Scan Context: ring-key candidates re-scored per query.")
+    ] = 10,
+    shift_search: Annotated[
+        ShiftSearch,
+        typer.Option(
+            help="Scan Context: every column shift, or the release's sector-key "
+            "alignment then shifts within --search-ratio of a turn."
+        ),
+    ] = ShiftSearch.all,
+    search_ratio: Annotated[
+        float, typer.Option(help="Scan Context, sector-key: share of a turn searched.")
+    ] = 0.1,
     engine: Annotated[Engine, typer.Option(help="local | ray")] = Engine.local,
     workers: Annotated[
         int | None,
@@ -799,7 +817,10 @@ def match(
     ] = 0.6,
     as_json: JsonFlag = False,
 ) -> None:
-    """Find each query scan's nearest database scans (FAISS, squared L2) into Parquet.
+    """Find each query scan's nearest database scans (FAISS) into Parquet.
+
+    Descriptors are compared by squared L2; Scan Context as published: ring-key candidates,
+    re-scored by its column-shift distance, whose best shift gives the yaw.
 
     With --verify, each query's best candidates are registered (small_gicp GICP) against the
     database scans, read back from their logs, starting from the estimated yaw: the matches
@@ -812,6 +833,7 @@ def match(
 
     from cvtstream.pipeline import EngineSettings, MatchStage, match_index
     from cvtstream.retrieval import IvfPqSettings
+    from cvtstream.retrieval.rerank import RerankSettings
     from cvtstream.verification import VerifySettings
 
     checks = VerifySettings(
@@ -823,6 +845,8 @@ def match(
         method=method.value, loop=loop, exclude_frames=exclude_frames,
         exclude_seconds=exclude_seconds, radius=radius, yaw_top=yaw_top,
         exact_limit_gb=exact_limit_gb, ivfpq=IvfPqSettings(nprobe=nprobe, candidates=candidates),
+        rerank=RerankSettings(candidates=rerank_candidates, shift_search=shift_search.value,
+                              search_ratio=search_ratio),
         engine=EngineSettings(kind=engine.value, workers=workers, address=ray_address),
         overwrite=overwrite, verify=checks if verify else None,
     )  # fmt: skip

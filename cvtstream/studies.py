@@ -19,7 +19,8 @@ import numpy as np
 from cvtstream.errors import ConfigError
 from cvtstream.evaluation.ground_truth import SpatialIndex
 from cvtstream.indexing.worker import DescriptorJob, IndexSpec
-from cvtstream.retrieval import load_sessions
+from cvtstream.retrieval import FleetIndex, load_sessions
+from cvtstream.retrieval.matching import nearest
 from cvtstream.sources.scans import read_scans
 from cvtstream.store.descriptors import read_session
 from cvtstream.store.index_dir import IndexDir
@@ -53,18 +54,18 @@ def _turn(points: np.ndarray, degrees: float) -> np.ndarray:
 
 def _top1_hits(
     job: DescriptorJob,
-    index: Any,
+    fleet: FleetIndex,
+    db: str,
     pending: list[tuple[int, np.ndarray]],
-    db_xyz: np.ndarray,
     query_xyz: np.ndarray,
     radius: float,
     hits: np.ndarray,
 ) -> None:
     """Embed a batch of (query row, turned cloud) and mark whose top-1 is a true match."""
     desc = job.model.embed(job.images([cloud for _, cloud in pending]))
-    _, ids = index.search(np.ascontiguousarray(desc, dtype=np.float32), 1)
-    for (i, _), j in zip(pending, ids[:, 0], strict=True):
-        gap = float(np.linalg.norm(db_xyz[j] - query_xyz[i]))
+    found, _ = nearest(fleet, np.ascontiguousarray(desc, dtype=np.float32), 1, fleet.ranges([db]))
+    for (i, _), j in zip(pending, found.ids[:, 0], strict=True):
+        gap = float(np.linalg.norm(fleet.rows["xyz"][j] - query_xyz[i])) if j >= 0 else np.inf
         hits[i] = bool(np.isfinite(gap) and gap <= radius)
 
 
@@ -84,10 +85,7 @@ def rotation_study(
     root = Path(index_dir)
     job = DescriptorJob.load(IndexSpec.of_index(root, backend))
     base, q = load_sessions(root, [db, query])
-    import faiss  # exact search, as the released evaluation
-
-    index = faiss.IndexFlatL2(base.descriptors.shape[1])
-    index.add(base.descriptors)
+    fleet = FleetIndex.open(root)  # exact search, ranked as match ranks (as released)
     has = SpatialIndex(base.position).any_within(q.position, radius)
     table = read_session(IndexDir(root).sessions()[query], ["log", "topic", "seq"])  # as loaded
     keys = list(zip(*(table.column(c).to_pylist() for c in ("log", "topic", "seq")), strict=True))
@@ -105,9 +103,9 @@ def rotation_study(
                 continue
             pending.append((row, _turn(scan.points, angle)))
             if len(pending) == batch:
-                _top1_hits(job, index, pending, base.position, q.position, radius, hits)
+                _top1_hits(job, fleet, db, pending, q.position, radius, hits)
                 pending = []
         if pending:
-            _top1_hits(job, index, pending, base.position, q.position, radius, hits)
+            _top1_hits(job, fleet, db, pending, q.position, radius, hits)
         recall.append(float(hits[has].mean()) if has.any() else None)
     return {"angles_deg": [float(a) for a in angles], "recall_at_1": recall}

@@ -52,8 +52,9 @@ def test_descriptors_search_as_rows_and_table_reads_columns(kitti: Path) -> None
     own = np.asarray(table.column("descriptor").to_pylist()[FRAME_52], dtype=np.float32)
     hits = index.search(own, k=1)
     assert hits.column("seq").to_pylist() == [FRAME_52]
-    assert hits.column("distance").to_pylist() == [0.0]
-    assert hits.column("yaw_deg").null_count == 1  # no signature given with a descriptor
+    # Scan Context's own distance, by its column shifts: its own image at no shift
+    assert hits.column("distance").to_pylist()[0] == pytest.approx(0.0, abs=1e-6)
+    assert hits.column("yaw_deg").to_pylist() == [0.0]
 
 
 def test_add_indexes_new_logs_once_with_the_index_s_own_model(kitti: Path, tmp_path: Path) -> None:

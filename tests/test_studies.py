@@ -21,16 +21,18 @@ def test_angles_parse_as_ranges_or_lists() -> None:
         parse_angles("0:360:-30")
 
 
-def test_scan_context_is_not_yaw_invariant_and_agrees_with_the_report(
-    tmp_path: Path, small_fleet: Path
+def test_scan_context_is_yaw_invariant_for_whole_sectors_and_agrees_with_the_report(
+    tmp_path: Path, context_index: Path
 ) -> None:
-    index = tmp_path / "ctx"
-    assert index_logs([small_fleet], index, IndexSpec(descriptor="scancontext")).exit_code == 0
-    write_matches(tmp_path / "m", search(index, queries=["01-reverse"], db=["00-base"], k=5), {})
-    ar1 = build_report(index, tmp_path / "m")["pairs"][0]["ar1"]
-    study = rotation_study(index, db="00-base", query="01-reverse", angles=[0, 180], radius=15.0)
+    """The study ranks as match ranks (ring-key candidates, column-shift distance): unturned it
+    is the report's AR@1, and turns by whole sectors (6 degrees) roll the image alone."""
+    write_matches(tmp_path / "m", search(context_index, queries=["01-reverse"], db=["00-base"],
+                                         k=5), {})  # fmt: skip
+    ar1 = build_report(context_index, tmp_path / "m")["pairs"][0]["ar1"]
+    study = rotation_study(context_index, db="00-base", query="01-reverse", angles=[0, 90, 180],
+                           radius=15.0)  # fmt: skip
     assert study["recall_at_1"][0] == pytest.approx(ar1)  # unturned: the matches' own AR@1
-    assert study["recall_at_1"][1] > study["recall_at_1"][0]  # turned back, the reverse matches
+    assert study["recall_at_1"] == pytest.approx([ar1] * 3)
 
 
 def test_cvtnet_is_yaw_invariant_for_whole_columns(tmp_path: Path, small_fleet: Path) -> None:

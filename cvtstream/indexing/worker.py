@@ -190,7 +190,8 @@ class DescriptorJob:
     def identity(self) -> dict[str, Any]:
         """What must be equal for two runs' descriptors to share a table."""
         meta = self.model.metadata
-        keep = ("model", "dim", "input_shape", "weights_sha256", "random_seed", "bev_head")
+        keep = ("model", "dim", "input_shape", "weights_sha256", "random_seed", "bev_head",
+                "retrieval")  # fmt: skip
         return {
             "schema": {"table": "descriptors", "version": SCHEMA_VERSION},
             "descriptor": {k: meta.get(k) for k in keep},

@@ -101,6 +101,8 @@ def _task_settings(run: Prepared, task: QueryTask) -> dict[str, Any]:
     kept = {k: v for k, v in settings.items() if k not in ("out", "engine", "overwrite")}
     if kept.get("verify") is None:  # parts from before verification existed stay comparable
         kept.pop("verify", None)
+    if not run.fleet.retrieval:  # nor do the re-ranking settings matter to plain L2 search
+        kept.pop("rerank", None)
     return {**kept, "query": task.query, "db": list(task.dbs)}
 
 

@@ -90,6 +90,8 @@ class Prepared:
         """What a query session's part records of how it was searched."""
         s = self.settings
         search: dict[str, Any] = {"method": self.method, "requested": s.method, "k": s.top_k}
+        if self.fleet.retrieval:
+            search["rerank"] = {**self.fleet.retrieval, **s.rerank.model_dump()}
         if self.method == "ivfpq":
             entry = self.fleet.catalog["ivfpq"]
             search.update(factory=entry["factory"], nprobe=s.ivfpq.nprobe,

@@ -6,6 +6,8 @@ Layout (``OUT/search/``)::
                           from), rows, dimension, this generation's files, the compressed index
     rows-G.bin            per row: seq, stamp_ns, x, y, z (NaN without a pose)
     descriptors-G.f32     per row: the descriptor, float32 [dim]
+    keys-G.f32            per row: the first-stage key, float32 [key_dim], for descriptors
+                          whose own distance re-ranks FAISS's candidates (:mod:`.rerank`)
     signatures-G.u8       per row: the yaw signature, uint8 [rows, columns] (when the table has it)
     ivfpq-H.faiss         the compressed index, when a search needed one (:mod:`.ivfpq`)
 
@@ -37,10 +39,12 @@ import numpy.typing as npt
 
 from cvtstream.atomic import output_error, write_text_atomic
 from cvtstream.errors import ConfigError, SourceError
+from cvtstream.retrieval.rerank import reranker_for
 from cvtstream.store.descriptors import (
     KEY_COLUMNS,
     descriptor_matrix,
     read_session,
+    retrieval_spec,
     session_rows,
     signature_array,
     signature_shape,
@@ -114,6 +118,14 @@ class FleetIndex:
             if self.signature_shape
             else None
         )
+        #: the descriptors' retrieval method (None: squared L2 on the descriptors)
+        self.retrieval: dict[str, Any] | None = catalog.get("retrieval")
+        #: what FAISS searches: the first-stage keys where the method has them
+        self.keys = self.descriptors
+        self.key_dim = self.dim
+        if self.retrieval:
+            self.key_dim = int(catalog["key_dim"])
+            self.keys = self._map(files["keys"], np.dtype("<f4"), (self.key_dim,))
         self._ivfpq: Any = None
 
     def _map(self, name: str, dtype: np.dtype[Any], shape: tuple[int, ...]) -> Any:
@@ -228,16 +240,20 @@ def _update(store: IndexDir, parts: dict[str, list[Path]]) -> None:
     if new is None or catalog is None:  # a new generation of every file
         generation = (catalog or {}).get("generation", 0) + 1
         old_ivfpq = (catalog or {}).get("ivfpq")
+        retrieval = retrieval_spec(first)
         catalog = {
             "version": CATALOG_VERSION,
             "generation": generation,
             "rows": 0,
             "dim": None,
             "signature": signature_shape(first),
+            "retrieval": retrieval,
+            "key_dim": None,
             "files": {
                 "rows": f"rows-{generation}.bin",
                 "descriptors": f"descriptors-{generation}.f32",
                 "signatures": f"signatures-{generation}.u8",
+                **({"keys": f"keys-{generation}.f32"} if retrieval else {}),
             },
             "sessions": [],
             "ivfpq": None,
@@ -273,10 +289,13 @@ class _Appender:
         self.catalog = json.loads(json.dumps(catalog))
         self.current = folder
         self._files: dict[str, Any] = {}
+        self.reranker = reranker_for(catalog.get("retrieval"))
         committed = int(catalog["rows"])
         sizes = {"rows": ROW_DTYPE.itemsize}
         if catalog["dim"]:
             sizes["descriptors"] = 4 * int(catalog["dim"])
+        if catalog.get("key_dim"):
+            sizes["keys"] = 4 * int(catalog["key_dim"])
         if catalog["signature"]:
             sizes["signatures"] = int(np.prod(catalog["signature"]))
         for kind, name in catalog["files"].items():
@@ -306,6 +325,11 @@ class _Appender:
         self._files["rows"].write(rows.tobytes())
         self.current = self.folder / self.catalog["files"]["descriptors"]
         self._files["descriptors"].write(descriptors.tobytes())
+        if self.reranker is not None:
+            key = self.reranker.keys(descriptors)
+            self.catalog["key_dim"] = int(key.shape[1])
+            self.current = self.folder / self.catalog["files"]["keys"]
+            self._files["keys"].write(key.tobytes())
         if shape:
             self.current = self.folder / self.catalog["files"]["signatures"]
             self._files["signatures"].write(signature_array(table, tuple(shape)).tobytes())

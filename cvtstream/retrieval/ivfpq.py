@@ -100,25 +100,25 @@ def _write(index: Any, path: Path) -> None:
 def _gather(fleet: FleetIndex, rows: npt.NDArray[np.int64]) -> npt.NDArray[np.float32]:
     """Scattered rows of the descriptors, a few at a time: the kernel maps tens of kilobytes
     around each row it reads, so they are given back as they are copied."""
-    out = np.empty((len(rows), fleet.dim), dtype=np.float32)
+    out = np.empty((len(rows), fleet.key_dim), dtype=np.float32)
     for lo in range(0, len(rows), GATHER_ROWS):
-        out[lo : lo + GATHER_ROWS] = fleet.descriptors[rows[lo : lo + GATHER_ROWS]]
+        out[lo : lo + GATHER_ROWS] = fleet.keys[rows[lo : lo + GATHER_ROWS]]
         fleet.release()
     return out
 
 
 def _add(index: Any, fleet: FleetIndex, start: int) -> None:
     for lo in range(start, fleet.size, ADD_BLOCK):
-        index.add(np.ascontiguousarray(fleet.descriptors[lo : min(lo + ADD_BLOCK, fleet.size)]))
+        index.add(np.ascontiguousarray(fleet.keys[lo : min(lo + ADD_BLOCK, fleet.size)]))
         fleet.release()  # one block of the rows resident at a time
 
 
 def build(fleet: FleetIndex, settings: IvfPqSettings, serial: int) -> dict[str, Any]:
     """Train on an even sample of the rows, add every row, write; the catalog entry."""
-    nlist, m, bits = _shape(settings, fleet.size, fleet.dim)
+    nlist, m, bits = _shape(settings, fleet.size, fleet.key_dim)
     factory = f"IVF{nlist},PQ{m}x{bits}"
     faiss = _faiss()
-    index = faiss.index_factory(fleet.dim, factory)
+    index = faiss.index_factory(fleet.key_dim, factory)
     for clustering in (index.cp, index.pq.cp):  # small fleets train on what they have, quietly
         clustering.min_points_per_centroid = 1
     index.do_polysemous_training = False  # Hamming filtering is not used; it costs minutes

@@ -1,5 +1,6 @@
 """The nearest database rows of a batch of queries, within row ranges: one FAISS call per
-range (and block), never one per query.
+range (and block), never one per query. Queries and rows are the search index's keys
+(:attr:`FleetIndex.keys`: the descriptors themselves, or a re-ranked method's first-stage key).
 
 Both ways end alike: the candidates' distances are computed again with FAISS's own squared-L2
 kernel (``fvec_L2sqr_by_idx``, what a flat index computes for one query) and sorted by
@@ -59,7 +60,7 @@ def exact(
     for lo, hi in ranges:
         for start in range(lo, hi, BLOCK_ROWS):
             stop = min(start + BLOCK_ROWS, hi)
-            _, ids = faiss.knn(queries, fleet.descriptors[start:stop], min(want, stop - start))
+            _, ids = faiss.knn(queries, fleet.keys[start:stop], min(want, stop - start))
             pieces.append(np.where(ids >= 0, ids + start, -1))
             fleet.release()  # resident memory: one block of the database at a time
     return _finish(fleet, queries, np.hstack(pieces), k, limit)
@@ -105,8 +106,8 @@ def _finish(fleet: FleetIndex, queries: F32, ids: I64, k: int, limit: I64 | None
     dist = np.empty(safe.shape, dtype=np.float32)
     if safe.size:
         faiss.fvec_L2sqr_by_idx(
-            faiss.swig_ptr(dist), faiss.swig_ptr(queries), faiss.swig_ptr(fleet.descriptors),
-            faiss.swig_ptr(safe), fleet.dim, len(queries), safe.shape[1],
+            faiss.swig_ptr(dist), faiss.swig_ptr(queries), faiss.swig_ptr(fleet.keys),
+            faiss.swig_ptr(safe), fleet.key_dim, len(queries), safe.shape[1],
         )  # fmt: skip
     dist[~valid] = np.inf
     # Sort by (distance, row) in one integer sort: a non-negative float's bits order as it

@@ -32,6 +32,7 @@ from cvtstream.retrieval import knn
 from cvtstream.retrieval.fleet_index import FleetIndex, SessionRange
 from cvtstream.retrieval.ivfpq import IvfPqSettings
 from cvtstream.retrieval.matches import upgrade
+from cvtstream.retrieval.rerank import RerankSettings, rerank, reranker_for
 from cvtstream.retrieval.yaw import match_yaw, spectra
 from cvtstream.store.schema import table_schema
 
@@ -42,6 +43,7 @@ __all__ = [
     "RecallSample",
     "TaskResult",
     "loop_limits",
+    "nearest",
     "plan",
     "resolve_method",
     "run_task",
@@ -76,6 +78,7 @@ class MatchSettings(Settings):
     )
     exact_limit_gb: float = Field(default=2.0, gt=0, description="exact search's memory cap")
     ivfpq: IvfPqSettings = IvfPqSettings()
+    rerank: RerankSettings = RerankSettings()
 
     @model_validator(mode="before")
     @classmethod
@@ -159,7 +162,7 @@ def resolve_method(
     if settings.method == "auto":
         return "exact" if rows <= EXACT_LIMIT else "ivfpq"
     if settings.method == "exact":
-        need = rows * fleet.dim * 4 / 2**30
+        need = rows * fleet.key_dim * 4 / 2**30
         if need > settings.exact_limit_gb:
             raise ConfigError(
                 f"exact search over {rows:,} scans would hold {need:.1f} GiB of descriptors in "
@@ -248,11 +251,35 @@ def _search(
     ranges: Sequence[tuple[int, int]],
     limit: npt.NDArray[np.int64] | None = None,
 ) -> knn.Found:
+    k = first_stage_k(fleet, settings)
     if method == "exact":
-        return knn.exact(fleet, queries, settings.top_k, ranges, limit)
+        return knn.exact(fleet, queries, k, ranges, limit)
     p = settings.ivfpq
-    return knn.compressed(fleet, index, queries, settings.top_k, ranges, nprobe=p.nprobe,
+    return knn.compressed(fleet, index, queries, k, ranges, nprobe=p.nprobe,
                           candidates=p.candidates, limit=limit)  # fmt: skip
+
+
+def nearest(
+    fleet: FleetIndex,
+    descriptors: npt.NDArray[np.float32],
+    k: int,
+    ranges: Sequence[tuple[int, int]],
+    rerank_settings: RerankSettings | None = None,
+) -> tuple[knn.Found, npt.NDArray[np.float32] | None]:
+    """Exact top-``k`` of descriptors given in memory, ranked as ``match`` ranks them: squared
+    L2, or a re-ranked method's candidates by its own distance (then with its yaw)."""
+    reranker = reranker_for(fleet.retrieval, rerank_settings)
+    if reranker is None:
+        return knn.exact(fleet, descriptors, k, ranges), None
+    settings = rerank_settings or RerankSettings()
+    found = knn.exact(fleet, reranker.keys(descriptors), settings.candidates, ranges)
+    distance, ids, yaw = rerank(reranker, fleet.descriptors, descriptors, found.ids, k)
+    return knn.Found(distance, ids), yaw
+
+
+def first_stage_k(fleet: FleetIndex, settings: MatchSettings) -> int:
+    """How many rows FAISS finds per query: the top-k, or a re-ranked method's candidates."""
+    return settings.rerank.candidates if fleet.retrieval else settings.top_k
 
 
 def _loop_groups(
@@ -267,7 +294,7 @@ def _loop_groups(
     q = fleet.session(task.query)
     limits = loop_limits(np.asarray(fleet.rows["stamp_ns"][q.start : q.stop]),
                          settings.exclude_frames, settings.exclude_seconds)  # fmt: skip
-    k = settings.top_k
+    k = first_stage_k(fleet, settings)
     out = knn.Found(np.full((q.count, k), np.inf, np.float32), np.full((q.count, k), -1, np.int64))
     todo = np.flatnonzero(limits > 0)
     while todo.size:
@@ -291,7 +318,7 @@ def _exact_of_sample(
 ) -> knn.Found:
     """Exact search for the sampled query rows (one by one in loop closure: their windows
     differ too much to share a search)."""
-    k = settings.top_k
+    k = first_stage_k(fleet, settings)
     if not settings.loop:
         return knn.exact(fleet, queries[rows], k, ranges)
     q = fleet.session(task.query)
@@ -315,7 +342,7 @@ def run_task(
     each query's ``yaw_top`` best matches, the ``yaw_each`` best of every search get a yaw
     (what verification starts from)."""
     q = fleet.session(task.query)
-    queries = np.ascontiguousarray(fleet.descriptors[q.start : q.stop])
+    queries = np.ascontiguousarray(fleet.keys[q.start : q.stop])
     recall = RecallSample()
     groups: list[tuple[str, knn.Found]] = []
     if settings.mode == "loop":
@@ -333,9 +360,18 @@ def run_task(
         for (_, ranges), (_, found) in zip(searches, groups, strict=True):
             truth = _exact_of_sample(fleet, settings, task, queries, sample, ranges)
             recall.add(knn.Found(found.distance[sample], found.ids[sample]), truth)
-    distance = np.stack([found.distance for _, found in groups])  # [searches, Q, k]
-    ids = np.stack([found.ids for _, found in groups])
-    yaw = _yaw(fleet, q, ids, distance, settings.yaw_top, yaw_each)
+    reranker = reranker_for(fleet.retrieval, settings.rerank)
+    if reranker is not None:  # the method's own distance ranks, its best shift gives the yaw
+        own = np.ascontiguousarray(fleet.descriptors[q.start : q.stop])
+        done = [rerank(reranker, fleet.descriptors, own, found.ids, settings.top_k)
+                for _, found in groups]  # fmt: skip
+        distance = np.stack([d for d, _, _ in done])
+        ids = np.stack([i for _, i, _ in done])
+        yaw = np.stack([y for _, _, y in done])
+    else:
+        distance = np.stack([found.distance for _, found in groups])  # [searches, Q, k]
+        ids = np.stack([found.ids for _, found in groups])
+        yaw = _yaw(fleet, q, ids, distance, settings.yaw_top, yaw_each)
     table = _table(fleet, q, distance, ids, yaw, settings)
     fleet.release()
     return TaskResult(task, table, method, recall)

@@ -11,6 +11,7 @@ import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -27,6 +28,7 @@ __all__ = [
     "descriptor_matrix",
     "pose_matrices",
     "read_session",
+    "retrieval_spec",
     "session_rows",
     "signature_array",
     "signature_shape",
@@ -99,6 +101,21 @@ def signature_shape(part: Path) -> tuple[int, int] | None:
     shape = part_metadata(part).get("yaw_signature") or {}
     rows, columns = int(shape.get("rows", 0)), int(shape.get("columns", 0))
     return (rows, columns) if rows and columns else None
+
+
+def retrieval_spec(part: Path) -> dict[str, Any] | None:
+    """The retrieval method a part's descriptors name (None: squared L2 on the descriptors).
+
+    Scan Context descriptors written before it was searched as published (flattened and
+    L2-normalised, no method named) are refused: their ring keys would not be the method's.
+    """
+    descriptor = part_metadata(part).get("descriptor") or {}
+    spec: dict[str, Any] | None = descriptor.get("retrieval")
+    if spec is None and descriptor.get("model") == "scancontext":
+        raise SourceError(part, "Scan Context descriptors of an older cvtstream (flattened "
+                          "and L2-normalised, not searchable as published): index the logs "
+                          "again")  # fmt: skip
+    return spec
 
 
 def signature_array(table: pa.Table, shape: tuple[int, int]) -> npt.NDArray[np.uint8]:

@@ -1,35 +1,128 @@
-"""The Scan Context baseline behind the same interface as CVTNet."""
+"""Scan Context as published: the image kept whole, its ring key, and the column-shift distance
+checked against the paper's definitions (tests/scancontext_reference.py) on real KITTI scans."""
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 import pytest
 
 from cvtstream.errors import InvalidArgumentError
 from cvtstream.models import PlaceModel, ScanContextModel
+from cvtstream.models.scancontext import (
+    column_shift_distance,
+    ring_key,
+    sector_key,
+    shift_to_yaw,
+)
+from cvtstream.projection import scan_context
+from cvtstream.sources.scans import read_scans
+from tests import scancontext_reference as ref
+from tests.conftest import shared_path
+from tests.tolerances import reordered_sum_atol
+
+#: The distance averages up to 60 cosines of 20 values each: rounding of float32 sums.
+DIST_ATOL = reordered_sum_atol(np.float32, 60 * 20 * 2)
 
 
-def test_flatten_and_normalise() -> None:
+def _image(scan_points: np.ndarray) -> np.ndarray:
+    return scan_context(scan_points)[0]
+
+
+def test_the_descriptor_is_the_image_row_major() -> None:
     model = ScanContextModel()
     assert isinstance(model, PlaceModel)
     assert (model.name, model.dim, model.input_shape) == ("scancontext", 1200, (1, 20, 60))
-    rng = np.random.default_rng(0)
-    images = rng.uniform(0, 8, (3, 1, 20, 60)).astype(np.float32)
-    images[2] = 0.0  # an empty scan stays a zero vector instead of dividing by zero
+    images = np.random.default_rng(0).uniform(0, 8, (3, 1, 20, 60)).astype(np.float32)
     out = model.embed(images)
     assert out.shape == (3, 1200) and out.dtype == np.float32
-    np.testing.assert_allclose(np.linalg.norm(out[:2], axis=1), 1.0, rtol=1e-6)
-    assert not out[2].any()
-    # row-major flattening: ring r, sector s is element r * 60 + s
-    expected = images[0, 0, 4, 7] / np.linalg.norm(images[0])
-    assert out[0, 4 * 60 + 7] == pytest.approx(expected, rel=1e-6)
-    assert model.metadata["shift_search"] is False
+    assert out[0, 4 * 60 + 7] == images[0, 0, 4, 7]  # ring r, sector s is element r * 60 + s
+    assert model.metadata["retrieval"] == {
+        "method": "scancontext", "key": "ring", "distance": "column-shift cosine",
+        "rings": 20, "sectors": 60,
+    }  # fmt: skip
+    np.testing.assert_allclose(ring_key(out), images[:, 0].mean(axis=2), rtol=1e-6)
+    np.testing.assert_allclose(sector_key(out), images[:, 0].mean(axis=1), rtol=1e-6)
 
 
 @pytest.mark.parametrize("shape", [(20, 60), (1, 20, 60), (2, 1, 60, 20), (2, 3, 20, 60)])
 def test_shape_is_checked(shape: tuple[int, ...]) -> None:
     with pytest.raises(InvalidArgumentError, match=r"\[B, 1, 20, 60\]"):
         ScanContextModel().embed(np.zeros(shape, np.float32))
+
+
+@pytest.mark.parametrize("shifts", ["all", "sector-key"])
+def test_batched_distance_is_the_paper_s_on_random_images(shifts: str) -> None:
+    rng = np.random.default_rng(3)
+    images = rng.uniform(0, 6, (4, 5, 20, 60)).astype(np.float32)
+    images[rng.uniform(size=images.shape) < 0.4] = 0.0  # empty bins
+    images[0, 1, :, 10:25] = 0.0  # empty sectors
+    images[1, 2] = 0.0  # an empty scan shares no column: distance 1
+    queries = rng.uniform(0, 6, (4, 20, 60)).astype(np.float32)
+    queries[2, :, 40:] = 0.0
+    got_d, got_n = column_shift_distance(queries.reshape(4, -1), images.reshape(4, 5, -1),
+                                         shifts=shifts)  # type: ignore[arg-type]  # fmt: skip
+    for q in range(4):
+        for m in range(5):
+            allowed = None if shifts == "all" else ref.sector_key_shifts(queries[q], images[q, m])
+            d, _ = ref.shift_distance(queries[q], images[q, m], allowed)
+            assert got_d[q, m] == pytest.approx(d, abs=DIST_ATOL)
+            # the shift is the reference's unless another ties it within rounding
+            alt = ref.column_distance(np.roll(queries[q], int(got_n[q, m]), axis=1), images[q, m])
+            assert alt == pytest.approx(d, abs=DIST_ATOL)
+    assert got_d[1, 2] == 1.0
+
+
+def test_a_turned_scan_is_found_at_its_shift() -> None:
+    rng = np.random.default_rng(5)
+    image = rng.uniform(0, 5, (20, 60)).astype(np.float32)
+    # the query sees at column j what the candidate saw at column j + 7
+    d, n = column_shift_distance(np.roll(image, -7, axis=1).reshape(1, -1),
+                                 image.reshape(1, 1, -1))  # fmt: skip
+    assert d[0, 0] == pytest.approx(0.0, abs=DIST_ATOL) and int(n[0, 0]) == 7
+    assert shift_to_yaw(n)[0, 0] == pytest.approx(42.0)
+    assert ref.shift_distance(np.roll(image, -7, axis=1), image)[1] == 7
+
+
+def _frames(name: str) -> list[np.ndarray]:
+    return [_image(s.points) for s in read_scans(shared_path("data", "real", f"{name}.mcap"))]
+
+
+def test_kitti_00_frame_4501_against_frame_52_as_the_paper_defines_it() -> None:
+    session_a = _frames("kitti00_sessionA_first_pass")  # frames 0, 5, 15, 52, 88, ...
+    (query,) = _frames("kitti00_sessionB_revisit")  # frame 4501, 3 m from frame 52
+    want, _ = ref.shift_distance(query, session_a[3])
+    got, _ = column_shift_distance(query.reshape(1, -1), session_a[3].reshape(1, 1, -1))
+    assert got[0, 0] == pytest.approx(want, abs=DIST_ATOL)
+    assert 0.1 < want < 0.4  # a true revisit: far below the unrelated frames' ~0.5
+    row, _, _ = ref.retrieve(query, session_a)
+    all_d, _ = column_shift_distance(query.reshape(1, -1), np.stack(session_a).reshape(1, 10, -1))
+    assert row == 3 and int(np.argmin(all_d[0])) == 3
+
+
+def _heading(pose: np.ndarray) -> float:
+    return math.degrees(math.atan2(pose[1, 0], pose[0, 0]))
+
+
+def test_kitti_08_reverse_pair_recovers_its_turn_within_a_sector() -> None:
+    real = shared_path("data", "real")
+    (a,) = read_scans(real / "kitti08_sessionA.mcap")  # frame 720
+    (b,) = read_scans(real / "kitti08_sessionB_reverse_revisit.mcap")  # frame 1500
+    assert a.pose is not None and b.pose is not None
+    truth = (_heading(b.pose) - _heading(a.pose) + 180.0) % 360.0 - 180.0  # about -150
+    qa, qb = _image(a.points), _image(b.points)
+    want_d, want_n = ref.shift_distance(qb, qa)
+    got_d, got_n = column_shift_distance(qb.reshape(1, -1), qa.reshape(1, 1, -1))
+    assert got_d[0, 0] == pytest.approx(want_d, abs=DIST_ATOL) and int(got_n[0, 0]) == want_n
+    yaw = float(shift_to_yaw(got_n)[0, 0])
+    assert abs(truth) > 140
+    assert abs((yaw - truth + 180.0) % 360.0 - 180.0) <= 6.0  # one sector
+    fast_d, fast_n = column_shift_distance(qb.reshape(1, -1), qa.reshape(1, 1, -1),
+                                           shifts="sector-key")  # fmt: skip
+    allowed = ref.sector_key_shifts(qb, qa)
+    assert (fast_d[0, 0], int(fast_n[0, 0])) == pytest.approx(ref.shift_distance(qb, qa, allowed),
+                                                             abs=DIST_ATOL)  # fmt: skip
 
 
 def test_importing_models_does_not_need_torch_for_scan_context() -> None:

@@ -147,8 +147,8 @@ def test_usage_errors_are_one_line_with_exit_code_2(context_index: Path, tmp_pat
         ("--query", "x*", "--db", "00-base"): "no session x* (sessions: 00-base, 01-reverse, "
         "02-lane)",
         ("--query", "00-base", "--against", "all-others", "--method", "exact",
-         "--exact-limit-gb", "0.0001"): "would hold 0.0 GiB of descriptors in memory, over the "
-        "exact limit of 0.0001 GiB",
+         "--exact-limit-gb", "0.000001"): "would hold 0.0 GiB of descriptors in memory, over "
+        "the exact limit of 1e-06 GiB",
         ("--query", "00-base", "--loop", "--against", "all-others"): "cannot be combined",
     }  # fmt: skip
     for args, message in cases.items():

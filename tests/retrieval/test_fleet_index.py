@@ -62,7 +62,13 @@ def test_a_changed_session_makes_a_new_generation(context_index: Path, tmp_path:
     catalog = _catalog(index)
     assert catalog["generation"] == 2 and rebuilt.size == 90
     files = sorted(p.name for p in (index / "search").iterdir())
-    assert files == ["catalog.json", "descriptors-2.f32", "rows-2.bin", "signatures-2.u8"]
+    assert files == [
+        "catalog.json",
+        "descriptors-2.f32",
+        "keys-2.f32",
+        "rows-2.bin",
+        "signatures-2.u8",
+    ]
 
 
 def test_what_a_killed_update_left_is_cut_off(context_index: Path, tmp_path: Path) -> None:

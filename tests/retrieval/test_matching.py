@@ -16,7 +16,8 @@ from benchmarks.per_query_search import per_query_search
 from cvtstream.errors import ConfigError
 from cvtstream.indexing.worker import IndexSpec
 from cvtstream.pipeline import index_logs
-from cvtstream.retrieval import load_sessions, read_matches, search, write_matches
+from cvtstream.retrieval import load_sessions, loop_limits, read_matches, search, write_matches
+from tests import scancontext_reference as ref
 from tests.conftest import shared_path
 
 CONTEXT = IndexSpec(descriptor="scancontext")
@@ -38,23 +39,61 @@ def _same_matches(batched: pa.Table, reference: pa.Table) -> None:
         assert batched.column(column).to_pylist() == reference.column(column).to_pylist(), column
 
 
-@pytest.mark.parametrize("model", ["scancontext", "cvtnet"])
-@pytest.mark.parametrize(
-    "case",
-    [
-        {"queries": ["01-reverse", "02-lane"], "db": ["00-base", "02-lane"], "k": 20},
-        {"queries": ["00-base", "02-lane"], "loop": True, "k": 5, "exclude_frames": 3},
-        {"queries": ["01-reverse"], "loop": True, "k": 4, "exclude_frames": None,
-         "exclude_seconds": 0.75},
-        {"queries": ["00-base"], "loop": True, "k": 3, "exclude_frames": 2,
-         "exclude_seconds": 1.0},
-    ],
-    ids=["cross", "loop-frames", "loop-seconds", "loop-both"],
-)  # fmt: skip
-def test_exact_search_gives_the_per_query_path_s_very_matches(
-    model: str, case: dict[str, object], context_index: Path, cvtnet_index: Path, tmp_path: Path
+CASES = [
+    {"queries": ["01-reverse", "02-lane"], "db": ["00-base", "02-lane"], "k": 20},
+    {"queries": ["00-base", "02-lane"], "loop": True, "k": 5, "exclude_frames": 3},
+    {"queries": ["01-reverse"], "loop": True, "k": 4, "exclude_frames": None,
+     "exclude_seconds": 0.75},
+    {"queries": ["00-base"], "loop": True, "k": 3, "exclude_frames": 2, "exclude_seconds": 1.0},
+]  # fmt: skip
+CASE_IDS = ["cross", "loop-frames", "loop-seconds", "loop-both"]
+
+
+@pytest.mark.parametrize("case", CASES, ids=CASE_IDS)
+def test_scan_context_ranks_its_ring_key_candidates_as_the_paper_defines(
+    case: dict[str, object], context_index: Path, tmp_path: Path
 ) -> None:
-    index = _copy_index(context_index if model == "scancontext" else cvtnet_index, tmp_path)
+    """Each query's matches: its 10 nearest ring keys in reach, scored by eq. (6) of the paper
+    and sorted, the best shift its yaw (tests/scancontext_reference.py, query by query)."""
+    index = _copy_index(context_index, tmp_path)
+    k = int(case["k"])  # type: ignore[call-overload]
+    found = search(index, method="exact", **case)  # type: ignore[arg-type]
+    sessions = {s.session: s for s in load_sessions(index)}
+    images = {n: s.descriptors.reshape(-1, 20, 60) for n, s in sessions.items()}
+    for qname, m in found.items():
+        table = m.table.to_pylist()
+        q = sessions[qname]
+        dbs = [qname] if case.get("loop") else [d for d in case["db"] if d != qname]  # type: ignore[attr-defined]
+        for dname in dbs:
+            d = sessions[dname]
+            for i in range(len(q)):
+                reach = len(d)
+                if case.get("loop"):
+                    reach = int(loop_limits(q.stamp_ns, case.get("exclude_frames"),  # type: ignore[arg-type]
+                                            case.get("exclude_seconds"))[i])  # type: ignore[arg-type]  # fmt: skip
+                got = [r for r in table if r["query_seq"] == q.seq[i] and r["db_session"] == dname]
+                if reach == 0:
+                    assert not got
+                    continue
+                keys = np.stack([ref.ring_key(x) for x in images[dname][:reach]])
+                gaps = ((keys - ref.ring_key(images[qname][i])) ** 2).sum(axis=1)
+                cands = np.argsort(gaps, kind="stable")[:10]
+                scored = sorted((*ref.shift_distance(images[qname][i], images[dname][c]), int(c))
+                                for c in cands)  # fmt: skip
+                want = scored[: min(k, 10)]
+                assert [r["rank"] for r in got] == list(range(len(want)))
+                assert [r["db_seq"] for r in got] == [int(d.seq[c]) for _, _, c in want]
+                for r, (dist, n, _) in zip(got, want, strict=True):
+                    assert r["distance"] == pytest.approx(dist, abs=1e-5)
+                    assert r["yaw_deg"] == pytest.approx(ref.yaw_of_shift(n))
+        assert m.metadata["search"]["rerank"]["candidates"] == 10
+
+
+@pytest.mark.parametrize("case", CASES, ids=CASE_IDS)
+def test_exact_search_gives_the_per_query_path_s_very_matches(
+    case: dict[str, object], cvtnet_index: Path, tmp_path: Path
+) -> None:
+    index = _copy_index(cvtnet_index, tmp_path)
     reference = per_query_search(index, **case)  # type: ignore[arg-type]
     batched = search(index, method="exact", yaw_top=1000, **case)  # type: ignore[arg-type]
     assert set(batched) == set(reference)
@@ -107,8 +146,8 @@ def test_globs_name_sessions_and_a_session_is_never_its_own_database(
         search(index, queries=["00-base"], db=["00-base"])
 
 
-def test_exact_matches_are_the_brute_force_nearest(context_index: Path, tmp_path: Path) -> None:
-    index = _copy_index(context_index, tmp_path)
+def test_exact_matches_are_the_brute_force_nearest(cvtnet_index: Path, tmp_path: Path) -> None:
+    index = _copy_index(cvtnet_index, tmp_path)
     found = search(index, queries=["01-reverse"], db=["00-base"], k=5, method="exact")
     table = found["01-reverse"].table
     base, rev = load_sessions(index, ["00-base", "01-reverse"])
@@ -159,8 +198,8 @@ def test_the_compressed_index_reports_its_recall_against_exact(
     assert meta["recall_sample"] == 30 * (2 if against == "each" else 1)  # per database searched
 
 
-def test_matches_round_trip_through_parquet(context_index: Path, tmp_path: Path) -> None:
-    index = _copy_index(context_index, tmp_path)
+def test_matches_round_trip_through_parquet(cvtnet_index: Path, tmp_path: Path) -> None:
+    index = _copy_index(cvtnet_index, tmp_path)
     found = search(index, queries=["01-reverse", "02-lane"], db=["00-base"], k=4, yaw_top=2)
     write_matches(tmp_path / "m", found, {"index": {"path": str(index)}})
     table = read_matches(tmp_path / "m")

@@ -1,0 +1,127 @@
+"""The re-ranking stage: FAISS finds candidates on a first-stage key, and a descriptor's own
+distance re-scores them.
+
+Most descriptors are compared by squared L2 and need neither: their key is the descriptor and
+FAISS's order is final. A method whose distance FAISS cannot compute names a
+:class:`Reranker` in its index's metadata (``descriptor.retrieval.method``): Scan Context keeps
+its ring key in the search index, takes ``candidates`` nearest keys per query, and ranks them
+by its column-shift distance, whose best shift is the relative yaw.
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar, Protocol
+
+import numpy as np
+import numpy.typing as npt
+from pydantic import Field
+
+from cvtstream.config import Settings
+from cvtstream.errors import ConfigError
+from cvtstream.models import scancontext
+
+__all__ = ["RERANKERS", "RerankSettings", "Reranker", "ScanContextReranker", "reranker_for"]
+
+F32 = npt.NDArray[np.float32]
+I64 = npt.NDArray[np.int64]
+_GATHER_QUERIES = 1024  # queries whose candidates' descriptors are read at once
+
+
+class RerankSettings(Settings):
+    """How a re-ranked method searches: ``candidates`` first-stage keys per query, and for Scan
+    Context which column shifts its distance is minimised over."""
+
+    what: ClassVar[str] = "re-ranking settings"
+
+    candidates: int = Field(default=10, ge=1, le=1000, description="keys re-scored per query")
+    shift_search: scancontext.ShiftSearch = Field(
+        default="all", description="all: every column shift; sector-key: the release's fast "
+        "alignment by sector key, then shifts within search_ratio of a turn"
+    )  # fmt: skip
+    search_ratio: float = Field(default=scancontext.SEARCH_RATIO, gt=0, le=1)
+
+
+class Reranker(Protocol):
+    """A descriptor's first-stage key and its own distance."""
+
+    name: str
+    key_dim: int
+
+    def keys(self, descriptors: F32) -> F32:
+        """[N, key_dim] float32: what FAISS searches."""
+        ...
+
+    def rescore(self, queries: F32, candidates: F32) -> tuple[F32, F32]:
+        """Distance and relative yaw in degrees of each query [Q, D] to its candidates
+        [Q, M, D]: ([Q, M], [Q, M])."""
+        ...
+
+
+class ScanContextReranker:
+    """Ring-key candidates, column-shift distance (Kim & Kim, IROS 2018)."""
+
+    name = "scancontext"
+
+    def __init__(self, spec: dict[str, Any], settings: RerankSettings) -> None:
+        self.sectors = int(spec.get("sectors", scancontext.SECTORS))
+        self.key_dim = int(spec.get("rings", scancontext.RINGS))
+        self.settings = settings
+
+    def keys(self, descriptors: F32) -> F32:
+        return np.ascontiguousarray(scancontext.ring_key(descriptors, self.sectors))
+
+    def rescore(self, queries: F32, candidates: F32) -> tuple[F32, F32]:
+        s = self.settings
+        distance, shift = scancontext.column_shift_distance(
+            queries, candidates, sectors=self.sectors, shifts=s.shift_search,
+            search_ratio=s.search_ratio,
+        )  # fmt: skip
+        return distance, scancontext.shift_to_yaw(shift, self.sectors)
+
+
+RERANKERS: dict[str, type[ScanContextReranker]] = {"scancontext": ScanContextReranker}
+
+
+def reranker_for(
+    spec: dict[str, Any] | None, settings: RerankSettings | None = None
+) -> ScanContextReranker | None:
+    """The reranker an index's retrieval spec names, or None for plain squared-L2 search."""
+    if not spec:
+        return None
+    method = spec.get("method")
+    if method not in RERANKERS:
+        raise ConfigError(f"descriptors name the retrieval method {method!r}, which this "
+                          f"cvtstream does not know (known: {', '.join(RERANKERS)})")  # fmt: skip
+    return RERANKERS[method](spec, settings or RerankSettings())
+
+
+def rerank(
+    reranker: Reranker,
+    descriptors: Any,
+    queries: F32,
+    ids: I64,
+    k: int,
+) -> tuple[F32, I64, F32]:
+    """The first-stage candidates ``ids`` [Q, M] of ``queries`` [Q, D] (rows of
+    ``descriptors``; -1 where none) re-scored and sorted by (distance, row): the best ``k`` as
+    ([Q, k] distance, [Q, k] ids, [Q, k] yaw), inf, -1 and NaN where none."""
+    count, m = ids.shape
+    take = min(k, m)
+    out_d = np.full((count, take), np.inf, dtype=np.float32)
+    out_i = np.full((count, take), -1, dtype=np.int64)
+    out_y = np.full((count, take), np.nan, dtype=np.float32)
+    for lo in range(0, count, _GATHER_QUERIES):
+        block = ids[lo : lo + _GATHER_QUERIES]
+        valid = block >= 0
+        cand = np.asarray(descriptors[np.where(valid, block, 0).reshape(-1)], dtype=np.float32)
+        dist, yaw = reranker.rescore(queries[lo : lo + len(block)],
+                                     cand.reshape(*block.shape, -1))  # fmt: skip
+        dist = np.where(valid, dist, np.inf).astype(np.float32)
+        order = np.lexsort((np.where(valid, block, np.iinfo(np.int64).max), dist), axis=-1)
+        order = order[:, :take]
+        out_d[lo : lo + len(block)] = np.take_along_axis(dist, order, 1)
+        out_i[lo : lo + len(block)] = np.take_along_axis(np.where(valid, block, -1), order, 1)
+        out_y[lo : lo + len(block)] = np.where(
+            np.isfinite(out_d[lo : lo + len(block)]), np.take_along_axis(yaw, order, 1), np.nan
+        )
+    return out_d, out_i, out_y
