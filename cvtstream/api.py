@@ -9,6 +9,12 @@ that needs it, and the search index beside the table is brought up to date as
     index = Index.open("index/")
     scan = next(iter(read_scans("drive.mcap")))
     hits = index.search(scan, k=5, exclude=[scan.session])
+
+Descriptors another method made become an index of their own, compared with CVTNet's in the
+same report (``cvtstream import`` does the same)::
+
+    mine = Index.create("mine/")
+    mine.add_descriptors("ours.parquet", model="ours", distance="cosine")
 """
 
 from __future__ import annotations
@@ -28,6 +34,7 @@ if TYPE_CHECKING:
     from cvtstream.indexing.worker import DescriptorJob
     from cvtstream.pipeline.index import IndexResult
     from cvtstream.retrieval.fleet_index import FleetIndex
+    from cvtstream.store.importer import Distance, ImportResult
 
 __all__ = ["Index"]
 
@@ -51,6 +58,31 @@ class Index:
         if IndexDir(root).identity() is None or not (root / "descriptors").is_dir():
             raise SourceError(root, "not a descriptor index (no index.json or descriptors/)")
         return cls(root, backend=backend)
+
+    @classmethod
+    def create(cls, path: str | Path, *, backend: str = "auto") -> Index:
+        """The index at ``path`` to fill with :meth:`add_descriptors` (created on the first
+        add; an index already there is grown, as ``cvtstream import`` grows it)."""
+        root = Path(path)
+        if root.exists() and not root.is_dir():
+            raise SourceError(root, "not a folder: an index is a folder")
+        return cls(root, backend=backend)
+
+    def add_descriptors(
+        self,
+        descriptors: pa.Table | str | Path,
+        *,
+        model: str,
+        distance: Distance = "l2",
+    ) -> ImportResult:
+        """Import another method's descriptors: a Parquet file or a table with ``session``,
+        ``seq``, ``stamp_ns``, ``x``, ``y``, ``z``, ``descriptor`` (a fixed-size list, or lists
+        of one length, of floats) and optionally ``qx qy qz qw``, ``log`` and ``topic``.
+        ``distance`` "cosine" L2-normalises them (squared L2 then ranks as cosine). A session
+        imported again is replaced; an index of another model is refused."""
+        from cvtstream.store.importer import import_descriptors
+
+        return import_descriptors(descriptors, self.root, model=model, distance=distance)
 
     @property
     def identity(self) -> dict[str, Any]:
@@ -135,7 +167,9 @@ class Index:
         """(descriptors [Q, dim] float32, yaw signatures [Q, R, C] or None) of a query."""
         from cvtstream.sources.scans import Scan
 
-        if isinstance(x, Scan) or (isinstance(x, np.ndarray) and x.ndim == 2
+        made = self.identity.get("descriptor") or {}
+        embeds = not made.get("imported")  # imported: every array is descriptors
+        if isinstance(x, Scan) or (embeds and isinstance(x, np.ndarray) and x.ndim == 2
                                    and x.shape[1] < 16):  # fmt: skip
             x = [x]
         if isinstance(x, np.ndarray):
@@ -146,6 +180,13 @@ class Index:
                 raise InvalidArgumentError(
                     f"descriptors must be a finite [dim] or [M, dim] array, not shape {arr.shape}"
                 )
+            if made.get("distance") == "cosine":
+                from cvtstream.store.importer import normalise
+
+                try:  # as the index's rows were on import
+                    arr = normalise(arr)
+                except ValueError as exc:
+                    raise InvalidArgumentError(str(exc)) from None
             return np.ascontiguousarray(arr), None
         clouds = [_points(item) for item in x]
         if not clouds:

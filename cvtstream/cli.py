@@ -193,6 +193,11 @@ class ExportFormat(str, Enum):
     onnx = "onnx"
 
 
+class DistanceKind(str, Enum):
+    l2 = "l2"
+    cosine = "cosine"
+
+
 Descriptor = Enum("Descriptor", {name: name for name in DESCRIPTORS}, type=str)  # type: ignore[misc]
 CVTNET = Descriptor("cvtnet")
 
@@ -660,6 +665,45 @@ def index(
     else:
         _print_index_result(descriptor.value, result)
     raise typer.Exit(result.exit_code)
+
+
+@app.command("import")
+def import_(
+    table: Annotated[
+        Path,
+        typer.Argument(
+            help="Parquet table: session, seq, stamp_ns, x, y, z, descriptor (floats, one "
+            "length); optional qx qy qz qw, and log topic (log_time_ns) for --verify."
+        ),
+    ],
+    out: Annotated[Path, typer.Option("--out", help="Index folder (created, or grown).")],
+    model: Annotated[str, typer.Option(help="The method's name, as reports will show it.")],
+    distance: Annotated[
+        DistanceKind,
+        typer.Option(help="How the method compares: l2, or cosine (L2-normalised on import)."),
+    ] = DistanceKind.l2,
+    as_json: JsonFlag = False,
+) -> None:
+    """Import another method's descriptors as an index: match, report and the API then use it
+    as any index. A session imported again replaces its rows; an index of another model is
+    refused."""
+    from cvtstream.store.importer import import_descriptors
+
+    result = import_descriptors(table, out, model=model, distance=distance.value)  # type: ignore[arg-type]
+    if as_json:
+        emit("summary", out=result.index, model=result.model, distance=result.distance,
+             dim=result.dim, sessions=result.sessions, replaced=result.replaced,
+             ignored_columns=result.ignored_columns, exit_code=0)  # fmt: skip
+        return
+    sessions = ", ".join(
+        f"{name} ({rows} row{'' if rows == 1 else 's'}"
+        f"{', replaced' if name in result.replaced else ''})"
+        for name, rows in result.sessions.items()
+    )
+    console.print(f"{result.index}: {result.rows} descriptors of {result.model} (dimension "
+                  f"{result.dim}, {result.distance}) in {sessions}")  # fmt: skip
+    if result.ignored_columns:
+        err_console.print(f"[yellow]columns not used: {', '.join(result.ignored_columns)}")
 
 
 @app.command()

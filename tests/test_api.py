@@ -127,3 +127,55 @@ def test_the_readme_s_api_example_runs_as_written(
     assert isinstance(hits, pa.Table) and hits.num_rows == 5
     assert "01-reverse" not in hits.column("session").to_pylist()
     assert "05-new" in scope["index"].sessions  # type: ignore[attr-defined]
+
+
+def _descriptor_table(session: str, vectors: np.ndarray) -> pa.Table:
+    n = len(vectors)
+    return pa.table({
+        "session": [session] * n, "seq": np.arange(n), "stamp_ns": np.arange(n) * 10**8,
+        "x": np.arange(n, dtype=float), "y": np.zeros(n), "z": np.zeros(n),
+        "descriptor": pa.FixedSizeListArray.from_arrays(
+            pa.array(vectors.astype(np.float32).reshape(-1)), vectors.shape[1]),
+    })  # fmt: skip
+
+
+def test_create_and_add_descriptors_make_an_index_that_searches_by_cosine(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    db = rng.normal(size=(30, 8))
+    index = Index.create(tmp_path / "mine")
+    added = index.add_descriptors(_descriptor_table("db", db), model="ours", distance="cosine")
+    assert added.sessions == {"db": 30} and added.distance == "cosine"
+    opened = Index.open(tmp_path / "mine")
+    assert opened.sessions == ["db"] and opened.identity["descriptor"]["model"] == "ours"
+    # A query scaled up is the same direction: cosine finds its row at distance 0.
+    query = 7.5 * db[[4, 11]]
+    hits = opened.search(query, k=3)
+    top = hits.filter(pa.compute.equal(hits.column("rank"), 0))
+    assert top.column("seq").to_pylist() == [4, 11]
+    np.testing.assert_allclose(top.column("distance").to_numpy(), 0, atol=1e-5)
+    unit = db / np.linalg.norm(db, axis=1, keepdims=True)
+    q = unit[4]
+    expected = np.argsort(-(unit @ q), kind="stable")[:3]
+    assert hits.filter(pa.compute.equal(hits.column("query"), 0)).column("seq").to_pylist() == (
+        expected.tolist()
+    )
+    assert hits.column("yaw_deg").null_count == hits.num_rows
+    with pytest.raises(InvalidArgumentError, match="all zeros"):
+        opened.search(np.zeros(8), k=1)
+
+
+def test_an_imported_index_refuses_to_embed_scans_and_another_model(tmp_path: Path) -> None:
+    index = Index.create(tmp_path / "mine")
+    index.add_descriptors(_descriptor_table("db", np.eye(4)), model="ours")
+    (scan,) = read_scans(shared_path("data", "real", f"{B}.mcap"))
+    with pytest.raises(ConfigError, match=r"imported from outside .* cannot embed scans"):
+        index.search(scan, k=1)
+    with pytest.raises(InvalidArgumentError, match=r"dimension 3 given; .* holds 4"):
+        index.search(scan.points[:5, :3], k=1)  # an array: descriptors, here of the wrong size
+    with pytest.raises(ConfigError, match="imported from outside"):
+        index.add([tmp_path / "drive.mcap"])
+    with pytest.raises(ConfigError, match=r"holds descriptors of model 'ours' \(imported\)"):
+        index.add_descriptors(_descriptor_table("db", np.eye(4)), model="theirs")
+    (tmp_path / "file").write_text("")
+    with pytest.raises(SourceError, match="not a folder"):
+        Index.create(tmp_path / "file")

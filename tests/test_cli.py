@@ -9,6 +9,7 @@ import subprocess
 import sys
 import warnings
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -505,3 +506,174 @@ def test_posegraph_gnss_puts_a_fleet_in_the_datums_frame(tmp_path: Path) -> None
         assert tum.shape == (20, 8) and len(truth) == 20
         assert np.linalg.norm(tum[:, 1:3] - truth[:, :2], axis=1).mean() < 1.5
         assert np.linalg.norm(truth[0, :2]) > 20  # far from the datum: not true by accident
+
+
+# ------------------------------------------------------------------ cvtstream import
+#: BEVPlace's own split (zjuluolun/BEVPlace, dataset.py): (database frames, query frames).
+BEVPLACE_SPLITS = {
+    "00": (range(0, 3000), range(3200, 4541)),
+    "02": (range(0, 3400), range(3600, 4661)),
+    "05": (range(0, 1000), range(1200, 2751)),
+    "06": (range(0, 600), range(800, 1101)),
+}
+
+
+def _bev_descriptor(path: Path) -> Any:
+    """A plain resampled image: the 150 x 150 bird's-eye density in 5 x 5 pixel (2 m) blocks,
+    their means flattened. Not a good descriptor; the point is the evaluation."""
+    import numpy as np
+    from PIL import Image  # matplotlib's own PNG reader
+
+    with Image.open(path) as image:
+        pixels = np.asarray(image, dtype=np.float32)[:150, :150]
+    return pixels.reshape(30, 5, 30, 5).mean(axis=(1, 3)).reshape(-1)
+
+
+def _independent_recall(db: Any, q: Any, db_xyz: Any, q_xyz: Any) -> dict[str, Any]:
+    """Recall@1/5/20 by FAISS exact search (squared L2 of the L2-normalised descriptors, as
+    cosine ranks them) and a k-d tree radius search: a database scan within 5 m (3-D,
+    inclusive, as the report judges) is a positive; queries with none are left out."""
+    import faiss
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    def unit(d: Any) -> Any:
+        d = np.asarray(d, dtype=np.float64)
+        return np.ascontiguousarray(d / np.linalg.norm(d, axis=1, keepdims=True), np.float32)
+
+    flat = faiss.IndexFlatL2(db.shape[1])
+    flat.add(unit(db))
+    _, ids = flat.search(unit(q), 20)
+    positives = cKDTree(db_xyz).query_ball_point(q_xyz, r=5.0)
+    has = np.array([len(p) > 0 for p in positives])
+    hits = np.array([np.isin(row, p) for row, p in zip(ids, positives, strict=True)])
+    found = np.cumsum(hits[has], axis=1) > 0
+    return {"with_true_match": int(has.sum()),
+            **{f"ar{n}": float(found[:, n - 1].mean()) for n in (1, 5, 20)}}  # fmt: skip
+
+
+def test_import_reports_the_recall_an_independent_computation_gives_on_real_kitti(
+    tmp_path: Path,
+) -> None:
+    """Real revisits of KITTI 00, 02, 05 and 06 (BEVPlace's images and poses), two sessions a
+    sequence on BEVPlace's split: import, match, report --radius 5 give the Recall@1/5/20 of
+    FAISS plus a radius search of the positives."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    import numpy as np
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    root = shared_path("data", "real", "bevplace-kitti")
+    tables, expected = [], {}
+    with ThreadPoolExecutor(2) as pool:  # PNG decoding releases the GIL
+        for seq, (db, query) in BEVPLACE_SPLITS.items():
+            xyz = np.loadtxt(root / seq / "pose.txt")[:, [3, 7, 11]]
+            frames = np.r_[db, query]
+            paths = [root / seq / "imgs" / f"{i:06d}.png" for i in frames]
+            descriptors = np.stack(list(pool.map(_bev_descriptor, paths)))
+            n = len(db)
+            expected[seq] = _independent_recall(descriptors[:n], descriptors[n:], xyz[db],
+                                                xyz[query])  # fmt: skip
+            for part, chosen in (("db", slice(0, n)), ("query", slice(n, None))):
+                picked = frames[chosen]
+                tables.append(pa.table({
+                    "session": [f"kitti{seq}-{part}"] * len(picked), "seq": picked,
+                    "stamp_ns": picked * 100_000_000,  # KITTI's 10 Hz
+                    "x": xyz[picked, 0], "y": xyz[picked, 1], "z": xyz[picked, 2],
+                    "descriptor": pa.FixedSizeListArray.from_arrays(
+                        pa.array(descriptors[chosen].reshape(-1)), descriptors.shape[1]),
+                }))  # fmt: skip
+    table = tmp_path / "bev.parquet"
+    pq.write_table(pa.concat_tables(tables), table)
+    index, run, report = tmp_path / "index", tmp_path / "run", tmp_path / "report"
+    imported = _run("import", table, "--out", index, "--model", "bev-blocks", "--distance",
+                    "cosine", "--json")  # fmt: skip
+    assert imported.returncode == 0, imported.stderr
+    (summary,) = [json.loads(line) for line in imported.stdout.splitlines()]
+    assert (summary["sessions"]["kitti00-db"], summary["sessions"]["kitti00-query"]) == (3000, 1341)
+    assert summary["dim"] == 900 and summary["distance"] == "cosine"
+    matched = _run("match", "--index", index, "--out", run, "--query", "*-query", "--db", "*-db")
+    assert matched.returncode == 0, matched.stderr
+    reported = _run("report", "--index", index, "--matches", run, "--out", report, "--radius", "5")
+    assert reported.returncode == 0, reported.stderr
+    written = json.loads((report / "report.json").read_text())
+    pairs = {(p["db"], p["query"]): p for p in written["pairs"]}
+    got = {}
+    for seq in BEVPLACE_SPLITS:
+        pair = pairs[(f"kitti{seq}-db", f"kitti{seq}-query")]
+        got[seq] = {k: pair[k] for k in ("with_true_match", "ar1", "ar5", "ar20")}
+        assert pair["search"]["method"] == "exact"
+        assert pair["queries"] == len(BEVPLACE_SPLITS[seq][1])
+    assert got == expected
+    # Real revisits, found: KITTI 00's 682 queries with a scan of the database within 5 m.
+    assert expected["00"]["with_true_match"] == 682 and expected["00"]["ar1"] > 0.9
+    assert all(e["with_true_match"] > 250 and e["ar1"] > 0.7 for e in expected.values())
+
+
+def test_import_refuses_a_bad_table_in_one_line(tmp_path: Path) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = tmp_path / "bad.parquet"
+    pq.write_table(pa.table({"session": ["a"] * 2, "seq": [0, 0], "stamp_ns": [1, 2],
+                             "x": [0.0] * 2, "y": [0.0] * 2, "z": [0.0] * 2,
+                             "descriptor": [[1.0, 2.0], [3.0, 4.0]]}), table)  # fmt: skip
+    result = _run("import", table, "--out", tmp_path / "idx", "--model", "mine")
+    assert result.returncode == 1 and not (tmp_path / "idx").exists()
+    assert result.stderr.strip().splitlines() == [
+        f"error: {table}: duplicate (session, seq): 1 row(s), the first at row 1 (session a, "
+        "seq 0) repeat an earlier row; each scan needs its own seq within its session"
+    ]
+
+
+def test_an_imported_index_verifies_and_builds_a_pose_graph_only_when_it_can(
+    tmp_path: Path,
+) -> None:
+    """Real KITTI 00 frames 4501 and 52 under a "method" whose descriptor is the position:
+    imported with their logs and orientations, verify and the pose graph work as on any index;
+    imported bare, both refuse in one line saying why (the CLI prints that line)."""
+    import numpy as np
+    import pyarrow as pa
+
+    from cvtstream import Index, read_scans
+    from cvtstream.errors import ConfigError
+    from cvtstream.pipeline import MatchStage, match_index
+    from cvtstream.posegraph import build_graph
+    from cvtstream.sources.poses import matrix_to_quat
+    from cvtstream.verification import VerifySettings
+
+    a, b = "kitti00_sessionA_first_pass", "kitti00_sessionB_revisit"
+    scans = [s for name in (a, b) for s in read_scans(shared_path("data", "real", f"{name}.mcap"))]
+    assert all(s.pose is not None for s in scans)
+    quat = np.array([matrix_to_quat(s.pose)[0] for s in scans if s.pose is not None])
+    xyz = np.array([s.pose[:3, 3] for s in scans if s.pose is not None])
+    columns = {
+        "session": [s.session for s in scans], "seq": [s.seq for s in scans],
+        "stamp_ns": [s.stamp_ns for s in scans], "x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2],
+        "descriptor": xyz.tolist(),
+    }  # fmt: skip
+    where = {"log": [s.log for s in scans], "topic": [s.topic for s in scans],
+             "log_time_ns": [s.log_time_ns for s in scans],
+             **{c: quat[:, i] for i, c in enumerate(("qx", "qy", "qz", "qw"))}}  # fmt: skip
+    full, bare = tmp_path / "full", tmp_path / "bare"
+    Index.create(full).add_descriptors(pa.table({**columns, **where}), model="position")
+    Index.create(bare).add_descriptors(pa.table(columns), model="position")
+    matched = _run("match", "--index", full, "--out", tmp_path / "m", "--db", a, "--query", b,
+                   "--verify", "--workers", "1", "--json")  # fmt: skip
+    assert matched.returncode == 0, matched.stderr
+    (part,) = [e for e in map(json.loads, matched.stdout.splitlines()) if e["event"] == "part"]
+    assert part["verified"] == 1  # 4501 -> 52, read back from the logs the table names
+    graph = build_graph(full, tmp_path / "m")  # what posegraph writes
+    assert (graph.num_vertices, len(graph.loops)) == (11, 1)
+    stage = MatchStage(out=tmp_path / "mb", queries=[b], db=[a], verify=VerifySettings())
+    with pytest.raises(ConfigError) as refused:
+        match_index(bare, stage)
+    assert str(refused.value) == (
+        f"{bare}: session {b} was imported without its logs (no log and topic columns): "
+        "verification reads each scan back from its log; import them with log, topic and "
+        "log_time_ns, or match without --verify"
+    )
+    assert not (tmp_path / "mb" / "matches").exists()
+    with pytest.raises(ConfigError, match=r"import it with each scan's orientation \(qx, qy"):
+        build_graph(bare, tmp_path / "m")

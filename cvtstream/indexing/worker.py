@@ -97,6 +97,12 @@ class IndexSpec(Settings):
             raise ConfigError(f"{index_dir}: no descriptors to take the model from")
         meta = part_metadata(part)
         descriptor = meta["descriptor"]
+        if descriptor.get("imported"):
+            raise ConfigError(
+                f"{index_dir} holds descriptors of {descriptor['model']!r} imported from outside "
+                "(cvtstream import): cvtstream cannot embed scans with that model; give "
+                "descriptors instead, or import the new scans' descriptors"
+            )
         if descriptor["model"] == "scancontext":
             return cls(descriptor="scancontext")
         weights = descriptor.get("weights")

@@ -23,7 +23,7 @@ from cvtstream.config import Settings
 from cvtstream.errors import ConfigError
 from cvtstream.indexing.plan import DEFAULT_SPLIT_BYTES, Unit, plan_units
 from cvtstream.indexing.worker import DescriptorJob, IndexSpec, UnitOutput, UnitReport
-from cvtstream.store.index_dir import IndexDir
+from cvtstream.store.index_dir import IndexDir, check_session
 from cvtstream.store.parquet import PartWriter
 
 __all__ = ["EngineSettings", "IndexEvents", "IndexResult", "check_session", "index_logs"]
@@ -153,14 +153,6 @@ def _choose_preset(out: Path, units: list[Unit], events: IndexEvents) -> str:
     if events.preset_chosen is not None:
         events.preset_chosen(note)
     return name
-
-
-def check_session(name: str) -> None:
-    """A session names its folder: no separators, no hidden names, and no '=' (which Parquet
-    readers would take for a hive partition key)."""
-    bad = ("/", "\\", "\0", "=")
-    if not name or any(c in name for c in bad) or name.startswith((".", "_")):
-        raise ConfigError(f"session name {name!r} cannot name a partition folder")
 
 
 def index_logs(

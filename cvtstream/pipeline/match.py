@@ -45,7 +45,7 @@ from cvtstream.retrieval.matches import HIVE_PREFIX
 from cvtstream.store.index_dir import IndexDir, plain_partitions
 from cvtstream.store.parquet import part_metadata
 from cvtstream.verification import VerifySettings
-from cvtstream.verification.verify import Verifier
+from cvtstream.verification.verify import Verifier, require_logs
 
 __all__ = ["MatchResult", "MatchStage", "match_index"]
 
@@ -177,6 +177,8 @@ def match_index(
     clock = time.perf_counter()
     root = Path(index_dir)
     run = prepare(root, stage)
+    if stage.verify is not None:
+        require_logs(root, list(dict.fromkeys(n for t in run.tasks for n in (t.query, *t.dbs))))
     out = Path(stage.out)
     try:
         plain_partitions(out / "matches", HIVE_PREFIX)  # an earlier layout's folders

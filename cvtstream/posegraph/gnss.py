@@ -120,6 +120,9 @@ def gnss_priors(
         for k, key in enumerate(zip(logs.tolist(), frames.tolist(), strict=True)):
             groups[key].append(k)
         for (log, frame), rows in groups.items():
+            if log is None:  # imported without its logs: no fixes to read
+                problems[session] = f"{session}: imported without its logs, no GNSS fixes to read"
+                continue
             try:
                 fixes = read_fixes(log, settings.topic)
             except SourceError as exc:

@@ -34,6 +34,7 @@ from cvtstream.errors import ConfigError, SourceError
 from cvtstream.retrieval.matches import iter_parts
 from cvtstream.retrieval.matching import select
 from cvtstream.store.descriptors import pose_matrices, read_session
+from cvtstream.store.importer import imported
 from cvtstream.store.index_dir import IndexDir
 
 __all__ = [
@@ -254,9 +255,11 @@ def read_trajectories(
         table = read_session(parts[name], columns=POSE_COLUMNS)
         poses, ok = pose_matrices(table)
         if not ok.any():
+            how = "index it with a pose source (--poses)"
+            if imported(parts[name][0]) is not None:
+                how = "import it with each scan's orientation (qx, qy, qz, qw) beside x, y, z"
             raise ConfigError(
-                f"session {name} of {root} has no scan poses: index it with a "
-                "pose source (--poses) to build a pose graph"
+                f"session {name} of {root} has no scan poses: {how} to build a pose graph"
             )
         seq = table.column("seq").to_numpy().astype(np.int64)[ok]
         stamp = table.column("stamp_ns").to_numpy().astype(np.int64)[ok]

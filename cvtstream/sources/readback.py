@@ -54,6 +54,10 @@ def read_back(refs: Sequence[ScanRef]) -> list[Points | Unreadable]:
     out: list[Points | Unreadable | None] = [None] * len(refs)
     by_log: dict[tuple[str, str], list[int]] = defaultdict(list)
     for i, ref in enumerate(refs):
+        if not ref.log:  # descriptors imported without their logs (cvtstream import)
+            out[i] = Unreadable(f"#{ref.seq}: the index names no log for this scan (its "
+                                "descriptors were imported without their logs)")  # fmt: skip
+            continue
         by_log[(ref.log, ref.topic)].append(i)
     for (path, topic), wanted in by_log.items():
         for i, got in zip(wanted, _read_log(path, topic, [refs[i] for i in wanted]), strict=True):

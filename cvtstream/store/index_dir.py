@@ -32,7 +32,7 @@ from typing import IO, Any
 from cvtstream.atomic import fsync_dir, write_text_atomic
 from cvtstream.errors import ConfigError, SourceError
 
-__all__ = ["IndexDir", "IndexLockedError", "plain_partitions"]
+__all__ = ["IndexDir", "IndexLockedError", "check_session", "plain_partitions"]
 
 #: How session folders were named before the plain layout.
 HIVE_PREFIX = "session="
@@ -57,6 +57,14 @@ def plain_partitions(table: Path, prefix: str) -> None:
         moved = True
     if moved:
         fsync_dir(table)
+
+
+def check_session(name: str) -> None:
+    """A session names its folder: no separators, no hidden names, and no '=' (which Parquet
+    readers would take for a hive partition key)."""
+    bad = ("/", "\\", "\0", "=")
+    if not name or any(c in name for c in bad) or name.startswith((".", "_")):
+        raise ConfigError(f"session name {name!r} cannot name a partition folder")
 
 
 def _folder_session(folder: Path, prefix: str) -> str:

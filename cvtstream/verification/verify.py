@@ -33,6 +33,7 @@ from scipy.spatial.transform import Rotation
 from cvtstream.errors import ConfigError
 from cvtstream.sources.readback import ScanRef, Unreadable, read_back
 from cvtstream.store.descriptors import pose_matrices, read_session
+from cvtstream.store.importer import imported
 from cvtstream.store.index_dir import IndexDir
 from cvtstream.verification.registration import (
     Cloud,
@@ -43,7 +44,7 @@ from cvtstream.verification.registration import (
     yaw_transform,
 )
 
-__all__ = ["ScanBook", "Verifier", "candidates", "verify_table"]
+__all__ = ["ScanBook", "Verifier", "candidates", "require_logs", "verify_table"]
 
 BATCH = 32  # candidates per batch at most: a few dozen prepared scans held at a time
 POOL_FROM = 48  # candidates a table needs before worker processes pay for their start
@@ -80,6 +81,24 @@ class _Session:
         return out
 
 
+def without_logs(index_dir: str | Path, session: str) -> str:
+    """Why verification cannot read a session's scans back: it was imported without logs."""
+    return (f"{index_dir}: session {session} was imported without its logs (no log and topic "
+            "columns): verification reads each scan back from its log; import them with log, "
+            "topic and log_time_ns, or match without --verify")  # fmt: skip
+
+
+def require_logs(index_dir: str | Path, sessions: Sequence[str]) -> None:
+    """Refuse, before anything is searched, to verify sessions imported without their logs
+    (what each part's import record says; parts ``cvtstream index`` wrote always have them)."""
+    parts = IndexDir(index_dir).sessions()
+    for name in sessions:
+        for part in parts.get(name, []):
+            record = imported(part)
+            if record is not None and not record.get("logs"):
+                raise ConfigError(without_logs(index_dir, name))
+
+
 class ScanBook:
     """Where each indexed scan lives and its pose, by (session, seq): the descriptor table's
     small columns, read once per session as it is first needed (never the descriptors)."""
@@ -92,6 +111,8 @@ class ScanBook:
     def _session(self, name: str) -> _Session:
         if name not in self._sessions:
             t = read_session(self.parts[name], _BOOK_COLUMNS).sort_by("seq")
+            if t.column("log").null_count:
+                raise ConfigError(without_logs(self.index_dir, name))
             cols = {c: t.column(c).to_pylist() for c in ("log", "topic")}
             num = {c: t.column(c).to_numpy() for c in ("stamp_ns", "log_time_ns")}
             seq = t.column("seq").to_numpy().astype(np.int64)
