@@ -53,7 +53,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=11)
     parser.add_argument("--unseen-seed", type=int, default=23)
     parser.add_argument("--out", type=Path, default=None)
+    parser.add_argument("--models", default="trained,random-init,scancontext",
+                        help="which of trained, random-init, scancontext to run (scancontext "
+                        "alone trains nothing)")  # fmt: skip
     args = parser.parse_args(argv)
+    models = set(args.models.split(","))
 
     from benchmarks.common import machine
     from cvtstream.evaluation.report import build_report, side_by_side, write_report
@@ -72,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     home = fleets["home"]
     specs: dict[str, Any] = {}
     training: dict[str, Any] = {}
-    for variant in args.variants.split(","):
+    for variant in args.variants.split(",") if "trained" in models else []:
         recipe, _, rate = variant.partition("@")
         mining, _, extra = recipe.partition("+")
         lr = float(rate) if rate else args.lr
@@ -90,8 +94,10 @@ def main(argv: list[str] | None = None) -> int:
                              "minutes": (time.perf_counter() - clock) / 60,
                              "history": done.history}  # fmt: skip
         specs[f"cvtnet-{variant}"] = IndexSpec(weights=model, preset="vlp16")
-    specs["cvtnet-random-init"] = IndexSpec(preset="vlp16")
-    specs["scancontext"] = IndexSpec(descriptor="scancontext")
+    if "random-init" in models:
+        specs["cvtnet-random-init"] = IndexSpec(preset="vlp16")
+    if "scancontext" in models:  # as published: 10 ring-key candidates, so AR@20 is AR@10
+        specs["scancontext"] = IndexSpec(descriptor="scancontext")
     angles = parse_angles(args.angles)
     reports: dict[str, dict[str, Any]] = {}
     for name, spec in specs.items():
