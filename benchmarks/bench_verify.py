@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.compute as pc
 
+from cvtstream.evaluation.direction import pair_label
 from cvtstream.evaluation.report import build_report
 from cvtstream.indexing.worker import IndexSpec
 from cvtstream.pipeline.index import index_logs
@@ -135,7 +136,7 @@ def main() -> None:
             checked = _match(index, root / "verified" / name, True, queries, db)
             report = build_report(index, root / "verified" / name)
             for p in report["pairs"]:
-                print(_row(name, f"{p['db']} → {p['query']}", p["verification"]))
+                print(_row(name, pair_label(p["query"], p["db"]), p["verification"]))
             total = report["total"]["verification"]
             print(_row(name, "all pairs", total))
             whole = (checked - plain) / max(total["candidates"], 1) * 1e3

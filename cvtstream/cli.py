@@ -681,6 +681,7 @@ def run(
             ),
             on_match=lambda name: console.print(f"matching with {name} ..."),
             train_hooks={"on_epoch": _print_epoch},
+            command=_command_line(),
         )
     for name, result in results.index.items():
         _print_index_result(name, result)
@@ -1023,6 +1024,7 @@ def report(
     Several ``--index``/``--matches`` pairs (CVTNet, Scan Context, other weights) make one
     report with the models side by side, and each model's own beside it.
     """
+    from cvtstream.evaluation.direction import pair_label
     from cvtstream.evaluation.report import render_markdown, side_by_side
     from cvtstream.pipeline import ReportStage, report_models
 
@@ -1037,11 +1039,11 @@ def report(
 
     def study(name: str, pair: dict[str, Any]) -> None:
         if as_json:
-            emit("yaw_study", model=name, db=pair["db"], query=pair["query"])
+            emit("yaw_study", model=name, query=pair["query"], db=pair["db"])
         else:
-            console.print(f"yaw study ({name}): {pair['db']} → {pair['query']}")
+            console.print(f"yaw study ({name}): {pair_label(pair['query'], pair['db'])}")
 
-    reports = report_models(models, stage, on_study=study)
+    reports = report_models(models, stage, on_study=study, command=_command_line())
     if as_json:
         files = ["report.html", "report.md", "report.json"]
         emit("summary", out=out, files=[str(out / f) for f in files], models={
@@ -1052,11 +1054,19 @@ def report(
         }, exit_code=0)  # fmt: skip
         return
     if len(reports) == 1:
-        console.print(render_markdown(next(iter(reports.values()))))
+        ((name, only),) = reports.items()
+        console.print(render_markdown(only, name))
         console.print(f"report: {out / 'report.html'}, {out / 'report.md'}, {out / 'report.json'}")
         return
     console.print(side_by_side(reports))
     console.print(f"report: {out / 'report.html'}, {out / 'report.md'} (each model's in {out}/)")
+
+
+def _command_line() -> str:
+    """The command as run, for a report's provenance."""
+    import shlex
+
+    return shlex.join(["cvtstream", *sys.argv[1:]])
 
 
 def _print_epoch(record: dict[str, Any]) -> None:

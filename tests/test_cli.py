@@ -164,6 +164,9 @@ def test_make_demo_s_pipeline_runs_and_a_second_run_resumes(tmp_path: Path) -> N
         (tmp_path / "demo-output" / "report" / "cvtnet" / "report.json").read_text()
     )
     assert report["total"]["verification"]["candidates"] == 6 * 12  # every pair's top-1s
+    prov = report["provenance"]  # what made it: the pipeline run as typed, the trained weights
+    assert prov["command"] == shlex.join(["cvtstream", "run", str(pipeline)])
+    assert prov["model"]["weights_sha256"] == cvt["descriptor"]["weights_sha256"]
     again = _run("run", pipeline, cwd=tmp_path)
     assert again.returncode == 0 and "writing the simulated fleet" not in again.stdout
     assert "epoch 1: loss" not in again.stdout  # training is done: nothing more to train

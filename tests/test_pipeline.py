@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
 import random
 import shutil
@@ -291,16 +293,33 @@ def test_the_demo_pipeline_simulates_then_indexes_with_both_models(tmp_path: Pat
     )  # fmt: skip
     results = run_pipeline(
         config.model_copy(update={"synth": synth, "index": index, "match": match,
-                                  "report": report, "train": train})
+                                  "report": report, "train": train}),
+        command="cvtstream run pipelines/demo.yaml",
     )  # fmt: skip
     assert (tmp_path / "model.pth.tar").exists()
     assert {name: r.scans for name, r in results.index.items()} == {"cvtnet": 18, "scancontext": 18}
     assert set(results.matches) == set(results.reports) == {"cvtnet", "scancontext"}
     side = (tmp_path / "report" / "report.md").read_text()
-    assert "| 00-base | 01-reverse |" in side and "| db | query | cvtnet | scancontext |" in side
+    assert "| 01-reverse | 00-base |" in side  # query → database
+    assert "| query | database | cvtnet | scancontext |" in side
     for model in ("cvtnet", "scancontext"):
         assert (tmp_path / "report" / model / "report.json").exists()
         assert (tmp_path / "matches" / model / "matches").is_dir()
+    # Each model's provenance: in its report.json, and both in the side-by-side md and html.
+    sha = hashlib.sha256((tmp_path / "model.pth.tar").read_bytes()).hexdigest()
+    page = (tmp_path / "report" / "report.html").read_text()
+    for model, weights, digest in (("cvtnet", "model.pth.tar", sha),
+                                   ("scancontext", "none (handcrafted)", "–")):  # fmt: skip
+        data = json.loads((tmp_path / "report" / model / "report.json").read_text())
+        prov = data["provenance"]
+        assert prov["command"] == "cvtstream run pipelines/demo.yaml"
+        assert prov["model"]["weights"] == weights
+        assert Path(prov["index"]) == (tmp_path / "index" / model).resolve()
+        assert prov["model"]["weights_sha256"] == (None if digest == "–" else digest)
+        assert f"| {model} | {model} | {weights} | {digest} |" in side
+        assert f"<td>{model}</td><td>{model}</td><td>{weights}</td><td>{digest}</td>" in page
+    assert side.index("## Provenance") < side.index("| query | database |")
+    assert "`cvtstream run pipelines/demo.yaml`" in side and "RANDOMLY" not in side
     cvtnet = read_table(tmp_path / "index" / "cvtnet" / "descriptors")
     assert cvtnet.schema.field("descriptor").type.list_size == 768
     context = read_table(tmp_path / "index" / "scancontext" / "descriptors")

@@ -21,7 +21,8 @@ from typing import Any
 import numpy as np
 
 from cvtstream.atomic import write_text_atomic
-from cvtstream.evaluation import verification
+from cvtstream.evaluation import provenance, verification
+from cvtstream.evaluation.direction import pair_label
 from cvtstream.evaluation.report import NA, judged, plotted_pairs, pr_cells, recall_cell
 
 __all__ = ["render_html", "write_html"]
@@ -32,6 +33,8 @@ h1{margin-bottom:.2em} h2{margin-top:1.6em;border-bottom:1px solid #ddd}
 table{border-collapse:collapse;margin:.6em 0} td,th{border:1px solid #ccc;padding:.25em .6em;
 text-align:right} th{background:#f4f4f4} td:first-child,td:nth-child(2){text-align:left}
 img{max-width:100%;height:auto;display:block;margin:.4em 0} .note{color:#666;font-size:.9em}
+.warning{color:#fff;background:#b00020;padding:.6em 1em;font-size:1.1em}
+#provenance td{text-align:left}
 """
 
 
@@ -49,7 +52,7 @@ def _png(fig: Any, alt: str) -> str:
 
 def _pair_name(pair: dict[str, Any]) -> str:
     """The one way the page names a pair, in titles, legends and alt texts alike."""
-    return f"{pair['db']} → {pair['query']}"
+    return pair_label(pair["query"], pair["db"])
 
 
 def _legend(ax: Any) -> None:
@@ -71,11 +74,11 @@ def _model_styles(models: Iterable[str]) -> dict[str, dict[str, Any]]:
 
 
 def _pair_colours(pairs: list[dict[str, Any]]) -> dict[tuple[str, str], Any]:
-    """One colour per (db, query), the same for every model, so one pair compares across them;
+    """One colour per (query, db), the same for every model, so one pair compares across them;
     black is left to the pooled curves."""
     import matplotlib.pyplot as plt
 
-    keys = list(dict.fromkeys((p["db"], p["query"]) for p in pairs))
+    keys = list(dict.fromkeys((p["query"], p["db"]) for p in pairs))
     cmap = plt.get_cmap("tab10" if len(keys) <= 10 else "tab20")
     return {key: cmap(i % cmap.N) for i, key in enumerate(keys)}
 
@@ -103,7 +106,7 @@ def _recall_plot(reports: dict[str, dict[str, Any]]) -> str:
             for pair in rep["pairs"]:
                 curve = [np.nan if v is None else 100 * v for v in pair["recall_at_n"]]
                 ax.plot(range(1, len(curve) + 1), curve, lw=1, ms=3, **style,
-                        color=colours[pair["db"], pair["query"]],
+                        color=colours[pair["query"], pair["db"]],
                         label=f"{model}: {_pair_name(pair)}")  # fmt: skip
     ax.set(xlabel="N", ylabel="Recall@N (%)", ylim=(0, 101), title="Recall@N")
     ax.grid(alpha=0.3)
@@ -145,7 +148,7 @@ def _pr_plot(reports: dict[str, dict[str, Any]]) -> str | None:
         _pr_line(ax, pr, f"{model}: all pairs", 2.5, "k", styles[model])
         for pair in each[model]:
             _pr_line(ax, pair["pr"], f"{model}: {_pair_name(pair)}", 1,
-                     colours[pair["db"], pair["query"]], styles[model])  # fmt: skip
+                     colours[pair["query"], pair["db"]], styles[model])  # fmt: skip
     ax.set(xlabel="recall", ylabel="precision", xlim=(0, 1.02), ylim=(0, 1.02),
            title="Precision and recall over every top-1 distance")  # fmt: skip
     ax.grid(alpha=0.3)
@@ -166,7 +169,7 @@ def _rotation_plot(models: list[str], turned: list[tuple[str, dict[str, Any]]]) 
     for model, pair in turned:
         rot = pair["rotation"]
         values = [np.nan if v is None else 100 * v for v in rot["recall_at_1"]]
-        colour = colours[pair["db"], pair["query"]]
+        colour = colours[pair["query"], pair["db"]]
         ax.plot(rot["angles_deg"], values, **styles[model], color=colour,
                 label=f"{model}: {_pair_name(pair)}")  # fmt: skip
     ax.set(xlabel="query turned by (degrees)", ylabel="Recall@1 (%)", ylim=(0, 101),
@@ -179,31 +182,34 @@ def _rotation_plot(models: list[str], turned: list[tuple[str, dict[str, Any]]]) 
 
 
 def _matrix_plot(model: str, rep: dict[str, Any]) -> str | None:
-    """The AR@1 matrix as a heat map; cells are numbered and named while they are readable."""
+    """The AR@1 matrix as a heat map, rows queries and columns databases; cells are numbered
+    and named while they are readable."""
     import matplotlib.pyplot as plt
 
     m = rep["ar1_matrix"]
-    if not m["db"]:
+    if not m["query"]:
         return None
     values = np.array([[np.nan if v is None else 100 * v for v in row] for row in m["values"]])
     rows, cols = values.shape
     small = max(rows, cols) <= LABELLED
     size = (1.6 + 1.1 * cols, 1.2 + 0.6 * rows) if small else (9.0, 8.0)
-    # One database against many queries would otherwise be a strip too thin to read.
+    # Many queries against one database would otherwise be a strip too thin to read.
     size = (max(size[0], size[1] / 3), max(size[1], size[0] / 3))
     fig, ax = plt.subplots(figsize=size)
     image = ax.imshow(values, vmin=0, vmax=100, cmap="viridis", aspect="auto",
                       interpolation="nearest")  # fmt: skip
     if small:
-        ax.set_xticks(range(cols), m["query"], rotation=30, ha="right", fontsize=8)
-        ax.set_yticks(range(rows), m["db"], fontsize=8)
+        ax.set_xticks(range(cols), m["db"], rotation=30, ha="right", fontsize=8)
+        ax.set_yticks(range(rows), m["query"], fontsize=8)
         for (i, j), v in np.ndenumerate(values):
             if np.isfinite(v):
                 ax.text(j, i, f"{v:.0f}", ha="center", va="center", color="w" if v < 60 else "k")
-    shape = f"{_count(rows, 'database')} x {_count(cols, 'query', 'queries')}"
-    ax.set(title=f"{model}: AR@1 (%), {shape}", xlabel="query", ylabel="database")
+    shape = f"{_count(rows, 'query', 'queries')} x {_count(cols, 'database')}"
+    ax.set(title=f"{model}: AR@1 (%), {shape}", xlabel="database (columns)",
+           ylabel="query (rows)")  # fmt: skip
     fig.colorbar(image, ax=ax, fraction=0.05)
-    return _png(fig, f"{model}: heat map of AR@1 (%) over {shape}")
+    return _png(fig, f"{model}: heat map of AR@1 (%) over {shape} (rows: query, columns: "
+                "database)")  # fmt: skip
 
 
 def _count(n: int, one: str, many: str | None = None) -> str:
@@ -306,7 +312,7 @@ def _cells(values: list[Any]) -> str:
 def _pairs_table(reports: dict[str, dict[str, Any]]) -> list[str]:
     esc = html.escape
     out = [
-        "<table><tr><th>model</th><th>db</th><th>query</th><th>mode</th><th>queries</th>"
+        "<table><tr><th>model</th><th>query</th><th>database</th><th>mode</th><th>queries</th>"
         "<th>with a true match</th><th>AR@1 %</th><th>AR@5 %</th><th>AR@20 %</th>"
         "<th>Recall@1% (k)</th><th>F1max</th><th>AUC</th></tr>"
     ]
@@ -319,7 +325,7 @@ def _pairs_table(reports: dict[str, dict[str, Any]]) -> list[str]:
             one = p["recall_at_1pct"]
             f1, auc = pr_cells(p)
             out.append("<tr>" + _cells([
-                esc(model), esc(p["db"]), esc(p["query"]), p["mode"], p["queries"],
+                esc(model), esc(p["query"]), esc(p["db"]), p["mode"], p["queries"],
                 p["with_true_match"], recall_cell(p, p["ar1"]), recall_cell(p, p["ar5"]),
                 recall_cell(p, p["ar20"]), f"{recall_cell(p, one['value'])} ({one['k']})", f1,
                 auc]) + "</tr>")  # fmt: skip
@@ -399,6 +405,7 @@ def render_html(reports: dict[str, dict[str, Any]]) -> str:
         "<title>cvtstream place recognition report</title>",
         f"<style>{_STYLE}</style></head><body>",
         "<h1>Place recognition report</h1>",
+        *provenance.html_lines(reports),
         f"<p class='note'>True match within {first['radius_m']:g} m (protocol "
         f"{esc(first['protocol'])}). Recall counts only queries with a true match in the "
         "database. A top-1 is accepted below a distance threshold and is a true positive when "

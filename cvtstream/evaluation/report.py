@@ -1,4 +1,4 @@
-"""Evaluation reports: every (database, query) session pair of a match run, each query session
+"""Evaluation reports: every (query, database) session pair of a match run, each query session
 against its databases together, and the whole run pooled.
 
 Reads only Parquet: the descriptor table for positions and times (keys and positions only,
@@ -6,7 +6,9 @@ one session at a time), and the matches one query session's part at a time, so a
 a thousand sessions holds one part's rows and every scan's position, nothing more. Ground truth
 is recomputed here from the poses with the report's radius (a k-d tree per database), so one
 match run can be judged at several radii. Writes ``report.json`` (every number, every pair;
-its layout is :data:`REPORT_FIELDS`), ``report.md`` and the HTML page.
+its layout is :data:`REPORT_FIELDS`), ``report.md`` and the HTML page, each headed by its
+provenance (:mod:`.provenance`). Pairs read query → database everywhere, as the field's
+evaluations (CVTNet, OverlapTransformer, LoGG3D-Net) phrase them (:mod:`.direction`).
 """
 
 from __future__ import annotations
@@ -23,7 +25,8 @@ import pyarrow as pa
 
 from cvtstream.atomic import write_text_atomic
 from cvtstream.errors import ConfigError
-from cvtstream.evaluation import verification
+from cvtstream.evaluation import provenance, verification
+from cvtstream.evaluation.direction import PAIR_HEAD
 from cvtstream.evaluation.ground_truth import SpatialIndex
 from cvtstream.evaluation.metrics import PRCurve, pr_curve
 from cvtstream.retrieval import iter_parts, loop_limits
@@ -45,26 +48,30 @@ PART_COLUMNS = ["query_seq", "db_session", "db_seq", "rank", "distance", "geo_di
                 *verification.COLUMNS]  # fmt: skip
 
 REPORT_FIELDS = {
+    "provenance": "what made the report: "
+    + "; ".join(f"{k} ({v})" for k, v in provenance.FIELDS.items()),
     "pairs[].verification": "with match --verify: the top-1s put to registration, before and "
     "after (precision, recall, F1max), the share of true top-1s kept, and the relative-pose "
     "error of verified true top-1s (median, p90, histogram); null when not verified; "
     "total.verification pools them",
     "radius_m": "true-match radius (3-D, metres)",
     "protocol": "nclt | oxford | kitti: sets the default radius",
-    "pairs[]": "one per (db, query) pair searched: db (a session, or '(all others)'), query, "
-    "mode (cross | all-others | loop), databases (sessions searched), queries, searched, "
-    "with_true_match, recall_at_n (Recall@1..25, null past the matches' top-k), ar1, ar5, "
-    "ar20, recall_at_1pct {value, k}, pr {rule, f1_max, threshold, auc, thresholds, precision, "
-    "recall} (a top-1 accepted below the threshold is a true positive within the radius; "
-    "curves thinned to about 100 points; f1_max, threshold, auc and recall null where no query "
-    "has a true match, as in a log without poses)",
+    "pairs[]": "one per (query, database) pair searched: query, db (the database: a "
+    "session, or '(all others)'), mode (cross | all-others | loop), databases (sessions "
+    "searched), queries, searched, with_true_match, recall_at_n (Recall@1..25, null past "
+    "the matches' top-k), ar1, ar5, ar20, recall_at_1pct {value, k}, pr {rule, f1_max, "
+    "threshold, auc, thresholds, precision, recall} (a top-1 accepted below the threshold is "
+    "a true positive within the radius; curves thinned to about 100 points; f1_max, "
+    "threshold, auc and recall null where no query has a true match, as in a log without "
+    "poses)",
     "sessions[]": "each query session against all its databases together (cross: their "
     "top-k merged): session, mode, databases, queries, with_true_match, ar1, ar5, ar20, "
     "pr {f1_max, threshold, auc}",
     "total": "every pair's queries pooled: queries, with_true_match, recall_at_n, ar1, ar5, "
     "ar20, mean_ar1_over_pairs, pr (null where the pairs' metrics are)",
-    "ar1_matrix": "{db: [...], query: [...], values: [[AR@1 or null]]} over session pairs "
-    "(loop closure on the diagonal)",
+    "ar1_matrix": "{query: [...], db: [...], values: [[AR@1 or null]]} over session pairs: "
+    "values[i][j] is query session query[i] against database db[j] (rows queries, columns "
+    "databases; loop closure on the diagonal)",
     "search": "how the matches were searched (method, k, recall against exact search)",
     "pairs[].rotation": "with --rotate-queries: {angles_deg, recall_at_1} (queries re-embedded "
     "turned by each angle)",
@@ -340,9 +347,11 @@ def build_report(
     radius: float | None = None,
     protocol: Protocol = "nclt",
     logg3d: bool = False,
+    command: str | None = None,
 ) -> dict[str, Any]:
     """Every number of the report, as ``report.json`` holds it. ``logg3d`` judges loop
-    closure by LoGG3D-Net's 3 m / 20 m rule instead of the radius."""
+    closure by LoGG3D-Net's 3 m / 20 m rule instead of the radius; ``command`` is what made
+    the report, for its provenance (None: this process's command line)."""
     if protocol not in PROTOCOL_RADIUS:
         raise ConfigError(f"protocol must be one of {sorted(PROTOCOL_RADIUS)}, not {protocol!r}")
     radius = PROTOCOL_RADIUS[protocol] if radius is None else float(radius)
@@ -380,8 +389,8 @@ def build_report(
             checks = verification.Top1Checks.of(len(q), q.rows_of(c["query_seq"]), c)
             pairs.append(
                 {
-                    "db": label,
                     "query": qname,
+                    "db": label,
                     "mode": mode,
                     "databases": len(dbs),
                     "search": meta["search"],
@@ -404,11 +413,12 @@ def build_report(
     cross = [p for p in pairs if p["mode"] != "all-others"]  # loop closure: the diagonal
     dbs = sorted({p["db"] for p in cross})
     queries = sorted({p["query"] for p in cross})
-    values: list[list[float | None]] = [[None for _ in queries] for _ in dbs]
-    at_db, at_q = {d: i for i, d in enumerate(dbs)}, {q: j for j, q in enumerate(queries)}
+    values: list[list[float | None]] = [[None for _ in dbs] for _ in queries]
+    at_q, at_db = {q: i for i, q in enumerate(queries)}, {d: j for j, d in enumerate(dbs)}
     for p in cross:
-        values[at_db[p["db"]]][at_q[p["query"]]] = p["ar1"]
+        values[at_q[p["query"]]][at_db[p["db"]]] = p["ar1"]
     report = {
+        "provenance": provenance.of_run(index_dir, matches_dir, command),
         "radius_m": radius,
         "protocol": protocol,
         "index": str(index_dir),
@@ -417,7 +427,7 @@ def build_report(
         "pairs": pairs,
         "sessions": sessions,
         "total": {**pooled.numbers(pairs), "verification": verified.numbers()},
-        "ar1_matrix": {"db": dbs, "query": queries, "values": values},
+        "ar1_matrix": {"query": queries, "db": dbs, "values": values},
         "fields": REPORT_FIELDS,
     }
     report["_pooled"] = pooled.histogram()
@@ -507,22 +517,24 @@ def pr_cells(row: dict[str, Any], threshold: bool = False) -> tuple[str, str]:
 MARKDOWN_PAIRS = 200  # pairs listed in report.md; report.json has every one
 
 
-def render_markdown(report: dict[str, Any]) -> str:
+def render_markdown(report: dict[str, Any], name: str | None = None) -> str:
+    """``report.md``; ``name`` is the model's, for the provenance (default: its descriptor)."""
     search = report["search"] or {}
     recall = search.get("recall_vs_exact")
     note = f", recall against exact {recall:.3f}" if recall is not None else ""
+    model = name or (report.get("provenance") or {}).get("model", {}).get("name", "model")
     lines = [
         "# Place recognition report",
         "",
-        f"Index `{report['index']}`, matches `{report['matches']}`; true match within "
-        f"{report['radius_m']:g} m (protocol {report['protocol']}); search "
+        *provenance.markdown_lines({model: report}),
+        f"True match within {report['radius_m']:g} m (protocol {report['protocol']}); search "
         f"{search.get('method')} top-{search.get('k')}{note}.",
         "Recall counts only queries with a true match in the database. A top-1 is accepted "
         "below a distance threshold and is a true positive within the radius (PR, F1max, AUC). "
         f"{NA}: no query has a true match (no ground truth), so recall, F1max and AUC are "
         "undefined.",
         "",
-        "| db | query | mode | queries | with a true match | AR@1 % | AR@5 % | AR@20 % "
+        f"{PAIR_HEAD} mode | queries | with a true match | AR@1 % | AR@5 % | AR@20 % "
         "| Recall@1% (k) | F1max (threshold) | AUC |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
@@ -532,7 +544,7 @@ def render_markdown(report: dict[str, Any]) -> str:
         f1, auc = pr_cells(p, threshold=True)
         one = p["recall_at_1pct"]
         lines.append(
-            f"| {p['db']} | {p['query']} | {p['mode']} | {p['queries']} | {p['with_true_match']} "
+            f"| {p['query']} | {p['db']} | {p['mode']} | {p['queries']} | {p['with_true_match']} "
             f"| {recall_cell(p, p['ar1'])} | {recall_cell(p, p['ar5'])} "
             f"| {recall_cell(p, p['ar20'])} | {recall_cell(p, one['value'])} ({one['k']}) "
             f"| {f1} | {auc} |"
@@ -553,22 +565,22 @@ def render_markdown(report: dict[str, Any]) -> str:
     if turned:
         angles = turned[0]["rotation"]["angles_deg"]
         lines += ["", "Recall@1 % with every query scan turned (the yaw study)", ""]
-        lines.append("| db | query | " + " | ".join(f"{a:g}°" for a in angles) + " |")
+        lines.append(f"{PAIR_HEAD} " + " | ".join(f"{a:g}°" for a in angles) + " |")
         lines.append("|---|---" + "|---" * len(angles) + "|")
         for p in turned:
             cells = " | ".join(_pct(v) for v in p["rotation"]["recall_at_1"])
-            lines.append(f"| {p['db']} | {p['query']} | {cells} |")
+            lines.append(f"| {p['query']} | {p['db']} | {cells} |")
     lines += verification.markdown_lines(report, shown)
     m = report["ar1_matrix"]
-    if m["db"] and len(m["query"]) <= 30:
-        unjudged = {(p["db"], p["query"]) for p in pairs if not judged(p)}
-        lines += ["", "AR@1 % (rows: database, columns: query)", ""]
-        lines.append("| db \\ query | " + " | ".join(m["query"]) + " |")
-        lines.append("|---" * (len(m["query"]) + 1) + "|")
-        for name, row in zip(m["db"], m["values"], strict=True):
-            values = [NA if (name, q) in unjudged else _pct(v)
-                      for q, v in zip(m["query"], row, strict=True)]  # fmt: skip
-            lines.append(f"| {name} | " + " | ".join(values) + " |")
+    if m["query"] and len(m["db"]) <= 30:
+        unjudged = {(p["query"], p["db"]) for p in pairs if not judged(p)}
+        lines += ["", "AR@1 % (rows: query, columns: database)", ""]
+        lines.append("| query \\ database | " + " | ".join(m["db"]) + " |")
+        lines.append("|---" * (len(m["db"]) + 1) + "|")
+        for query, row in zip(m["query"], m["values"], strict=True):
+            values = [NA if (query, d) in unjudged else _pct(v)
+                      for d, v in zip(m["db"], row, strict=True)]  # fmt: skip
+            lines.append(f"| {query} | " + " | ".join(values) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -578,23 +590,24 @@ def side_by_side(reports: dict[str, dict[str, Any]]) -> str:
     lines = [
         "# Place recognition: models side by side",
         "",
-        "AR@1 / AR@5 / AR@20 % per (database, query) session pair; recall counts only queries "
+        *provenance.markdown_lines(reports),
+        "AR@1 / AR@5 / AR@20 % per (query, database) session pair; recall counts only queries "
         "with a true match in the database. Each model's full report: `<model>/report.md`.",
         "",
-        "| db | query | " + " | ".join(names) + " |",
+        f"{PAIR_HEAD} " + " | ".join(names) + " |",
         "|---|---" + "|---" * len(names) + "|",
     ]
-    index = {name: {(p["db"], p["query"]): p for p in r["pairs"]} for name, r in reports.items()}
+    index = {name: {(p["query"], p["db"]): p for p in r["pairs"]} for name, r in reports.items()}
     keys = list(dict.fromkeys(key for name in names for key in index[name]))
-    for db, query in keys[:MARKDOWN_PAIRS]:
+    for query, db in keys[:MARKDOWN_PAIRS]:
         cells = []
         for name in names:
-            pair = index[name].get((db, query))
+            pair = index[name].get((query, db))
             cells.append(
                 "–" if pair is None else NA if not judged(pair)
                 else f"{_pct(pair['ar1'])} / {_pct(pair['ar5'])} / {_pct(pair['ar20'])}"
             )  # fmt: skip
-        lines.append(f"| {db} | {query} | " + " | ".join(cells) + " |")
+        lines.append(f"| {query} | {db} | " + " | ".join(cells) + " |")
     if len(keys) > MARKDOWN_PAIRS:
         lines.append(f"| ({len(keys) - MARKDOWN_PAIRS} more pairs in each report.json) | |"
                      + " |" * len(names))  # fmt: skip
@@ -622,6 +635,6 @@ def write_report(report: dict[str, Any], out: str | Path, name: str = "model") -
     json_path, md_path = folder / "report.json", folder / "report.md"
     numbers = {k: v for k, v in report.items() if not k.startswith("_")}
     write_text_atomic(json_path, json.dumps(numbers, indent=1))
-    write_text_atomic(md_path, render_markdown(report))
+    write_text_atomic(md_path, render_markdown(report, name))
     write_html({name: report}, folder / "report.html")
     return json_path, md_path

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from cvtstream.evaluation.direction import PAIR_HEAD
 from cvtstream.evaluation.metrics import pr_curve
 
 __all__ = [
@@ -159,10 +160,10 @@ def markdown_lines(report: dict[str, Any], pairs: list[dict[str, Any]]) -> list[
         return []
     lines = ["", "Loop closures before → after verification (top-1s put to registration; "
              "pose error of verified true top-1s against the ground truth)", "",
-             "| db | query | " + " | ".join(_HEAD) + " |",
+             f"{PAIR_HEAD} " + " | ".join(_HEAD) + " |",
              "|---|---" + "|---" * len(_HEAD) + "|"]  # fmt: skip
     for p in rows:
-        lines.append(f"| {p['db']} | {p['query']} | " + " | ".join(_row(p["verification"])) + " |")
+        lines.append(f"| {p['query']} | {p['db']} | " + " | ".join(_row(p["verification"])) + " |")
     if total is not None:
         lines.append("| **all pairs** | | " + " | ".join(_row(total)) + " |")
     return lines
@@ -177,12 +178,12 @@ def html_table(reports: dict[str, dict[str, Any]]) -> list[str]:
     out = ["<h2>Loop closures before and after verification</h2>",
            "<p class='note'>Top-1s put to registration, before → after; the pose error is that "
            "of verified true top-1s against the ground truth, median (90th percentile).</p>",
-           "<table><tr><th>model</th><th>db</th><th>query</th>"
+           "<table><tr><th>model</th><th>query</th><th>database</th>"
            + "".join(f"<th>{h}</th>" for h in _HEAD) + "</tr>"]  # fmt: skip
     for model, rep in reports.items():
         for p in rep["pairs"]:
             if p.get("verification"):
-                cells = [model, p["db"], p["query"], *_row(p["verification"])]
+                cells = [model, p["query"], p["db"], *_row(p["verification"])]
                 out.append("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in cells) + "</tr>")
         total = rep["total"].get("verification")
         if total:

@@ -146,8 +146,10 @@ def run_pipeline(
     on_train: Callable[[TrainStage], None] | None = None,
     on_match: Callable[[str], None] | None = None,
     train_hooks: dict[str, Any] | None = None,
+    command: str | None = None,
 ) -> PipelineResult:
-    """Run the stages in order; ``events(model name)`` gives each index its progress hooks."""
+    """Run the stages in order; ``events(model name)`` gives each index its progress hooks;
+    ``command`` (what ran the pipeline) goes into the reports' provenance."""
     if config.synth is not None:
         stage = config.synth
         have = sorted(stage.out.glob("*.mcap")) if stage.out.is_dir() else []
@@ -195,5 +197,5 @@ def run_pipeline(
         results.matches[name] = match_index(stage_i.out / name, matching)
     if config.report is not None:
         pairs = {name: (stage_i.out / name, config.match.out / name) for name in models}
-        results.reports = report_models(pairs, config.report)
+        results.reports = report_models(pairs, config.report, command=command)
     return results

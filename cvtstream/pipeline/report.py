@@ -50,12 +50,15 @@ def report_models(
     stage: ReportStage,
     *,
     on_study: Callable[[str, dict[str, Any]], None] | None = None,
+    command: str | None = None,
 ) -> dict[str, dict[str, Any]]:
-    """Build and write the report of each model's (index folder, matches folder)."""
+    """Build and write the report of each model's (index folder, matches folder);
+    ``command`` (the command line or pipeline run) goes into each report's provenance."""
     reports = {}
     for name, (index_dir, matches_dir) in models.items():
         built = build_report(index_dir, matches_dir, radius=stage.radius,
-                             protocol=stage.protocol, logg3d=stage.logg3d)  # fmt: skip
+                             protocol=stage.protocol, logg3d=stage.logg3d,
+                             command=command)  # fmt: skip
         if stage.rotate_queries is not None:
             from cvtstream.studies import parse_angles, rotation_study
 

@@ -45,6 +45,7 @@ from mcap_protobuf.writer import Writer
 
 from cvtstream.atomic import atomic_file
 from cvtstream.errors import ConfigError, SourceError
+from cvtstream.evaluation.direction import pair_label
 from cvtstream.retrieval.matches import iter_parts
 from cvtstream.retrieval.matching import select
 from cvtstream.sources.readback import ScanRef, Unreadable, read_back
@@ -272,7 +273,8 @@ def _trajectories(paths: dict[str, npt.NDArray[np.float64]], stamp_ns: int) -> S
 
 
 def _match_lines(rows: list[_Row], scans: dict[Key, _Scan], stamp_ns: int) -> SceneUpdate:
-    """One entity per (query session, db session, class), so each can be toggled alone."""
+    """One entity per (query session, database session, class), so each can be toggled alone;
+    named ``query → database/class``."""
     groups: dict[tuple[str, str, str], list[_Row]] = defaultdict(list)
     for row in rows:
         groups[(row.query, row.db, row.cls)].append(row)
@@ -283,7 +285,7 @@ def _match_lines(rows: list[_Row], scans: dict[Key, _Scan], stamp_ns: int) -> Sc
         ]
         line = _line(LinePrimitive.LINE_LIST, np.array(ends), CLASS_COLORS[cls], 2.0)
         meta = {"query_session": query, "db_session": db, "class": cls, "lines": len(group)}
-        update.entities.append(_entity(f"{query}->{db}/{cls}", stamp_ns, line, meta))
+        update.entities.append(_entity(f"{pair_label(query, db)}/{cls}", stamp_ns, line, meta))
     return update
 
 

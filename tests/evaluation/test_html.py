@@ -125,7 +125,7 @@ def _straight_report(shift: float) -> dict[str, Any]:
     distance = np.where(true, rng.uniform(0.1, 0.4, 150), rng.uniform(0.3, 0.8, 150))
     at_n = [min(1.0, 0.6 - shift + 0.02 * n) for n in range(25)]
     rotation = {"angles_deg": [0, 90, 180, 270], "recall_at_1": [0.9 - shift, 0.5, 0.4, 0.6]}
-    pairs = [{"db": "base", "query": name, "mode": "cross", "databases": 1, "queries": 150,
+    pairs = [{"query": name, "db": "base", "mode": "cross", "databases": 1, "queries": 150,
               "with_true_match": 150, "ar1": at_n[0] - 0.01 * i, "ar5": at_n[4], "ar20": at_n[19],
               "recall_at_1pct": {"value": at_n[2], "k": 3},
               "recall_at_n": [v - 0.01 * i for v in at_n], "pr": _pr(shift + 0.02 * i),
@@ -153,7 +153,7 @@ def _straight_report(shift: float) -> dict[str, Any]:
             "ar20": at_n[19],
             "pr": _pr(shift),
         },
-        "ar1_matrix": {"db": ["base"], "query": LAPS, "values": [[p["ar1"] for p in pairs]]},
+        "ar1_matrix": {"query": LAPS, "db": ["base"], "values": [[p["ar1"]] for p in pairs]},
         "_pooled": {
             "edges": edges.tolist(),
             "true": np.histogram(distance[true], edges)[0].tolist(),
@@ -248,11 +248,11 @@ def test_every_image_says_what_it_shows_and_for_which_model(straight_html: Path)
     for model in MODELS:
         mine = [alt for alt in alts if alt.startswith(f"{model}: ")]
         (heat,) = [alt for alt in mine if "heat map of AR@1" in alt]
-        assert heat.endswith("over 1 database x 10 queries")  # not "1 databases"
+        assert heat.endswith("over 10 queries x 1 database (rows: query, columns: database)")
         pairs = [alt for alt in mine if "trajectory map" in alt or "→" in alt]
         assert {a.split(":")[1].split(",")[0].split(" of ")[-1].strip() for a in pairs} == {
-            "base → lap1",
-            "base → lap10",
+            "lap1 → base",  # query → database
+            "lap10 → base",
         }
     assert "Recall@N" in alts[0] and "Precision against recall" in alts[1]
 
@@ -299,7 +299,7 @@ def test_false_matches_along_a_straight_route_are_drawn_off_it(figures: list[Any
     import matplotlib.colors
 
     red = matplotlib.colors.to_rgba("tab:red")
-    (ax, *_) = _titled(figures, "alpha: base → lap1")
+    (ax, *_) = _titled(figures, "alpha: lap1 → base")
     assert ax.get_aspect() == 1.0  # equal aspect still: metres are metres both ways
     ys = [y for line in ax.get_lines() if matplotlib.colors.to_rgba(line.get_color()) == red
           for y in line.get_ydata()]  # fmt: skip
@@ -307,3 +307,66 @@ def test_false_matches_along_a_straight_route_are_drawn_off_it(figures: list[Any
         if any(tuple(e) == red for e in c.get_edgecolor()):
             ys += [y for path in c.get_paths() for y in path.vertices[:, 1]]
     assert ys and max(abs(y) for y in ys) > 10  # the route runs along y = 0 to 0.5 m
+
+
+def test_the_ar1_heat_map_has_a_row_per_query_and_a_column_per_database(
+    figures: list[Any],
+) -> None:
+    for model in MODELS:
+        (ax,) = _titled(figures, f"{model}: AR@1 (%)")
+        assert ax.get_ylabel() == "query (rows)" and ax.get_xlabel() == "database (columns)"
+        assert [t.get_text() for t in ax.get_yticklabels()] == LAPS
+        assert [t.get_text() for t in ax.get_xticklabels()] == ["base"]
+        assert ax.get_images()[0].get_array().shape == (len(LAPS), 1)
+
+
+def test_tables_name_the_query_before_the_database(straight_html: Path) -> None:
+    text = straight_html.read_text()
+    assert "<th>model</th><th>query</th><th>database</th><th>mode</th>" in text
+    assert "<td>alpha</td><td>lap1</td><td>base</td><td>cross</td>" in text
+
+
+def test_the_report_opens_with_its_provenance(report_html: Path) -> None:
+    text = report_html.read_text()
+    head = text[: text.index("<h2>Summary</h2>")]
+    assert "<section id='provenance'><h2>Provenance</h2>" in head
+    assert "<td>scancontext</td><td>scancontext</td><td>none (handcrafted)</td><td>–</td>" in head
+    assert "Made by cvtstream " in head and "class='warning'" not in head
+
+
+@pytest.fixture(scope="module")
+def random_html(tmp_path_factory: pytest.TempPathFactory, random_run: tuple[Path, Path]) -> Path:
+    out = tmp_path_factory.mktemp("random-html")
+    write_report(build_report(*random_run), out, "cvtnet-random")
+    return out / "report.html"
+
+
+def test_a_random_model_s_page_says_so_before_any_number(random_html: Path) -> None:
+    from cvtstream.models.embedder import RANDOM_SEED
+
+    text = random_html.read_text()
+    head = text[: text.index("<h2>Summary</h2>")]
+    assert (f"<p class='warning'><b>Warning: cvtnet-random is a RANDOMLY INITIALISED (untrained) "
+            f"model (random, seed {RANDOM_SEED})") in head  # fmt: skip
+    row = f"<td>cvtnet-random</td><td>cvtnet</td><td>random, seed {RANDOM_SEED} (untrained)</td>"
+    assert row in head
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="Chromium is not installed (apt install chromium)")
+def test_a_random_model_s_warning_is_shown_first_in_headless_chromium(random_html: Path) -> None:
+    sync_api = pytest.importorskip("playwright.sync_api")
+    with sync_api.sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=FLAGS)
+        page = browser.new_page(viewport={"width": 1200, "height": 900})
+        page.goto(random_html.as_uri())
+        page.wait_for_load_state("load")
+        warning = page.locator(".warning")
+        shown = warning.is_visible()
+        said = warning.inner_text()
+        top = warning.bounding_box()
+        first_table = page.locator("h2:has-text('Summary') + table").bounding_box()
+        browser.close()
+    assert shown and "RANDOMLY INITIALISED (untrained)" in said and "seed" in said
+    assert top is not None and first_table is not None
+    assert top["y"] + top["height"] <= first_table["y"]  # above every number
+    assert top["y"] < 900  # on the first screen, not scrolled to

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
+import shlex
 import subprocess
 import sys
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
@@ -17,6 +20,7 @@ from cvtstream.evaluation.report import build_report, render_markdown, side_by_s
 from cvtstream.indexing.worker import IndexSpec
 from cvtstream.pipeline import index_logs
 from cvtstream.retrieval import load_sessions, search, write_matches
+from cvtstream.store.parquet import part_metadata
 
 
 @pytest.fixture(scope="module")
@@ -68,7 +72,7 @@ def test_without_ground_truth_metrics_are_null_and_shown_as_na(
         assert curve["recall"] and all(r is None for r in curve["recall"])
         assert curve["precision"] and all(p == 0.0 for p in curve["precision"])  # all false
     md = (tmp_path / "r" / "report.md").read_text()
-    assert "| 00-base | 02-lane | cross | 30 | 0 | n/a | n/a | n/a | n/a (1) | n/a | n/a |" in md
+    assert "| 02-lane | 00-base | cross | 30 | 0 | n/a | n/a | n/a | n/a (1) | n/a | n/a |" in md
     assert "| **all pairs** | | | 90 | 0 | n/a | n/a | n/a | | n/a | n/a |" in md
     assert "0.000" not in md
     page = (tmp_path / "r" / "report.html").read_text()
@@ -78,7 +82,7 @@ def test_without_ground_truth_metrics_are_null_and_shown_as_na(
     both = side_by_side({"a": report, "b": report})
     assert "| **all pairs, F1max** | | n/a | n/a |" in both
     assert "| **all pairs, AR@1** | | n/a | n/a |" in both
-    assert "| 00-base | 02-lane | n/a | n/a |" in both and "0.000" not in both
+    assert "| 02-lane | 00-base | n/a | n/a |" in both and "0.000" not in both
 
 
 def test_without_ground_truth_the_terminal_says_na(
@@ -119,7 +123,7 @@ def test_pairs_total_and_matrix(matched: tuple[Path, Path]) -> None:
     assert total["queries"] == 90 and total["pairs"] == 3
     matrix = report["ar1_matrix"]
     assert matrix["db"] == ["00-base"] and matrix["query"] == ["00-base", "01-reverse", "02-lane"]
-    assert matrix["values"][0][2] == lane["ar1"]
+    assert matrix["values"][2][0] == lane["ar1"]  # rows: queries
 
 
 def test_recall_is_checked_against_a_direct_computation(matched: tuple[Path, Path]) -> None:
@@ -142,7 +146,7 @@ def test_files_and_errors(matched: tuple[Path, Path], tmp_path: Path) -> None:
     data = json.loads(json_path.read_text())
     assert data["radius_m"] == 25.0 and data["protocol"] == "oxford"
     text = md_path.read_text()
-    assert "| 00-base | 02-lane | cross | 30 |" in text and "AR@1 %" in text
+    assert "| 02-lane | 00-base | cross | 30 |" in text and "AR@1 %" in text
     with pytest.raises(ConfigError, match="protocol"):
         build_report(index, matches, protocol="mars")  # type: ignore[arg-type]
     with pytest.raises(SourceError):
@@ -161,7 +165,7 @@ def test_match_and_report_on_the_command_line(matched: tuple[Path, Path], tmp_pa
                         "--out", str(tmp_path / "r")], capture_output=True, text=True,
                        timeout=300)  # fmt: skip
     assert r.returncode == 0, r.stderr
-    assert (tmp_path / "r" / "report.json").exists() and "| 00-base | 02-lane |" in r.stdout
+    assert (tmp_path / "r" / "report.json").exists() and "| 02-lane | 00-base |" in r.stdout
 
 
 def test_the_logg3d_rule_leaves_out_top1s_between_3_and_20_m(matched: tuple[Path, Path]) -> None:
@@ -200,7 +204,166 @@ def test_several_indexes_make_one_report_side_by_side(
     done = subprocess.run(run, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     text = (tmp_path / "r" / "report.md").read_text()
-    assert f"| db | query | {index.name} | ctx2 |" in text
-    assert "| 00-base | 01-reverse |" in text and "–" in text  # ctx2 has no reverse session
+    assert f"| query | database | {index.name} | ctx2 |" in text
+    assert "| 01-reverse | 00-base |" in text and "–" in text  # ctx2 has no reverse session
     assert (tmp_path / "r" / "report.html").exists()
     assert (tmp_path / "r" / "ctx2" / "report.json").exists()
+
+
+def _made_just_now(prov: dict[str, Any]) -> None:
+    """The version and the date: this cvtstream, now (UTC, ISO 8601)."""
+    from cvtstream import __version__
+
+    made = datetime.strptime(prov["created_utc"], "%Y-%m-%dT%H:%M:%SZ").replace(tzinfo=timezone.utc)
+    assert abs((datetime.now(timezone.utc) - made).total_seconds()) < 3600
+    assert prov["cvtstream_version"] == __version__
+
+
+def _head(text: str, first_table: str) -> str:
+    """What a report says before its first table of numbers."""
+    return text[: text.index(first_table)]
+
+
+def test_a_random_model_s_report_says_so_with_its_seed_in_md_html_json_and_terminal(
+    random_run: tuple[Path, Path], tmp_path: Path
+) -> None:
+    from cvtstream.models.embedder import RANDOM_SEED
+
+    index, matches = random_run
+    run = ["cvtstream", "report", "--index", str(index), "--matches", str(matches), "--out",
+           str(tmp_path / "r")]  # fmt: skip
+    done = subprocess.run([sys.executable, "-m", *run], capture_output=True, text=True,
+                          timeout=300)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    data = _strict_json((tmp_path / "r" / "report.json").read_text())
+    assert next(iter(data)) == "provenance"  # the first thing report.json says
+    prov = data["provenance"]
+    _made_just_now(prov)
+    assert prov["command"] == shlex.join(run)  # the argv as run
+    assert Path(prov["index"]) == index.resolve() and Path(prov["matches"]) == matches.resolve()
+    part = next((index / "descriptors").rglob("part-*.parquet"))
+    backend = part_metadata(part)["descriptor"]["backend"]
+    model = prov["model"]
+    assert {k: model[k] for k in ("name", "weights", "weights_sha256", "random_init",
+                                  "random_seed", "projection", "backend", "precision")} == {
+        "name": "cvtnet", "weights": f"random, seed {RANDOM_SEED}", "weights_sha256": None,
+        "random_init": True, "random_seed": RANDOM_SEED, "projection": "vlp16",
+        "backend": backend, "precision": "fp32",
+    }  # fmt: skip
+    warning = "idx is a RANDOMLY INITIALISED (untrained) model"
+    md = _head((tmp_path / "r" / "report.md").read_text(), "| query | database | mode |")
+    assert md.startswith("# Place recognition report\n\n## Provenance\n")
+    assert f"> **Warning: {warning} (random, seed {RANDOM_SEED})" in md
+    assert (f"| idx | cvtnet | random, seed {RANDOM_SEED} (untrained) | – | vlp16 | "
+            f"{backend} (fp32) | `{index.resolve()}` | `{matches.resolve()}` |") in md  # fmt: skip
+    assert f"`{shlex.join(run)}`" in md and prov["created_utc"] in md
+    page = _head((tmp_path / "r" / "report.html").read_text(), "<h2>Summary</h2>")
+    assert f"<p class='warning'><b>Warning: {warning}" in page
+    assert f"<td>random, seed {RANDOM_SEED} (untrained)</td>" in page
+    terminal = _head(done.stdout, "| query | database | mode |")
+    assert warning in terminal and f"random, seed {RANDOM_SEED} (untrained)" in terminal
+
+
+def test_a_checkpoint_s_report_names_it_with_its_sha256(
+    trained_run: tuple[Path, Path], reference_weights: Path, tmp_path: Path
+) -> None:
+    index, matches = trained_run
+    write_report(build_report(index, matches), tmp_path / "r", "reference")
+    sha = hashlib.sha256(reference_weights.read_bytes()).hexdigest()
+    prov = json.loads((tmp_path / "r" / "report.json").read_text())["provenance"]
+    _made_just_now(prov)
+    assert prov["command"].startswith("python ")  # from the Python API: this process
+    model = prov["model"]
+    assert model["weights"] == "reference.pth.tar" and model["weights_sha256"] == sha
+    assert Path(model["weights_path"]) == reference_weights.resolve()
+    assert model["random_init"] is False and model["random_seed"] is None
+    assert model["projection"] == "official-nclt"  # the released layout's own
+    md = _head((tmp_path / "r" / "report.md").read_text(), "| query | database | mode |")
+    assert f"| reference | cvtnet | reference.pth.tar | {sha} | official-nclt |" in md
+    assert "RANDOM" not in md and "untrained" not in md
+    page = _head((tmp_path / "r" / "report.html").read_text(), "<h2>Summary</h2>")
+    assert f"<td>reference.pth.tar</td><td>{sha}</td><td>official-nclt</td>" in page
+    assert "class='warning'" not in page
+
+
+def test_models_side_by_side_each_carry_their_provenance_and_only_random_ones_a_warning(
+    random_run: tuple[Path, Path], trained_run: tuple[Path, Path], reference_weights: Path,
+    tmp_path: Path,
+) -> None:  # fmt: skip
+    from cvtstream.models.embedder import RANDOM_SEED
+
+    run = [sys.executable, "-m", "cvtstream", "report", "--index", str(random_run[0]),
+           "--matches", str(random_run[1]), "--index", str(trained_run[0]), "--matches",
+           str(trained_run[1]), "--out", str(tmp_path)]  # fmt: skip
+    done = subprocess.run(run, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    sha = hashlib.sha256(reference_weights.read_bytes()).hexdigest()
+    for text in ((tmp_path / "report.md").read_text(), done.stdout):
+        head = _head(text, "| query | database | idx-0 | idx-1 |")
+        assert f"| idx-0 | cvtnet | random, seed {RANDOM_SEED} (untrained) | – | vlp16 |" in head
+        assert f"| idx-1 | cvtnet | reference.pth.tar | {sha} | official-nclt |" in head
+        assert "idx-0 is a RANDOMLY INITIALISED" in head and "idx-1 is a RANDOM" not in head
+    page = _head((tmp_path / "report.html").read_text(), "<h2>Summary</h2>")
+    assert page.count("<p class='warning'>") == 1 and "idx-0 is a RANDOMLY" in page
+    assert f"<td>idx-1</td><td>cvtnet</td><td>reference.pth.tar</td><td>{sha}</td>" in page
+    for name in ("idx-0", "idx-1"):
+        assert json.loads((tmp_path / name / "report.json").read_text())["provenance"]
+
+
+def test_scan_context_is_named_handcrafted_with_its_settings(
+    matched: tuple[Path, Path], tmp_path: Path
+) -> None:
+    index, matches = matched
+    write_report(build_report(index, matches), tmp_path, "ctx")
+    model = json.loads((tmp_path / "report.json").read_text())["provenance"]["model"]
+    assert model["name"].startswith("scancontext") and model["weights"] == "none (handcrafted)"
+    assert model["weights_sha256"] is None and model["random_init"] is None
+    assert model["projection"].startswith("Scan Context: ") and model["backend"] == "numpy"
+    md = (tmp_path / "report.md").read_text()
+    assert f"| ctx | {model['name']} | none (handcrafted) | – | {model['projection']} |" in md
+    assert "RANDOM" not in md
+
+
+def test_pairs_read_query_then_database_in_md_json_and_the_terminal(
+    matched: tuple[Path, Path], tmp_path: Path
+) -> None:
+    index, matches = matched
+    run = [sys.executable, "-m", "cvtstream", "report", "--index", str(index), "--matches",
+           str(matches), "--out", str(tmp_path), "--rotate-queries", "0:360:180"]  # fmt: skip
+    done = subprocess.run(run, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    for query in ("01-reverse", "02-lane"):  # the yaw study's progress, in the terminal
+        assert f"yaw study (idx): {query} → 00-base" in done.stdout
+    assert "00-base → 01-reverse" not in done.stdout
+    md = (tmp_path / "report.md").read_text()
+    for text in (md, done.stdout):
+        assert "| query | database | mode | queries |" in text
+        assert "| 02-lane | 00-base | cross | 30 |" in text
+        assert "| 00-base | 00-base | loop |" in text
+        assert "| query | database | 0° | 180° |" in text  # the yaw study's table
+        assert "AR@1 % (rows: query, columns: database)" in text
+        assert "| query \\ database | 00-base |" in text
+    data = json.loads((tmp_path / "report.json").read_text())
+    assert all(list(p)[:2] == ["query", "db"] for p in data["pairs"])
+    m = data["ar1_matrix"]
+    assert list(m) == ["query", "db", "values"] and m["db"] == ["00-base"]
+    assert [len(row) for row in m["values"]] == [1, 1, 1]  # a row per query
+    lane = next(p for p in data["pairs"] if p["query"] == "02-lane")
+    assert m["values"][m["query"].index("02-lane")][0] == lane["ar1"]
+
+
+def test_the_verification_tables_name_the_query_before_the_database() -> None:
+    from cvtstream.evaluation import verification
+
+    side = {"precision": 0.5, "recall": 0.4, "f1_max": 0.45}
+    checked = {"candidates": 30, "verified": 12, "before": side, "after": side,
+               "kept_of_true_top1": 0.9, "pose_error": {"median_m": 0.1, "median_deg": 0.2,
+                                                        "p90_m": 0.3, "p90_deg": 0.4}}  # fmt: skip
+    pair = {"query": "01-reverse", "db": "00-base", "verification": checked}
+    report = {"total": {"verification": checked}, "pairs": [pair]}
+    md = verification.markdown_lines(report, [pair])
+    assert md[3].startswith("| query | database | top-1s checked |")
+    assert md[5].startswith("| 01-reverse | 00-base | 30 | 12 |")
+    page = "".join(verification.html_table({"ctx": report}))
+    assert "<th>model</th><th>query</th><th>database</th>" in page
+    assert "<td>ctx</td><td>01-reverse</td><td>00-base</td>" in page

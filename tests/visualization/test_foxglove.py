@@ -120,7 +120,7 @@ def test_the_view_draws_each_trajectory_and_each_best_match_coloured_by_its_clas
         cls = match_class(r["is_true"], r["verified"])
         ends = (position[(r["query_session"], r["query_seq"])],
                 position[(r["db_session"], r["db_seq"])])  # fmt: skip
-        want_lines.setdefault(f"{r['query_session']}->{r['db_session']}/{cls}", []).append(ends)
+        want_lines.setdefault(f"{r['query_session']} → {r['db_session']}/{cls}", []).append(ends)
     update = got[MATCHES][0][2]
     segments = _segments(update)
     assert summary.lines == len(best) == sum(map(len, segments.values())) == 3 * 2 * 30
@@ -131,6 +131,9 @@ def test_the_view_draws_each_trajectory_and_each_best_match_coloured_by_its_clas
     for entity in update.entities:
         assert entity.frame_id == "map"
         assert _rgba(entity) == CLASS_COLORS[entity.id.rsplit("/", 1)[1]]
+        # Named query → database, as the report names its pairs.
+        meta = {kv.key: kv.value for kv in entity.metadata}
+        assert entity.id.rsplit("/", 1)[0] == f"{meta['query_session']} → {meta['db_session']}"
 
     # cvtstream's own reader sees the same file
     log = McapLog(tmp_path / "view.mcap")
@@ -179,7 +182,7 @@ def test_verified_rows_are_drawn_at_any_rank_and_ground_truth_s_false_outranks_t
     for cls, r in picked.items():
         assert match_class(r["is_true"], r["verified"]) == cls
         end = (position[("00-base", r["query_seq"])], position[(r["db_session"], r["db_seq"])])
-        assert end in segments[f"00-base->{r['db_session']}/{cls}"], cls
+        assert end in segments[f"00-base → {r['db_session']}/{cls}"], cls
     assert sum(len(v) for k, v in segments.items() if k.endswith("/verified")) == 1
     assert sum(len(v) for k, v in segments.items() if k.endswith("/unknown")) == 1
     for entity in update.entities:
@@ -344,7 +347,7 @@ def test_a_session_without_poses_is_left_out_and_without_any_the_index_is_refuse
     assert summary.skipped_sessions == ["02-lane: no scan has a pose; its trajectory is left out"]
     assert summary.lines == 2 * 30 and summary.lines_without_pose == 4 * 30  # 02-lane's, either end
     drawn = _segments(_read(tmp_path / "view.mcap")[MATCHES][0][2])
-    assert {k.split("/")[0] for k in drawn} == {"00-base->01-reverse", "01-reverse->00-base"}
+    assert {k.split("/")[0] for k in drawn} == {"00-base → 01-reverse", "01-reverse → 00-base"}
 
     # positions without orientations: the lines are drawn, the clouds cannot be placed
     unturned = _rewrite_index(index, tmp_path / "unturned", unposed({"02-lane"}, "qx qy qz qw"))
@@ -418,7 +421,7 @@ def test_kitti_08_s_reverse_revisit_view_reads_back_with_its_clouds(tmp_path: Pa
     assert (summary.lines, summary.clouds, summary.skipped_clouds) == (1, 2, [])  # a scan each
     got = _read(tmp_path / "view.mcap")
     assert list(_segments(got[MATCHES][0][2])) == [
-        "kitti08_sessionB_reverse_revisit->kitti08_sessionA/true"
+        "kitti08_sessionB_reverse_revisit → kitti08_sessionA/true"  # query → database
     ]
     raws = [np.frombuffer(c.data, "<f4").reshape(-1, 3) for _, _, c in got[CLOUDS]]
     decoder = MessageDecoder()

@@ -1,0 +1,48 @@
+"""CVTNet indexes of the small fleet, made on the command line as a user makes them: one with a
+randomly initialised model, one with the reference checkpoint, each with its matches."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from cvtstream.retrieval import search, write_matches
+
+# The index options that ask for a randomly initialised CVTNet: the one place to change when
+# a random model must be asked for by name (then ["--weights", "random"]).
+RANDOM_CVTNET: list[str] = []
+LOGS = ("00-base.mcap", "01-reverse.mcap")
+
+
+def index_cvtnet(fleet: Path, out: Path, weights: list[str]) -> Path:
+    """``cvtstream index`` of two of the small fleet's sessions with CVTNet and ``weights``
+    (options), then 01-reverse matched against 00-base; returns the matches folder."""
+    run = [sys.executable, "-m", "cvtstream", "index", *(str(fleet / log) for log in LOGS),
+           "--out", str(out / "idx"), "--descriptor", "cvtnet", "--precision", "fp32",
+           "--workers", "1", *weights]  # fmt: skip
+    done = subprocess.run(run, capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stderr
+    found = search(out / "idx", queries=["01-reverse"], db=["00-base"], k=5)
+    write_matches(out / "m", found, {})
+    return out / "m"
+
+
+@pytest.fixture(scope="session")
+def random_run(tmp_path_factory: pytest.TempPathFactory, small_fleet: Path) -> tuple[Path, Path]:
+    """(index, matches) of a randomly initialised CVTNet (read-only)."""
+    root = tmp_path_factory.mktemp("random-cvtnet")
+    matches = index_cvtnet(small_fleet, root, [*RANDOM_CVTNET, "--preset", "vlp16"])
+    return root / "idx", matches
+
+
+@pytest.fixture(scope="session")
+def trained_run(
+    tmp_path_factory: pytest.TempPathFactory, small_fleet: Path, reference_weights: Path
+) -> tuple[Path, Path]:
+    """(index, matches) of the reference checkpoint, with its own projection (read-only)."""
+    root = tmp_path_factory.mktemp("trained-cvtnet")
+    matches = index_cvtnet(small_fleet, root, ["--weights", str(reference_weights)])
+    return root / "idx", matches
