@@ -9,7 +9,7 @@ Cloud Map", IROS 2018:
 - Section III-D: a rotation-invariant ring key whose nearest neighbours are the candidates. The
   paper's key is each ring's occupancy, psi(r_i) = |r_i|_0 / N_s; the authors' release (and so
   cvtstream) takes each ring's mean, and so does this file.
-Nothing here is shared with cvtstream's implementation: plain Python over the columns.
+Nothing here is shared with cvtstream's implementation: one shift at a time, no FFT.
 """
 
 from __future__ import annotations
@@ -21,15 +21,13 @@ import numpy as np
 
 def column_distance(query: np.ndarray, candidate: np.ndarray) -> float:
     """eq. (5) over the columns both [R, S] images fill; 1 when they share none."""
-    total, used = 0.0, 0
-    for j in range(query.shape[1]):
-        a, b = query[:, j].astype(np.float64), candidate[:, j].astype(np.float64)
-        na, nb = math.sqrt(float(a @ a)), math.sqrt(float(b @ b))
-        if na == 0 or nb == 0:
-            continue
-        total += float(a @ b) / (na * nb)
-        used += 1
-    return 1.0 - total / used if used else 1.0
+    a, b = query.astype(np.float64), candidate.astype(np.float64)
+    na, nb = np.sqrt((a * a).sum(axis=0)), np.sqrt((b * b).sum(axis=0))  # per column
+    both = (na > 0) & (nb > 0)
+    if not both.any():
+        return 1.0
+    cosines = (a * b).sum(axis=0)[both] / (na[both] * nb[both])
+    return float(1.0 - cosines.mean())
 
 
 def shift_distance(

@@ -245,3 +245,28 @@ def test_kitti_frame_4501_finds_frame_52_and_the_08_reverse_pair_matches(tmp_pat
     top1 = pair.filter(pc.equal(pair.column("rank"), 0))
     assert top1.num_rows >= 1 and all(top1.column("is_true").to_pylist())
     assert math.isfinite(top1.column("distance").to_pylist()[0])
+
+
+def test_scan_context_ar1_per_pair_is_the_paper_definition_s(
+    context_index: Path, tmp_path: Path
+) -> None:
+    """Every (query, database) pair of the simulated fleet: the report's AR@1 is what the
+    paper-defined retrieval (10 ring-key candidates, eq. (6)) gives query by query."""
+    from cvtstream.evaluation.ground_truth import SpatialIndex
+    from cvtstream.evaluation.report import build_report
+
+    index = _copy_index(context_index, tmp_path)
+    names = ["00-base", "01-reverse", "02-lane"]
+    write_matches(tmp_path / "m", search(index, queries=names, db=names, k=10), {})
+    report = build_report(index, tmp_path / "m", radius=15.0)
+    sessions = {s.session: s for s in load_sessions(index)}
+    assert len(report["pairs"]) == 6
+    for pair in report["pairs"]:
+        q, d = sessions[pair["query"]], sessions[pair["db"]]
+        database = list(d.descriptors.reshape(-1, 20, 60))
+        has = SpatialIndex(d.position).any_within(q.position, 15.0)
+        hits = []
+        for i in np.flatnonzero(has):
+            row, _, _ = ref.retrieve(q.descriptors[i].reshape(20, 60), database)
+            hits.append(np.linalg.norm(d.position[row] - q.position[i]) <= 15.0)
+        assert pair["ar1"] == pytest.approx(float(np.mean(hits))), (pair["query"], pair["db"])
