@@ -53,7 +53,7 @@ from cvtstream.store.index_dir import IndexDir
 
 __all__ = ["ROW_DTYPE", "FleetIndex", "SessionRange"]
 
-CATALOG_VERSION = 1
+CATALOG_VERSION = 2  # 2: first-stage keys and the retrieval method (catalogs of 1 are rebuilt)
 ROW_DTYPE = np.dtype([("seq", "<i8"), ("stamp_ns", "<i8"), ("xyz", "<f8", (3,))])
 
 

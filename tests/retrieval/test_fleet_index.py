@@ -110,3 +110,25 @@ def test_an_update_waits_for_no_index_run(context_index: Path, tmp_path: Path) -
     FleetIndex.open(index)  # once the run is over
     with IndexDir(index):
         assert FleetIndex.open(index).size == 90  # up to date: nothing to write, no lock needed
+
+
+def test_flattened_scan_context_of_an_older_version_is_refused(
+    context_index: Path, tmp_path: Path
+) -> None:
+    """Parts whose Scan Context names no retrieval method (the flattened, L2-normalised
+    descriptor of earlier versions) cannot be searched as published: index again."""
+    import pyarrow.parquet as pq
+
+    from cvtstream.errors import SourceError
+    from cvtstream.store.parquet import METADATA_KEY
+
+    index, _ = _index_without(context_index, tmp_path)
+    for part in (index / "descriptors").rglob("*.parquet"):
+        table = pq.read_table(part)
+        meta = json.loads(table.schema.metadata[METADATA_KEY])
+        del meta["descriptor"]["retrieval"]
+        meta["descriptor"]["normalisation"] = "l2"
+        schema = table.schema.with_metadata({METADATA_KEY: json.dumps(meta)})
+        pq.write_table(table.cast(schema), part)
+    with pytest.raises(SourceError, match=r"older cvtstream .*index the logs again"):
+        FleetIndex.open(index)
