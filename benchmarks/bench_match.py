@@ -3,7 +3,7 @@ report, on descriptor fleets of 10, 40, 100 and 1000 sessions x 1000 scans, with
 per-query loop cvtstream had before (``per_query_search.py``) side by side in the same run.
 
 **The fleets.** A real index first: three simulated VLP-16 sessions of 1000 scans (``00-base``,
-``01-reverse``, ``02-lane``, seed 5) indexed with CVTNet (``--preset vlp16``, random weights:
+``01-reverse``, ``02-lane``, seed 5) indexed with CVTNet (``--weights random --preset vlp16``:
 no trained checkpoint is assumed) into ``OUT/source-index``. A fleet of S sessions clones them:
 session i copies source session i mod 3 row by row, with Gaussian noise on every descriptor
 value (sigma chosen so that two clones of a scan are as far apart as a real revisit: the
@@ -90,8 +90,8 @@ def ensure_source(out: Path) -> Path:
         subprocess.run([*cli, "synth", "--out", str(fleet), "--sessions", "3",
                         "--scans-per-session", str(SCANS), "--sensor", "vlp16", "--seed",
                         str(SEED)], check=True)  # fmt: skip
-    subprocess.run([*cli, "index", str(fleet), "--out", str(index), "--preset", "vlp16"],
-                   check=True)  # fmt: skip
+    subprocess.run([*cli, "index", str(fleet), "--out", str(index), "--weights", "random",
+                    "--preset", "vlp16"], check=True)  # fmt: skip
     return index
 
 

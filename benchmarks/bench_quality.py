@@ -90,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
                              "minutes": (time.perf_counter() - clock) / 60,
                              "history": done.history}  # fmt: skip
         specs[f"cvtnet-{variant}"] = IndexSpec(weights=model, preset="vlp16")
-    specs["cvtnet-random-init"] = IndexSpec(preset="vlp16")
+    specs["cvtnet-random-init"] = IndexSpec(weights="random", preset="vlp16")
     specs["scancontext"] = IndexSpec(descriptor="scancontext")
     angles = parse_angles(args.angles)
     reports: dict[str, dict[str, Any]] = {}

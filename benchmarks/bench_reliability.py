@@ -38,8 +38,8 @@ REPO = Path(__file__).resolve().parent.parent
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-CVTNET_ARGS = ["--preset", "vlp16", "--precision", "fp32", "--threads", "1", "--batch-size", "4",
-               "--split-mb", "1"]  # fmt: skip
+CVTNET_ARGS = ["--weights", "random", "--preset", "vlp16", "--precision", "fp32", "--threads",
+               "1", "--batch-size", "4", "--split-mb", "1"]  # fmt: skip
 
 
 def _cli(*args: str | Path, fsize: int | None = None) -> subprocess.Popen[str]:

@@ -587,12 +587,18 @@ def index(
     preset: Annotated[
         Preset | None,
         typer.Option(
-            help="Projection preset (default: the named weights', else official-nclt); "
-            "auto: the one that fits the scans."
+            help="Projection preset (default: the one the weights were trained with, else "
+            "official-nclt); auto: the one that fits the scans."
         ),
     ] = None,
+    force_preset: Annotated[
+        bool, typer.Option(help="Project with --preset even where the weights record another.")
+    ] = False,
     weights: Annotated[
-        str | None, typer.Option(help="CVTNet checkpoint: a file, or a name (weights list).")
+        str | None,
+        typer.Option(
+            help="CVTNet checkpoint: a file, a name (weights list), or random (untrained)."
+        ),
     ] = None,
     descriptor: Annotated[Descriptor, typer.Option(help="Descriptor model.")] = CVTNET,
     precision: Annotated[Precision, typer.Option(help="Model precision.")] = Precision.auto,
@@ -632,7 +638,7 @@ def index(
     spec = IndexSpec.model_validate({
         "descriptor": descriptor.value, "weights": weights, "precision": precision.value,
         "backend": backend.value, "preset": None if preset is None else preset.value,
-        "threads": threads, "batch_size": batch_size, "poses": poses,
+        "force_preset": force_preset, "threads": threads, "batch_size": batch_size, "poses": poses,
     })  # fmt: skip
     settings = EngineSettings(kind=engine.value, workers=workers, address=ray_address)
     with contextlib.nullcontext() if as_json else _progress_bar() as bar:
@@ -1189,7 +1195,8 @@ def weights_add(
     name: Annotated[str, typer.Argument(help="The name to give (or a known one).")],
     file: Annotated[Path, typer.Argument(help="The checkpoint (*.pth.tar).")],
     preset: Annotated[
-        Preset | None, typer.Option(help="Projection preset it was trained with.")
+        Preset | None,
+        typer.Option(help="Projection preset it was trained with (default: the file's own)."),
     ] = None,
     source: Annotated[str, typer.Option(help="Where the file comes from.")] = "",
     as_json: JsonFlag = False,

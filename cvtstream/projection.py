@@ -52,6 +52,7 @@ import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, ClassVar, Final
 
 import numpy as np
@@ -67,6 +68,7 @@ __all__ = [
     "CHUNK_POINTS",
     "PresetGuess",
     "ProjectionConfig",
+    "guess_log_preset",
     "guess_preset",
     "load_presets",
     "preset",
@@ -282,6 +284,7 @@ class PresetGuess:
     fov_up_deg: float
     fov_down_deg: float
     miss_deg: float  # |up - preset up| + |down - preset down|
+    scans: int = 0  # how many clouds were measured
 
     @property
     def note(self) -> str:
@@ -322,7 +325,24 @@ def guess_preset(clouds: Sequence[np.ndarray]) -> PresetGuess:
             f"preset auto: no preset fits the measured elevation {up:+.1f} to {down:+.1f} deg "
             f"(nearest {name}, {miss:.1f} deg off); pass --preset, or add one to the presets"
         )
-    return PresetGuess(name, up, down, miss)
+    return PresetGuess(name, up, down, miss, len(clouds))
+
+
+#: Scans :func:`guess_log_preset` measures: enough points, and quick.
+GUESS_SCANS: Final = 5
+
+
+def guess_log_preset(log: str | Path, topic: str | None = None) -> PresetGuess:
+    """:func:`guess_preset` on the first :data:`GUESS_SCANS` scans of ``log``; the
+    ConfigError names the log."""
+    from cvtstream.sources.scans import read_scans
+
+    reader = read_scans([log], topic=topic, poses="none", quiet=True)
+    clouds = [scan.points for scan in itertools.islice(reader, GUESS_SCANS)]
+    try:
+        return guess_preset(clouds)
+    except ConfigError as exc:
+        raise ConfigError(f"{log}: {exc}") from exc
 
 
 def _resolve(config: ProjectionConfig | str) -> ProjectionConfig:

@@ -29,8 +29,7 @@ index:
   models:
     cvtnet:
       descriptor: cvtnet
-      preset: vlp16         # the demo sensor's projection
-      weights: null         # replaced by the train stage's checkpoint
+      weights: null         # replaced by the train stage's checkpoint, with its preset (vlp16)
       precision: auto
     scancontext:
       descriptor: scancontext

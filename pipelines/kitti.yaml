@@ -1,7 +1,7 @@
 # KITTI odometry sequences (converted with `cvtstream convert kitti ...`): CVTNet with the
 # released (NCLT-trained) weights on the released projection, beside Scan Context. The
 # released weights were never trained on KITTI; train your own (`cvtstream train`) for best
-# results and point `weights` at it.
+# results and point `weights` at it, without `preset`: the checkpoint records its own.
 #
 #   cvtstream run pipelines/kitti.yaml
 index:

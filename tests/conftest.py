@@ -106,6 +106,18 @@ def reference_weights(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+def trained_like(path: Path, name: str = "vlp16", **changed: object) -> Path:
+    """A checkpoint as training writes one: its projection recorded (``changed``: fields of the
+    preset as it was then)."""
+    from cvtstream.models.checkpoints import save_checkpoint
+    from cvtstream.models.cvtnet import CVTNet
+    from cvtstream.projection import preset
+
+    config = {**preset(name).model_dump(mode="json"), **changed}
+    projection = {"preset": name, "config": config, "sensor": {"preset": name}}
+    return save_checkpoint(CVTNet(), path, projection=projection, training={"epochs": 1})
+
+
 @pytest.fixture(scope="session")
 def reference_io() -> dict[str, Any]:
     """``names``, ``inputs`` [5, 10, 32, 900] and the released model's ``descriptors`` [5, 768]."""
@@ -195,7 +207,8 @@ def cvtnet_index(tmp_path_factory: pytest.TempPathFactory, small_fleet: Path) ->
     from cvtstream.pipeline import index_logs
 
     out = tmp_path_factory.mktemp("cvt") / "idx"
-    spec = IndexSpec(descriptor="cvtnet", preset="vlp16", precision="fp32", batch_size=8)
+    spec = IndexSpec(descriptor="cvtnet", weights="random", preset="vlp16", precision="fp32",
+                     batch_size=8)  # fmt: skip
     assert index_logs([small_fleet], out, spec).exit_code == 0
     return out
 

@@ -190,7 +190,7 @@ def test_backend_openvino_without_openvino_is_one_line_naming_the_fix(
     log = str(shared_path("data", "real", "kitti00_sessionB_revisit.mcap"))
     env = {**os.environ, "PYTHONPATH": f"{tmp_path / 'site'}{os.pathsep}{REPO}"}
     args = {
-        "index": [log, "--out", str(tmp_path / "o")],
+        "index": [log, "--out", str(tmp_path / "o"), "--weights", "random"],
         "train": ["--sessions", log, "--val", log, "--out", str(tmp_path / "m.pth.tar")],
     }[command]
     result = subprocess.run(
@@ -419,12 +419,14 @@ def test_index_preset_auto_says_what_it_chose_and_a_resume_keeps_it(tmp_path: Pa
     a = shared_path("data", "real", "kitti00_sessionA_first_pass.mcap")
     b = shared_path("data", "real", "kitti00_sessionB_revisit.mcap")
     out = tmp_path / "idx"
-    first = _run("index", a, "--out", out, "--preset", "auto", "--precision", "fp32", "--json")
+    first = _run("index", a, "--out", out, "--weights", "random", "--preset", "auto",
+                 "--precision", "fp32", "--json")  # fmt: skip
     assert first.returncode == 0, first.stderr
     chosen = [e for e in _events(first.stdout) if e["event"] == "preset"]
     assert len(chosen) == 1 and "preset auto: hdl64e (measured elevation" in str(chosen[0]["note"])
     assert json.loads((out / "index.json").read_text())["projection"]["preset"] == "hdl64e"
-    again = _run("index", b, "--out", out, "--preset", "auto", "--precision", "fp32")
+    again = _run("index", b, "--out", out, "--weights", "random", "--preset", "auto",
+                 "--precision", "fp32")  # fmt: skip
     assert again.returncode == 0, again.stderr
     assert f"preset auto: hdl64e, as the index in {out} was made" in again.stderr
 
@@ -505,3 +507,55 @@ def test_posegraph_gnss_puts_a_fleet_in_the_datums_frame(tmp_path: Path) -> None
         assert tum.shape == (20, 8) and len(truth) == 20
         assert np.linalg.norm(tum[:, 1:3] - truth[:, :2], axis=1).mean() < 1.5
         assert np.linalg.norm(truth[0, :2]) > 20  # far from the datum: not true by accident
+
+
+def test_index_takes_the_trained_preset_and_refuses_a_contradicting_one_unless_forced(
+    tmp_path: Path, small_fleet: Path, reference_weights: Path
+) -> None:
+    model = tmp_path / "m.pth.tar"
+    trained = _run("train", small_fleet / "00-base.mcap", "--out", model, "--epochs", "1",
+                   "--preset", "vlp16", "--anchors-every", "15", "--max-steps", "1",
+                   "--precision", "fp32")  # fmt: skip
+    assert trained.returncode == 0, trained.stderr
+    log = shared_path("data", "real", "kitti00_sessionB_revisit.mcap")
+
+    def index(out: str, *args: str | Path) -> subprocess.CompletedProcess[str]:
+        return _run("index", log, "--out", tmp_path / out, "--precision", "fp32", *args)
+
+    def preset_of(out: str) -> str:
+        return str(json.loads((tmp_path / out / "index.json").read_text())["projection"]["preset"])
+
+    assert index("own", "--weights", model).returncode == 0
+    assert preset_of("own") == "vlp16"  # the one it was trained with, not official-nclt
+    refused = index("other", "--weights", model, "--preset", "hdl64e")
+    assert refused.returncode == 2 and not (tmp_path / "other").exists()
+    assert refused.stderr.strip() == (
+        f"error: {model}: these weights were trained with preset 'vlp16', not the 'hdl64e' "
+        "asked for, so 'hdl64e' images are not what they learnt; leave the preset out, or pass "
+        "--force-preset (force_preset: true) to project with 'hdl64e' anyway"
+    )
+    forced = index("other", "--weights", model, "--preset", "hdl64e", "--force-preset")
+    assert forced.returncode == 0, forced.stderr
+    assert preset_of("other") == "hdl64e"
+    released = index("released", "--weights", reference_weights)  # records no projection
+    assert released.returncode == 0, released.stderr
+    assert preset_of("released") == "official-nclt"
+
+
+def test_cvtnet_without_weights_is_refused_and_random_must_be_asked_for(tmp_path: Path) -> None:
+    log = shared_path("data", "real", "kitti00_sessionB_revisit.mcap")
+    refused = _run("index", log, "--out", tmp_path / "none")
+    assert refused.returncode == 2 and not (tmp_path / "none").exists()
+    assert refused.stderr.strip() == (
+        "error: CVTNet needs weights: train them (cvtstream train LOGS --out model.pth.tar), "
+        "keep a file under a name (cvtstream weights add NAME FILE), or pass --weights random "
+        "(weights: random) for an untrained baseline"
+    )
+    asked = _run("index", log, "--out", tmp_path / "random", "--weights", "random", "--preset",
+                 "hdl64e", "--precision", "fp32", "--json")  # fmt: skip
+    assert asked.returncode == 0, asked.stderr
+    assert _events(asked.stdout)[-1]["exit_code"] == 0
+    made = json.loads((tmp_path / "random" / "index.json").read_text())["descriptor"]
+    assert made["random_seed"] == 0 and made["weights_sha256"] is None  # "random, seed 0"
+    context = _run("index", log, "--out", tmp_path / "sc", "--descriptor", "scancontext")
+    assert context.returncode == 0, context.stderr  # Scan Context needs no weights

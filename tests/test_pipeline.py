@@ -24,7 +24,8 @@ from tests.conftest import shared_path
 
 REPO = Path(__file__).resolve().parents[1]
 CONTEXT = IndexSpec(descriptor="scancontext")
-CVTNET = IndexSpec(descriptor="cvtnet", preset="vlp16", precision="fp32", threads=1, batch_size=4)
+CVTNET = IndexSpec(descriptor="cvtnet", weights="random", preset="vlp16", precision="fp32",
+                   threads=1, batch_size=4)  # fmt: skip
 
 
 def _table(out: Path) -> pa.Table:
@@ -117,8 +118,8 @@ def test_bad_inputs_are_reported_and_the_rest_is_indexed(tmp_path: Path, small_f
 def test_sigkill_at_random_moments_then_a_rerun_gives_the_clean_table(
     tmp_path: Path, small_fleet: Path
 ) -> None:
-    args = ["--preset", "vlp16", "--precision", "fp32", "--threads", "1", "--batch-size", "4",
-            "--split-mb", "1"]  # fmt: skip
+    args = ["--weights", "random", "--preset", "vlp16", "--precision", "fp32", "--threads", "1",
+            "--batch-size", "4", "--split-mb", "1"]  # fmt: skip
     clean = tmp_path / "clean"
     proc = _cli("index", small_fleet, "--out", clean, *args)
     _, err = proc.communicate(timeout=600)

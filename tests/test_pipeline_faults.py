@@ -177,8 +177,8 @@ def test_a_second_run_on_the_same_index_is_refused_not_interleaved(
     tmp_path: Path, small_fleet: Path
 ) -> None:
     out = tmp_path / "idx"
-    first = _index_cli(small_fleet, out, "--preset", "vlp16", "--precision", "fp32",
-                       "--threads", "1")  # fmt: skip
+    first = _index_cli(small_fleet, out, "--weights", "random", "--preset", "vlp16",
+                       "--precision", "fp32", "--threads", "1")  # fmt: skip
     lock = out / ".lock"
     deadline = time.monotonic() + 120
     while not (lock.exists() and lock.read_text() == f"pid {first.pid}"):

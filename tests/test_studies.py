@@ -35,7 +35,8 @@ def test_scan_context_is_not_yaw_invariant_and_agrees_with_the_report(
 
 def test_cvtnet_is_yaw_invariant_for_whole_columns(tmp_path: Path, small_fleet: Path) -> None:
     index = tmp_path / "cvt"
-    spec = IndexSpec(descriptor="cvtnet", preset="vlp16", precision="fp32", batch_size=8)
+    spec = IndexSpec(descriptor="cvtnet", weights="random", preset="vlp16", precision="fp32",
+                     batch_size=8)  # fmt: skip
     logs = [small_fleet / "00-base.mcap", small_fleet / "02-lane.mcap"]
     assert index_logs(logs, index, spec).exit_code == 0
     # 90 and 270 degrees are whole columns of the 900-column views: the same descriptors.

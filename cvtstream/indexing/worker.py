@@ -16,7 +16,7 @@ import threading
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar, Literal
+from typing import Any, ClassVar, Final, Literal
 
 import numpy as np
 import pyarrow as pa
@@ -26,13 +26,22 @@ from cvtstream.config import Settings
 from cvtstream.errors import ConfigError, SourceError
 from cvtstream.indexing.plan import Unit
 from cvtstream.models.base import Descriptor, PlaceModel
-from cvtstream.models.registry import resolve_named
+from cvtstream.models.registry import RANDOM_WEIGHTS, resolve_named
 from cvtstream.projection import ProjectionConfig, preset, project_batch, scan_context
 from cvtstream.sources.poses import matrix_to_quat
 from cvtstream.sources.scans import LogReport, Scan, read_scans
 from cvtstream.store.schema import SCHEMA_VERSION, table_schema
 
-__all__ = ["DescriptorJob", "IndexSpec", "UnitOutput", "embed_unit"]
+__all__ = ["NO_WEIGHTS", "DescriptorJob", "IndexSpec", "UnitOutput", "embed_unit"]
+
+
+#: The preset of weights that record none (the released ones).
+DEFAULT_PRESET: Final = "official-nclt"
+NO_WEIGHTS: Final = (
+    "CVTNet needs weights: train them (cvtstream train LOGS --out model.pth.tar), keep a file "
+    "under a name (cvtstream weights add NAME FILE), or pass --weights random (weights: random) "
+    "for an untrained baseline"
+)
 
 
 class IndexSpec(Settings):
@@ -41,10 +50,18 @@ class IndexSpec(Settings):
     what: ClassVar[str] = "index settings"
 
     descriptor: Descriptor = "cvtnet"
-    weights: Path | None = None
+    weights: Literal["random"] | Path | None = Field(
+        default=None, description="a checkpoint, a registered name, or random (untrained)"
+    )
     precision: Literal["auto", "fp32", "bf16"] = "auto"
     backend: Literal["auto", "torch", "openvino"] = "auto"
-    preset: str = "official-nclt"
+    preset: str = Field(
+        default=DEFAULT_PRESET,
+        description="default: the one the weights were trained with, else official-nclt",
+    )
+    force_preset: bool = Field(
+        default=False, strict=True, description="project with a preset the weights contradict"
+    )
     bev_head: Literal["released", "corrected"] | None = None
     threads: int | None = Field(default=None, ge=1, le=256)
     batch_size: int = Field(default=8, strict=True, ge=1, le=1024)
@@ -53,24 +70,36 @@ class IndexSpec(Settings):
 
     @model_validator(mode="before")
     @classmethod
-    def _named_weights(cls, data: Any) -> Any:
-        """``weights: NAME`` (not a file) is a registered name: its checked file, and its
-        preset unless one is given (see :mod:`cvtstream.models.registry`)."""
-        if isinstance(data, dict) and data.get("weights") is not None:
-            named = resolve_named(data["weights"])
+    def _weights_and_preset(cls, data: Any) -> Any:
+        """``weights: NAME`` (not a file) is a registered name: its checked file. The preset
+        is the one the weights' file records they were trained with (another one asked for is
+        refused, unless ``force_preset``), else the registered name's, else official-nclt: a
+        network only knows the images it was trained on."""
+        if not isinstance(data, dict):
+            return data
+        data = dict(data)
+        weights, chosen, fallback = data.get("weights"), data.get("preset"), None
+        if isinstance(weights, str | Path) and weights != RANDOM_WEIGHTS:
+            named = resolve_named(weights)
             if named is not None:
-                path, entry = named
-                data = {**data, "weights": path}
-                if data.get("preset") is None:
-                    data["preset"] = entry.preset
-        if isinstance(data, dict) and data.get("preset") is None:
-            data = {k: v for k, v in data.items() if k != "preset"}
+                data["weights"], entry = named
+                fallback = entry.preset
+            if Path(data["weights"]).is_file():  # else refused below, by name
+                from cvtstream.models.checkpoints import preset_for  # torch: only with weights
+
+                forced = data.get("force_preset") is True
+                chosen = preset_for(data["weights"], chosen, force=forced)
+        chosen = chosen or fallback
+        if chosen is None:
+            data.pop("preset", None)
+        else:
+            data["preset"] = chosen
         return data
 
     @field_validator("weights")
     @classmethod
-    def _weights_exist(cls, weights: Path | None) -> Path | None:
-        if weights is not None and not weights.is_file():
+    def _weights_exist(cls, weights: Path | str | None) -> Path | str | None:
+        if isinstance(weights, Path) and not weights.is_file():
             raise ValueError(f"weights file {weights} does not exist (and names no weights: "
                              "see cvtstream weights list)")  # fmt: skip
         return weights
@@ -82,13 +111,25 @@ class IndexSpec(Settings):
             preset(name)  # ConfigError listing the known presets
         return name
 
+    @property
+    def checkpoint(self) -> Path | None:
+        """The weights file to load; None for an untrained CVTNet (``weights: random``)."""
+        return self.weights if isinstance(self.weights, Path) else None
+
+    def check_weights(self) -> None:
+        """Refuse CVTNet without weights: a random network's descriptors mean nothing, so it
+        runs only when asked for (``weights: random``), never because weights were left out."""
+        if self.descriptor == "cvtnet" and self.weights is None:
+            raise ConfigError(NO_WEIGHTS)
+
     def projection(self) -> ProjectionConfig:
         return preset(self.preset)
 
     @classmethod
     def of_index(cls, index_dir: str | Path, backend: str = "auto") -> IndexSpec:
         """The settings an index's descriptors were made with, from its parts' metadata: to
-        embed new scans (queries, turned scans, more logs) the way its rows were embedded."""
+        embed new scans (queries, turned scans, more logs) the way its rows were embedded (its
+        own preset, even one forced over the weights', and random if it was made so)."""
         from cvtstream.store.index_dir import IndexDir
         from cvtstream.store.parquet import part_metadata
 
@@ -102,8 +143,9 @@ class IndexSpec(Settings):
         weights = descriptor.get("weights")
         return cls(
             descriptor="cvtnet",
-            weights=Path(weights) if weights else None,
+            weights=Path(weights) if weights else RANDOM_WEIGHTS,
             preset=meta["projection"]["preset"],
+            force_preset=True,
             precision=descriptor.get("precision_requested", "auto"),
             bev_head=descriptor.get("bev_head"),
             backend=backend,  # type: ignore[arg-type]
@@ -159,9 +201,10 @@ class DescriptorJob:
             return cls(spec, ScanContextModel(), contexts, {"scan_context": settings}, polar, 360)
         from cvtstream.models.embedder import load_model
 
+        spec.check_weights()
         config = spec.projection()
         model = load_model(
-            spec.weights, precision=spec.precision, threads=spec.threads, bev_head=spec.bev_head,
+            spec.checkpoint, precision=spec.precision, threads=spec.threads, bev_head=spec.bev_head,
             backend=spec.backend,
         )  # fmt: skip
         if model.input_shape != config.shape:

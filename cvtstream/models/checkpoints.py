@@ -8,7 +8,11 @@ needs more is refused rather than executed.
 
 Files written here add a ``'cvtstream'`` block (``bev_head``, ``input_height``, ``version``) so a
 model trained with the corrected BEV head comes back with it; released files have no such block
-and load as ``bev_head="released"``.
+and load as ``bev_head="released"``. Files written by training also record, in that block, the
+``projection`` they were trained with (preset, its full config, the sensor measured on the
+training scans) and how (``training``: sessions, epochs, validation Recall@1), so ``index``
+projects as the network learnt and refuses a preset that contradicts it
+(:func:`preset_for`).
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ import torch
 from torch import Tensor, nn
 
 from cvtstream.atomic import atomic_file
-from cvtstream.errors import CheckpointError, ModelError
+from cvtstream.errors import CheckpointError, ConfigError, ModelError
 from cvtstream.models.cvtnet import BEV_HEADS, INPUT_HEIGHTS, BevHead, CVTNet
 
 #: The block this package adds to the files it writes; bump ``FORMAT`` on incompatible change.
@@ -51,6 +55,13 @@ class Checkpoint:
     def released_format(self) -> bool:
         """True for files without this package's block (the authors' own, or hand-made)."""
         return not self.meta
+
+    @property
+    def projection(self) -> dict[str, Any] | None:
+        """The projection training recorded (``preset``, ``config``, ``sensor``); None for
+        released files and those written before checkpoints recorded it."""
+        block = self.meta.get("projection")
+        return dict(block) if isinstance(block, Mapping) and block.get("preset") else None
 
 
 def _listing(keys: list[str]) -> str:
@@ -189,9 +200,11 @@ def save_checkpoint(
     epoch: int = 0,
     optimizer: torch.optim.Optimizer | Mapping[str, Any] | None = None,
     training: Mapping[str, Any] | None = None,
+    projection: Mapping[str, Any] | None = None,
 ) -> Path:
     """Write ``model`` in the release's layout plus the ``'cvtstream'`` block, atomically
-    (with ``training``, how it was trained: the schedule, why it stopped).
+    (with ``training``, how it was trained: the sessions, the schedule, why it stopped; with
+    ``projection``, the images it was trained on: ``preset``, ``config``, ``sensor``).
 
     The state_dict is saved fp32 and contiguous. A model whose weights were cast to bf16 for
     inference is refused: saving it would keep the rounding.
@@ -222,9 +235,42 @@ def save_checkpoint(
             "version": __version__,
             "format": FORMAT,
             **({"training": dict(training)} if training is not None else {}),
+            **({"projection": dict(projection)} if projection is not None else {}),
         },
     }
     out = Path(path)
     with atomic_file(out) as f:
         torch.save(payload, f)
     return out
+
+
+def preset_for(path: str | Path, asked: str | None, *, force: bool = False) -> str | None:
+    """The projection preset to embed with the weights at ``path``: the one they were trained
+    with, when the file records it (``asked`` None or "auto" takes it). A different ``asked``
+    is refused, as is a recorded preset whose config has changed since, unless ``force``:
+    images projected otherwise are not the ones the network learnt. None when the file
+    records none (released files): then ``asked`` or the caller's default applies."""
+    from cvtstream.projection import preset
+
+    recorded = read_checkpoint(path).projection
+    if recorded is None:
+        return asked
+    name = str(recorded["preset"])
+    how = "pass --force-preset (force_preset: true) to project with"
+    if asked not in (None, "auto", name):
+        if force:
+            return asked
+        raise ConfigError(
+            f"{path}: these weights were trained with preset {name!r}, not the {asked!r} asked "
+            f"for, so {asked!r} images are not what they learnt; leave the preset out, or {how} "
+            f"{asked!r} anyway"
+        )
+    now = preset(name).model_dump(mode="json")
+    then = recorded.get("config") or now
+    changed = sorted(k for k in now.keys() | then.keys() if now.get(k) != then.get(k))
+    if changed and not force:
+        raise ConfigError(
+            f"{path}: preset {name!r} has changed since these weights were trained with it "
+            f"({', '.join(changed)} differ); {how} today's {name!r} anyway"
+        )
+    return name

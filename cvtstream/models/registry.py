@@ -16,18 +16,21 @@ import os
 import shutil
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Final
 
 from cvtstream.atomic import atomic_file, write_text_atomic
 from cvtstream.config import read_preset_file
 from cvtstream.errors import ConfigError
 
 __all__ = [
-    "NamedWeights", "add_weights", "known_weights", "resolve_named", "resolve_weights",
-    "weights_dir",
+    "RANDOM_WEIGHTS", "NamedWeights", "add_weights", "known_weights", "resolve_named",
+    "resolve_weights", "weights_dir",
 ]  # fmt: skip
 
 CACHE_ENV = "CVTSTREAM_CACHE"
+#: Not a name: ``weights: random`` is an untrained CVTNet (seeded), asked for by name, never by
+#: leaving the weights out.
+RANDOM_WEIGHTS: Final = "random"
 _NAME_CHARS = set("abcdefghijklmnopqrstuvwxyz0123456789-_.")
 
 
@@ -118,12 +121,17 @@ def add_weights(
 ) -> NamedWeights:
     """Copy ``file`` into the weights folder under ``name`` and record its hash.
 
-    A packaged name keeps its file name, source and preset, and a known hash must match.
+    A packaged name keeps its file name, source and preset, and a known hash must match. A
+    checkpoint that records the preset it was trained with is entered with that one (another
+    ``preset`` is refused).
     """
+    from cvtstream.models.checkpoints import preset_for
     from cvtstream.projection import preset as check_preset
 
     if not name or set(name) - _NAME_CHARS:
         raise ConfigError(f"weights name {name!r}: use lower-case letters, digits and - _ .")
+    if name == RANDOM_WEIGHTS:
+        raise ConfigError(f"weights name {name!r} means an untrained CVTNet: choose another")
     if not file.is_file():
         raise ConfigError(f"{file}: no such weights file")
     packaged = known_weights().get(name)
@@ -131,7 +139,7 @@ def add_weights(
     if packaged is not None and packaged.sha256 and packaged.sha256 != digest:
         raise ConfigError(f"{file}: sha256 {digest[:16]}... is not the {packaged.sha256[:16]}... "
                           f"of weights {name!r}: refused")  # fmt: skip
-    chosen = preset or (packaged.preset if packaged else None)
+    chosen = preset_for(file, preset) or (packaged.preset if packaged else None)
     if chosen is None:
         raise ConfigError(f"weights {name!r}: say which projection preset they were trained "
                           "with (--preset)")  # fmt: skip

@@ -111,6 +111,19 @@ class PipelineConfig(Settings):
                 raise ValueError(f"{where}: {path} does not exist")
         return self
 
+    @model_validator(mode="after")
+    def _models_have_weights(self) -> PipelineConfig:
+        """Refused before the synth and train stages run: a CVTNet model the train stage does
+        not train needs its weights (or ``weights: random``)."""
+        trained = set(self.train.for_models) if self.train is not None else set()
+        for name, spec in self.index.models.items():
+            if name not in trained:
+                try:
+                    spec.check_weights()
+                except ConfigError as exc:
+                    raise ValueError(f"index.models.{name}: {exc}") from exc
+        return self
+
 
 def load_pipeline(path: str | Path) -> PipelineConfig:
     """Parse and validate a pipeline file; every problem is a ConfigError naming the file."""
@@ -170,8 +183,9 @@ def run_pipeline(
         if on_train is not None:
             on_train(stage_t)
         train(TrainConfig(**stage_t.model_dump(exclude={"for_models"})), **(train_hooks or {}))
-        for name in stage_t.for_models:
-            models[name] = models[name].model_copy(update={"weights": stage_t.out})
+        for name in stage_t.for_models:  # validated anew: the checkpoint gives the preset
+            given = models[name].model_dump(exclude_unset=True)
+            models[name] = IndexSpec(**{**given, "weights": stage_t.out})
     results = PipelineResult()
     for name, spec in models.items():
         results.index[name] = index_logs(

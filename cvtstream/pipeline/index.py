@@ -6,7 +6,6 @@ done, run the rest on an engine, write each unit's part file and then its manife
 
 from __future__ import annotations
 
-import itertools
 import os
 import time
 from collections import Counter
@@ -126,14 +125,10 @@ def _reconcile(index: IndexDir, units: list[Unit]) -> None:
         (index.manifest / f"{meta.get('id')}.json").unlink(missing_ok=True)
 
 
-GUESS_SCANS = 5
-
-
 def _choose_preset(out: Path, units: list[Unit], events: IndexEvents) -> str:
     """``preset: auto``: the preset of the index being resumed, else the one that fits the
     first scans of the first log (one index holds one projection)."""
-    from cvtstream.projection import guess_preset
-    from cvtstream.sources.scans import read_scans
+    from cvtstream.projection import guess_log_preset
 
     made = ((IndexDir(out).identity() or {}).get("projection") or {}).get("preset")
     if made:
@@ -143,13 +138,8 @@ def _choose_preset(out: Path, units: list[Unit], events: IndexEvents) -> str:
         if not units:
             raise ConfigError("preset auto: no log with point clouds to tell the sensor by")
         first = units[0]
-        reader = read_scans([first.log], topic=first.topic, poses="none", quiet=True)
-        clouds = [scan.points for scan in itertools.islice(reader, GUESS_SCANS)]
-        try:
-            guess = guess_preset(clouds)
-        except ConfigError as exc:
-            raise ConfigError(f"{first.log}: {exc}") from exc
-        name, note = guess.name, f"{guess.note}, from {len(clouds)} scans of {first.log}"
+        guess = guess_log_preset(first.log, first.topic)
+        name, note = guess.name, f"{guess.note}, from {guess.scans} scans of {first.log}"
     if events.preset_chosen is not None:
         events.preset_chosen(note)
     return name
@@ -188,6 +178,7 @@ def index_logs(
     clock = time.perf_counter()
     engine = engine or EngineSettings()
     spec = _threads(spec or IndexSpec(), engine)
+    spec.check_weights()  # before any work: a random CVTNet only when asked for
     events = events or IndexEvents()
     if session is not None:
         check_session(session)

@@ -8,13 +8,15 @@ training scans), measured on the starting weights as epoch 0 and after every epo
 which checkpoint is the best (and, with ``patience``, when to stop): an epoch is kept only if
 it beats the start, so training never hands back a network worse on validation than the one
 it began with. ``OUT`` holds the best, ``OUT.last`` the latest with its optimiser, from which a
-run resumes; both record the schedule. Negatives are random as released, or with
-``mining="hard"`` half the hardest by the descriptors of each epoch's start (the validation's
-own embedding of the training scans, when there is one). With ``augment`` every image of a
-tuple is projected anew from its points, changed as another drive might have seen them
-(:mod:`.augment`). bf16 autocast where the CPU does bf16 natively; a CUDA GPU when there is
-one. Validation embeds with a CPU copy of the network as ``index`` does (bf16 weights where
-native, torch or OpenVINO by ``backend``): 2.7x faster than the fp32 eager pass it replaced.
+run resumes; both record the schedule, the sessions and the projection (with the sensor
+measured on the training scans) that ``index`` then embeds with. Negatives are random as
+released, or with ``mining="hard"`` half the hardest by the descriptors of each epoch's start
+(the validation's own embedding of the training scans, when there is one). With ``augment``
+every image of a tuple is projected anew from its points, changed as another drive might have
+seen them (:mod:`.augment`). bf16 autocast where the CPU does bf16 natively; a CUDA GPU when
+there is one. Validation embeds with a CPU copy of the network as ``index`` does (bf16 weights
+where native, torch or OpenVINO by ``backend``): 2.7x faster than the fp32 eager pass it
+replaced.
 """
 
 from __future__ import annotations
@@ -42,8 +44,8 @@ from cvtstream.models.embedder import (
     resolve_backend,
     resolve_precision,
 )
-from cvtstream.models.registry import resolve_named
-from cvtstream.projection import preset, project_batch
+from cvtstream.models.registry import RANDOM_WEIGHTS, resolve_named
+from cvtstream.projection import guess_log_preset, preset, project_batch
 from cvtstream.training.augment import Augmentation, augment_points
 from cvtstream.training.data import ScanCache, build_cache
 from cvtstream.training.step import tuple_step
@@ -100,7 +102,10 @@ class TrainConfig(Settings):
     @field_validator("weights", mode="before")
     @classmethod
     def _named_weights(cls, weights: Any) -> Any:
-        """A registered name (``cvtstream weights list``) is its checked file."""
+        """A registered name (``cvtstream weights list``) is its checked file; ``random`` is
+        the untrained start that no weights give too."""
+        if weights == RANDOM_WEIGHTS:
+            return None
         named = resolve_named(weights) if weights is not None else None
         return weights if named is None else named[0]
 
@@ -202,6 +207,8 @@ def train(
     check_inputs(config)
     torch.manual_seed(config.seed)
     projection = preset(config.preset)
+    recorded = {"preset": config.preset, "config": projection.model_dump(mode="json"),
+                "sensor": _sensor(config)}  # fmt: skip
     out = config.out
     out.parent.mkdir(parents=True, exist_ok=True)
     last = out.with_name(out.name + ".last")
@@ -258,7 +265,8 @@ def train(
                   "active_negatives": None}  # fmt: skip
         if recall is not None:
             result.best_recall, result.best_epoch = recall, 0
-            _save(net, out, device, epoch=0, training=_schedule(config, result))
+            _save(net, out, device, epoch=0, training=_schedule(config, result, recall),
+                  projection=recorded)  # fmt: skip
         result.history.append(record)
         if on_epoch is not None:
             on_epoch(record)
@@ -309,12 +317,14 @@ def train(
         stop = config.patience is not None and stale >= config.patience
         if improved:
             result.best_recall, result.best_epoch = recall, epoch + 1
-            _save(net, out, device, epoch=epoch + 1, training=_schedule(config, result))
+            _save(net, out, device, epoch=epoch + 1, training=_schedule(config, result, recall),
+                  projection=recorded)  # fmt: skip
         state = optimizer.state_dict()
         state["cvtstream_best"] = [result.best_recall, result.best_epoch]
         state["cvtstream_settings"] = settings
-        schedule = _schedule(config, result, stop)
-        _save(net, last, device, epoch=epoch + 1, optimizer=state, training=schedule)
+        schedule = _schedule(config, result, recall, stop)
+        _save(net, last, device, epoch=epoch + 1, optimizer=state, training=schedule,
+              projection=recorded)  # fmt: skip
         result.history.append(record)
         result.epochs_run += 1
         if on_epoch is not None:
@@ -332,13 +342,31 @@ def _save(net: CVTNet, path: Path, device: torch.device, **fields: Any) -> None:
     net.to(device)
 
 
-def _schedule(config: TrainConfig, result: TrainResult, stopped: bool = False) -> dict[str, Any]:
-    """What a checkpoint records of how it was trained."""
+def _schedule(
+    config: TrainConfig, result: TrainResult, recall: float | None, stopped: bool = False
+) -> dict[str, Any]:
+    """What a checkpoint records of how it was trained: on which sessions, how long, its own
+    validation Recall@1 (``recall``) and the best one, so a file says where it comes from."""
     return {
-        "lr": config.lr, "lr_step_epochs": config.lr_step_epochs, "lr_gamma": config.lr_gamma,
-        "patience": config.patience, "best_epoch": result.best_epoch,
-        "best_recall_at_1": result.best_recall, "stopped_early": stopped,
+        "sessions": [str(Path(p).resolve()) for p in config.sessions],
+        "val": [str(Path(p).resolve()) for p in config.val], "epochs": config.epochs,
+        "recall_at_1": recall, "lr": config.lr, "lr_step_epochs": config.lr_step_epochs,
+        "lr_gamma": config.lr_gamma, "patience": config.patience,
+        "best_epoch": result.best_epoch, "best_recall_at_1": result.best_recall,
+        "stopped_early": stopped,
     }  # fmt: skip
+
+
+def _sensor(config: TrainConfig) -> dict[str, Any]:
+    """The sensor of the training scans, as measured: the preset whose vertical field of view
+    fits the first scans of the first session (``preset`` None, and why, when none does)."""
+    try:
+        guess = guess_log_preset(config.sessions[0])
+    except ConfigError as exc:
+        return {"preset": None, "note": str(exc)}
+    return {"preset": guess.name, "fov_up_deg": round(guess.fov_up_deg, 2),
+            "fov_down_deg": round(guess.fov_down_deg, 2), "scans": guess.scans,
+            "log": str(Path(config.sessions[0]).resolve())}  # fmt: skip
 
 
 def _without_positives(cache: ScanCache, anchors: list[int]) -> list[str]:

@@ -11,13 +11,15 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from cvtstream.errors import CheckpointError, ModelError
+from cvtstream.errors import CheckpointError, ConfigError, ModelError
 from cvtstream.models.checkpoints import (
     load_weights,
+    preset_for,
     read_checkpoint,
     save_checkpoint,
 )
 from cvtstream.models.cvtnet import CVTNet, prepare_for_inference
+from tests.conftest import trained_like
 from tests.faults import EXAMPLES, Mutation, mutate, mutations, one_example
 
 
@@ -188,3 +190,25 @@ def test_mutated_checkpoints_load_or_say_what_is_wrong(
             load_weights(CVTNet(), read_checkpoint(path))
         except CheckpointError as exc:
             assert str(exc).startswith(f"{path}: ") and "\n" not in str(exc).strip()
+
+
+def test_a_recorded_projection_decides_the_preset_and_a_contradicting_one_is_refused(
+    tmp_path: Path, reference_weights: Path
+) -> None:
+    path = trained_like(tmp_path / "m.pth.tar")
+    recorded = read_checkpoint(path).projection
+    assert recorded is not None and recorded["preset"] == "vlp16"
+    assert read_checkpoint(reference_weights).projection is None  # the released layout
+    assert preset_for(path, None) == preset_for(path, "auto") == preset_for(path, "vlp16")
+    assert preset_for(path, None) == "vlp16"
+    assert preset_for(reference_weights, None) is None  # the caller's default: official-nclt
+    assert preset_for(reference_weights, "hdl64e") == "hdl64e"
+    with pytest.raises(ConfigError, match=r"trained with preset 'vlp16', not the 'hdl64e' asked "
+                       r"for, .* or pass --force-preset") as err:  # fmt: skip
+        preset_for(path, "hdl64e")
+    assert str(err.value).startswith(f"{path}: ") and "\n" not in str(err.value)
+    assert preset_for(path, "hdl64e", force=True) == "hdl64e"
+    older = trained_like(tmp_path / "older.pth.tar", max_range=50.0)
+    with pytest.raises(ConfigError, match=r"preset 'vlp16' has changed since .* \(max_range "):
+        preset_for(older, None)
+    assert preset_for(older, None, force=True) == "vlp16"

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from cvtstream.errors import ConfigError
+from cvtstream.errors import CheckpointError, ConfigError
 from cvtstream.indexing.worker import IndexSpec
 from cvtstream.models.registry import add_weights, known_weights, sha256_of
 from cvtstream.training.trainer import TrainConfig
@@ -47,14 +47,20 @@ def test_a_packaged_name_needs_its_file_and_keeps_its_metadata(
     assert spec.weights == cache / "pretrained_model.pth.tar" and spec.preset == "official-nclt"
 
 
-def test_unknown_names_and_bad_adds_are_refused(cache: Path, tmp_path: Path) -> None:
+def test_unknown_names_and_bad_adds_are_refused(
+    cache: Path, tmp_path: Path, reference_weights: Path
+) -> None:
     with pytest.raises(ConfigError, match=r"does not exist .and names no weights"):
         IndexSpec(weights="no-such-model")  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match="no such weights file"):
         add_weights("x", tmp_path / "missing.pth.tar", preset="vlp16")
-    (tmp_path / "w.pth.tar").write_bytes(b"not a checkpoint")
     with pytest.raises(ConfigError, match="say which projection preset"):
-        add_weights("x", tmp_path / "w.pth.tar")
+        add_weights("x", reference_weights)  # released layout: it records none
+    (tmp_path / "w.pth.tar").write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match=r"w\.pth\.tar: "):  # read before it is added
+        add_weights("x", tmp_path / "w.pth.tar", preset="vlp16")
+    with pytest.raises(ConfigError, match="means an untrained CVTNet"):
+        add_weights("random", reference_weights, preset="vlp16")
     with pytest.raises(ConfigError, match="use lower-case letters"):
         add_weights("Has Space", tmp_path / "w.pth.tar", preset="vlp16")
 

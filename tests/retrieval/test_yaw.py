@@ -33,7 +33,9 @@ def test_a_turned_real_scan_gives_its_turn_back(descriptor: str) -> None:
 
     kitti = shared_path("data", "real", "kitti00_sessionA_first_pass.mcap")
     scan = next(iter(read_scans(kitti)))
-    job = DescriptorJob.load(IndexSpec(descriptor=descriptor, preset="hdl64e", precision="fp32"))
+    weights = "random" if descriptor == "cvtnet" else None
+    job = DescriptorJob.load(IndexSpec(descriptor=descriptor, weights=weights, preset="hdl64e",
+                                       precision="fp32"))  # fmt: skip
     for degrees in (37.0, -120.0, 179.0):
         a = np.radians(degrees)
         turn = np.array([[np.cos(a), np.sin(a), 0], [-np.sin(a), np.cos(a), 0], [0, 0, 1]])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 import subprocess
 import sys
@@ -286,3 +287,38 @@ def test_hard_mining_refreshes_every_epoch_from_the_validation_embedding(
     plain = train(config.model_copy(update={"mining": "random", "out": tmp_path / "r.pth.tar",
                                             "val": [], "epochs": 1}))  # fmt: skip
     assert plain.history[0]["mining_seconds"] < 0.01 and len(refreshed) == 3
+
+
+def test_a_trained_checkpoint_carries_its_projection_and_provenance_into_index(
+    tmp_path: Path, small_fleet: Path
+) -> None:
+    from cvtstream import __version__
+    from cvtstream.indexing.worker import IndexSpec
+    from cvtstream.pipeline import index_logs
+    from tests.conftest import shared_path
+
+    out = tmp_path / "model.pth.tar"
+    base, lane = small_fleet / "00-base.mcap", small_fleet / "02-lane.mcap"
+    config = TrainConfig(sessions=[base], val=[lane], out=out, epochs=1, preset="vlp16",
+                         anchors_every=10, max_steps=1, precision="fp32")  # fmt: skip
+    done = train(config)
+    for path in (out, out.with_name(out.name + ".last")):
+        block = torch.load(path, weights_only=True)["cvtstream"]  # as the strict loader reads
+        projection, training = block["projection"], block["training"]
+        assert projection["preset"] == "vlp16"
+        assert projection["config"] == preset("vlp16").model_dump(mode="json")
+        assert projection["sensor"]["preset"] == "vlp16"  # measured on the training scans
+        assert training["sessions"] == [str(base.resolve())]
+        assert training["val"] == [str(lane.resolve())] and training["epochs"] == 1
+        assert training["best_recall_at_1"] == done.best_recall and block["version"] == __version__
+    best = torch.load(out, weights_only=True)["cvtstream"]["training"]
+    assert best["recall_at_1"] == done.best_recall
+    assert load_model(out, precision="fp32").metadata["epoch"] == done.best_epoch
+    spec = IndexSpec(weights=out, precision="fp32")  # no preset given: the checkpoint's
+    assert spec.preset == "vlp16"
+    log = shared_path("data", "real", "kitti00_sessionB_revisit.mcap")
+    assert index_logs([log], tmp_path / "idx", spec).exit_code == 0
+    made = json.loads((tmp_path / "idx" / "index.json").read_text())
+    assert made["projection"]["preset"] == "vlp16"
+    assert IndexSpec.of_index(tmp_path / "idx").preset == "vlp16"  # and a resume keeps it
+    assert index_logs([log], tmp_path / "idx", spec).already_done == 1
