@@ -95,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
                              "history": done.history}  # fmt: skip
         specs[f"cvtnet-{variant}"] = IndexSpec(weights=model, preset="vlp16")
     if "random-init" in models:
-        specs["cvtnet-random-init"] = IndexSpec(preset="vlp16")
+        specs["cvtnet-random-init"] = IndexSpec(weights="random", preset="vlp16")
     if "scancontext" in models:  # as published: 10 ring-key candidates, so AR@20 is AR@10
         specs["scancontext"] = IndexSpec(descriptor="scancontext")
     angles = parse_angles(args.angles)

@@ -13,7 +13,7 @@ from cvtstream.retrieval import search, write_matches
 
 # The index options that ask for a randomly initialised CVTNet: the one place to change when
 # a random model must be asked for by name (then ["--weights", "random"]).
-RANDOM_CVTNET: list[str] = []
+RANDOM_CVTNET: list[str] = ["--weights", "random"]
 LOGS = ("00-base.mcap", "01-reverse.mcap")
 
 
