@@ -11,8 +11,7 @@ import pytest
 
 from cvtstream.retrieval import search, write_matches
 
-# The index options that ask for a randomly initialised CVTNet: the one place to change when
-# a random model must be asked for by name (then ["--weights", "random"]).
+# The index options that ask for a randomly initialised CVTNet (it must be asked for by name).
 RANDOM_CVTNET: list[str] = ["--weights", "random"]
 LOGS = ("00-base.mcap", "01-reverse.mcap")
 
