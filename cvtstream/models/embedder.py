@@ -85,9 +85,10 @@ def build_network(
     *,
     bev_head: str | None = None,
     input_height: int | None = None,
+    warn_random: bool = True,
 ) -> tuple[CVTNet, Checkpoint | None]:
     """An fp32 CVTNet with ``weights`` loaded strictly, or seeded random weights (and a loud
-    warning) without.
+    warning, unless ``warn_random`` is off: training starts from them on purpose) without.
 
     ``bev_head`` None takes the checkpoint's (released files: "released"); a value that
     differs from the checkpoint's is honoured with a warning.
@@ -100,11 +101,12 @@ def build_network(
         )
     if weights is None:
         message = (
-            "cvtstream: no CVTNet weights given, so the model is RANDOMLY INITIALISED (seed "
-            f"{RANDOM_SEED}): its descriptors mean nothing for place recognition; pass weights=... "
-            "(--weights on the command line)"
+            f"cvtstream: CVTNet is RANDOMLY INITIALISED (seed {RANDOM_SEED}), an untrained "
+            "baseline whose descriptors mean nothing for place recognition; for a trained model "
+            "pass weights=... (--weights on the command line)"
         )
-        warnings.warn(message, UserWarning, stacklevel=3)
+        if warn_random:
+            warnings.warn(message, UserWarning, stacklevel=3)
         head = bev_head or "released"
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(RANDOM_SEED)

@@ -227,7 +227,7 @@ def train(
             best = list(opt_state.pop("cvtstream_best", best))
             _check_same_settings(last, opt_state.pop("cvtstream_settings", settings), settings)
     else:
-        net, _ = build_network(config.weights, bev_head=config.bev_head)
+        net, _ = build_network(config.weights, bev_head=config.bev_head, warn_random=False)
     cache = build_cache(config.sessions, out.with_name(out.name + ".train-cache"), projection,
                         points=config.augment is not None)  # fmt: skip
     val = (

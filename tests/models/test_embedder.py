@@ -114,6 +114,20 @@ def test_random_init_warning_names_the_command_line_option() -> None:
         build_network(None)
 
 
+def test_training_from_a_random_start_is_not_warned_about() -> None:
+    import warnings
+
+    from cvtstream.models.embedder import build_network
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # training starts from random weights on purpose
+        quiet, _ = build_network(None, warn_random=False)
+    with pytest.warns(UserWarning, match="RANDOMLY INITIALISED"):
+        loud, _ = build_network(None)
+    pairs = zip(quiet.state_dict().values(), loud.state_dict().values(), strict=True)
+    assert all(torch.equal(a, b) for a, b in pairs)
+
+
 def test_precision_choice() -> None:
     amx, avx512, cooper = _cpu(amx_tile=True, amx_bf16=True), _cpu(), _cpu(avx512_bf16=True)
     assert resolve_precision("auto", amx) == "bf16"
