@@ -289,7 +289,7 @@ def _histogram(title: str, edges: list[float], true: list[int], false: list[int]
            label=f"true ({int(np.sum(true))})")  # fmt: skip
     ax.bar(e[:-1], false, width=width, align="edge", alpha=0.6, color="tab:red",
            label=f"false ({int(np.sum(false))})")  # fmt: skip
-    ax.set(xlabel="descriptor distance of the top-1 (squared L2)", ylabel="queries", title=title)
+    ax.set(xlabel="distance of the top-1 (the method's own)", ylabel="queries", title=title)
     _legend(ax)
     return _png(fig, alt)
 
