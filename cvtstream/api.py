@@ -130,10 +130,12 @@ class Index:
         ``x``: a :class:`~cvtstream.sources.scans.Scan` or a list of them, a point cloud
         ``[N, 3+]`` or a list of them (embedded by the index's own model), or descriptors
         ``[dim]`` / ``[M, dim]``. ``sessions`` (names or globs) limits the database,
-        ``exclude`` removes sessions from it. One row per hit: ``query`` (position in ``x``),
-        ``rank``, ``session``, ``topic``, ``seq``, ``stamp_ns``, the pose ``x .. qw`` (null
-        without one), ``distance`` and ``yaw_deg`` (the query's heading relative to the hit,
-        from the yaw signatures; null for descriptor queries).
+        ``exclude`` removes sessions from it. Ranked as ``match`` ranks (Scan Context: ring-key
+        candidates by its column-shift distance). One row per hit: ``query`` (position in
+        ``x``), ``rank``, ``session``, ``topic``, ``seq``, ``stamp_ns``, the pose ``x .. qw``
+        (null without one), ``distance`` and ``yaw_deg`` (the query's heading relative to the
+        hit, from the yaw signatures, null for CVTNet descriptor queries; Scan Context's best
+        shift).
         """
         from cvtstream.retrieval.fleet_index import FleetIndex
         from cvtstream.retrieval.matching import nearest, select
