@@ -15,6 +15,7 @@ candidate is best at ``s = theta / (360 / sectors)``.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any, Final, Literal
 
 import numpy as np
@@ -30,9 +31,11 @@ __all__ = [
     "SECTORS",
     "ScanContextModel",
     "ShiftSearch",
+    "Spectra",
     "column_shift_distance",
     "ring_key",
     "sector_key",
+    "shift_distance",
     "shift_to_yaw",
 ]
 
@@ -120,15 +123,79 @@ def _unit_columns(images: F32) -> tuple[F32, F32]:
     return unit, filled.astype(np.float32)
 
 
-def _correlation(query: F32, candidates: F32, sectors: int) -> F32:
-    """[..., M, shift] circular cross-correlation summed over rows: at shift ``s``, the sum
-    of ``candidate[r, j] * query[r, j - s]`` (query [..., R, S], candidates [..., M, R, S]),
-    by FFT: one transform per row instead of one product per shift."""
-    q = scipy.fft.rfft(query, axis=-1)
-    c = scipy.fft.rfft(candidates, axis=-1)
-    cross = np.einsum("...rf,...mrf->...mf", np.conj(q), c)
+@dataclass(frozen=True)
+class Spectra:
+    """What the column-shift distance needs of a set of images, computed once per image: the
+    spectra along the sectors of the unit columns [N, F, R] (frequency first, so that summing
+    over the rings is a matrix product), of which columns are filled [N, F] and of the sector
+    key [N, F] (complex64, F = sectors // 2 + 1)."""
+
+    columns: npt.NDArray[np.complex64]
+    filled: npt.NDArray[np.complex64]
+    sector_key: npt.NDArray[np.complex64]
+
+    @classmethod
+    def of(cls, descriptors: npt.ArrayLike, sectors: int = SECTORS) -> Spectra:
+        images = _images(descriptors, sectors)
+        if images.ndim != 3:
+            raise InvalidArgumentError(
+                f"descriptors [N, D] expected, got {list(images.shape)[:-1]}"
+            )
+        unit, filled = _unit_columns(images)
+        columns = scipy.fft.rfft(unit, axis=-1).astype(np.complex64, copy=False)
+        return cls(
+            np.ascontiguousarray(columns.transpose(0, 2, 1)),
+            scipy.fft.rfft(filled, axis=-1).astype(np.complex64, copy=False),
+            scipy.fft.rfft(images.mean(axis=-2), axis=-1).astype(np.complex64, copy=False),
+        )
+
+    def __len__(self) -> int:
+        return int(self.columns.shape[0])
+
+
+def _correlate(cross: np.ndarray, sectors: int) -> F32:
+    """[..., shift] circular cross-correlation from the cross spectrum [..., F]: at shift ``s``
+    the sum of ``candidate[j] * query[j - s]``, one inverse transform for all the shifts."""
     out: F32 = scipy.fft.irfft(cross, n=sectors, axis=-1).astype(np.float32, copy=False)
     return out
+
+
+def shift_distance(
+    queries: Spectra,
+    candidates: Spectra,
+    which: I64,
+    *,
+    sectors: int = SECTORS,
+    shifts: ShiftSearch = "all",
+    search_ratio: float = SEARCH_RATIO,
+) -> tuple[F32, I64]:
+    """:func:`column_shift_distance` from spectra: query ``q`` against candidates
+    ``which[q]`` [Q, M] (rows of ``candidates``), so a candidate shared by many queries is
+    transformed once."""
+    count, m = which.shape
+    radius = round(0.5 * search_ratio * sectors)
+    distance = np.empty((count, m), dtype=np.float32)
+    best = np.empty((count, m), dtype=np.int64)
+    for lo in range(0, count, _QUERY_BLOCK):
+        hi = min(lo + _QUERY_BLOCK, count)
+        rows = which[lo:hi]
+        q_conj = np.conj(queries.columns[lo:hi])[..., None]  # [Q, F, R, 1]
+        cross = np.matmul(candidates.columns[rows].transpose(0, 2, 1, 3), q_conj)[..., 0]
+        dots = _correlate(cross.transpose(0, 2, 1), sectors)  # [Q, M, shift]
+        filled = np.conj(queries.filled[lo:hi])[:, None] * candidates.filled[rows]
+        both = np.rint(_correlate(filled, sectors))
+        dist = 1.0 - np.divide(dots, both, out=np.zeros_like(dots), where=both > 0)
+        if shifts == "sector-key":
+            keys = _correlate(np.conj(queries.sector_key[lo:hi])[:, None]
+                              * candidates.sector_key[rows], sectors)  # fmt: skip
+            # |q - roll(c)|^2 = |q|^2 + |c|^2 - 2 corr: the best key alignment maximises corr
+            start = np.argmax(keys, axis=-1)
+            offset = (np.arange(sectors) - start[..., None] + sectors // 2) % sectors - sectors // 2
+            dist = np.where(np.abs(offset) <= radius, dist, np.inf)
+        pick = np.argmin(dist, axis=-1)
+        distance[lo:hi] = np.take_along_axis(dist, pick[..., None], -1)[..., 0]
+        best[lo:hi] = pick
+    return distance, best
 
 
 def column_shift_distance(
@@ -147,31 +214,12 @@ def column_shift_distance(
     (the release's fast alignment). Images with no column filled in common are at distance 1.
     Batched by FFT: every shift of a candidate costs one transform per ring.
     """
-    q_img = _images(queries, sectors)
-    c_img = _images(candidates, sectors)
-    if q_img.ndim != 3 or c_img.ndim != 4 or c_img.shape[0] != q_img.shape[0]:
+    q = np.asarray(queries, dtype=np.float32)
+    c = np.asarray(candidates, dtype=np.float32)
+    if q.ndim != 2 or c.ndim != 3 or c.shape[0] != q.shape[0] or c.shape[2] != q.shape[1]:
         raise InvalidArgumentError(f"queries [Q, D] and candidates [Q, M, D] expected, got "
-                                   f"{list(q_img.shape)} and {list(c_img.shape)}")  # fmt: skip
-    count, m = c_img.shape[:2]
-    radius = round(0.5 * search_ratio * sectors)
-    distance = np.empty((count, m), dtype=np.float32)
-    best = np.empty((count, m), dtype=np.int64)
-    for lo in range(0, count, _QUERY_BLOCK):
-        hi = min(lo + _QUERY_BLOCK, count)
-        q_unit, q_fill = _unit_columns(q_img[lo:hi])
-        c_unit, c_fill = _unit_columns(c_img[lo:hi])
-        dots = _correlation(q_unit, c_unit, sectors)  # [Q, M, shift]
-        both = np.rint(_correlation(q_fill[:, None], c_fill[:, :, None], sectors))
-        dist = 1.0 - np.divide(dots, both, out=np.zeros_like(dots), where=both > 0)
-        if shifts == "sector-key":
-            keys = _correlation(
-                q_img[lo:hi].mean(axis=-2)[:, None], c_img[lo:hi].mean(axis=-2)[:, :, None], sectors
-            )
-            # |q - roll(c)|^2 = |q|^2 + |c|^2 - 2 corr: the best key alignment maximises corr
-            start = np.argmax(keys, axis=-1)
-            offset = (np.arange(sectors) - start[..., None] + sectors // 2) % sectors - sectors // 2
-            dist = np.where(np.abs(offset) <= radius, dist, np.inf)
-        pick = np.argmin(dist, axis=-1)
-        distance[lo:hi] = np.take_along_axis(dist, pick[..., None], -1)[..., 0]
-        best[lo:hi] = pick
-    return distance, best
+                                   f"{list(q.shape)} and {list(c.shape)}")  # fmt: skip
+    which = np.arange(c.shape[0] * c.shape[1], dtype=np.int64).reshape(c.shape[:2])
+    return shift_distance(Spectra.of(q, sectors), Spectra.of(c.reshape(-1, c.shape[2]), sectors),
+                          which, sectors=sectors, shifts=shifts,
+                          search_ratio=search_ratio)  # fmt: skip

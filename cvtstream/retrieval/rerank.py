@@ -51,9 +51,10 @@ class Reranker(Protocol):
         """[N, key_dim] float32: what FAISS searches."""
         ...
 
-    def rescore(self, queries: F32, candidates: F32) -> tuple[F32, F32]:
+    def rescore(self, queries: F32, candidates: F32, which: I64) -> tuple[F32, F32]:
         """Distance and relative yaw in degrees of each query [Q, D] to its candidates
-        [Q, M, D]: ([Q, M], [Q, M])."""
+        ``which`` [Q, M] (rows of ``candidates`` [U, D], each distinct scan once): ([Q, M],
+        [Q, M])."""
         ...
 
 
@@ -70,11 +71,12 @@ class ScanContextReranker:
     def keys(self, descriptors: F32) -> F32:
         return np.ascontiguousarray(scancontext.ring_key(descriptors, self.sectors))
 
-    def rescore(self, queries: F32, candidates: F32) -> tuple[F32, F32]:
+    def rescore(self, queries: F32, candidates: F32, which: I64) -> tuple[F32, F32]:
         s = self.settings
-        distance, shift = scancontext.column_shift_distance(
-            queries, candidates, sectors=self.sectors, shifts=s.shift_search,
-            search_ratio=s.search_ratio,
+        distance, shift = scancontext.shift_distance(
+            scancontext.Spectra.of(queries, self.sectors),
+            scancontext.Spectra.of(candidates, self.sectors), which, sectors=self.sectors,
+            shifts=s.shift_search, search_ratio=s.search_ratio,
         )  # fmt: skip
         return distance, scancontext.shift_to_yaw(shift, self.sectors)
 
@@ -113,9 +115,11 @@ def rerank(
     for lo in range(0, count, _GATHER_QUERIES):
         block = ids[lo : lo + _GATHER_QUERIES]
         valid = block >= 0
-        cand = np.asarray(descriptors[np.where(valid, block, 0).reshape(-1)], dtype=np.float32)
-        dist, yaw = reranker.rescore(queries[lo : lo + len(block)],
-                                     cand.reshape(*block.shape, -1))  # fmt: skip
+        # each distinct candidate read and transformed once: revisits share their database scans
+        rows, which = np.unique(np.where(valid, block, block.max(initial=0)), return_inverse=True)
+        cand = np.asarray(descriptors[np.maximum(rows, 0)], dtype=np.float32)
+        dist, yaw = reranker.rescore(queries[lo : lo + len(block)], cand,
+                                     which.reshape(block.shape))  # fmt: skip
         dist = np.where(valid, dist, np.inf).astype(np.float32)
         order = np.lexsort((np.where(valid, block, np.iinfo(np.int64).max), dist), axis=-1)
         order = order[:, :take]
