@@ -114,39 +114,37 @@ def shift_to_yaw(shift: npt.ArrayLike, sectors: int = SECTORS) -> npt.NDArray[np
     return np.where(yaw > 180.0, yaw - 360.0, yaw).astype(np.float32)
 
 
-def _unit_columns(images: F32) -> tuple[F32, F32]:
-    """Each column scaled to unit length (empty columns stay 0), and which columns hold any."""
-    norms = np.sqrt(np.einsum("...rs,...rs->...s", images, images))
-    filled = norms > 0
-    unit = np.divide(images, norms[..., None, :], out=np.zeros_like(images),
-                     where=filled[..., None, :])  # fmt: skip
-    return unit, filled.astype(np.float32)
-
-
 @dataclass(frozen=True)
 class Spectra:
     """What the column-shift distance needs of a set of images, computed once per image: the
     spectra along the sectors of the unit columns [N, F, R] (frequency first, so that summing
-    over the rings is a matrix product), of which columns are filled [N, F] and of the sector
-    key [N, F] (complex64, F = sectors // 2 + 1)."""
+    over the rings is a matrix product), of which columns are filled [N, F] and, for the fast
+    alignment only, of the sector key [N, F] (complex64, F = sectors // 2 + 1)."""
 
     columns: npt.NDArray[np.complex64]
     filled: npt.NDArray[np.complex64]
-    sector_key: npt.NDArray[np.complex64]
+    sector_key: npt.NDArray[np.complex64] | None = None
 
     @classmethod
-    def of(cls, descriptors: npt.ArrayLike, sectors: int = SECTORS) -> Spectra:
+    def of(cls, descriptors: npt.ArrayLike, sectors: int = SECTORS, *,
+           sector_key: bool = False) -> Spectra:  # fmt: skip
         images = _images(descriptors, sectors)
         if images.ndim != 3:
             raise InvalidArgumentError(
                 f"descriptors [N, D] expected, got {list(images.shape)[:-1]}"
             )
-        unit, filled = _unit_columns(images)
-        columns = scipy.fft.rfft(unit, axis=-1).astype(np.complex64, copy=False)
+        by_sector = images.transpose(0, 2, 1)  # [N, S, R]
+        norms = np.sqrt(np.einsum("nsr,nsr->ns", by_sector, by_sector))
+        filled = norms > 0
+        scale = np.divide(1.0, norms, out=np.zeros_like(norms), where=filled)
+        unit = np.empty(by_sector.shape, dtype=np.float32)
+        np.multiply(by_sector, scale[..., None], out=unit)  # unit columns, sectors first
         return cls(
-            np.ascontiguousarray(columns.transpose(0, 2, 1)),
-            scipy.fft.rfft(filled, axis=-1).astype(np.complex64, copy=False),
-            scipy.fft.rfft(images.mean(axis=-2), axis=-1).astype(np.complex64, copy=False),
+            scipy.fft.rfft(unit, axis=1).astype(np.complex64, copy=False),  # [N, F, R]
+            scipy.fft.rfft(filled.astype(np.float32), axis=-1).astype(np.complex64, copy=False),
+            scipy.fft.rfft(images.mean(axis=-2), axis=-1).astype(np.complex64, copy=False)
+            if sector_key
+            else None,
         )
 
     def __len__(self) -> int:
@@ -186,6 +184,9 @@ def shift_distance(
         both = np.rint(_correlate(filled, sectors))
         dist = 1.0 - np.divide(dots, both, out=np.zeros_like(dots), where=both > 0)
         if shifts == "sector-key":
+            if queries.sector_key is None or candidates.sector_key is None:
+                raise InvalidArgumentError("the sector-key shift search needs Spectra.of(..., "
+                                           "sector_key=True)")  # fmt: skip
             keys = _correlate(np.conj(queries.sector_key[lo:hi])[:, None]
                               * candidates.sector_key[rows], sectors)  # fmt: skip
             # |q - roll(c)|^2 = |q|^2 + |c|^2 - 2 corr: the best key alignment maximises corr
@@ -220,6 +221,8 @@ def column_shift_distance(
         raise InvalidArgumentError(f"queries [Q, D] and candidates [Q, M, D] expected, got "
                                    f"{list(q.shape)} and {list(c.shape)}")  # fmt: skip
     which = np.arange(c.shape[0] * c.shape[1], dtype=np.int64).reshape(c.shape[:2])
-    return shift_distance(Spectra.of(q, sectors), Spectra.of(c.reshape(-1, c.shape[2]), sectors),
+    keys = shifts == "sector-key"
+    return shift_distance(Spectra.of(q, sectors, sector_key=keys),
+                          Spectra.of(c.reshape(-1, c.shape[2]), sectors, sector_key=keys),
                           which, sectors=sectors, shifts=shifts,
                           search_ratio=search_ratio)  # fmt: skip

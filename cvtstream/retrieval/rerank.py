@@ -73,10 +73,11 @@ class ScanContextReranker:
 
     def rescore(self, queries: F32, candidates: F32, which: I64) -> tuple[F32, F32]:
         s = self.settings
+        keys = s.shift_search == "sector-key"
         distance, shift = scancontext.shift_distance(
-            scancontext.Spectra.of(queries, self.sectors),
-            scancontext.Spectra.of(candidates, self.sectors), which, sectors=self.sectors,
-            shifts=s.shift_search, search_ratio=s.search_ratio,
+            scancontext.Spectra.of(queries, self.sectors, sector_key=keys),
+            scancontext.Spectra.of(candidates, self.sectors, sector_key=keys), which,
+            sectors=self.sectors, shifts=s.shift_search, search_ratio=s.search_ratio,
         )  # fmt: skip
         return distance, scancontext.shift_to_yaw(shift, self.sectors)
 
