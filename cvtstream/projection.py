@@ -663,8 +663,9 @@ def scan_context(
     ``360 / sectors`` degrees rolls the sectors). A bin holds the highest point's ``z +
     z_offset``; empty bins are 0. The original adds the sensor height (2 m) so that the ground
     is about 0 and bins with points are positive; a bin whose highest point is more than
-    ``z_offset`` below the sensor stays negative, as in the original C++. No shift search here:
-    the Scan Context model flattens and L2-normalises this.
+    ``z_offset`` below the sensor stays negative, as in the original C++. The Scan Context model
+    keeps this image whole; retrieval compares it by the column-shift distance
+    (:mod:`cvtstream.models.scancontext`).
     """
     cloud = _check_points(points, "points")
     for name, value in (("rings", rings), ("sectors", sectors)):

@@ -49,12 +49,12 @@ def shift_distance(
 
 def sector_key_shifts(query: np.ndarray, candidate: np.ndarray, ratio: float = 0.1) -> list[int]:
     """The release's fast alignment: the shift that best aligns the sector keys (column means),
-    and those within ``round(ratio * S / 2)`` of it."""
+    and those within ``round(ratio * S / 2)`` of it (rounded as the release's C++ does)."""
     sectors = query.shape[1]
     qk, ck = query.mean(axis=0), candidate.mean(axis=0)
     gaps = [float(np.linalg.norm(np.roll(qk, n) - ck)) for n in range(sectors)]
     start = int(np.argmin(gaps))
-    radius = round(0.5 * ratio * sectors)
+    radius = math.floor(0.5 * ratio * sectors + 0.5)  # C++ round: halves away from zero
     return [(start + i) % sectors for i in range(-radius, radius + 1)]
 
 

@@ -15,6 +15,7 @@ candidate is best at ``s = theta / (360 / sectors)``.
 
 from __future__ import annotations
 
+import math
 from typing import Any, Final, Literal
 
 import numpy as np
@@ -32,6 +33,7 @@ __all__ = [
     "ShiftSearch",
     "column_shift_distance",
     "ring_key",
+    "search_radius",
     "sector_key",
     "shift_to_yaw",
 ]
@@ -111,6 +113,13 @@ def shift_to_yaw(shift: npt.ArrayLike, sectors: int = SECTORS) -> npt.NDArray[np
     return np.where(yaw > 180.0, yaw - 360.0, yaw).astype(np.float32)
 
 
+def search_radius(search_ratio: float, sectors: int = SECTORS) -> int:
+    """The fast alignment's half window in columns: ``round(0.5 * SEARCH_RATIO * sectors)`` as
+    the release's C++ rounds it, halves away from zero (Python's ``round`` takes halves to the
+    even neighbour: 4 columns for a ratio of 0.15 where the release searches 5)."""
+    return math.floor(0.5 * search_ratio * sectors + 0.5)
+
+
 def _unit_columns(images: F32) -> tuple[F32, F32]:
     """Each column scaled to unit length (empty columns stay 0), and which columns hold any."""
     norms = np.sqrt(np.einsum("...rs,...rs->...s", images, images))
@@ -153,7 +162,7 @@ def column_shift_distance(
         raise InvalidArgumentError(f"queries [Q, D] and candidates [Q, M, D] expected, got "
                                    f"{list(q_img.shape)} and {list(c_img.shape)}")  # fmt: skip
     count, m = c_img.shape[:2]
-    radius = round(0.5 * search_ratio * sectors)
+    radius = search_radius(search_ratio, sectors)
     distance = np.empty((count, m), dtype=np.float32)
     best = np.empty((count, m), dtype=np.int64)
     for lo in range(0, count, _QUERY_BLOCK):

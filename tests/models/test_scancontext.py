@@ -13,6 +13,7 @@ from cvtstream.models import PlaceModel, ScanContextModel
 from cvtstream.models.scancontext import (
     column_shift_distance,
     ring_key,
+    search_radius,
     sector_key,
     shift_to_yaw,
 )
@@ -72,6 +73,29 @@ def test_batched_distance_is_the_paper_s_on_random_images(shifts: str) -> None:
             alt = ref.column_distance(np.roll(queries[q], int(got_n[q, m]), axis=1), images[q, m])
             assert alt == pytest.approx(d, abs=DIST_ATOL)
     assert got_d[1, 2] == 1.0
+
+
+@pytest.mark.parametrize(("ratio", "radius"), [(0.05, 2), (0.1, 3), (0.15, 5), (0.35, 11),
+                                               (0.55, 17), (0.9, 27)])  # fmt: skip
+def test_the_search_window_rounds_as_the_release_s_cpp(ratio: float, radius: int) -> None:
+    # SEARCH_RADIUS = round(0.5 * SEARCH_RATIO * cols): C++ takes 4.5 to 5, Python's round to 4
+    assert search_radius(ratio) == radius
+    rng = np.random.default_rng(11)
+    image = rng.uniform(0.5, 5, (20, 60))
+    # the query's columns are the candidate's `radius` columns on, each scaled to the mean of
+    # the candidate's own column there: the sector keys align at shift 0 and the column shapes
+    # (which the cosine sees, whatever their scale) only at `radius` away, the window's edge
+    moved = np.roll(image, radius, axis=1)
+    query = (moved * image.mean(axis=0) / moved.mean(axis=0)).astype(np.float32)
+    image = image.astype(np.float32)
+    allowed = ref.sector_key_shifts(query, image, ratio)
+    assert 0 in allowed and len(allowed) == 2 * radius + 1
+    got_d, got_n = column_shift_distance(query.reshape(1, -1), image.reshape(1, 1, -1),
+                                         shifts="sector-key", search_ratio=ratio)  # fmt: skip
+    assert got_d[0, 0] == pytest.approx(0.0, abs=DIST_ATOL)
+    assert int(got_n[0, 0]) == 60 - radius  # query column j is the candidate's j + radius
+    want = ref.shift_distance(query, image, allowed)
+    assert want == pytest.approx((0.0, 60 - radius), abs=DIST_ATOL)
 
 
 def test_a_turned_scan_is_found_at_its_shift() -> None:
