@@ -21,6 +21,18 @@ per-query loop and by the batched search, interleaved ``--repeat`` times, with t
 compared. ``grid``: the compressed index's search parameters (nprobe, candidates) timed on ten
 query sessions and checked against exact search.
 
+**Scan Context** (``--descriptor scancontext``, into ``benchmarks/out/match-scancontext``): the
+source index is made with Scan Context and the fleets clone its images. The noise goes on the
+filled bins only, clipped at 0, so a clone is still a Scan Context image (empty bins stay
+empty); its sigma is chosen by the method's own distance instead of L2: the median
+column-shift distance between two clones of a base scan equals the median distance of a lane
+scan to the base scan nearest by position (bisection on 500 base scans). Matching re-ranks the
+ring-key candidates as ``cvtstream match`` does by default (10 candidates, every shift); the
+search index's keys are the ring keys. ``one-vs-rest`` compares CVTNet's old per-query loop and
+is not run (``bench_scancontext.py`` has the release's per-query loop), and ``final-recall``
+checks, on the same sampled queries as ``match.json``'s recall, the re-ranked top-1 of the
+compressed index against the re-ranked top-1 of exact ring-key search.
+
 Run ``.venv/bin/python benchmarks/bench_match.py``; ``--sessions 10 40`` for a quick run.
 Results: ``OUT/match_results.json`` and ``OUT/match_results.md``.
 """
@@ -49,6 +61,7 @@ ALL = 1000  # yaw_top that gives every match of one-vs-rest a yaw, as the per-qu
 POSITION_SIGMA_M = 0.5
 SEED = 5
 MB = 2**20
+SC_SIGMA_SAMPLE = 500  # base scans whose clones set the Scan Context noise
 
 
 def _status_mb(*keys: str) -> dict[str, float]:
@@ -79,7 +92,7 @@ class _PeakMemory(threading.Thread):
 # ----------------------------------------------------------------------------- the fleets
 
 
-def ensure_source(out: Path) -> Path:
+def ensure_source(out: Path, descriptor: str = "cvtnet") -> Path:
     """The real index the fleets are cloned from (simulated, then indexed, once)."""
     index = out / "source-index"
     if (index / "index.json").exists():
@@ -90,8 +103,8 @@ def ensure_source(out: Path) -> Path:
         subprocess.run([*cli, "synth", "--out", str(fleet), "--sessions", "3",
                         "--scans-per-session", str(SCANS), "--sensor", "vlp16", "--seed",
                         str(SEED)], check=True)  # fmt: skip
-    subprocess.run([*cli, "index", str(fleet), "--out", str(index), "--preset", "vlp16"],
-                   check=True)  # fmt: skip
+    model = ["--preset", "vlp16"] if descriptor == "cvtnet" else ["--descriptor", descriptor]
+    subprocess.run([*cli, "index", str(fleet), "--out", str(index), *model], check=True)
     return index
 
 
@@ -108,7 +121,53 @@ def _jitter_sigma(source: Path) -> float:
     return float(np.sqrt(np.median(d2) / (2 * base.descriptors.shape[1])))
 
 
-def ensure_fleet(out: Path, source: Path, sessions: int) -> Path:
+def _sc_noise(flat: Any, sigma: float, rng: Any) -> Any:
+    """Scan Context images with noise on the filled bins, clipped at 0; empty bins stay 0."""
+    import numpy as np
+
+    filled = flat != 0
+    noisy = np.where(filled, flat + rng.normal(0, sigma, flat.shape), 0.0)
+    return np.maximum(noisy, 0.0).astype(np.float32)
+
+
+def _sc_sigma(source: Path) -> dict[str, float]:
+    """Scan Context's analogue: the sigma at which two noisy clones of a base scan are, by the
+    median column-shift distance, as far apart as a lane scan is from the base scan nearest
+    by position (bisection); with the L2 rule's value over filled bins, for reference."""
+    import numpy as np
+
+    from cvtstream.models.scancontext import column_shift_distance
+    from cvtstream.retrieval import load_sessions
+
+    base, lane = load_sessions(source, ["00-base", "02-lane"])
+    gap = np.linalg.norm(lane.position[:, None] - base.position[None], axis=2)
+    nearest = gap.argmin(axis=1)
+    target_d, _ = column_shift_distance(lane.descriptors, base.descriptors[nearest][:, None])
+    target = float(np.median(target_d))
+    d2 = ((lane.descriptors - base.descriptors[nearest]) ** 2).sum(axis=1)
+    filled = float((base.descriptors != 0).sum(axis=1).mean())
+    pick = np.linspace(0, len(base.descriptors) - 1, SC_SIGMA_SAMPLE).astype(int)
+    sample = base.descriptors[pick]
+
+    def median_distance(sigma: float) -> float:
+        rng = np.random.default_rng(SEED)
+        a, b = _sc_noise(sample, sigma, rng), _sc_noise(sample, sigma, rng)
+        return float(np.median(column_shift_distance(a, b[:, None])[0]))
+
+    lo, hi = 0.0, 1.0
+    while median_distance(hi) < target:
+        lo, hi = hi, 2 * hi
+    for _ in range(30):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if median_distance(mid) < target else (lo, mid)
+    sigma = 0.5 * (lo + hi)
+    return {"sigma": sigma, "target_distance": target, "clone_distance": median_distance(sigma),
+            "l2_rule_sigma": float(np.sqrt(np.median(d2) / (2 * filled))),
+            "clipped_fraction": float(np.mean(_sc_noise(sample, sigma, np.random.default_rng(
+                SEED))[sample != 0] == 0))}  # fmt: skip
+
+
+def ensure_fleet(out: Path, source: Path, sessions: int, descriptor: str = "cvtnet") -> Path:
     """A descriptor fleet of ``sessions`` x 1000 scans cloned from ``source``."""
     import numpy as np
     import pyarrow as pa
@@ -119,7 +178,8 @@ def ensure_fleet(out: Path, source: Path, sessions: int) -> Path:
 
     folder = out / f"fleet-{sessions}"
     parts = IndexDir(source).sessions()
-    sigma = _jitter_sigma(source)
+    sc = _sc_sigma(source) if descriptor == "scancontext" else None
+    sigma = sc["sigma"] if sc else _jitter_sigma(source)
     params = {
         "sessions": sessions,
         "scans": SCANS,
@@ -128,6 +188,8 @@ def ensure_fleet(out: Path, source: Path, sessions: int) -> Path:
         "source": str(source),
         "seed": SEED,
     }
+    if sc:
+        params.update(descriptor=descriptor, sigma_rule=sc)
     marker = folder / "fleet.json"
     if marker.exists() and json.loads(marker.read_text()) == params:
         return folder
@@ -143,7 +205,10 @@ def ensure_fleet(out: Path, source: Path, sessions: int) -> Path:
         name = f"s{i:04d}"
         t = tables[i % len(tables)]
         flat = t.column("descriptor").combine_chunks().flatten().to_numpy()
-        noisy = (flat + rng.normal(0, sigma, flat.shape)).astype(np.float32)
+        if sc:
+            noisy = _sc_noise(flat, sigma, rng)
+        else:
+            noisy = (flat + rng.normal(0, sigma, flat.shape)).astype(np.float32)
         cols = {c: t.column(c) for c in t.column_names}
         cols["session"] = pa.array([name] * len(t))
         cols["descriptor"] = pa.FixedSizeListArray.from_arrays(
@@ -188,6 +253,7 @@ def child(stage: str, fleet: Path, work: Path, extra: dict[str, Any]) -> dict[st
         out.update(ntotal=int(built.ntotal), entry=FleetIndex.open(fleet).catalog["ivfpq"])
     elif stage in ("all-others", "pairs"):
         from cvtstream.pipeline import MatchStage, match_index
+        from cvtstream.retrieval import IvfPqSettings
 
         target = work / stage
         shutil.rmtree(target, ignore_errors=True)
@@ -202,6 +268,7 @@ def child(stage: str, fleet: Path, work: Path, extra: dict[str, Any]) -> dict[st
                 against=against,
                 top_k=20,
                 method=extra.get("method", "auto"),
+                ivfpq=IvfPqSettings(nprobe=extra.get("nprobe", IvfPqSettings().nprobe)),
             ),
         )
         out.update(method=result.method, rows=result.rows, recall=result.recall,
@@ -211,8 +278,9 @@ def child(stage: str, fleet: Path, work: Path, extra: dict[str, Any]) -> dict[st
 
         target = work / f"report-{extra['of']}"
         shutil.rmtree(target, ignore_errors=True)
-        reports = report_models({"cvtnet": (fleet, work / extra["of"])}, ReportStage(out=target))
-        report = reports["cvtnet"]
+        name = extra.get("descriptor", "cvtnet")
+        reports = report_models({name: (fleet, work / extra["of"])}, ReportStage(out=target))
+        report = reports[name]
         out.update(pairs=len(report["pairs"]), sessions=len(report["sessions"]),
                    ar1=report["total"].get("ar1"), f1max=report["total"]["pr"]["f1_max"],
                    html_mb=(target / "report.html").stat().st_size / MB,
@@ -241,6 +309,8 @@ def child(stage: str, fleet: Path, work: Path, extra: dict[str, Any]) -> dict[st
         pq.write_table(table, work / f"{stage}-{extra.get('yaw_top', 'all')}.parquet")
     elif stage == "grid":
         out.update(_grid(fleet, extra))
+    elif stage == "final-recall":
+        out.update(_final_recall(fleet, work / "all-others"))
     memory.running = False
     out.update(wall_s=time.perf_counter() - start, cpu_s=time.process_time() - cpu,
                peak_rss_mb=_status_mb("VmHWM")["VmHWM"],
@@ -262,7 +332,7 @@ def _grid(fleet: Path, extra: dict[str, Any]) -> dict[str, Any]:
     truth = {}
     for i in picks.tolist():
         s = index.sessions[i]
-        q = np.ascontiguousarray(index.descriptors[s.start : s.stop])
+        q = np.ascontiguousarray(index.keys[s.start : s.stop])
         truth[i] = knn.exact(index, q, 20, [(0, s.start), (s.stop, index.size)])
     rows = []
     for nprobe in extra["nprobe"]:
@@ -270,7 +340,7 @@ def _grid(fleet: Path, extra: dict[str, Any]) -> dict[str, Any]:
             sample, seconds = RecallSample(), []
             for i in picks.tolist():
                 s = index.sessions[i]
-                q = np.ascontiguousarray(index.descriptors[s.start : s.stop])
+                q = np.ascontiguousarray(index.keys[s.start : s.stop])
                 t0 = time.perf_counter()
                 found = knn.compressed(index, ivf, q, 20, [(0, s.start), (s.stop, index.size)],
                                        nprobe=nprobe, candidates=candidates)  # fmt: skip
@@ -286,6 +356,44 @@ def _grid(fleet: Path, extra: dict[str, Any]) -> dict[str, Any]:
                 }
             )
     return {"grid": rows, "factory": index.catalog["ivfpq"]["factory"]}
+
+
+def _final_recall(fleet: Path, matches: Path) -> dict[str, Any]:
+    """A re-ranked method's top-1 from ``matches`` (all-others) against the one exact search
+    of its keys gives after the same re-ranking, on ``match.json``'s sampled queries."""
+    import numpy as np
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    from cvtstream.retrieval import FleetIndex, MatchSettings, part_path, plan, sample_rows
+    from cvtstream.retrieval.matching import nearest
+
+    index = FleetIndex.open(fleet)
+    settings = MatchSettings(queries=["*"], against="all-others")
+    tasks = plan(index, settings)
+    sample = sample_rows(index, tasks)
+    same = total = 0
+    for task in tasks:
+        rows = sample.get(task.query)
+        if rows is None:
+            continue
+        q = index.session(task.query)
+        found, _ = nearest(index, np.ascontiguousarray(index.descriptors[q.start + rows]), 1,
+                           index.ranges(task.dbs), settings.rerank)  # fmt: skip
+        table = pq.read_table(part_path(matches, task.query),
+                              columns=["query_seq", "db_session", "db_seq", "rank"])  # fmt: skip
+        table = table.filter(pc.equal(table["rank"], 0))
+        seq = np.asarray(index.rows["seq"][q.start + rows])
+        pairs = zip(table["db_session"].to_pylist(), table["db_seq"].to_pylist(), strict=True)
+        got = dict(zip(table["query_seq"].to_pylist(), pairs, strict=True))
+        ids = found.ids[:, 0]
+        names = np.array(index.names)[index.session_of(ids)]
+        for s, name, row in zip(seq.tolist(), names.tolist(), ids.tolist(), strict=True):
+            total += 1
+            same += int(got.get(s) == (name, int(index.rows["seq"][row])))
+        index.release()
+    return {"final_top1_same": same, "final_sample": total,
+            "final_recall_at_1_vs_exact": same / total if total else None}  # fmt: skip
 
 
 def measure(stage: str, fleet: Path, work: Path, **extra: Any) -> dict[str, Any]:
@@ -342,14 +450,16 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
-    source = ensure_source(out)
+    descriptor = args.descriptor
+    source = ensure_source(out, descriptor)
     path = out / "match_results.json"
     earlier = json.loads(path.read_text()) if path.exists() and args.keep else {}
     results: dict[str, Any] = {"machine": machine("faiss-cpu", "numpy", "pyarrow", "scipy"),
+                               "descriptor": descriptor,
                                "fleets": earlier.get("fleets", {})}  # fmt: skip
     for sessions in args.sessions:
         clock = time.perf_counter()
-        fleet = ensure_fleet(out, source, sessions)
+        fleet = ensure_fleet(out, source, sessions, descriptor)
         work = out / f"work-{sessions}"
         work.mkdir(exist_ok=True)
         r: dict[str, Any] = {"machine": machine("faiss-cpu"),
@@ -364,11 +474,14 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         if sessions <= args.exact_up_to and sessions * SCANS > EXACT_LIMIT:
             r["all-others-exact"] = measure("all-others", fleet, work, method="exact")
         r["all-others"] = measure("all-others", fleet, work)
-        r["report-all-others"] = measure("report", fleet, work, of="all-others")
+        if descriptor != "cvtnet" and r["all-others"]["method"] == "ivfpq":
+            r["final-recall"] = measure("final-recall", fleet, work)
+        r["report-all-others"] = measure("report", fleet, work, of="all-others",
+                                         descriptor=descriptor)  # fmt: skip
         if sessions <= args.pairs_up_to:
             r["pairs"] = measure("pairs", fleet, work)
-            r["report-pairs"] = measure("report", fleet, work, of="pairs")
-        if sessions <= args.one_up_to:
+            r["report-pairs"] = measure("report", fleet, work, of="pairs", descriptor=descriptor)
+        if sessions <= args.one_up_to and descriptor == "cvtnet":
             against = min(39, sessions - 1)
             tops = (0, 1, ALL)
             runs: dict[str, list[dict[str, Any]]] = {"old": [], **{f"new-{t}": [] for t in tops}}
@@ -414,9 +527,16 @@ def markdown(results: dict[str, Any]) -> str:
             if stage in ("all-others", "all-others-exact", "pairs"):
                 note = f"{x['method']}, {x['rows']:,} matches"
                 if x["recall"].get("recall_sample"):
+                    sc = results.get("descriptor") == "scancontext"
+                    k = "top-10 ring-key" if sc else "top-20"
                     note += (f", Recall@1 vs exact {x['recall']['recall_at_1_vs_exact']:.3f}, "
-                             f"top-20 overlap {x['recall']['recall_vs_exact']:.3f} "
+                             f"{k} overlap {x['recall']['recall_vs_exact']:.3f} "
                              f"({x['recall']['recall_sample']} queries)")  # fmt: skip
+                if stage == "all-others" and "final-recall" in r:
+                    f = r["final-recall"]
+                    note += (f"; re-ranked top-1 same as exact's: {f['final_top1_same']} of "
+                             f"{f['final_sample']} ({f['final_recall_at_1_vs_exact']:.3f}, "
+                             f"{f['wall_s']:.0f} s to check)")  # fmt: skip
             elif stage.startswith("report"):
                 note = (f"{x['pairs']} pairs, HTML {x['html_mb']:.2f} MB, JSON "
                         f"{x['json_mb']:.1f} MB, AR@1 {100 * (x['ar1'] or 0):.1f} %, "
@@ -443,8 +563,9 @@ def markdown(results: dict[str, Any]) -> str:
     for sessions, r in results["fleets"].items():
         if "grid" in r:
             g = r["grid"]
-            lines += ["", f"{int(sessions)} x {SCANS}, {g['factory']}: search settings (10 query "
-                      "sessions, all-others, top-20)", "",
+            what = " of the ring keys" if results.get("descriptor") == "scancontext" else ""
+            lines += ["", f"{int(sessions)} x {SCANS}, {g['factory']}: search settings{what} (10 "
+                      "query sessions, all-others, top-20)", "",
                       "| nprobe | candidates | ms / query session | Recall@1 vs exact | top-20 "
                       "overlap |", "|---|---|---|---|---|"]  # fmt: skip
             for row in g["grid"]:
@@ -457,7 +578,10 @@ def markdown(results: dict[str, Any]) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--sessions", type=int, nargs="+", default=[10, 40, 100, 1000])
-    parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "out" / "match")
+    parser.add_argument("--descriptor", choices=["cvtnet", "scancontext"], default="cvtnet",
+                        help="the source index's model, which the fleets clone")  # fmt: skip
+    parser.add_argument("--out", type=Path, default=None, help="default: benchmarks/out/match "
+                        "(cvtnet), benchmarks/out/match-scancontext")  # fmt: skip
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--pairs-up-to", type=int, default=40)
     parser.add_argument("--one-up-to", type=int, default=40)
@@ -472,6 +596,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--work", type=Path)
     parser.add_argument("--extra", default="{}")
     args = parser.parse_args(argv)
+    if args.out is None:
+        suffix = "" if args.descriptor == "cvtnet" else f"-{args.descriptor}"
+        args.out = REPO / "benchmarks" / "out" / f"match{suffix}"
     if args.child:
         print(json.dumps(child(args.child, args.fleet, args.work, json.loads(args.extra))))
         return 0
