@@ -15,6 +15,7 @@ candidate is best at ``s = theta / (360 / sectors)``.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, Final, Literal
 
@@ -34,6 +35,7 @@ __all__ = [
     "Spectra",
     "column_shift_distance",
     "ring_key",
+    "search_radius",
     "sector_key",
     "shift_distance",
     "shift_to_yaw",
@@ -114,6 +116,13 @@ def shift_to_yaw(shift: npt.ArrayLike, sectors: int = SECTORS) -> npt.NDArray[np
     return np.where(yaw > 180.0, yaw - 360.0, yaw).astype(np.float32)
 
 
+def search_radius(search_ratio: float, sectors: int = SECTORS) -> int:
+    """The fast alignment's half window in columns: ``round(0.5 * SEARCH_RATIO * sectors)`` as
+    the release's C++ rounds it, halves away from zero (Python's ``round`` takes halves to the
+    even neighbour: 4 columns for a ratio of 0.15 where the release searches 5)."""
+    return math.floor(0.5 * search_ratio * sectors + 0.5)
+
+
 @dataclass(frozen=True)
 class Spectra:
     """What the column-shift distance needs of a set of images, computed once per image: the
@@ -171,7 +180,7 @@ def shift_distance(
     ``which[q]`` [Q, M] (rows of ``candidates``), so a candidate shared by many queries is
     transformed once."""
     count, m = which.shape
-    radius = round(0.5 * search_ratio * sectors)
+    radius = search_radius(search_ratio, sectors)
     distance = np.empty((count, m), dtype=np.float32)
     best = np.empty((count, m), dtype=np.int64)
     for lo in range(0, count, _QUERY_BLOCK):
