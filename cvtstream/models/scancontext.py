@@ -159,6 +159,11 @@ class Spectra:
     def __len__(self) -> int:
         return int(self.columns.shape[0])
 
+    def take(self, rows: slice) -> Spectra:
+        """The spectra of some of the images (views, not copies)."""
+        key = None if self.sector_key is None else self.sector_key[rows]
+        return Spectra(self.columns[rows], self.filled[rows], key)
+
 
 def _correlate(cross: np.ndarray, sectors: int) -> F32:
     """[..., shift] circular cross-correlation from the cross spectrum [..., F]: at shift ``s``

@@ -273,7 +273,8 @@ def nearest(
         return knn.exact(fleet, descriptors, k, ranges), None
     settings = rerank_settings or RerankSettings()
     found = knn.exact(fleet, reranker.keys(descriptors), settings.candidates, ranges)
-    distance, ids, yaw = rerank(reranker, fleet.descriptors, descriptors, found.ids, k)
+    distance, ids, yaw = rerank(reranker, fleet.descriptors, reranker.prepare(descriptors),
+                                found.ids, k)  # fmt: skip
     return knn.Found(distance, ids), yaw
 
 
@@ -362,7 +363,7 @@ def run_task(
             recall.add(knn.Found(found.distance[sample], found.ids[sample]), truth)
     reranker = reranker_for(fleet.retrieval, settings.rerank)
     if reranker is not None:  # the method's own distance ranks, its best shift gives the yaw
-        own = np.ascontiguousarray(fleet.descriptors[q.start : q.stop])
+        own = reranker.prepare(np.ascontiguousarray(fleet.descriptors[q.start : q.stop]))
         done = [rerank(reranker, fleet.descriptors, own, found.ids, settings.top_k)
                 for _, found in groups]  # fmt: skip
         distance = np.stack([d for d, _, _ in done])

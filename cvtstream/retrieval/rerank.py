@@ -51,10 +51,14 @@ class Reranker(Protocol):
         """[N, key_dim] float32: what FAISS searches."""
         ...
 
-    def rescore(self, queries: F32, candidates: F32, which: I64) -> tuple[F32, F32]:
-        """Distance and relative yaw in degrees of each query [Q, D] to its candidates
-        ``which`` [Q, M] (rows of ``candidates`` [U, D], each distinct scan once): ([Q, M],
-        [Q, M])."""
+    def prepare(self, queries: F32) -> Any:
+        """What rescoring needs of the queries [Q, D], made once for all their searches."""
+        ...
+
+    def rescore(self, queries: Any, rows: slice, candidates: F32, which: I64) -> tuple[F32, F32]:
+        """Distance and relative yaw in degrees of the ``rows`` of the prepared ``queries`` to
+        their candidates ``which`` [Q, M] (rows of ``candidates`` [U, D], each distinct scan
+        once): ([Q, M], [Q, M])."""
         ...
 
 
@@ -71,13 +75,17 @@ class ScanContextReranker:
     def keys(self, descriptors: F32) -> F32:
         return np.ascontiguousarray(scancontext.ring_key(descriptors, self.sectors))
 
-    def rescore(self, queries: F32, candidates: F32, which: I64) -> tuple[F32, F32]:
+    def prepare(self, queries: F32) -> scancontext.Spectra:
+        keys = self.settings.shift_search == "sector-key"
+        return scancontext.Spectra.of(queries, self.sectors, sector_key=keys)
+
+    def rescore(
+        self, queries: scancontext.Spectra, rows: slice, candidates: F32, which: I64
+    ) -> tuple[F32, F32]:
         s = self.settings
-        keys = s.shift_search == "sector-key"
         distance, shift = scancontext.shift_distance(
-            scancontext.Spectra.of(queries, self.sectors, sector_key=keys),
-            scancontext.Spectra.of(candidates, self.sectors, sector_key=keys), which,
-            sectors=self.sectors, shifts=s.shift_search, search_ratio=s.search_ratio,
+            queries.take(rows), self.prepare(candidates), which, sectors=self.sectors,
+            shifts=s.shift_search, search_ratio=s.search_ratio,
         )  # fmt: skip
         return distance, scancontext.shift_to_yaw(shift, self.sectors)
 
@@ -101,13 +109,14 @@ def reranker_for(
 def rerank(
     reranker: Reranker,
     descriptors: Any,
-    queries: F32,
+    queries: Any,
     ids: I64,
     k: int,
 ) -> tuple[F32, I64, F32]:
-    """The first-stage candidates ``ids`` [Q, M] of ``queries`` [Q, D] (rows of
-    ``descriptors``; -1 where none) re-scored and sorted by (distance, row): the best ``k`` as
-    ([Q, k] distance, [Q, k] ids, [Q, k] yaw), inf, -1 and NaN where none."""
+    """The first-stage candidates ``ids`` [Q, M] (rows of ``descriptors``; -1 where none) of
+    the queries (:meth:`Reranker.prepare`: once for all of a query session's searches),
+    re-scored and sorted by (distance, row): the best ``k`` as ([Q, k] distance, [Q, k] ids,
+    [Q, k] yaw), inf, -1 and NaN where none."""
     count, m = ids.shape
     take = min(k, m)
     out_d = np.full((count, take), np.inf, dtype=np.float32)
@@ -119,7 +128,7 @@ def rerank(
         # each distinct candidate read and transformed once: revisits share their database scans
         rows, which = np.unique(np.where(valid, block, block.max(initial=0)), return_inverse=True)
         cand = np.asarray(descriptors[np.maximum(rows, 0)], dtype=np.float32)
-        dist, yaw = reranker.rescore(queries[lo : lo + len(block)], cand,
+        dist, yaw = reranker.rescore(queries, slice(lo, lo + len(block)), cand,
                                      which.reshape(block.shape))  # fmt: skip
         dist = np.where(valid, dist, np.inf).astype(np.float32)
         order = np.lexsort((np.where(valid, block, np.iinfo(np.int64).max), dist), axis=-1)
