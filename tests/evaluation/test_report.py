@@ -21,6 +21,7 @@ from cvtstream.indexing.worker import IndexSpec
 from cvtstream.pipeline import index_logs
 from cvtstream.retrieval import load_sessions, search, write_matches
 from cvtstream.store.parquet import part_metadata
+from tests import scancontext_reference as ref
 
 
 @pytest.fixture(scope="module")
@@ -131,8 +132,8 @@ def test_recall_is_checked_against_a_direct_computation(matched: tuple[Path, Pat
     report = build_report(index, matches, radius=8.0)
     pair = next(p for p in report["pairs"] if p["query"] == "01-reverse")
     base, rev = load_sessions(index, ["00-base", "01-reverse"])
-    d2 = ((rev.descriptors[:, None] - base.descriptors[None]) ** 2).sum(axis=2)
-    top1 = np.argmin(d2, axis=1)
+    database = list(base.descriptors.reshape(-1, 20, 60))  # Scan Context, as the paper ranks
+    top1 = np.array([ref.retrieve(d.reshape(20, 60), database)[0] for d in rev.descriptors])
     geo = np.linalg.norm(rev.position[:, None] - base.position[None], axis=2)
     has = (geo <= 8.0).any(axis=1)
     expected = (geo[np.arange(len(rev)), top1] <= 8.0)[has].mean()

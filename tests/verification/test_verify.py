@@ -92,7 +92,8 @@ def verified(tmp_path_factory: pytest.TempPathFactory, context_index: Path) -> R
 def test_rank_0_rows_have_a_status_and_rows_past_top_have_no_verification_columns(
     verified: Run,
 ) -> None:
-    assert verified.result.searched == 2 and len(verified.rows) == 2 * 30 * 20
+    # Scan Context ranks its 10 ring-key candidates: 10 rows a query, not top_k's 20
+    assert verified.result.searched == 2 and len(verified.rows) == 2 * 30 * 10
     for row in verified.rows:
         if row["rank"] == 0:
             assert row["verify_status"] in STATUSES, row
@@ -297,7 +298,7 @@ def top_two(tmp_path_factory: pytest.TempPathFactory, context_index: Path) -> Sm
 
 def test_verify_top_2_verifies_ranks_0_and_1_and_no_others(top_two: Small) -> None:
     rows = _rows(top_two.out)
-    assert len(rows) == 10 * 20
+    assert len(rows) == 10 * 10  # Scan Context's 10 candidates a query
     for r in rows:
         if r["rank"] in (0, 1):
             assert r["verify_status"] in STATUSES and r["yaw_deg"] is not None, r

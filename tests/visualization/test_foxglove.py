@@ -147,7 +147,7 @@ def test_the_view_draws_each_trajectory_and_each_best_match_coloured_by_its_clas
 
 def _with_verification(matches: Path, out: Path) -> dict[str, dict[str, Any]]:
     """A copy of ``matches`` whose 00-base rows carry verification: a true rank-2 candidate
-    verified, a false rank-1 one verified, a true best one rejected, and a best one whose
+    verified, a false one past the top verified, a true best one rejected, and a best one whose
     ground truth is dropped. Returns those rows as written, by the class they should get."""
     picked: dict[str, dict[str, Any]] = {}
     for meta, table in iter_parts(matches):
@@ -155,9 +155,10 @@ def _with_verification(matches: Path, out: Path) -> dict[str, dict[str, Any]]:
         rows = upgrade(table).to_pylist()
         if query == "00-base":
             taken: list[int] = []
-            for cls, rank, is_true in [("verified", 2, True), ("false", 1, False),
-                                       ("true", 0, True), ("unknown", 0, True)]:  # fmt: skip
-                i = next(i for i, r in enumerate(rows) if r["rank"] == rank
+            deeper = set(range(1, 10))
+            for cls, ranks, is_true in [("verified", {2}, True), ("false", deeper, False),
+                                        ("true", {0}, True), ("unknown", {0}, True)]:  # fmt: skip
+                i = next(i for i, r in enumerate(rows) if r["rank"] in ranks
                          and r["is_true"] is is_true and i not in taken)  # fmt: skip
                 taken.append(i)
                 picked[cls] = rows[i]
@@ -272,7 +273,9 @@ def test_clouds_decode_and_lie_where_their_scan_poses_put_them(
                                               scans[r["db_stamp_ns"]]) > 150)[:8]  # fmt: skip
     in_map = np.median([_gap(placed[q], placed[d], raws[q], raws[d]) for _, q, d in turned])
     as_recorded = np.median([_gap(raws[q], raws[d], raws[q], raws[d]) for _, q, d in turned])
-    assert len(turned) == 8 and in_map < 0.5 and as_recorded > 3 * in_map, (in_map, as_recorded)
+    # (which 8 depends on the matcher: Scan Context as published finds reverse pairs up to 3 m
+    # apart, whose facades overlay within 0.65 m; as recorded they lie 3.6 m apart)
+    assert len(turned) == 8 and in_map < 1.0 and as_recorded > 3 * in_map, (in_map, as_recorded)
 
     # capped, the lines' classes choose: false ones (what a user looks for) before true ones
     capped = write_view(index, matches, tmp_path / "capped.mcap", clouds=True, max_clouds=6,
