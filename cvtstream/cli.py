@@ -731,8 +731,9 @@ def run(
             events=lambda name: _index_events(name, bar),
             on_synth=lambda stage: console.print(f"writing the simulated fleet to {stage.out} ..."),
             on_train=lambda stage: console.print(
-                f"training CVTNet for {stage.epochs} epoch(s) into {stage.out} "
-                "(resumes, or skips when done) ..."
+                f"training CVTNet for {stage.epochs} epoch(s) "
+                + ("from random weights " if stage.weights is None else "")
+                + f"into {stage.out} (resumes, or skips when done) ..."
             ),
             on_match=lambda name: console.print(f"matching with {name} ..."),
             train_hooks={"on_epoch": _print_epoch},

@@ -152,7 +152,7 @@ def test_make_demo_s_pipeline_runs_and_a_second_run_resumes(tmp_path: Path) -> N
     assert result.returncode == 0, result.stderr
     assert "writing the simulated fleet" in result.stdout
     assert "training CVTNet" in result.stdout and "epoch 1: loss" in result.stdout
-    assert "random" in result.stderr.lower()  # the starting model says what it is
+    assert "from random weights" in result.stdout  # the start says what it is
     import pyarrow.dataset as ds
 
     for model, dim in (("cvtnet", 768), ("scancontext", 1200)):
