@@ -34,7 +34,7 @@ table{border-collapse:collapse;margin:.6em 0} td,th{border:1px solid #ccc;paddin
 text-align:right} th{background:#f4f4f4} td:first-child,td:nth-child(2){text-align:left}
 img{max-width:100%;height:auto;display:block;margin:.4em 0} .note{color:#666;font-size:.9em}
 .warning{color:#fff;background:#b00020;padding:.6em 1em;font-size:1.1em}
-#provenance td{text-align:left}
+#provenance td{text-align:left;overflow-wrap:anywhere;max-width:22em}
 """
 
 
