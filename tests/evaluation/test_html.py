@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -33,6 +34,25 @@ FLAGS = [
 ]
 
 
+@contextlib.contextmanager
+def _page(html_file: Path, errors: list[str] | None = None) -> Iterator[Any]:
+    """``html_file`` loaded in headless Chromium at 1200 x 900; console and page errors go to
+    ``errors`` when given."""
+    sync_api = pytest.importorskip("playwright.sync_api")
+    with sync_api.sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=FLAGS)
+        page = browser.new_page(viewport={"width": 1200, "height": 900})
+        if errors is not None:
+            page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+            page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(html_file.as_uri())
+        page.wait_for_load_state("load")
+        try:
+            yield page
+        finally:
+            browser.close()
+
+
 @pytest.fixture(scope="module")
 def report_html(tmp_path_factory: pytest.TempPathFactory, small_fleet: Path) -> Path:
     root = tmp_path_factory.mktemp("html")
@@ -54,15 +74,8 @@ def test_the_report_is_one_self_contained_file(report_html: Path) -> None:
 
 @pytest.mark.skipif(CHROMIUM is None, reason="Chromium is not installed (apt install chromium)")
 def test_the_report_renders_in_headless_chromium(report_html: Path, tmp_path: Path) -> None:
-    sync_api = pytest.importorskip("playwright.sync_api")
     errors: list[str] = []
-    with sync_api.sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=FLAGS)
-        page = browser.new_page(viewport={"width": 1200, "height": 900})
-        page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
-        page.on("pageerror", lambda e: errors.append(str(e)))
-        page.goto(report_html.as_uri())
-        page.wait_for_load_state("load")
+    with _page(report_html, errors) as page:
         images = page.eval_on_selector_all(
             "img",
             "els => els.map(e => [e.complete, e.naturalWidth, e.getBoundingClientRect().width])",
@@ -71,7 +84,6 @@ def test_the_report_renders_in_headless_chromium(report_html: Path, tmp_path: Pa
         title = page.title()
         shot = Path(os.environ.get("CVTSTREAM_SCREENSHOT", tmp_path / "report.png"))
         page.screenshot(path=str(shot), full_page=True)
-        browser.close()
     assert not errors, errors
     assert title == "cvtstream place recognition report"
     assert rows >= 4  # a header and the three pairs
@@ -213,12 +225,7 @@ def _alts(text: str) -> list[str]:
 def test_no_plot_of_a_straight_route_is_a_sliver_in_headless_chromium(
     straight_html: Path, tmp_path: Path
 ) -> None:
-    sync_api = pytest.importorskip("playwright.sync_api")
-    with sync_api.sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=FLAGS)
-        page = browser.new_page(viewport={"width": 1200, "height": 900})
-        page.goto(straight_html.as_uri())
-        page.wait_for_load_state("load")
+    with _page(straight_html) as page:
         images = page.eval_on_selector_all(
             "img",
             "els => els.map(e => [e.alt, e.naturalWidth, e.naturalHeight,"
@@ -226,7 +233,6 @@ def test_no_plot_of_a_straight_route_is_a_sliver_in_headless_chromium(
         )
         shot = Path(os.environ.get("CVTSTREAM_SCREENSHOT_STRAIGHT", tmp_path / "straight.png"))
         page.screenshot(path=str(shot), full_page=True)
-        browser.close()
     assert len(images) == 1 + 1 + 1 + 2 * (1 + 1 + 2 * 2)  # recall, PR, yaw; per model a
     # matrix, a pooled histogram, and a map and a histogram for each of two pairs
     for alt, width, height, shown_w, shown_h in images:
@@ -354,18 +360,12 @@ def test_a_random_model_s_page_says_so_before_any_number(random_html: Path) -> N
 
 @pytest.mark.skipif(CHROMIUM is None, reason="Chromium is not installed (apt install chromium)")
 def test_a_random_model_s_warning_is_shown_first_in_headless_chromium(random_html: Path) -> None:
-    sync_api = pytest.importorskip("playwright.sync_api")
-    with sync_api.sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=FLAGS)
-        page = browser.new_page(viewport={"width": 1200, "height": 900})
-        page.goto(random_html.as_uri())
-        page.wait_for_load_state("load")
+    with _page(random_html) as page:
         warning = page.locator(".warning")
         shown = warning.is_visible()
         said = warning.inner_text()
         top = warning.bounding_box()
         first_table = page.locator("h2:has-text('Summary') + table").bounding_box()
-        browser.close()
     assert shown and "RANDOMLY INITIALISED (untrained)" in said and "seed" in said
     assert top is not None and first_table is not None
     assert top["y"] + top["height"] <= first_table["y"]  # above every number
