@@ -1,22 +1,40 @@
 """Whole jobs, each one function with typed settings, used alike by the command line and by
 pipelines declared in YAML: index logs (:mod:`.index`), match sessions (:mod:`.match`),
-report (:mod:`.report`), and the YAML pipelines that chain them (:mod:`.definition`)."""
+report (:mod:`.report`), and the YAML pipelines that chain them (:mod:`.definition`).
 
-from cvtstream.pipeline.definition import (
-    PipelineConfig,
-    PipelineResult,
-    load_pipeline,
-    run_pipeline,
-)
-from cvtstream.pipeline.index import (
-    EngineSettings,
-    IndexEvents,
-    IndexResult,
-    LogSummary,
-    index_logs,
-)
-from cvtstream.pipeline.match import MatchResult, MatchStage, match_index
-from cvtstream.pipeline.report import ReportStage, report_models
+The names are loaded on first use, each from its own module: ``match`` and ``report`` do not
+pay for the indexing workers, the trainer and torch that a pipeline definition needs.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from cvtstream.pipeline.definition import (
+        PipelineConfig,
+        PipelineResult,
+        load_pipeline,
+        run_pipeline,
+    )
+    from cvtstream.pipeline.index import (
+        EngineSettings,
+        IndexEvents,
+        IndexResult,
+        LogSummary,
+        index_logs,
+    )
+    from cvtstream.pipeline.match import MatchResult, MatchStage, match_index
+    from cvtstream.pipeline.report import ReportStage, report_models
+
+_HOMES = {
+    "definition": ("PipelineConfig", "PipelineResult", "load_pipeline", "run_pipeline"),
+    "index": ("EngineSettings", "IndexEvents", "IndexResult", "LogSummary", "index_logs"),
+    "match": ("MatchResult", "MatchStage", "match_index"),
+    "report": ("ReportStage", "report_models"),
+}
+_WHERE = {name: module for module, names in _HOMES.items() for name in names}
 
 __all__ = [
     "EngineSettings",
@@ -34,3 +52,11 @@ __all__ = [
     "report_models",
     "run_pipeline",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _WHERE:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{_WHERE[name]}"), name)
+    globals()[name] = value
+    return value
