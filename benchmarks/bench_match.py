@@ -269,7 +269,7 @@ def child(stage: str, fleet: Path, work: Path, extra: dict[str, Any]) -> dict[st
                 against=against,
                 top_k=20,
                 method=extra.get("method", "auto"),
-                ivfpq=IvfPqSettings(nprobe=extra.get("nprobe", IvfPqSettings().nprobe)),
+                ivfpq=IvfPqSettings(nprobe=extra.get("nprobe"), candidates=extra.get("candidates")),
             ),
         )
         out.update(method=result.method, rows=result.rows, recall=result.recall,
@@ -479,9 +479,13 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             r["final-recall"] = measure("final-recall", fleet, work)
         r["report-all-others"] = measure("report", fleet, work, of="all-others",
                                          descriptor=descriptor)  # fmt: skip
-        if sessions <= args.pairs_up_to:
-            r["pairs"] = measure("pairs", fleet, work)
-            r["report-pairs"] = measure("report", fleet, work, of="pairs", descriptor=descriptor)
+        if sessions <= args.pairs_up_to:  # the 60 s goal: match plus report, --repeat times
+            runs = [(measure("pairs", fleet, work),
+                     measure("report", fleet, work, of="pairs", descriptor=descriptor))
+                    for _ in range(args.repeat)]  # fmt: skip
+            runs.sort(key=lambda run: run[0]["wall_s"] + run[1]["wall_s"])
+            r["pairs"], r["report-pairs"] = runs[len(runs) // 2]  # the median by their sum
+            r["pairs-repeats"] = [[a["wall_s"], b["wall_s"]] for a, b in runs]
         if sessions <= args.one_up_to and descriptor == "cvtnet":
             against = min(39, sessions - 1)
             tops = (0, 1, ALL)
@@ -542,6 +546,9 @@ def markdown(results: dict[str, Any]) -> str:
                 note = (f"{x['pairs']} pairs, HTML {x['html_mb']:.2f} MB, JSON "
                         f"{x['json_mb']:.1f} MB, AR@1 {100 * (x['ar1'] or 0):.1f} %, "
                         f"F1max {x['f1max']:.3f}")  # fmt: skip
+            if stage == "report-pairs" and len(r.get("pairs-repeats", [])) > 1:
+                sums = ", ".join(f"{a:.1f} + {b:.1f}" for a, b in r["pairs-repeats"])
+                note += f"; match + report, the median of {len(r['pairs-repeats'])} runs: {sums}"
             elif stage == "ivfpq":
                 e = x["entry"]
                 note = (

@@ -826,8 +826,14 @@ def match(
     exact_limit_gb: Annotated[
         float, typer.Option(help="Refuse exact search holding more descriptors than this.")
     ] = 2.0,
-    nprobe: Annotated[int, typer.Option(help="ivfpq: cells visited per query.")] = 8,
-    candidates: Annotated[int, typer.Option(help="ivfpq: codes re-ranked exactly.")] = 400,
+    nprobe: Annotated[
+        int | None,
+        typer.Option(help="ivfpq: cells visited per query (default 8; Scan Context's keys 32)."),
+    ] = None,
+    candidates: Annotated[
+        int | None,
+        typer.Option(help="ivfpq: codes re-ranked exactly (default 400; 100 for Scan Context's)."),
+    ] = None,
     rerank_candidates: Annotated[
         int, typer.Option(help="Scan Context: ring-key candidates re-scored per query.")
     ] = 10,

@@ -30,6 +30,7 @@ __all__ = [
     "RINGS",
     "SEARCH_RATIO",
     "SECTORS",
+    "QueryForms",
     "ScanContextModel",
     "ShiftSearch",
     "Spectra",
@@ -45,10 +46,12 @@ RINGS: Final = 20
 SECTORS: Final = 60
 SEARCH_RATIO: Final = 0.1  # the release's fast alignment: shifts within 10 % of a turn
 ShiftSearch = Literal["all", "sector-key"]
-_QUERY_BLOCK = 1024  # queries per step: their candidates' spectra are about 50 MB
+_QUERY_BLOCK = 256  # queries per step: their candidates' products stay in cache
 
 F32 = npt.NDArray[np.float32]
 I64 = npt.NDArray[np.int64]
+U64 = npt.NDArray[np.uint64]
+C64 = npt.NDArray[np.complex64]
 
 
 class ScanContextModel:
@@ -123,20 +126,30 @@ def search_radius(search_ratio: float, sectors: int = SECTORS) -> int:
     return math.floor(0.5 * search_ratio * sectors + 0.5)
 
 
+def _bits(filled: npt.NDArray[np.bool_]) -> U64:
+    """[..., words] the filled columns as bits (column ``j`` is bit ``j % 64`` of word
+    ``j // 64``): what the overlap counts per shift are popcounts of."""
+    words = -(-filled.shape[-1] // 64)
+    padded = np.zeros((*filled.shape[:-1], words * 64), dtype=np.uint64)
+    padded[..., : filled.shape[-1]] = filled
+    weights = np.left_shift(np.uint64(1), np.arange(64, dtype=np.uint64))
+    out: U64 = (padded.reshape(*filled.shape[:-1], words, 64) * weights).sum(-1, dtype=np.uint64)
+    return out
+
+
 @dataclass(frozen=True)
 class Spectra:
-    """What the column-shift distance needs of a set of images, computed once per image: the
-    spectra along the sectors of the unit columns [N, F, R] (frequency first, so that summing
-    over the rings is a matrix product), of which columns are filled [N, F] and, for the fast
-    alignment only, of the sector key [N, F] (complex64, F = sectors // 2 + 1)."""
+    """What the column-shift distance needs of a set of images, computed once per image (the
+    search index stores it beside the ring keys): the spectra along the sectors of the unit
+    columns [N, F, R] (complex64, F = sectors // 2 + 1), which columns are filled as bits
+    [N, words] (uint64) and the spectrum of the sector key [N, F] (the fast alignment's)."""
 
-    columns: npt.NDArray[np.complex64]
-    filled: npt.NDArray[np.complex64]
-    sector_key: npt.NDArray[np.complex64] | None = None
+    columns: C64
+    filled: U64
+    sector_key: C64
 
     @classmethod
-    def of(cls, descriptors: npt.ArrayLike, sectors: int = SECTORS, *,
-           sector_key: bool = False) -> Spectra:  # fmt: skip
+    def of(cls, descriptors: npt.ArrayLike, sectors: int = SECTORS) -> Spectra:
         images = _images(descriptors, sectors)
         if images.ndim != 3:
             raise InvalidArgumentError(
@@ -149,31 +162,55 @@ class Spectra:
         unit = np.empty(by_sector.shape, dtype=np.float32)
         np.multiply(by_sector, scale[..., None], out=unit)  # unit columns, sectors first
         return cls(
-            scipy.fft.rfft(unit, axis=1).astype(np.complex64, copy=False),  # [N, F, R]
-            scipy.fft.rfft(filled.astype(np.float32), axis=-1).astype(np.complex64, copy=False),
-            scipy.fft.rfft(images.mean(axis=-2), axis=-1).astype(np.complex64, copy=False)
-            if sector_key
-            else None,
+            np.ascontiguousarray(scipy.fft.rfft(unit, axis=1), dtype=np.complex64),  # [N, F, R]
+            _bits(filled),
+            np.ascontiguousarray(scipy.fft.rfft(images.mean(axis=-2), axis=-1), np.complex64),
         )
+
+    def tables(self) -> dict[str, np.ndarray]:
+        """The per-row arrays, by name (the search index's files)."""
+        return {"columns": self.columns, "filled": self.filled, "sector_key": self.sector_key}
 
     def __len__(self) -> int:
         return int(self.columns.shape[0])
 
-    def take(self, rows: slice) -> Spectra:
-        """The spectra of some of the images (views, not copies)."""
-        key = None if self.sector_key is None else self.sector_key[rows]
-        return Spectra(self.columns[rows], self.filled[rows], key)
+
+@dataclass(frozen=True)
+class QueryForms:
+    """The queries' side of :func:`shift_distance`, made once per query: for each frequency,
+    the two real vectors whose dot products with a candidate's column spectrum (re, im
+    interleaved) are the real and imaginary parts of the cross spectrum [Q, F, 2, 2R]; the
+    filled columns rolled by every shift [Q, shift, words]; the sector key's spectrum."""
+
+    rows: F32
+    rolled: U64
+    sector_key: C64
+
+    @classmethod
+    def of(cls, spectra: Spectra, sectors: int = SECTORS) -> QueryForms:
+        q = spectra.columns  # conj(q) * c = (qr cr + qi ci) + i (qr ci - qi cr)
+        real = np.stack([q.real, q.imag], axis=-1)
+        imag = np.stack([-q.imag, q.real], axis=-1)
+        rows = np.stack([real, imag], axis=2).reshape(*q.shape[:2], 2, 2 * q.shape[2])
+        words = spectra.filled.shape[-1]
+        bits = np.unpackbits(spectra.filled.view(np.uint8), axis=-1, bitorder="little")
+        filled = bits.reshape(len(spectra), words * 64)[:, :sectors].astype(bool)
+        # shift s compares candidate column j with query column j - s: the query rolled by s
+        rolled = np.stack([_bits(np.roll(filled, s, axis=-1)) for s in range(sectors)], axis=1)
+        return cls(np.ascontiguousarray(rows, dtype=np.float32), rolled, spectra.sector_key)
+
+    def take(self, rows: slice) -> QueryForms:
+        return QueryForms(self.rows[rows], self.rolled[rows], self.sector_key[rows])
 
 
-def _correlate(cross: np.ndarray, sectors: int) -> F32:
-    """[..., shift] circular cross-correlation from the cross spectrum [..., F]: at shift ``s``
-    the sum of ``candidate[j] * query[j - s]``, one inverse transform for all the shifts."""
-    out: F32 = scipy.fft.irfft(cross, n=sectors, axis=-1).astype(np.float32, copy=False)
-    return out
+def _faiss() -> Any:
+    import importlib
+
+    return importlib.import_module("faiss")
 
 
 def shift_distance(
-    queries: Spectra,
+    queries: QueryForms,
     candidates: Spectra,
     which: I64,
     *,
@@ -181,28 +218,46 @@ def shift_distance(
     shifts: ShiftSearch = "all",
     search_ratio: float = SEARCH_RATIO,
 ) -> tuple[F32, I64]:
-    """:func:`column_shift_distance` from spectra: query ``q`` against candidates
-    ``which[q]`` [Q, M] (rows of ``candidates``), so a candidate shared by many queries is
-    transformed once."""
+    """:func:`column_shift_distance` of query ``q`` to candidates ``which[q]`` [Q, M] (rows of
+    ``candidates``, which may be the search index's memory-mapped tables: nothing is gathered).
+
+    Per pair the cost is one cross spectrum (F x 2 dot products of 2R values, FAISS's
+    gathered inner products), one small matrix product for every shift's sum and popcounts
+    for the columns both fill.
+    """
+    faiss = _faiss()
     count, m = which.shape
+    freqs = candidates.columns.shape[1]
+    width = 2 * candidates.columns.shape[2]
+    table = candidates.columns.view(np.float32).reshape(-1, width)  # row (candidate, frequency)
     radius = search_radius(search_ratio, sectors)
     distance = np.empty((count, m), dtype=np.float32)
     best = np.empty((count, m), dtype=np.int64)
+    freq = np.arange(freqs, dtype=np.int64)[None, :, None, None]
     for lo in range(0, count, _QUERY_BLOCK):
         hi = min(lo + _QUERY_BLOCK, count)
         rows = which[lo:hi]
-        q_conj = np.conj(queries.columns[lo:hi])[..., None]  # [Q, F, R, 1]
-        cross = np.matmul(candidates.columns[rows].transpose(0, 2, 1, 3), q_conj)[..., 0]
-        dots = _correlate(cross.transpose(0, 2, 1), sectors)  # [Q, M, shift]
-        filled = np.conj(queries.filled[lo:hi])[:, None] * candidates.filled[rows]
-        both = np.rint(_correlate(filled, sectors))
-        dist = 1.0 - np.divide(dots, both, out=np.zeros_like(dots), where=both > 0)
+        n = hi - lo
+        ids = np.ascontiguousarray(
+            np.broadcast_to(rows[:, None, None, :] * freqs + freq, (n, freqs, 2, m))
+        )
+        x = np.ascontiguousarray(queries.rows[lo:hi])
+        cross = np.empty((n, freqs, 2, m), dtype=np.float32)
+        if n:
+            faiss.fvec_inner_products_by_idx(
+                faiss.swig_ptr(cross), faiss.swig_ptr(x), faiss.swig_ptr(table),
+                faiss.swig_ptr(ids), width, n * freqs * 2, m,
+            )  # fmt: skip
+        spectrum = np.ascontiguousarray(cross.transpose(0, 3, 1, 2)).view(np.complex64)
+        # every shift's sum of column cosines (pocketfft: no BLAS threads to contend with FAISS's)
+        dots = scipy.fft.irfft(spectrum[..., 0], n=sectors, axis=-1).reshape(n * m, sectors)
+        both = np.bitwise_count(queries.rolled[lo:hi, None] & candidates.filled[rows][:, :, None])
+        both = both[..., 0] if both.shape[-1] == 1 else both.sum(axis=-1, dtype=np.int32)
+        # no column filled in both: no product either, so the distance is 1 - 0
+        dist = (1.0 - dots / np.maximum(both.reshape(n * m, sectors), 1)).reshape(n, m, sectors)
         if shifts == "sector-key":
-            if queries.sector_key is None or candidates.sector_key is None:
-                raise InvalidArgumentError("the sector-key shift search needs Spectra.of(..., "
-                                           "sector_key=True)")  # fmt: skip
-            keys = _correlate(np.conj(queries.sector_key[lo:hi])[:, None]
-                              * candidates.sector_key[rows], sectors)  # fmt: skip
+            keys = scipy.fft.irfft(np.conj(queries.sector_key[lo:hi])[:, None]
+                                   * candidates.sector_key[rows], n=sectors, axis=-1)  # fmt: skip
             # |q - roll(c)|^2 = |q|^2 + |c|^2 - 2 corr: the best key alignment maximises corr
             start = np.argmax(keys, axis=-1)
             offset = (np.arange(sectors) - start[..., None] + sectors // 2) % sectors - sectors // 2
@@ -227,7 +282,8 @@ def column_shift_distance(
     ``shifts="all"`` minimises over every column shift (the paper); ``"sector-key"`` only over
     the shifts within ``search_ratio`` of a turn around the one that best aligns the sector keys
     (the release's fast alignment). Images with no column filled in common are at distance 1.
-    Batched by FFT: every shift of a candidate costs one transform per ring.
+    Batched in the frequency domain: a pair's every shift costs one cross spectrum and one
+    inverse transform, not one image product per shift.
     """
     q = np.asarray(queries, dtype=np.float32)
     c = np.asarray(candidates, dtype=np.float32)
@@ -235,8 +291,6 @@ def column_shift_distance(
         raise InvalidArgumentError(f"queries [Q, D] and candidates [Q, M, D] expected, got "
                                    f"{list(q.shape)} and {list(c.shape)}")  # fmt: skip
     which = np.arange(c.shape[0] * c.shape[1], dtype=np.int64).reshape(c.shape[:2])
-    keys = shifts == "sector-key"
-    return shift_distance(Spectra.of(q, sectors, sector_key=keys),
-                          Spectra.of(c.reshape(-1, c.shape[2]), sectors, sector_key=keys),
-                          which, sectors=sectors, shifts=shifts,
-                          search_ratio=search_ratio)  # fmt: skip
+    return shift_distance(QueryForms.of(Spectra.of(q, sectors), sectors),
+                          Spectra.of(c.reshape(-1, c.shape[2]), sectors), which,
+                          sectors=sectors, shifts=shifts, search_ratio=search_ratio)  # fmt: skip

@@ -94,9 +94,9 @@ class Prepared:
             search["rerank"] = {**self.fleet.retrieval, **s.rerank.model_dump()}
         if self.method == "ivfpq":
             entry = self.fleet.catalog["ivfpq"]
-            search.update(factory=entry["factory"], nprobe=s.ivfpq.nprobe,
-                          candidates=s.ivfpq.candidates, trained_rows=entry["trained_rows"],
-                          **recall.as_dict())  # fmt: skip
+            nprobe, candidates = s.ivfpq.search(bool(self.fleet.retrieval))
+            search.update(factory=entry["factory"], nprobe=nprobe, candidates=candidates,
+                          trained_rows=entry["trained_rows"], **recall.as_dict())  # fmt: skip
         else:
             search.update(recall_vs_exact=None, recall_at_1_vs_exact=None, recall_sample=None)
         return {
@@ -143,6 +143,7 @@ def search(
     exclude_seconds: float | None = None,
     radius_m: float = 15.0,
     yaw_top: int = 1,
+    ivfpq: IvfPqSettings | None = None,
 ) -> dict[str, Matches]:
     """Match every scan of each query session (names or globs), in memory; see
     :class:`MatchSettings` for the modes. Loop closure excludes the last 100 scans unless
@@ -150,7 +151,7 @@ def search(
     settings = MatchSettings(
         queries=list(queries), db=list(db), top_k=k, method=method, loop=loop, against=against,
         exclude_frames=exclude_frames, exclude_seconds=exclude_seconds, radius=radius_m,
-        yaw_top=yaw_top,
+        yaw_top=yaw_top, ivfpq=ivfpq or IvfPqSettings(),
     )  # fmt: skip
     run = prepare(index_dir, settings)
     out = {}

@@ -8,6 +8,8 @@ Layout (``OUT/search/``)::
     descriptors-G.f32     per row: the descriptor, float32 [dim]
     keys-G.f32            per row: the first-stage key, float32 [key_dim], for descriptors
                           whose own distance re-ranks FAISS's candidates (:mod:`.rerank`)
+    rescore-NAME-G.bin    per row: that distance's tables, made once per scan (Scan Context:
+                          the spectra of its unit columns, its filled columns as bits)
     signatures-G.u8       per row: the yaw signature, uint8 [rows, columns] (when the table has it)
     ivfpq-H.faiss         the compressed index, when a search needed one (:mod:`.ivfpq`)
 
@@ -53,7 +55,8 @@ from cvtstream.store.index_dir import IndexDir
 
 __all__ = ["ROW_DTYPE", "FleetIndex", "SessionRange"]
 
-CATALOG_VERSION = 2  # 2: first-stage keys and the retrieval method (catalogs of 1 are rebuilt)
+CATALOG_VERSION = 3  # 2: first-stage keys and the retrieval method; 3: rescoring tables
+# (older catalogs are rebuilt)
 ROW_DTYPE = np.dtype([("seq", "<i8"), ("stamp_ns", "<i8"), ("xyz", "<f8", (3,))])
 
 
@@ -126,9 +129,23 @@ class FleetIndex:
         if self.retrieval:
             self.key_dim = int(catalog["key_dim"])
             self.keys = self._map(files["keys"], np.dtype("<f4"), (self.key_dim,))
+        #: the re-ranked method's per-row tables (:meth:`.rerank.Reranker.tables`), by name
+        self.rescore: dict[str, Any] = {
+            name: self._map(
+                files[f"rescore-{name}"],
+                np.dtype(entry["dtype"]),
+                tuple(entry["shape"]),
+                scattered=True,
+            )
+            for name, entry in (catalog.get("rescore") or {}).items()
+        }
         self._ivfpq: Any = None
 
-    def _map(self, name: str, dtype: np.dtype[Any], shape: tuple[int, ...]) -> Any:
+    def _map(
+        self, name: str, dtype: np.dtype[Any], shape: tuple[int, ...], *, scattered: bool = False
+    ) -> Any:
+        """``scattered``: read a few rows at a time anywhere (candidates), so the kernel is
+        told not to read ahead, which would map tens of kilobytes around every row."""
         path = self.folder / name
         need = self.size * dtype.itemsize * int(np.prod(shape, dtype=np.int64))
         if not path.is_file() or path.stat().st_size < need:
@@ -137,6 +154,8 @@ class FleetIndex:
             return np.zeros((0, *shape), dtype=dtype)
         with path.open("rb") as f:
             mapped = mmap.mmap(f.fileno(), need, access=mmap.ACCESS_READ)
+        if scattered and hasattr(mapped, "madvise"):
+            mapped.madvise(mmap.MADV_RANDOM)
         self._maps.append(mapped)
         return np.frombuffer(mapped, dtype=dtype).reshape(self.size, *shape)
 
@@ -241,6 +260,8 @@ def _update(store: IndexDir, parts: dict[str, list[Path]]) -> None:
         generation = (catalog or {}).get("generation", 0) + 1
         old_ivfpq = (catalog or {}).get("ivfpq")
         retrieval = retrieval_spec(first)
+        reranker = reranker_for(retrieval)
+        layout = reranker.layout() if reranker is not None else {}
         catalog = {
             "version": CATALOG_VERSION,
             "generation": generation,
@@ -254,6 +275,11 @@ def _update(store: IndexDir, parts: dict[str, list[Path]]) -> None:
                 "descriptors": f"descriptors-{generation}.f32",
                 "signatures": f"signatures-{generation}.u8",
                 **({"keys": f"keys-{generation}.f32"} if retrieval else {}),
+                **{f"rescore-{name}": f"rescore-{name}-{generation}.bin" for name in layout},
+            },
+            "rescore": {
+                name: {"dtype": dtype.str, "shape": list(shape)}
+                for name, (dtype, shape) in layout.items()
             },
             "sessions": [],
             "ivfpq": None,
@@ -298,6 +324,10 @@ class _Appender:
             sizes["keys"] = 4 * int(catalog["key_dim"])
         if catalog["signature"]:
             sizes["signatures"] = int(np.prod(catalog["signature"]))
+        for name, entry in (catalog.get("rescore") or {}).items():
+            sizes[f"rescore-{name}"] = np.dtype(entry["dtype"]).itemsize * int(
+                np.prod(entry["shape"], dtype=np.int64)
+            )
         for kind, name in catalog["files"].items():
             if kind == "signatures" and not catalog["signature"]:
                 continue
@@ -330,6 +360,9 @@ class _Appender:
             self.catalog["key_dim"] = int(key.shape[1])
             self.current = self.folder / self.catalog["files"]["keys"]
             self._files["keys"].write(key.tobytes())
+            for name, values in self.reranker.tables(descriptors).items():
+                self.current = self.folder / self.catalog["files"][f"rescore-{name}"]
+                self._files[f"rescore-{name}"].write(np.ascontiguousarray(values).tobytes())
         if shape:
             self.current = self.folder / self.catalog["files"]["signatures"]
             self._files["signatures"].write(signature_array(table, tuple(shape)).tobytes())

@@ -29,13 +29,18 @@ from cvtstream.errors import ConfigError, OutputError
 if TYPE_CHECKING:
     from cvtstream.retrieval.fleet_index import FleetIndex
 
-__all__ = ["RETRAIN_GROWTH", "IvfPqSettings", "build", "extend", "fits", "load"]
+__all__ = ["RETRAIN_GROWTH", "SEARCH_DEFAULTS", "IvfPqSettings", "build", "extend", "fits", "load"]
 
 RETRAIN_GROWTH = 16
 ADD_BLOCK = 1 << 16
 GATHER_ROWS = 2048
 MIN_ROWS = 32  # fewer scans than this: exact search is the only sensible one
 DEFAULT_BYTES = 64
+#: (nprobe, candidates), measured in benchmarks/README.md. 8-bit codes of a 768-d CVTNet
+#: descriptor (12 values a byte) lose near neighbours, so many codes are re-ranked; a re-ranked
+#: method's 20-d key (Scan Context's ring key) keeps them in its codes (a value a byte), and its
+#: recall is bounded by the cells visited instead.
+SEARCH_DEFAULTS: dict[str, tuple[int, int]] = {"descriptor": (8, 400), "key": (32, 100)}
 
 
 class IvfPqSettings(Settings):
@@ -50,9 +55,19 @@ class IvfPqSettings(Settings):
         description="code bytes per scan (divides the descriptor size); "
         f"default: its largest divisor up to {DEFAULT_BYTES}",
     )
-    nprobe: int = Field(default=8, ge=1, description="cells visited per query")
-    candidates: int = Field(default=400, ge=1, description="codes re-ranked exactly per query")
+    nprobe: int | None = Field(
+        default=None, ge=1, description="cells visited per query; default: the keys' own"
+    )
+    candidates: int | None = Field(
+        default=None, ge=1, description="codes re-ranked exactly per query; default: the keys' own"
+    )
     train_rows: int = Field(default=65536, ge=256, description="rows sampled for training")
+
+    def search(self, first_stage: bool) -> tuple[int, int]:
+        """(nprobe, candidates): those given, else the measured defaults of the keys searched
+        (``first_stage``: a re-ranked method's key rather than the descriptor itself)."""
+        nprobe, candidates = SEARCH_DEFAULTS["key" if first_stage else "descriptor"]
+        return self.nprobe or nprobe, self.candidates or candidates
 
 
 def _faiss() -> Any:

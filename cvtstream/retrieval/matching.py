@@ -254,9 +254,9 @@ def _search(
     k = first_stage_k(fleet, settings)
     if method == "exact":
         return knn.exact(fleet, queries, k, ranges, limit)
-    p = settings.ivfpq
-    return knn.compressed(fleet, index, queries, k, ranges, nprobe=p.nprobe,
-                          candidates=p.candidates, limit=limit)  # fmt: skip
+    nprobe, candidates = settings.ivfpq.search(bool(fleet.retrieval))
+    return knn.compressed(fleet, index, queries, k, ranges, nprobe=nprobe,
+                          candidates=candidates, limit=limit)  # fmt: skip
 
 
 def nearest(
@@ -273,7 +273,7 @@ def nearest(
         return knn.exact(fleet, descriptors, k, ranges), None
     settings = rerank_settings or RerankSettings()
     found = knn.exact(fleet, reranker.keys(descriptors), settings.candidates, ranges)
-    distance, ids, yaw = rerank(reranker, fleet.descriptors, reranker.prepare(descriptors),
+    distance, ids, yaw = rerank(reranker, fleet.rescore, reranker.prepare(descriptors),
                                 found.ids, k)  # fmt: skip
     return knn.Found(distance, ids), yaw
 
@@ -364,7 +364,7 @@ def run_task(
     reranker = reranker_for(fleet.retrieval, settings.rerank)
     if reranker is not None:  # the method's own distance ranks, its best shift gives the yaw
         own = reranker.prepare(np.ascontiguousarray(fleet.descriptors[q.start : q.stop]))
-        done = [rerank(reranker, fleet.descriptors, own, found.ids, settings.top_k)
+        done = [rerank(reranker, fleet.rescore, own, found.ids, settings.top_k)
                 for _, found in groups]  # fmt: skip
         distance = np.stack([d for d, _, _ in done])
         ids = np.stack([i for _, i, _ in done])

@@ -5,11 +5,15 @@ Most descriptors are compared by squared L2 and need neither: their key is the d
 FAISS's order is final. A method whose distance FAISS cannot compute names a
 :class:`Reranker` in its index's metadata (``descriptor.retrieval.method``): Scan Context keeps
 its ring key in the search index, takes ``candidates`` nearest keys per query, and ranks them
-by its column-shift distance, whose best shift is the relative yaw.
+by its column-shift distance, whose best shift is the relative yaw. What that distance needs of
+each scan (Scan Context: the spectra of its unit columns) is computed once, when the search
+index is built, and kept there as the reranker's tables: a search reads its candidates' rows in
+place, without gathering or transforming them again.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any, ClassVar, Protocol
 
 import numpy as np
@@ -24,7 +28,8 @@ __all__ = ["RERANKERS", "RerankSettings", "Reranker", "ScanContextReranker", "re
 
 F32 = npt.NDArray[np.float32]
 I64 = npt.NDArray[np.int64]
-_GATHER_QUERIES = 1024  # queries whose candidates' descriptors are read at once
+_RESCORE_QUERIES = 1024  # queries re-scored and sorted at once
+Tables = Mapping[str, np.ndarray]
 
 
 class RerankSettings(Settings):
@@ -51,14 +56,22 @@ class Reranker(Protocol):
         """[N, key_dim] float32: what FAISS searches."""
         ...
 
+    def tables(self, descriptors: F32) -> dict[str, np.ndarray]:
+        """Per-row arrays [N, ...] by name: what rescoring reads of a candidate, made once per
+        scan and kept in the search index."""
+        ...
+
+    def layout(self) -> dict[str, tuple[np.dtype[Any], tuple[int, ...]]]:
+        """Each table's dtype and per-row shape (the search index's files)."""
+        ...
+
     def prepare(self, queries: F32) -> Any:
         """What rescoring needs of the queries [Q, D], made once for all their searches."""
         ...
 
-    def rescore(self, queries: Any, rows: slice, candidates: F32, which: I64) -> tuple[F32, F32]:
+    def rescore(self, queries: Any, rows: slice, tables: Tables, ids: I64) -> tuple[F32, F32]:
         """Distance and relative yaw in degrees of the ``rows`` of the prepared ``queries`` to
-        their candidates ``which`` [Q, M] (rows of ``candidates`` [U, D], each distinct scan
-        once): ([Q, M], [Q, M])."""
+        their candidates ``ids`` [Q, M] (rows of ``tables``): ([Q, M], [Q, M])."""
         ...
 
 
@@ -75,16 +88,24 @@ class ScanContextReranker:
     def keys(self, descriptors: F32) -> F32:
         return np.ascontiguousarray(scancontext.ring_key(descriptors, self.sectors))
 
-    def prepare(self, queries: F32) -> scancontext.Spectra:
-        keys = self.settings.shift_search == "sector-key"
-        return scancontext.Spectra.of(queries, self.sectors, sector_key=keys)
+    def tables(self, descriptors: F32) -> dict[str, np.ndarray]:
+        return scancontext.Spectra.of(descriptors, self.sectors).tables()
+
+    def layout(self) -> dict[str, tuple[np.dtype[Any], tuple[int, ...]]]:
+        empty = self.tables(np.zeros((0, self.key_dim * self.sectors), dtype=np.float32))
+        return {name: (a.dtype, a.shape[1:]) for name, a in empty.items()}
+
+    def prepare(self, queries: F32) -> scancontext.QueryForms:
+        return scancontext.QueryForms.of(scancontext.Spectra.of(queries, self.sectors),
+                                         self.sectors)  # fmt: skip
 
     def rescore(
-        self, queries: scancontext.Spectra, rows: slice, candidates: F32, which: I64
+        self, queries: scancontext.QueryForms, rows: slice, tables: Tables, ids: I64
     ) -> tuple[F32, F32]:
         s = self.settings
+        candidates = scancontext.Spectra(tables["columns"], tables["filled"], tables["sector_key"])
         distance, shift = scancontext.shift_distance(
-            queries.take(rows), self.prepare(candidates), which, sectors=self.sectors,
+            queries.take(rows), candidates, ids, sectors=self.sectors,
             shifts=s.shift_search, search_ratio=s.search_ratio,
         )  # fmt: skip
         return distance, scancontext.shift_to_yaw(shift, self.sectors)
@@ -108,28 +129,25 @@ def reranker_for(
 
 def rerank(
     reranker: Reranker,
-    descriptors: Any,
+    tables: Tables,
     queries: Any,
     ids: I64,
     k: int,
 ) -> tuple[F32, I64, F32]:
-    """The first-stage candidates ``ids`` [Q, M] (rows of ``descriptors``; -1 where none) of
-    the queries (:meth:`Reranker.prepare`: once for all of a query session's searches),
-    re-scored and sorted by (distance, row): the best ``k`` as ([Q, k] distance, [Q, k] ids,
-    [Q, k] yaw), inf, -1 and NaN where none."""
+    """The first-stage candidates ``ids`` [Q, M] (rows of ``tables``; -1 where none) of the
+    queries (:meth:`Reranker.prepare`: once for all of a query session's searches), re-scored
+    and sorted by (distance, row): the best ``k`` as ([Q, k] distance, [Q, k] ids, [Q, k] yaw),
+    inf, -1 and NaN where none."""
     count, m = ids.shape
     take = min(k, m)
     out_d = np.full((count, take), np.inf, dtype=np.float32)
     out_i = np.full((count, take), -1, dtype=np.int64)
     out_y = np.full((count, take), np.nan, dtype=np.float32)
-    for lo in range(0, count, _GATHER_QUERIES):
-        block = ids[lo : lo + _GATHER_QUERIES]
+    for lo in range(0, count, _RESCORE_QUERIES):
+        block = ids[lo : lo + _RESCORE_QUERIES]
         valid = block >= 0
-        # each distinct candidate read and transformed once: revisits share their database scans
-        rows, which = np.unique(np.where(valid, block, block.max(initial=0)), return_inverse=True)
-        cand = np.asarray(descriptors[np.maximum(rows, 0)], dtype=np.float32)
-        dist, yaw = reranker.rescore(queries, slice(lo, lo + len(block)), cand,
-                                     which.reshape(block.shape))  # fmt: skip
+        safe = np.ascontiguousarray(np.where(valid, block, 0), dtype=np.int64)
+        dist, yaw = reranker.rescore(queries, slice(lo, lo + len(block)), tables, safe)
         dist = np.where(valid, dist, np.inf).astype(np.float32)
         order = np.lexsort((np.where(valid, block, np.iinfo(np.int64).max), dist), axis=-1)
         order = order[:, :take]

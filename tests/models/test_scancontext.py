@@ -75,6 +75,24 @@ def test_batched_distance_is_the_paper_s_on_random_images(shifts: str) -> None:
     assert got_d[1, 2] == 1.0
 
 
+@pytest.mark.parametrize("sectors", [7, 64, 65, 130])
+def test_any_sector_count_is_the_paper_s_distance(sectors: int) -> None:
+    """Odd counts (no Nyquist term) and more sectors than one 64-bit word of filled columns."""
+    rng = np.random.default_rng(sectors)
+    images = rng.uniform(0, 6, (3, 4, 5, sectors)).astype(np.float32)
+    images[rng.uniform(size=images.shape) < 0.5] = 0.0
+    queries = rng.uniform(0, 6, (3, 5, sectors)).astype(np.float32)
+    queries[1, :, sectors // 2 :] = 0.0
+    got_d, got_n = column_shift_distance(queries.reshape(3, -1), images.reshape(3, 4, -1),
+                                         sectors=sectors)  # fmt: skip
+    for q in range(3):
+        for m in range(4):
+            d, _ = ref.shift_distance(queries[q], images[q, m])
+            assert got_d[q, m] == pytest.approx(d, abs=DIST_ATOL)
+            alt = ref.column_distance(np.roll(queries[q], int(got_n[q, m]), axis=1), images[q, m])
+            assert alt == pytest.approx(d, abs=DIST_ATOL)
+
+
 @pytest.mark.parametrize(("ratio", "radius"), [(0.05, 2), (0.1, 3), (0.15, 5), (0.35, 11),
                                                (0.55, 17), (0.9, 27)])  # fmt: skip
 def test_the_search_window_rounds_as_the_release_s_cpp(ratio: float, radius: int) -> None:

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from cvtstream.models.scancontext import Spectra
 from cvtstream.retrieval import FleetIndex, IvfPqSettings, load_sessions, search
 from cvtstream.store.index_dir import IndexDir, IndexLockedError
 
@@ -50,7 +51,29 @@ def test_new_sessions_are_appended_and_rows_hold_the_table(
         np.testing.assert_array_equal(grown.rows["xyz"][rows.start : rows.stop], scans.position)
         assert grown.signatures is not None and scans.signatures is not None
         np.testing.assert_array_equal(grown.signatures[rows.start : rows.stop], scans.signatures)
+        # what Scan Context's distance reads of each candidate, made once when the row is added
+        want = Spectra.of(scans.descriptors).tables()
+        assert set(grown.rescore) == set(want) == {"columns", "filled", "sector_key"}
+        for name, values in want.items():
+            np.testing.assert_array_equal(grown.rescore[name][rows.start : rows.stop], values)
     assert not grown.descriptors.flags.writeable  # memory-mapped, read-only
+
+
+def test_a_catalog_without_rescoring_tables_is_rebuilt(context_index: Path, tmp_path: Path) -> None:
+    """A search index of the previous layout (version 2: no rescoring tables) is made again
+    rather than searched with the candidates' tables missing."""
+    index, _ = _index_without(context_index, tmp_path)
+    FleetIndex.open(index)
+    path = index / "search" / "catalog.json"
+    old = json.loads(path.read_text())
+    old["version"] = 2
+    for name in [k for k in old["files"] if k.startswith("rescore-")]:
+        (index / "search" / old["files"].pop(name)).unlink()
+    del old["rescore"]
+    path.write_text(json.dumps(old))
+    fleet = FleetIndex.open(index)
+    assert _catalog(index)["version"] == 3
+    assert fleet.rescore["columns"].shape == (90, 31, 20)
 
 
 def test_a_changed_session_makes_a_new_generation(context_index: Path, tmp_path: Path) -> None:
@@ -66,6 +89,9 @@ def test_a_changed_session_makes_a_new_generation(context_index: Path, tmp_path:
         "catalog.json",
         "descriptors-2.f32",
         "keys-2.f32",
+        "rescore-columns-2.bin",
+        "rescore-filled-2.bin",
+        "rescore-sector_key-2.bin",
         "rows-2.bin",
         "signatures-2.u8",
     ]

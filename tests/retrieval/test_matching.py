@@ -16,7 +16,14 @@ from benchmarks.per_query_search import per_query_search
 from cvtstream.errors import ConfigError
 from cvtstream.indexing.worker import IndexSpec
 from cvtstream.pipeline import index_logs
-from cvtstream.retrieval import load_sessions, loop_limits, read_matches, search, write_matches
+from cvtstream.retrieval import (
+    IvfPqSettings,
+    load_sessions,
+    loop_limits,
+    read_matches,
+    search,
+    write_matches,
+)
 from tests import scancontext_reference as ref
 from tests.conftest import shared_path
 
@@ -196,6 +203,22 @@ def test_the_compressed_index_reports_its_recall_against_exact(
     assert meta["method"] == "ivfpq" and meta["factory"].startswith("IVF")
     assert 0.8 <= meta["recall_vs_exact"] <= 1.0 and 0.8 <= meta["recall_at_1_vs_exact"] <= 1.0
     assert meta["recall_sample"] == 30 * (2 if against == "each" else 1)  # per database searched
+
+
+@pytest.mark.parametrize(("fixture", "given", "used"), [
+    ("cvtnet_index", {}, (8, 400)),  # descriptors: many codes re-ranked
+    ("context_index", {}, (32, 100)),  # Scan Context's 20-d ring keys: more cells instead
+    ("context_index", {"nprobe": 4, "candidates": 50}, (4, 50)),
+])  # fmt: skip
+def test_the_compressed_index_searches_with_its_keys_own_defaults(
+    request: pytest.FixtureRequest, tmp_path: Path, fixture: str, given: dict[str, int],
+    used: tuple[int, int],
+) -> None:  # fmt: skip
+    index = _copy_index(request.getfixturevalue(fixture), tmp_path)
+    found = search(index, queries=["02-lane"], db=["00-base"], k=5, method="ivfpq",
+                   ivfpq=IvfPqSettings(**given))  # fmt: skip
+    meta = found["02-lane"].metadata["search"]
+    assert (meta["nprobe"], meta["candidates"]) == used
 
 
 def test_matches_round_trip_through_parquet(cvtnet_index: Path, tmp_path: Path) -> None:
