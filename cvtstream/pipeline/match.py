@@ -3,10 +3,11 @@
 What ``cvtstream match`` and a pipeline's ``match:`` stage run. The search index is brought up
 to date first; then each query session is searched on its own (locally, or by actors spread
 over a Ray cluster's nodes) and its part written whole by this process as it comes back, so
-memory holds one query session's matches at a time. Resumable: a query session whose part was
-made with the same settings from the same search index is not searched again, so a run that
-was killed and run again ends with exactly a clean run's output. ``OUT/match.json`` records
-the run: settings, method, and the recall of the compressed index against exact search.
+memory holds a query session's matches (and the one before, while its part is written).
+Resumable: a query session whose part was made with the same settings from the same search
+index is not searched again, so a run that was killed and run again ends with exactly a clean
+run's output. ``OUT/match.json`` records the run: settings, method, and the recall of the
+compressed index against exact search.
 
 With ``verify``, each query session's candidates are then registered against their database
 scans, read back from the logs (:mod:`cvtstream.verification`), before its part is written:
@@ -20,6 +21,7 @@ import json
 import os
 import time
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -230,13 +232,23 @@ def match_index(
         )  # fmt: skip
     else:
         workers = engine.workers or os.cpu_count() or 1
-        with Verifier(root, stage.verify or VerifySettings(), workers) as verify:
+        # a part is compressed and fsynced while the next query session is searched (both
+        # mostly outside the GIL); at most one part waits, and its error surfaces here
+        with (
+            Verifier(root, stage.verify or VerifySettings(), workers) as verify,
+            ThreadPoolExecutor(max_workers=1, thread_name_prefix="match-writer") as writer,
+        ):
+            pending: Future[None] | None = None
             for task in todo:
                 searched = run_task(run.fleet, task, stage, run.method, run.index,
-                                run.sample.get(task.query), yaw_each)  # fmt: skip
+                                    run.sample.get(task.query), yaw_each)  # fmt: skip
                 if stage.verify is not None:
                     searched.table = verify(searched.table, on_verified)
-                write(searched)
+                if pending is not None:
+                    pending.result()
+                pending = writer.submit(write, searched)
+            if pending is not None:
+                pending.result()
     result.recall = recall.as_dict() if run.method != "exact" else {}
     summary = {
         "settings": stage.model_dump(mode="json", exclude={"out", "engine", "overwrite"}),

@@ -364,8 +364,12 @@ def run_task(
     reranker = reranker_for(fleet.retrieval, settings.rerank)
     if reranker is not None:  # the method's own distance ranks, its best shift gives the yaw
         own = reranker.prepare(np.ascontiguousarray(fleet.descriptors[q.start : q.stop]))
-        done = [rerank(reranker, fleet.rescore, own, found.ids, settings.top_k)
-                for _, found in groups]  # fmt: skip
+        # candidates scattered over more rows than exact search's usual reach map too many
+        # pages of the tables to keep until the query session ends: given back block by block
+        spans = [sum(hi - lo for lo, hi in r) for _, r in searches]
+        done = [rerank(reranker, fleet.rescore, own, found.ids, settings.top_k,
+                       fleet.release if span > EXACT_LIMIT else None)
+                for (_, found), span in zip(groups, spans, strict=True)]  # fmt: skip
         distance = np.stack([d for d, _, _ in done])
         ids = np.stack([i for _, i, _ in done])
         yaw = np.stack([y for _, _, y in done])

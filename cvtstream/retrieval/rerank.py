@@ -13,7 +13,7 @@ place, without gathering or transforming them again.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any, ClassVar, Protocol
 
 import numpy as np
@@ -28,7 +28,7 @@ __all__ = ["RERANKERS", "RerankSettings", "Reranker", "ScanContextReranker", "re
 
 F32 = npt.NDArray[np.float32]
 I64 = npt.NDArray[np.int64]
-_RESCORE_QUERIES = 1024  # queries re-scored and sorted at once
+_RESCORE_QUERIES = 256  # queries re-scored and sorted at once
 Tables = Mapping[str, np.ndarray]
 
 
@@ -133,11 +133,14 @@ def rerank(
     queries: Any,
     ids: I64,
     k: int,
+    release: Callable[[], None] | None = None,
 ) -> tuple[F32, I64, F32]:
     """The first-stage candidates ``ids`` [Q, M] (rows of ``tables``; -1 where none) of the
     queries (:meth:`Reranker.prepare`: once for all of a query session's searches), re-scored
     and sorted by (distance, row): the best ``k`` as ([Q, k] distance, [Q, k] ids, [Q, k] yaw),
-    inf, -1 and NaN where none."""
+    inf, -1 and NaN where none. ``release`` is called after each block of queries: candidates
+    scattered over a large index map tens of kilobytes of page cache each (the kernel maps the
+    pages around every row it faults in), which it gives back."""
     count, m = ids.shape
     take = min(k, m)
     out_d = np.full((count, take), np.inf, dtype=np.float32)
@@ -156,4 +159,6 @@ def rerank(
         out_y[lo : lo + len(block)] = np.where(
             np.isfinite(out_d[lo : lo + len(block)]), np.take_along_axis(yaw, order, 1), np.nan
         )
+        if release is not None:
+            release()
     return out_d, out_i, out_y
