@@ -15,8 +15,8 @@ stamps a day later than the session before. Written as a cvtstream index (Parque
 **The measurements.** Each one is a fresh process (peak RSS is its own ``VmHWM``): ``open``
 (the search index built from the table), ``ivfpq`` (the compressed index trained and filled),
 ``all-others`` (every session against all others, top-20, method auto), ``pairs`` (every
-session against every other on its own, top-20; up to ``--pairs-up-to`` sessions), ``report``
-(of each), and ``one-vs-rest``: session ``s0000`` against the 39 (or 9) others, exact, by the
+session against every other on its own, top-20; up to ``--pairs-up-to`` sessions; with its
+report ``--repeat`` times, the run whose sum is the median kept), ``report`` (of each), and ``one-vs-rest``: session ``s0000`` against the 39 (or 9) others, exact, by the
 per-query loop and by the batched search, interleaved ``--repeat`` times, with the matches
 compared. ``grid``: the compressed index's search parameters (nprobe, candidates) timed on ten
 query sessions and checked against exact search.
@@ -28,7 +28,8 @@ empty); its sigma is chosen by the method's own distance instead of L2: the medi
 column-shift distance between two clones of a base scan equals the median distance of a lane
 scan to the base scan nearest by position (bisection on 500 base scans). Matching re-ranks the
 ring-key candidates as ``cvtstream match`` does by default (10 candidates, every shift); the
-search index's keys are the ring keys. ``one-vs-rest`` compares CVTNet's old per-query loop and
+search index's keys are the ring keys, and its compressed index is searched with the ring
+keys' defaults (nprobe 32, 100 candidates). ``one-vs-rest`` compares CVTNet's old per-query loop and
 is not run (``bench_scancontext.py`` has the release's per-query loop), and ``final-recall``
 checks, on the same sampled queries as ``match.json``'s recall, the re-ranked top-1 of the
 compressed index against the re-ranked top-1 of exact ring-key search.

@@ -196,17 +196,12 @@ class QueryForms:
         bits = np.unpackbits(spectra.filled.view(np.uint8), axis=-1, bitorder="little")
         filled = bits.reshape(len(spectra), words * 64)[:, :sectors].astype(bool)
         # shift s compares candidate column j with query column j - s: the query rolled by s
-        rolled = np.stack([_bits(np.roll(filled, s, axis=-1)) for s in range(sectors)], axis=1)
+        cols = np.arange(sectors)
+        rolled = _bits(filled[:, (cols[None, :] - cols[:, None]) % sectors])  # [Q, shift, words]
         return cls(np.ascontiguousarray(rows, dtype=np.float32), rolled, spectra.sector_key)
 
     def take(self, rows: slice) -> QueryForms:
         return QueryForms(self.rows[rows], self.rolled[rows], self.sector_key[rows])
-
-
-def _faiss() -> Any:
-    import importlib
-
-    return importlib.import_module("faiss")
 
 
 def shift_distance(
@@ -225,7 +220,8 @@ def shift_distance(
     gathered inner products), one small matrix product for every shift's sum and popcounts
     for the columns both fill.
     """
-    faiss = _faiss()
+    import faiss  # here: the model's other uses (the descriptor, its keys) need none of it
+
     count, m = which.shape
     freqs = candidates.columns.shape[1]
     width = 2 * candidates.columns.shape[2]
@@ -243,11 +239,10 @@ def shift_distance(
         )
         x = np.ascontiguousarray(queries.rows[lo:hi])
         cross = np.empty((n, freqs, 2, m), dtype=np.float32)
-        if n:
-            faiss.fvec_inner_products_by_idx(
-                faiss.swig_ptr(cross), faiss.swig_ptr(x), faiss.swig_ptr(table),
-                faiss.swig_ptr(ids), width, n * freqs * 2, m,
-            )  # fmt: skip
+        faiss.fvec_inner_products_by_idx(  # type: ignore[attr-defined]  # not in its stubs
+            faiss.swig_ptr(cross), faiss.swig_ptr(x), faiss.swig_ptr(table),
+            faiss.swig_ptr(ids), width, n * freqs * 2, m,
+        )  # fmt: skip
         spectrum = np.ascontiguousarray(cross.transpose(0, 3, 1, 2)).view(np.complex64)
         # every shift's sum of column cosines (pocketfft: no BLAS threads to contend with FAISS's)
         dots = scipy.fft.irfft(spectrum[..., 0], n=sectors, axis=-1).reshape(n * m, sectors)
