@@ -16,10 +16,11 @@ stamps a day later than the session before. Written as a cvtstream index (Parque
 (the search index built from the table), ``ivfpq`` (the compressed index trained and filled),
 ``all-others`` (every session against all others, top-20, method auto), ``pairs`` (every
 session against every other on its own, top-20; up to ``--pairs-up-to`` sessions; with its
-report ``--repeat`` times, the run whose sum is the median kept), ``report`` (of each), and ``one-vs-rest``: session ``s0000`` against the 39 (or 9) others, exact, by the
-per-query loop and by the batched search, interleaved ``--repeat`` times, with the matches
-compared. ``grid``: the compressed index's search parameters (nprobe, candidates) timed on ten
-query sessions and checked against exact search.
+report ``--repeat`` times, the run whose sum is the median kept), ``report`` (of each), and
+``one-vs-rest``: session ``s0000`` against the 39 (or 9) others, exact, by the per-query loop
+and by the batched search, interleaved ``--repeat`` times, with the matches compared.
+``grid``: the compressed index's search parameters (nprobe, candidates) timed on ten query
+sessions and checked against exact search.
 
 **Scan Context** (``--descriptor scancontext``, into ``benchmarks/out/match-scancontext``): the
 source index is made with Scan Context and the fleets clone its images. The noise goes on the

@@ -139,7 +139,7 @@ def rerank(
     queries (:meth:`Reranker.prepare`: once for all of a query session's searches), re-scored
     and sorted by (distance, row): the best ``k`` as ([Q, k] distance, [Q, k] ids, [Q, k] yaw),
     inf, -1 and NaN where none. ``release`` is called after each block of queries: candidates
-    scattered over a large index map tens of kilobytes of page cache each (the kernel maps the
+    scattered over a large index map hundreds of kilobytes of page cache each (the kernel maps the
     pages around every row it faults in), which it gives back."""
     count, m = ids.shape
     take = min(k, m)
