@@ -31,7 +31,7 @@ from cvtstream.pipeline.match import MatchResult, MatchStage, match_index
 from cvtstream.pipeline.report import ReportStage, report_models
 from cvtstream.sources.discovery import is_glob
 from cvtstream.synth.fleet import FleetConfig
-from cvtstream.training.trainer import TrainConfig
+from cvtstream.training.config import TrainConfig
 
 __all__ = ["PipelineConfig", "PipelineResult", "load_pipeline", "run_pipeline"]
 

@@ -1,6 +1,6 @@
-"""Commands import only what they run: matching, reporting, the pose graph, the Foxglove view
-and inspecting logs never load torch (seconds of start-up on two cores); a pipeline definition,
-which may train, does."""
+"""Commands import only what they run: matching, reporting, the pose graph, the Foxglove view,
+inspecting logs and reading a pipeline definition never load torch (seconds of start-up on two
+cores); the trainer, which needs it, does."""
 
 from __future__ import annotations
 
@@ -19,6 +19,7 @@ TORCH_FREE = [
     "cvtstream.sources.inspection",
     "cvtstream.sources.scans",
     "cvtstream.api",
+    "from cvtstream.pipeline import load_pipeline, run_pipeline",
 ]
 
 
@@ -34,5 +35,5 @@ def test_commands_that_do_not_embed_never_import_torch(statement: str) -> None:
     assert not _loads_torch(statement), f"{statement} imports torch"
 
 
-def test_a_pipeline_definition_still_loads_what_it_needs() -> None:
-    assert _loads_torch("from cvtstream.pipeline import run_pipeline")
+def test_the_trainer_loads_torch_so_the_probe_sees_it() -> None:
+    assert _loads_torch("cvtstream.training.trainer")
