@@ -55,8 +55,8 @@ from cvtstream.store.index_dir import IndexDir
 
 __all__ = ["ROW_DTYPE", "FleetIndex", "SessionRange"]
 
-CATALOG_VERSION = 3  # 2: first-stage keys and the retrieval method; 3: rescoring tables
-# (older catalogs are rebuilt)
+# 2: first-stage keys and the retrieval method; 3: rescoring tables (older ones are rebuilt)
+CATALOG_VERSION = 3
 ROW_DTYPE = np.dtype([("seq", "<i8"), ("stamp_ns", "<i8"), ("xyz", "<f8", (3,))])
 
 
@@ -145,7 +145,7 @@ class FleetIndex:
         self, name: str, dtype: np.dtype[Any], shape: tuple[int, ...], *, scattered: bool = False
     ) -> Any:
         """``scattered``: read a few rows at a time anywhere (candidates), so the kernel is
-        told not to read ahead, which would map tens of kilobytes around every row."""
+        told not to read ahead of each row it faults in."""
         path = self.folder / name
         need = self.size * dtype.itemsize * int(np.prod(shape, dtype=np.int64))
         if not path.is_file() or path.stat().st_size < need:
