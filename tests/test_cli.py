@@ -245,7 +245,8 @@ def test_convert_nclt_folder_on_the_command_line(tmp_path: Path) -> None:
     assert "1 scans (1 with pose, 0 without, 0 skipped)" in result.stdout and out.exists()
     wrong = _run("convert", "nclt", str(src), "--out", str(out), "--start-ns", "5")
     errors = [line for line in wrong.stderr.splitlines() if line.startswith("error")]
-    assert wrong.returncode == 2 and len(errors) == 1 and "no option 'start_ns'" in errors[0]
+    assert wrong.returncode == 2 and len(errors) == 1
+    assert "start_ns: NCLT's times are in its file names" in errors[0]
 
 
 def test_convert_kitti_folder_then_inspect(tmp_path: Path) -> None:
@@ -491,7 +492,7 @@ def test_posegraph_gnss_puts_a_fleet_in_the_datums_frame(tmp_path: Path) -> None
     graph = run / "graph.g2o"
     base = ("posegraph", "--index", index, "--matches", run, "--out", graph)
     refused = _run(*base, "--gnss", "/gnss/fix")
-    assert refused.returncode == 2 and "--gnss needs --optimize" in refused.stderr
+    assert refused.returncode == 2 and "gnss needs optimize" in refused.stderr
     assert len(refused.stderr.strip().splitlines()) == 1 and not graph.exists()
     bad = _run(*base, "--optimize", "--gnss", "/gnss/fix", "--datum", "48.1,11.5")
     assert bad.returncode == 2 and "LAT,LON,ALT" in bad.stderr

@@ -29,19 +29,11 @@ from cvtstream.pipeline.index import (
 )
 from cvtstream.pipeline.match import MatchResult, MatchStage, match_index
 from cvtstream.pipeline.report import ReportStage, report_models
+from cvtstream.pipeline.synth import SynthStage, run_synth
+from cvtstream.pipeline.train import TrainEvents, TrainStage, run_train
 from cvtstream.sources.discovery import is_glob
-from cvtstream.synth.fleet import FleetConfig
-from cvtstream.training.config import TrainConfig
 
 __all__ = ["PipelineConfig", "PipelineResult", "load_pipeline", "run_pipeline"]
-
-
-class SynthStage(FleetConfig):
-    """A simulated fleet to write first (skipped when its logs are already there)."""
-
-    what: ClassVar[str] = "synth stage"
-
-    out: Path
 
 
 class IndexStage(Settings):
@@ -67,14 +59,6 @@ class IndexStage(Settings):
         if not models:
             raise ValueError("at least one model")
         return models
-
-
-class TrainStage(TrainConfig):
-    """Train CVTNet first (skipped when its checkpoint has all its epochs) and index with it."""
-
-    what: ClassVar[str] = "train stage"
-
-    for_models: list[str] = Field(default_factory=lambda: ["cvtnet"], min_length=1)
 
 
 class PipelineConfig(Settings):
@@ -158,33 +142,25 @@ def run_pipeline(
     on_synth: Callable[[SynthStage], None] | None = None,
     on_train: Callable[[TrainStage], None] | None = None,
     on_match: Callable[[str], None] | None = None,
-    train_hooks: dict[str, Any] | None = None,
+    train_events: TrainEvents | None = None,
     command: str | None = None,
 ) -> PipelineResult:
     """Run the stages in order; ``events(model name)`` gives each index its progress hooks;
     ``command`` (what ran the pipeline) goes into the reports' provenance."""
-    if config.synth is not None:
-        stage = config.synth
-        have = sorted(stage.out.glob("*.mcap")) if stage.out.is_dir() else []
-        if len(have) < stage.sessions:
-            if on_synth is not None:
-                on_synth(stage)
-            from cvtstream.synth.fleet import write_fleet
-
-            fleet = FleetConfig(**stage.model_dump(exclude={"out"}))
-            write_fleet(stage.out, fleet)
+    if config.synth is not None and not config.synth.written():
+        if on_synth is not None:
+            on_synth(config.synth)
+        run_synth(config.synth)
     stage_i = config.index
     models = dict(stage_i.models)
     if config.train is not None:
-        from cvtstream.training.trainer import train
-
         stage_t = config.train
         unknown = [m for m in stage_t.for_models if m not in models]
         if unknown:
             raise ConfigError(f"train.for_models names no index model: {', '.join(unknown)}")
         if on_train is not None:
             on_train(stage_t)
-        train(TrainConfig(**stage_t.model_dump(exclude={"for_models"})), **(train_hooks or {}))
+        run_train(stage_t, train_events)
         for name in stage_t.for_models:  # validated anew: the checkpoint gives the preset
             given = models[name].model_dump(exclude_unset=True)
             models[name] = IndexSpec(**{**given, "weights": stage_t.out})

@@ -19,7 +19,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Final, Literal, get_args
+from typing import Any, Final, get_args
 
 import numpy as np
 import numpy.typing as npt
@@ -27,6 +27,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from cvtstream.choices import Distance
 from cvtstream.errors import ConfigError, SourceError
 from cvtstream.models.base import DESCRIPTORS
 from cvtstream.store.index_dir import IndexDir, check_session
@@ -43,7 +44,6 @@ __all__ = [
     "normalise",
 ]
 
-Distance = Literal["l2", "cosine"]
 DISTANCES: Final[tuple[str, ...]] = get_args(Distance)
 REQUIRED_COLUMNS: Final = ("session", "seq", "stamp_ns", "x", "y", "z", "descriptor")
 QUATERNION: Final = ("qx", "qy", "qz", "qw")
@@ -68,6 +68,12 @@ class ImportResult:
     @property
     def rows(self) -> int:
         return sum(self.sessions.values())
+
+    def summary(self) -> dict[str, Any]:
+        """What ``import --json`` ends with."""
+        return {"out": self.index, "model": self.model, "distance": self.distance,
+                "dim": self.dim, "sessions": self.sessions, "replaced": self.replaced,
+                "ignored_columns": self.ignored_columns}  # fmt: skip
 
 
 def imported(part: str | Path) -> dict[str, Any] | None:

@@ -65,6 +65,14 @@ class TrainResult:
     stopped_early: bool = False
     without_positives: list[str] = field(default_factory=list)
     device: str = "cpu"
+    out: Path | None = None
+
+    def summary(self) -> dict[str, Any]:
+        """What ``train --json`` ends with."""
+        return {"out": self.out, "last": f"{self.out}.last", "best_epoch": self.best_epoch,
+                "best_recall_at_1": self.best_recall, "epochs_run": self.epochs_run,
+                "stopped_early": self.stopped_early,
+                "without_positives": self.without_positives, "device": self.device}  # fmt: skip
 
 
 def _embed(net: CVTNet, caches: list[ScanCache], config: TrainConfig) -> list[np.ndarray]:
@@ -195,7 +203,7 @@ def train(
         )
     bf16 = device.type == "cpu" and resolve_precision(config.precision) == "bf16"
     result = TrainResult(best_recall=best[0], best_epoch=best[1], epochs_run=0,
-                         without_positives=barren, device=device.type,
+                         without_positives=barren, device=device.type, out=out,
                          stopped_early=stopped and config.patience is not None)  # fmt: skip
     rng = np.random.default_rng(config.seed + start_epoch)
     descriptors = None  # the training scans' under the current weights, once validation has them

@@ -26,7 +26,7 @@ from collections import defaultdict
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -98,6 +98,13 @@ class ViewSummary:
     skipped_clouds: list[str]
     skipped_sessions: list[str]
     lines_without_pose: int  # rows picked but not drawn: a scan without a pose
+
+    def summary(self) -> dict[str, Any]:
+        """What ``foxglove --json`` ends with."""
+        return {"out": str(self.out), "sessions": self.sessions, "lines": self.lines,
+                "clouds": self.clouds, "skipped_clouds": self.skipped_clouds,
+                "skipped_sessions": self.skipped_sessions,
+                "lines_without_pose": self.lines_without_pose}  # fmt: skip
 
 
 class _Row(NamedTuple):

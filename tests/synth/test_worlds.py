@@ -15,7 +15,7 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
 from cvtstream.errors import ConfigError
-from cvtstream.pipeline.definition import SynthStage
+from cvtstream.pipeline.synth import SynthStage
 from cvtstream.sources.scans import read_scans
 from cvtstream.synth import GROUND_TRUTH_TOPIC, FleetConfig, write_fleet
 from cvtstream.synth.routes import plan_sessions

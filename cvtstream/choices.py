@@ -1,0 +1,68 @@
+"""The closed sets of choices settings accept, each declared once.
+
+Settings fields, library keywords and the command line's options all name these aliases, so a
+choice has one spelling and one list of values. Import-light on purpose: the command line reads
+them to build its options before any heavy module loads.
+"""
+
+from __future__ import annotations
+
+from typing import Literal, get_args
+
+__all__ = [
+    "Against",
+    "Axes",
+    "Backend",
+    "BevHead",
+    "DatasetKind",
+    "Distance",
+    "EngineKind",
+    "EvalProtocol",
+    "ExportFormat",
+    "Labels",
+    "Mining",
+    "Precision",
+    "SearchMethod",
+    "ShiftSearch",
+    "VerifyInit",
+    "World",
+    "values",
+]
+
+#: Model precision asked for; ``auto`` takes bf16 where the CPU computes it natively.
+Precision = Literal["auto", "fp32", "bf16"]
+#: Model runtime asked for; ``auto`` takes OpenVINO where bf16 is native, else torch.
+Backend = Literal["auto", "torch", "openvino"]
+#: CVTNet's bird's-eye-view NetVLAD head: as released, or as the paper describes it.
+BevHead = Literal["released", "corrected"]
+#: Training positives: within a distance, or by overlap of the range images.
+Labels = Literal["distance", "overlap"]
+#: Training negatives: random ones, or half of them the hardest.
+Mining = Literal["random", "hard"]
+#: Where jobs run: worker processes here, or actors of a Ray cluster.
+EngineKind = Literal["local", "ray"]
+#: FAISS search: ``auto`` picks exact or IVF-PQ by the database's size.
+SearchMethod = Literal["auto", "exact", "ivfpq"]
+#: Scan Context's column shifts: all of them, or the release's sector-key alignment first.
+ShiftSearch = Literal["all", "sector-key"]
+#: A query session against each database session on its own, or all others together.
+Against = Literal["each", "all-others"]
+#: Where registration starts: the estimated yaw, or the poses in the index.
+VerifyInit = Literal["yaw", "prior"]
+#: Whose evaluation radius a report uses by default.
+EvalProtocol = Literal["nclt", "oxford", "kitti"]
+#: How an imported method's descriptors compare.
+Distance = Literal["l2", "cosine"]
+#: Dataset folders ``convert`` reads.
+DatasetKind = Literal["kitti", "nclt", "pcd"]
+#: NCLT's axes: x forward, y left, z up; or the release's own.
+Axes = Literal["flu", "released"]
+#: How CVTNet is exported for deployment.
+ExportFormat = Literal["torchscript", "onnx"]
+#: The simulated town: clean, or with traffic, people and irregular streets.
+World = Literal["classic", "realistic"]
+
+
+def values(choice: object) -> tuple[str, ...]:
+    """The values of one of these aliases, in declaration order."""
+    return tuple(str(v) for v in get_args(choice))

@@ -1,0 +1,194 @@
+"""The ``match`` command: each query session's nearest database scans, optionally verified."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated
+
+import typer
+
+from cvtstream.choices import Against, EngineKind, SearchMethod, ShiftSearch, VerifyInit
+from cvtstream.cli.output import JsonFlag, console, emit, err_console
+
+if TYPE_CHECKING:
+    from collections.abc import Callable
+
+    import pyarrow as pa
+
+    from cvtstream.pipeline import MatchResult
+    from cvtstream.retrieval import TaskResult
+
+
+def _part_printer() -> Callable[[TaskResult], None]:
+    """One line per query session searched, for the first few."""
+    shown = [0]
+
+    def show(done: TaskResult) -> None:
+        shown[0] += 1
+        dbs = done.task.dbs
+        named = ", ".join(dbs) if len(dbs) <= 5 else f"{len(dbs)} sessions"
+        if shown[0] <= 20:
+            console.print(f"{done.task.query}: {done.table.num_rows} matches against {named} "
+                          f"({done.method}){_verified_note(done.table)}")  # fmt: skip
+
+    return show
+
+
+def verify_counts(table: pa.Table) -> dict[str, int]:
+    """How many candidates of a matches table verification verified, rejected or could not
+    check (empty when it was not verified)."""
+    status = [s for s in table.column("verify_status").to_pylist() if s is not None]
+    return {k: status.count(k) for k in ("verified", "rejected", "unverifiable")} if status else {}
+
+
+def _verified_note(table: pa.Table) -> str:
+    counts = verify_counts(table)
+    if not counts:
+        return ""
+    return "; " + ", ".join(f"{n} {k}" for k, n in counts.items())
+
+
+def print_match_result(result: MatchResult) -> None:
+    recall = result.recall
+    note = ""
+    if recall.get("recall_sample"):
+        note = (f"; against exact search on {recall['recall_sample']} sampled queries: "
+                f"Recall@1 {recall['recall_at_1_vs_exact']:.3f}, top-k overlap "
+                f"{recall['recall_vs_exact']:.3f}")  # fmt: skip
+    nodes = f" on {len(result.nodes)} Ray nodes" if result.nodes else ""
+    console.print(
+        f"{len(result.queries)} query sessions: {result.searched} searched now{nodes} "
+        f"({result.rows} matches), {result.already_done} already done; {result.method}{note}; "
+        f"{result.seconds:.1f} s"
+    )
+    console.print(f"matches: {result.out / 'matches'}/*/part-0.parquet")
+
+
+def match(
+    index_dir: Annotated[Path, typer.Option("--index", help="Descriptor index folder.")],
+    out: Annotated[Path, typer.Option("--out", help="Folder for matches/ and match.json.")],
+    query: Annotated[list[str], typer.Option(help="Query sessions: names or globs (repeat).")],
+    db: Annotated[
+        list[str] | None,
+        typer.Option(help="Database sessions: names or globs (repeat; all-others: default all)."),
+    ] = None,
+    against: Annotated[
+        Against,
+        typer.Option(help="each: every database on its own; all-others: all of them together."),
+    ] = "each",
+    top_k: Annotated[int, typer.Option(help="Results per query (per database with each).")] = 20,
+    method: Annotated[SearchMethod, typer.Option(help="FAISS search.")] = "auto",
+    loop: Annotated[bool, typer.Option(help="Loop closure inside each query session.")] = False,
+    exclude_frames: Annotated[
+        int | None, typer.Option(help="Loop closure: skip the last N scans (default 100).")
+    ] = None,
+    exclude_seconds: Annotated[
+        float | None, typer.Option(help="Loop closure: skip the last S seconds.")
+    ] = None,
+    radius: Annotated[float, typer.Option(help="is_true: within this many metres.")] = 15.0,
+    yaw_top: Annotated[int, typer.Option(help="Ranks given a relative yaw estimate.")] = 1,
+    exact_limit_gb: Annotated[
+        float, typer.Option(help="Refuse exact search holding more descriptors than this.")
+    ] = 2.0,
+    nprobe: Annotated[
+        int | None,
+        typer.Option(help="ivfpq: cells visited per query (default 8; Scan Context's keys 32)."),
+    ] = None,
+    candidates: Annotated[
+        int | None,
+        typer.Option(help="ivfpq: codes re-ranked exactly (default 400; 100 for Scan Context's)."),
+    ] = None,
+    rerank_candidates: Annotated[
+        int, typer.Option(help="Scan Context: ring-key candidates re-scored per query.")
+    ] = 10,
+    shift_search: Annotated[
+        ShiftSearch,
+        typer.Option(
+            help="Scan Context: every column shift, or the release's sector-key "
+            "alignment then shifts within --search-ratio of a turn."
+        ),
+    ] = "all",
+    search_ratio: Annotated[
+        float, typer.Option(help="Scan Context, sector-key: share of a turn searched.")
+    ] = 0.1,
+    engine: Annotated[EngineKind, typer.Option(help="Where the searches run.")] = "local",
+    workers: Annotated[
+        int | None,
+        typer.Option(
+            help="Ray actors (default: one a node); local: verifying processes "
+            "(default: one a CPU)."
+        ),
+    ] = None,
+    ray_address: Annotated[str | None, typer.Option(help="Existing Ray cluster.")] = None,
+    overwrite: Annotated[
+        bool, typer.Option(help="Replace matches that other settings wrote into OUT.")
+    ] = False,
+    verify: Annotated[
+        bool, typer.Option(help="Register each query's best candidates against their scans.")
+    ] = False,
+    verify_top: Annotated[int, typer.Option(help="Verify: ranks registered per search.")] = 1,
+    verify_init: Annotated[
+        VerifyInit, typer.Option(help="Verify: start from the estimated yaw, or the poses.")
+    ] = "yaw",
+    voxel: Annotated[float, typer.Option(help="Verify: downsampling voxel (m).")] = 0.5,
+    min_inlier_ratio: Annotated[
+        float, typer.Option(help="Verify: share of points within 1 m after registration.")
+    ] = 0.7,
+    max_fitness: Annotated[
+        float, typer.Option(help="Verify: RMS distance of those points (m) at most.")
+    ] = 0.6,
+    as_json: JsonFlag = False,
+) -> None:
+    """Find each query scan's nearest database scans (FAISS) into Parquet.
+
+    Descriptors are compared by squared L2; Scan Context as published: ring-key candidates,
+    re-scored by its column-shift distance, whose best shift gives the yaw.
+
+    With --verify, each query's best candidates are registered (small_gicp GICP) against the
+    database scans, read back from their logs, starting from the estimated yaw: the matches
+    then say which are verified and give the relative pose (matches schema v2).
+
+    Resumable: a re-run with the same settings skips the query sessions already written; one
+    with other settings (another --db, say) is refused rather than mixed, unless --overwrite.
+    """
+    from rich.progress import Progress
+
+    from cvtstream.pipeline import EngineSettings, MatchStage, match_index
+    from cvtstream.retrieval import IvfPqSettings
+    from cvtstream.retrieval.rerank import RerankSettings
+    from cvtstream.verification import VerifySettings
+
+    checks = VerifySettings(
+        top=verify_top, init=verify_init, voxel_m=voxel,
+        min_inlier_ratio=min_inlier_ratio, max_fitness_m=max_fitness,
+    )  # fmt: skip
+    stage = MatchStage(
+        out=out, queries=query, db=db or [], against=against, top_k=top_k,
+        method=method, loop=loop, exclude_frames=exclude_frames,
+        exclude_seconds=exclude_seconds, radius=radius, yaw_top=yaw_top,
+        exact_limit_gb=exact_limit_gb, ivfpq=IvfPqSettings(nprobe=nprobe, candidates=candidates),
+        rerank=RerankSettings(candidates=rerank_candidates, shift_search=shift_search,
+                              search_ratio=search_ratio),
+        engine=EngineSettings(kind=engine, workers=workers, address=ray_address),
+        overwrite=overwrite, verify=checks if verify else None,
+    )  # fmt: skip
+    if as_json:
+        result = match_index(index_dir, stage, on_part=lambda part: emit(
+            "part", query=part.task.query, db=list(part.task.dbs), rows=part.table.num_rows,
+            method=part.method, **verify_counts(part.table),
+        ))  # fmt: skip
+        emit("summary", out=result.out, method=result.method, queries=len(result.queries),
+             searched=result.searched, already_done=result.already_done, rows=result.rows,
+             recall=result.recall, nodes=sorted(result.nodes), seconds=round(result.seconds, 3),
+             exit_code=0)  # fmt: skip
+        return
+    show = _part_printer()
+
+    def done(part: TaskResult) -> None:
+        show(part)
+        bar.advance(task, 1)
+
+    with Progress(console=err_console, transient=True) as bar:
+        task = bar.add_task("matching", total=None)
+        result = match_index(index_dir, stage, on_part=done)
+    print_match_result(result)
