@@ -21,6 +21,7 @@ from cvtstream.evaluation.ground_truth import SpatialIndex
 from cvtstream.indexing.worker import DescriptorJob, IndexSpec
 from cvtstream.retrieval import FleetIndex, load_sessions
 from cvtstream.retrieval.matching import nearest
+from cvtstream.sources.pose_source import NoPoses
 from cvtstream.sources.scans import read_scans
 from cvtstream.store.descriptors import read_session
 from cvtstream.store.index_dir import IndexDir
@@ -97,7 +98,7 @@ def rotation_study(
     for angle in angles:
         hits = np.zeros(len(q), dtype=bool)
         pending: list[tuple[int, np.ndarray]] = []
-        for scan in read_scans(logs, topic=topic, session=query, poses="none"):
+        for scan in read_scans(logs, topic=topic, session=query, poses=NoPoses()):
             row = row_of.get((scan.log, scan.topic, scan.seq))
             if row is None:
                 continue

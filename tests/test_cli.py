@@ -475,7 +475,7 @@ def test_posegraph_gnss_puts_a_fleet_in_the_datums_frame(tmp_path: Path) -> None
     pytest.importorskip("gtsam")
     import numpy as np
 
-    from cvtstream.sources.poses import PoseSample
+    from cvtstream.sources.pose_samples import PoseSample
     from cvtstream.sources.scans import iter_pose_samples
 
     fleet, index, run = tmp_path / "fleet", tmp_path / "idx", tmp_path / "run"
@@ -644,9 +644,9 @@ def test_an_imported_index_verifies_and_builds_a_pose_graph_only_when_it_can(
 
     from cvtstream import Index, read_scans
     from cvtstream.errors import ConfigError
+    from cvtstream.geometry import matrix_to_quat
     from cvtstream.pipeline import MatchStage, match_index
     from cvtstream.posegraph import build_graph
-    from cvtstream.sources.poses import matrix_to_quat
     from cvtstream.verification import VerifySettings
 
     a, b = "kitti00_sessionA_first_pass", "kitti00_sessionB_revisit"

@@ -24,11 +24,12 @@ from pydantic import Field, field_validator, model_validator
 
 from cvtstream.config import Settings
 from cvtstream.errors import ConfigError, SourceError
+from cvtstream.geometry import matrix_to_quat
 from cvtstream.indexing.plan import Unit
 from cvtstream.models.base import Descriptor, PlaceModel
 from cvtstream.models.registry import RANDOM_WEIGHTS, resolve_named
 from cvtstream.projection import ProjectionConfig, preset, project_batch, scan_context
-from cvtstream.sources.poses import matrix_to_quat
+from cvtstream.sources.pose_source import Auto, PoseSourceSetting
 from cvtstream.sources.scans import LogReport, Scan, read_scans
 from cvtstream.store.schema import SCHEMA_VERSION, table_schema
 
@@ -65,7 +66,7 @@ class IndexSpec(Settings):
     bev_head: Literal["released", "corrected"] | None = None
     threads: int | None = Field(default=None, ge=1, le=256)
     batch_size: int = Field(default=8, strict=True, ge=1, le=1024)
-    poses: str = "auto"
+    poses: PoseSourceSetting = Auto()
     world_frame: str | None = None
 
     @model_validator(mode="before")

@@ -13,7 +13,7 @@ from cvtstream.posegraph.graph import (
     Edges,
     NoiseModel,
     PoseGraph,
-    Trajectory,
+    SessionTrajectory,
     build_graph,
     read_trajectories,
 )
@@ -33,7 +33,7 @@ __all__ = [
     "OptimizeSettings",
     "OptimizedGraph",
     "PoseGraph",
-    "Trajectory",
+    "SessionTrajectory",
     "TrajectoryError",
     "ate_rmse",
     "build_graph",

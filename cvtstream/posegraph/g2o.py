@@ -25,8 +25,8 @@ import numpy.typing as npt
 
 from cvtstream.atomic import atomic_file
 from cvtstream.errors import InvalidArgumentError
+from cvtstream.geometry import matrix_to_quat
 from cvtstream.posegraph.graph import Edges, PoseGraph
-from cvtstream.sources.poses import matrix_to_quat
 
 __all__ = ["pose_fields", "write_g2o"]
 

@@ -26,9 +26,9 @@ from pydantic import Field, field_validator
 
 from cvtstream.config import Settings
 from cvtstream.errors import SourceError
+from cvtstream.geometry import geodetic_to_enu
 from cvtstream.posegraph.graph import PoseGraph
 from cvtstream.sources.gnss import Fixes, read_fixes
-from cvtstream.sources.poses import geodetic_to_enu
 from cvtstream.store.descriptors import read_session
 from cvtstream.store.index_dir import IndexDir
 

@@ -4,7 +4,7 @@ Why: the index's poses are odometry, which drifts, and every session's odometry 
 own origin; verified matches say where two scans really were relative to each other. The
 graph holds both, for g2o files (:mod:`.g2o`) and for GTSAM (:mod:`.optimize`).
 
-Conventions (those of :mod:`cvtstream.sources.poses`): poses are 4x4 float64
+Conventions (those of :mod:`cvtstream.geometry`): poses are 4x4 float64
 ``world_from_sensor`` in metres, each in the world frame of its own session's pose source;
 quaternions are ``(x, y, z, w)``. An edge from vertex ``i`` to vertex ``j`` measures
 ``T_ij = inv(P_i) @ P_j`` (j's pose in i's frame), as g2o's EDGE_SE3:QUAT does. Information
@@ -31,6 +31,7 @@ from pydantic import Field
 
 from cvtstream.config import Settings
 from cvtstream.errors import ConfigError, SourceError
+from cvtstream.geometry import inverse
 from cvtstream.retrieval.matches import iter_parts
 from cvtstream.retrieval.matching import select
 from cvtstream.store.descriptors import pose_matrices, read_session
@@ -41,9 +42,8 @@ __all__ = [
     "Edges",
     "NoiseModel",
     "PoseGraph",
-    "Trajectory",
+    "SessionTrajectory",
     "build_graph",
-    "inverse",
     "loop_information",
     "odometry_information",
     "read_trajectories",
@@ -111,18 +111,8 @@ def loop_information(fitness: npt.ArrayLike, noise: NoiseModel) -> F64:
     return out
 
 
-def inverse(poses: F64) -> F64:
-    """Inverse of rigid transforms ([..., 4, 4]) without a general matrix inverse."""
-    r = np.swapaxes(poses[..., :3, :3], -1, -2)
-    out = np.zeros_like(poses)
-    out[..., :3, :3] = r
-    out[..., :3, 3] = -np.einsum("...ij,...j->...i", r, poses[..., :3, 3])
-    out[..., 3, 3] = 1.0
-    return out
-
-
 @dataclass(frozen=True)
-class Trajectory:
+class SessionTrajectory:
     """One session's posed scans in ``seq`` order: ``poses`` [N, 4, 4] world_from_sensor."""
 
     session: str
@@ -138,8 +128,8 @@ class Trajectory:
         """[N, 3] sensor positions, m."""
         return self.poses[:, :3, 3]
 
-    def with_poses(self, poses: F64) -> Trajectory:
-        return Trajectory(self.session, self.seq, self.stamp_ns, poses)
+    def with_poses(self, poses: F64) -> SessionTrajectory:
+        return SessionTrajectory(self.session, self.seq, self.stamp_ns, poses)
 
 
 _EDGE_FIELDS = ("source", "target", "measurement", "information", "fitness")
@@ -189,7 +179,7 @@ class PoseGraph:
     verified matches naming a scan or session outside the graph, or without a relative pose).
     """
 
-    vertices: dict[str, Trajectory]
+    vertices: dict[str, SessionTrajectory]
     odometry: Edges
     loops: Edges
     noise: NoiseModel = field(default_factory=NoiseModel)
@@ -240,7 +230,7 @@ def read_trajectories(
     sessions: Sequence[str] | None = None,
     *,
     skipped: dict[str, int] | None = None,
-) -> dict[str, Trajectory]:
+) -> dict[str, SessionTrajectory]:
     """Each session's posed scans from an index, in seq order (the descriptors are never read);
     ``sessions`` takes names or globs, kept in the index's order.
 
@@ -249,7 +239,7 @@ def read_trajectories(
     """
     root = Path(index_dir)
     parts = IndexDir(root).sessions()
-    out: dict[str, Trajectory] = {}
+    out: dict[str, SessionTrajectory] = {}
     chosen = list(parts) if sessions is None else select(list(parts), sessions, str(root))
     for name in chosen:
         table = read_session(parts[name], columns=POSE_COLUMNS)
@@ -274,11 +264,11 @@ def read_trajectories(
             skipped["scan without a pose"] = skipped.get("scan without a pose", 0) + int(
                 (~ok).sum()
             )
-        out[name] = Trajectory(name, seq[order], stamp[order], poses[ok][order])
+        out[name] = SessionTrajectory(name, seq[order], stamp[order], poses[ok][order])
     return out
 
 
-def _odometry(vertices: Mapping[str, Trajectory], noise: NoiseModel) -> Edges:
+def _odometry(vertices: Mapping[str, SessionTrajectory], noise: NoiseModel) -> Edges:
     """inv(P_i) @ P_{i+1} between consecutive scans of each session."""
     info = odometry_information(noise)
     parts, at = [], 0

@@ -39,9 +39,10 @@ from pydantic import Field
 from cvtstream.atomic import atomic_file
 from cvtstream.config import Settings
 from cvtstream.errors import ConfigError, InvalidArgumentError
+from cvtstream.geometry import inverse, rotation_z
 from cvtstream.posegraph.g2o import pose_fields
 from cvtstream.posegraph.gnss import GnssPriors
-from cvtstream.posegraph.graph import Edges, PoseGraph, Trajectory, inverse
+from cvtstream.posegraph.graph import Edges, PoseGraph, SessionTrajectory
 
 __all__ = [
     "OptimizeSettings",
@@ -122,7 +123,7 @@ class OptimizedGraph:
     datum: tuple[float, float, float] | None = None
     gnss_priors: int = 0
 
-    def trajectories(self, *, initial: bool = False) -> dict[str, Trajectory]:
+    def trajectories(self, *, initial: bool = False) -> dict[str, SessionTrajectory]:
         """The optimised (or merged initial) poses as trajectories, for ATE and plots."""
         source = self.initial if initial else self.poses
         return {s: t.with_poses(source[s]) for s, t in self.graph.vertices.items()}
@@ -395,8 +396,7 @@ def gnss_placement(graph: PoseGraph, gnss: GnssPriors, min_extent_m: float = 5.0
             continue
         h = (a - ca)[:, :2].T @ (b - cb)[:, :2]
         yaw = math.atan2(h[0, 1] - h[1, 0], h[0, 0] + h[1, 1])
-        placed = np.eye(4)
-        placed[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
+        placed = rotation_z(yaw)
         placed[:3, 3] = cb - placed[:3, :3] @ ca
         out[session] = placed
     return out

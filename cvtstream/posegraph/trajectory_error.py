@@ -18,7 +18,7 @@ import numpy as np
 import numpy.typing as npt
 
 from cvtstream.errors import InvalidArgumentError
-from cvtstream.posegraph.graph import Trajectory
+from cvtstream.posegraph.graph import SessionTrajectory
 
 __all__ = ["TrajectoryError", "ate_rmse", "rigid_alignment", "trajectory_error"]
 
@@ -69,13 +69,13 @@ class TrajectoryError:
     scans: dict[str, int]
 
 
-def _paired(estimate: Trajectory, truth: Trajectory) -> tuple[F64, F64]:
+def _paired(estimate: SessionTrajectory, truth: SessionTrajectory) -> tuple[F64, F64]:
     _, ie, it = np.intersect1d(estimate.seq, truth.seq, return_indices=True)
     return estimate.positions[ie], truth.positions[it]
 
 
 def trajectory_error(
-    estimate: Mapping[str, Trajectory], truth: Mapping[str, Trajectory]
+    estimate: Mapping[str, SessionTrajectory], truth: Mapping[str, SessionTrajectory]
 ) -> TrajectoryError:
     """ATE of ``estimate`` against ``truth`` over the sessions and scans both hold."""
     pairs = {name: _paired(estimate[name], truth[name]) for name in estimate if name in truth}

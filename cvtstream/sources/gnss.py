@@ -17,16 +17,11 @@ import numpy as np
 import numpy.typing as npt
 
 from cvtstream.errors import MessageDecodeError, SourceError
+from cvtstream.geometry import Matrix, inverse
 from cvtstream.sources.mcap_log import McapLog
 from cvtstream.sources.messages import MessageDecoder
-from cvtstream.sources.poses import (
-    FIX_SCHEMAS,
-    FixSample,
-    Matrix,
-    TransformSample,
-    is_static_topic,
-    samples_from_message,
-)
+from cvtstream.sources.pose_messages import FIX_SCHEMAS, is_static_topic, samples_from_message
+from cvtstream.sources.pose_samples import FixSample, TransformSample
 
 __all__ = ["Fixes", "read_fixes"]
 
@@ -91,7 +86,7 @@ class Fixes:
         a, b = self._root_from(sensor_frame.lstrip("/")), self._root_from(self.frame)
         if a is None or b is None or a[0] != b[0]:
             return None
-        sensor_from_antenna = np.linalg.inv(a[1]) @ b[1]
+        sensor_from_antenna = inverse(a[1]) @ b[1]
         arm: F64 = sensor_from_antenna[:3, 3].copy()
         return arm
 

@@ -14,7 +14,8 @@ from cvtstream.errors import CvtstreamError, FileError, MessageDecodeError
 from cvtstream.sources.mcap_log import McapLog
 from cvtstream.sources.messages import POINT_CLOUD_SCHEMAS, MessageDecoder, decode_cloud
 from cvtstream.sources.pointcloud import layout_from_pointcloud2
-from cvtstream.sources.poses import POSE_SCHEMAS, TransformSample, samples_from_message
+from cvtstream.sources.pose_messages import POSE_SCHEMAS, samples_from_message
+from cvtstream.sources.pose_samples import TransformSample
 
 
 @dataclass

@@ -36,6 +36,7 @@ import numpy as np
 import numpy.typing as npt
 
 from cvtstream.errors import PointCloudLayoutError
+from cvtstream.geometry import pose_from_quat
 
 __all__ = [
     "POINTFIELD_DTYPES",
@@ -475,21 +476,10 @@ def _pose_transform(msg: Any) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.f
             _float(_get_optional(orientation, axis, default), f"pose.orientation.{axis}")
             for axis, default in (("x", 0.0), ("y", 0.0), ("z", 0.0), ("w", 1.0))
         )
-    norm = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
-    if norm == 0.0:
-        qx, qy, qz, qw = 0.0, 0.0, 0.0, 1.0
-    else:
-        qx, qy, qz, qw = qx / norm, qy / norm, qz / norm, qw / norm
     if not t.any() and qx == qy == qz == 0.0:
         return None
-    rot = np.array(
-        [
-            [1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)],
-            [2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw)],
-            [2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx * qx + qy * qy)],
-        ]
-    )
-    return rot, t
+    pose = pose_from_quat(qx, qy, qz, qw, *(float(v) for v in t))
+    return (np.eye(3) if pose is None else pose[:3, :3].copy()), t  # None: a zero quaternion
 
 
 def _foxglove_data(msg: Any) -> Any:

@@ -19,7 +19,8 @@ import numpy as np
 import numpy.typing as npt
 
 from cvtstream.errors import PoseFileError
-from cvtstream.sources.poses import Trajectory, _matrix_from_floats
+from cvtstream.geometry import pose_from_quat
+from cvtstream.sources.trajectory import StampedTrajectory
 
 FORMATS = ("kitti", "kitti-times", "tum", "csv")
 
@@ -45,7 +46,7 @@ class PoseFile:
 
     path: str
     format: str
-    trajectory: Trajectory | None
+    trajectory: StampedTrajectory | None
     by_index: npt.NDArray[np.float64] | None
 
 
@@ -102,7 +103,7 @@ class _Parser:
             raise self.error(line, f"expected {expected} values ({what}), found {len(fields)}")
 
     def quat_pose(self, line: int, q: list[float], t: list[float]) -> npt.NDArray[np.float64]:
-        m = _matrix_from_floats(q[0], q[1], q[2], q[3], t[0], t[1], t[2])
+        m = pose_from_quat(q[0], q[1], q[2], q[3], t[0], t[1], t[2])
         if m is None:
             raise self.error(line, f"quaternion {q} has zero length")
         return m
@@ -273,5 +274,5 @@ def read_pose_file(path: str | Path, *, format: str = "auto", time_offset_ns: in
     for (number, _), stamp in zip(lines[1:] if fmt == "csv" else lines, shifted, strict=True):
         if not -(2**63) <= stamp < 2**63:
             raise parser.error(number, f"time {stamp} ns does not fit in 64 bits")
-    trajectory = Trajectory(np.asarray(shifted, dtype=np.int64), mats)
+    trajectory = StampedTrajectory(np.asarray(shifted, dtype=np.int64), mats)
     return PoseFile(name, fmt, trajectory, None)

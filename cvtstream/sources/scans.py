@@ -20,14 +20,16 @@ from cvtstream.sources.discovery import LogFile, expand_paths
 from cvtstream.sources.mcap_log import Damage, LogMessage, McapLog
 from cvtstream.sources.messages import POINT_CLOUD_SCHEMAS, MessageDecoder, decode_cloud
 from cvtstream.sources.pose_files import PoseFile, read_pose_file
-from cvtstream.sources.poses import (
-    POSE_SCHEMAS,
-    LookupStatus,
-    PoseTracker,
-    Sample,
-    is_static_topic,
-    samples_from_message,
+from cvtstream.sources.pose_messages import POSE_SCHEMAS, is_static_topic, samples_from_message
+from cvtstream.sources.pose_samples import Sample
+from cvtstream.sources.pose_source import (
+    FromFile,
+    NoPoses,
+    PoseSource,
+    TrackedSource,
+    parse_pose_source,
 )
+from cvtstream.sources.pose_tracker import LookupStatus, PoseTracker
 
 log = logging.getLogger("cvtstream.sources")
 
@@ -124,7 +126,7 @@ class _LogScans:
         topic: str | None,
         start_ns: int | None,
         end_ns: int | None,
-        poses: str | PoseFile,
+        poses: TrackedSource | PoseFile,
         world_frame: str | None,
         max_pending: int,
     ) -> None:
@@ -135,9 +137,9 @@ class _LogScans:
         self.end_ns = end_ns
         self.pose_file = poses if isinstance(poses, PoseFile) else None
         self.tracker = (
-            PoseTracker(poses, fixed_frame=world_frame)
-            if isinstance(poses, str) and poses != "none"
-            else None
+            None
+            if isinstance(poses, PoseFile | NoPoses)
+            else PoseTracker(poses, fixed_frame=world_frame)
         )
         self.max_pending = max_pending
         self.no_pose_reason = "poses not requested"
@@ -305,13 +307,13 @@ class _LogScans:
             pf = self.pose_file
             if pf.by_index is not None:
                 if cloud.seq < len(pf.by_index):
-                    return True, pf.by_index[cloud.seq], f"file:{pf.path}"
+                    return True, pf.by_index[cloud.seq], str(FromFile(pf.path, prefixed=True))
                 return True, None, "scan index past the end of the pose file"
             assert pf.trajectory is not None
             pose = pf.trajectory.at(cloud.stamp_ns)
             if pose is None:
                 return True, None, "outside the pose file's time span"
-            return True, pose, f"file:{pf.path}"
+            return True, pose, str(FromFile(pf.path, prefixed=True))
         if self.tracker is None:
             return True, None, self.no_pose_reason
         result = self.tracker.lookup(cloud.frame_id, cloud.stamp_ns, final=final)
@@ -342,10 +344,11 @@ class _LogScans:
 class ScanReader(Iterator[Scan]):
     """Stream the scans of MCAP logs named by files, folders or globs.
 
-    ``start_ns``/``end_ns`` bound the log time (start inclusive, end exclusive). ``poses`` is
-    ``"auto"`` (tf, then pose topics, then NavSatFix), ``"tf"``, ``"topic:/name"``,
-    ``"navsatfix:/name"``, ``"none"``, or a pose file (KITTI, TUM, CSV) whose times are shifted
-    by ``pose_time_offset_ns``. ``world_frame`` fixes the tf frame poses are expressed in
+    ``start_ns``/``end_ns`` bound the log time (start inclusive, end exclusive). ``poses`` is a
+    pose source (:mod:`~cvtstream.sources.pose_source`, or the string naming one: ``"auto"``,
+    tf then pose topics then NavSatFix, ``"tf"``, ``"topic:/name"``, ``"navsatfix:/name"``,
+    ``"none"``), or a pose file (KITTI, TUM, CSV) whose times are shifted by
+    ``pose_time_offset_ns``. ``world_frame`` fixes the tf frame poses are expressed in
     (default: the root of the tf tree). A log that cannot be read is reported in ``report``
     and skipped: the rest is still read. Problems are also logged as they are found, unless
     ``quiet`` (for callers that list ``report`` at the end, as indexing does).
@@ -359,7 +362,7 @@ class ScanReader(Iterator[Scan]):
         session: str | None = None,
         start_ns: int | None = None,
         end_ns: int | None = None,
-        poses: str | Path | PoseFile = "auto",
+        poses: PoseSource | str | Path | PoseFile = "auto",
         pose_time_offset_ns: int = 0,
         world_frame: str | None = None,
         max_pending: int = 16,
@@ -370,17 +373,12 @@ class ScanReader(Iterator[Scan]):
         self._quiet = quiet
         for error in missing if not quiet else []:
             log.error(str(error))
-        pose_spec: str | PoseFile
-        if isinstance(poses, PoseFile):
-            pose_spec = poses
-        elif str(poses).startswith("file:") or (
-            isinstance(poses, Path) or Path(str(poses)).is_file()
-        ):
-            pose_spec = read_pose_file(
-                str(poses).removeprefix("file:"), time_offset_ns=pose_time_offset_ns
-            )
-        else:
-            pose_spec = str(poses)
+        source = poses if isinstance(poses, PoseFile) else parse_pose_source(poses)
+        pose_spec = (
+            read_pose_file(source.path, time_offset_ns=pose_time_offset_ns)
+            if isinstance(source, FromFile)
+            else source
+        )
         self._iter = self._scans(
             logs, topic, session, start_ns, end_ns, pose_spec, world_frame, max_pending
         )
@@ -392,7 +390,7 @@ class ScanReader(Iterator[Scan]):
         session: str | None,
         start_ns: int | None,
         end_ns: int | None,
-        poses: str | PoseFile,
+        poses: TrackedSource | PoseFile,
         world_frame: str | None,
         max_pending: int,
     ) -> Iterator[Scan]:

@@ -17,7 +17,7 @@ from mcap_ros2.writer import Writer as Ros2Writer
 
 from cvtstream.atomic import AtomicFile, CommitOnExit
 from cvtstream.errors import InvalidArgumentError
-from cvtstream.sources.poses import matrix_to_quat
+from cvtstream.geometry import matrix_to_quat
 from cvtstream.sources.ros2_msgdefs import MSGDEFS
 
 __all__ = ["POINT_FIELDS", "SessionWriter"]

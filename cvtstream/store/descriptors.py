@@ -19,6 +19,7 @@ import pyarrow as pa
 import pyarrow.dataset as ds
 
 from cvtstream.errors import SourceError
+from cvtstream.geometry import rotations_from_quats
 from cvtstream.store.parquet import part_metadata
 
 __all__ = [
@@ -130,8 +131,6 @@ def pose_matrices(
     """[N, 4, 4] poses from the ``x y z qx qy qz qw`` columns (named ``prefix + x``...), the
     identity where a row has none, and which rows have one: all seven values finite and a
     quaternion that is not zero (normalised here)."""
-    from scipy.spatial.transform import Rotation
-
     names = ["x", "y", "z", "qx", "qy", "qz", "qw"]
     values = np.stack(
         [table.column(prefix + n).to_numpy(zero_copy_only=False).astype(np.float64) for n in names],
@@ -141,6 +140,6 @@ def pose_matrices(
     ok[ok] = np.linalg.norm(values[ok, 3:], axis=1) > 0
     poses = np.tile(np.eye(4), (len(values), 1, 1))
     if ok.any():
-        poses[ok, :3, :3] = Rotation.from_quat(values[ok, 3:]).as_matrix()
+        poses[ok, :3, :3] = rotations_from_quats(values[ok, 3:])
         poses[ok, :3, 3] = values[ok, :3]
     return poses, ok

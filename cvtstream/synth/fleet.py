@@ -54,7 +54,7 @@ import numpy as np
 from pydantic import Field, field_validator
 
 from cvtstream.config import Settings
-from cvtstream.sources.poses import enu_to_geodetic
+from cvtstream.geometry import enu_to_geodetic, quat_from_yaw
 from cvtstream.sources.session_writer import SessionWriter
 from cvtstream.synth.motion import wheel_odometry
 from cvtstream.synth.raycast import cast_sweep
@@ -138,7 +138,7 @@ class SessionLog:
 
 
 def _quat_z(yaw: float) -> dict[str, float]:
-    return {"x": 0.0, "y": 0.0, "z": math.sin(yaw / 2), "w": math.cos(yaw / 2)}
+    return dict(zip("xyzw", quat_from_yaw(yaw), strict=True))
 
 
 def _merge(a: Scene, b: Scene) -> Scene:

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from cvtstream.geometry import matrix_to_quat, rotation_from_rpy, rotation_z
 from cvtstream.synth.sensors import SensorModel
 
 __all__ = ["Mount", "draw_mount"]
@@ -46,18 +47,14 @@ class Mount:
 
     def rotation(self) -> F64:
         """base_link_from_sensor rotation: roll about x, then pitch (nose up) about y."""
-        cr, sr = math.cos(self.roll), math.sin(self.roll)
-        cp, sp = math.cos(-self.pitch), math.sin(-self.pitch)  # ROS' pitch is nose down
-        rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
-        ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
-        out: F64 = ry @ rx
-        return out
+        return rotation_from_rpy(self.roll, -self.pitch, 0.0)  # ROS' pitch is nose down
 
     def quaternion(self, yaw: float = 0.0) -> dict[str, float]:
         """(x, y, z, w) of yaw about z composed with :meth:`rotation`."""
-        c, s = math.cos(yaw), math.sin(yaw)
-        rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-        return _quaternion(rz @ self.rotation())
+        pose = rotation_z(yaw)
+        pose[:3, :3] = pose[:3, :3] @ self.rotation()
+        q, _ = matrix_to_quat(pose)
+        return dict(zip("xyzw", (float(v) for v in q), strict=True))
 
     def directions(self, model: SensorModel) -> F64:
         """[3, beams, steps] unit vectors in the sensor frame of the rays the ray caster casts
@@ -94,28 +91,6 @@ class Mount:
             x, y = t * d[0], t * d[1]
             out |= down & (x > x0) & (x < x1) & (np.abs(y) < half)
         return out
-
-
-def _quaternion(m: F64) -> dict[str, float]:
-    """Quaternion of a rotation matrix (Shepperd's method, w >= 0)."""
-    tr = float(np.trace(m))
-    if tr > 0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        w, x = 0.25 * s, (m[2, 1] - m[1, 2]) / s
-        y, z = (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s
-    else:
-        i = int(np.argmax(np.diag(m)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * math.sqrt(1.0 + m[i, i] - m[j, j] - m[k, k])
-        q = [0.0, 0.0, 0.0]
-        q[i] = 0.25 * s
-        q[j] = (m[j, i] + m[i, j]) / s
-        q[k] = (m[k, i] + m[i, k]) / s
-        w = (m[k, j] - m[j, k]) / s
-        x, y, z = q
-        if w < 0:
-            w, x, y, z = -w, -x, -y, -z
-    return {"x": float(x), "y": float(y), "z": float(z), "w": float(w)}
 
 
 def draw_mount(seed: int, session: int, height: float) -> Mount:

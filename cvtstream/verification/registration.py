@@ -24,6 +24,7 @@ import numpy.typing as npt
 from pydantic import Field
 
 from cvtstream.config import Settings
+from cvtstream.geometry import rotation_z
 
 __all__ = [
     "Cloud",
@@ -214,10 +215,7 @@ def prepare(xyz: npt.ArrayLike, settings: VerifySettings) -> Cloud:
 
 def yaw_transform(yaw_deg: float) -> Matrix:
     """A rotation about z by ``yaw_deg``."""
-    c, s = math.cos(math.radians(yaw_deg)), math.sin(math.radians(yaw_deg))
-    t = np.eye(4)
-    t[:2, :2] = [[c, -s], [s, c]]
-    return t
+    return rotation_z(math.radians(yaw_deg))
 
 
 def register(target: Cloud, source: Cloud, init: Matrix, settings: VerifySettings) -> Registration:

@@ -28,9 +28,9 @@ import numpy as np
 import numpy.typing as npt
 import pyarrow as pa
 import pyarrow.compute as pc
-from scipy.spatial.transform import Rotation
 
 from cvtstream.errors import ConfigError
+from cvtstream.geometry import matrix_to_quat, scale_rotations
 from cvtstream.sources.readback import ScanRef, Unreadable, read_back
 from cvtstream.store.descriptors import pose_matrices, read_session
 from cvtstream.store.importer import imported
@@ -74,9 +74,8 @@ class _Session:
         step = np.linalg.solve(self.poses[at], self.poses[other])  # NaN without poses
         ok = np.isfinite(step).all(axis=(1, 2)) & (np.abs(gap) <= 3 * period)
         if ok.any():
-            turn = Rotation.from_matrix(step[ok, :3, :3]).as_rotvec() * fraction[ok, None]
             out[ok] = np.eye(4)
-            out[ok, :3, :3] = Rotation.from_rotvec(turn).as_matrix()
+            out[ok, :3, :3] = scale_rotations(step[ok, :3, :3], fraction[ok])
             out[ok, :3, 3] = step[ok, :3, 3] * fraction[ok, None]
         return out
 
@@ -357,7 +356,7 @@ def _fill(table: pa.Table, outcomes: list[Outcome], known: _Known) -> pa.Table:
         if o.transform is not None:
             found = known.to_stamps(i, o.transform)
             rel[r, :3] = found[:3, 3]
-            rel[r, 3:] = Rotation.from_matrix(found[:3, :3]).as_quat(canonical=True)
+            rel[r, 3:] = matrix_to_quat(found)[0]
             truth = known.truth(i)
             if truth is not None:
                 err[r] = pose_error(truth, found)

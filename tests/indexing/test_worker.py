@@ -1,4 +1,5 @@
-"""Index settings: the preset comes with the weights, and a random CVTNet only when asked for."""
+"""Index settings: the preset comes with the weights, a random CVTNet only when asked for, and
+the pose source is typed."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ from cvtstream.errors import ConfigError
 from cvtstream.indexing.worker import NO_WEIGHTS, IndexSpec
 from cvtstream.models.registry import add_weights
 from cvtstream.pipeline import index_logs, load_pipeline
+from cvtstream.sources.pose_source import Auto, NoPoses, Topic
 from cvtstream.store.parquet import part_metadata
 from tests.conftest import shared_path, trained_like
 
@@ -83,3 +85,18 @@ def test_a_random_cvtnet_is_asked_for_and_recorded_as_random(tmp_path: Path) -> 
     assert descriptor["weights"] is None
     again = IndexSpec.of_index(tmp_path / "idx")  # Index.add re-indexes with this
     assert again.weights == "random" and again.preset == "hdl64e"
+
+
+def test_the_pose_source_is_parsed_once_and_dumped_as_its_string() -> None:
+    spec = IndexSpec(descriptor="scancontext", poses="topic:/odom")
+    assert spec.poses == Topic("/odom")
+    assert spec.model_dump()["poses"] == "topic:/odom"
+    dumped = spec.model_dump(mode="json")
+    assert dumped["poses"] == "topic:/odom"
+    assert IndexSpec(**dumped) == spec  # what the Ray engine ships to its workers
+    assert IndexSpec(descriptor="scancontext").poses == Auto()
+    assert IndexSpec(descriptor="scancontext", poses=NoPoses()).poses == NoPoses()
+    with pytest.raises(ConfigError, match="poses: pose source 'topic:'"):
+        IndexSpec(descriptor="scancontext", poses="topic:")
+    with pytest.raises(ConfigError, match="poses: pose source must be a string"):
+        IndexSpec(descriptor="scancontext", poses=3)

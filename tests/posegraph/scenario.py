@@ -12,9 +12,9 @@ import numpy as np
 import numpy.typing as npt
 import pyarrow as pa
 
-from cvtstream.posegraph import Trajectory
+from cvtstream.geometry import matrix_to_quat
+from cvtstream.posegraph import SessionTrajectory
 from cvtstream.retrieval.matches import write_part
-from cvtstream.sources.poses import matrix_to_quat
 from cvtstream.store.index_dir import IndexDir
 from cvtstream.store.parquet import PartWriter
 from cvtstream.store.schema import table_schema
@@ -174,7 +174,8 @@ def _revisits(query: Session, db: Session, *, every: int = 4, within: float = 2.
     return out
 
 
-def _truths(sessions: Sequence[Session]) -> dict[str, Trajectory]:
+def _truths(sessions: Sequence[Session]) -> dict[str, SessionTrajectory]:
     return {
-        s.name: Trajectory(s.name, s.seq, np.zeros(len(s.seq), np.int64), s.truth) for s in sessions
+        s.name: SessionTrajectory(s.name, s.seq, np.zeros(len(s.seq), np.int64), s.truth)
+        for s in sessions
     }

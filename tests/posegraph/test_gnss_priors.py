@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from cvtstream.errors import ConfigError
+from cvtstream.geometry import enu_to_geodetic
 from cvtstream.posegraph import (
     GnssSettings,
     build_graph,
@@ -20,7 +21,6 @@ from cvtstream.posegraph import (
     optimize,
     trajectory_error,
 )
-from cvtstream.sources.poses import enu_to_geodetic
 from cvtstream.sources.session_writer import SessionWriter
 from tests.posegraph.scenario import (
     F64,

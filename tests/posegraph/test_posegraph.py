@@ -20,7 +20,7 @@ from cvtstream.posegraph import (
     OptimizedGraph,
     OptimizeSettings,
     PoseGraph,
-    Trajectory,
+    SessionTrajectory,
     build_graph,
     optimize,
     rigid_alignment,
@@ -289,13 +289,13 @@ def test_trajectory_error_aligns_rigidly_per_session_and_jointly(loop_session: S
     np.testing.assert_allclose(
         rigid_alignment(moved.positions, truth.positions), np.linalg.inv(turn), atol=1e-9
     )
-    shifted = Trajectory("other", truth.seq, truth.stamp_ns, moved.poses)
+    shifted = SessionTrajectory("other", truth.seq, truth.stamp_ns, moved.poses)
     err = trajectory_error({"drive": moved, "other": shifted}, {"drive": truth, "other": truth})
     assert err.per_session == pytest.approx({"drive": 0.0, "other": 0.0}, abs=1e-9)
     assert err.separate == pytest.approx(0.0, abs=1e-9) and err.joint == pytest.approx(
         0.0, abs=1e-9
     )
-    apart = Trajectory("other", truth.seq, truth.stamp_ns, truth.poses)
+    apart = SessionTrajectory("other", truth.seq, truth.stamp_ns, truth.poses)
     err = trajectory_error({"drive": moved, "other": apart}, {"drive": truth, "other": truth})
     assert err.separate == pytest.approx(0.0, abs=1e-9) and err.joint > 1.0
     assert err.scans == {"drive": 400, "other": 400}

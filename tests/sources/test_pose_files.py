@@ -9,14 +9,11 @@ import numpy as np
 import pytest
 
 from cvtstream.errors import PoseFileError
+from cvtstream.geometry import quat_to_matrix
 from cvtstream.sources.pose_files import read_pose_file
-from cvtstream.sources.poses import (
-    POSE_SCHEMAS,
-    LookupStatus,
-    PoseTracker,
-    quat_to_matrix,
-    samples_from_message,
-)
+from cvtstream.sources.pose_messages import POSE_SCHEMAS, samples_from_message
+from cvtstream.sources.pose_source import Tf, Topic
+from cvtstream.sources.pose_tracker import LookupStatus, PoseTracker
 from tests.conftest import shared_path
 
 S = 1_000_000_000
@@ -189,8 +186,8 @@ def test_kitti_mcap_tf_and_pose_topic_match_ground_truth() -> None:
     )
     assert gt.trajectory is not None
     trackers = {
-        "tf": PoseTracker("tf"),
-        "topic": PoseTracker("topic:/ground_truth/pose"),
+        "tf": PoseTracker(Tf()),
+        "topic": PoseTracker(Topic("/ground_truth/pose")),
         "auto": PoseTracker(),
     }
     scans: list[tuple[int, dict[str, np.ndarray]]] = []

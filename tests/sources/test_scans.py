@@ -414,14 +414,16 @@ def test_a_kitti_pose_file_without_times_is_refused_for_one_revisit_frame() -> N
 
 
 def test_nav2_poses_through_the_project_reader() -> None:
-    from cvtstream.sources.poses import LookupStatus, PoseSample, PoseTracker
+    from cvtstream.sources.pose_samples import PoseSample
+    from cvtstream.sources.pose_source import Tf
+    from cvtstream.sources.pose_tracker import LookupStatus, PoseTracker
     from cvtstream.sources.scans import iter_pose_samples
 
     path = shared_path("data", "poses", "nav2_turtlebot.mcap")
     samples = list(iter_pose_samples(path))
     forever = 10**15
-    tf_odom = PoseTracker("tf", fixed_frame="odom", horizon_ns=forever)
-    tf_map = PoseTracker("tf", fixed_frame="map", horizon_ns=forever)
+    tf_odom = PoseTracker(Tf(), fixed_frame="odom", horizon_ns=forever)
+    tf_map = PoseTracker(Tf(), fixed_frame="map", horizon_ns=forever)
     for sample in samples:
         tf_odom.add(sample)
         tf_map.add(sample)

@@ -15,7 +15,7 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
 from cvtstream.errors import InvalidArgumentError, OutputError
-from cvtstream.sources.poses import quat_to_matrix
+from cvtstream.geometry import quat_to_matrix
 from cvtstream.sources.ros2_msgdefs import MSGDEFS
 from cvtstream.sources.session_writer import SessionWriter, cloud_bytes
 from tests.conftest import shared_path

@@ -18,7 +18,7 @@ import numpy as np
 import numpy.typing as npt
 
 from cvtstream.errors import SourceError
-from cvtstream.sources.poses import Trajectory
+from cvtstream.sources.trajectory import StampedTrajectory
 
 __all__ = [
     "Frame",
@@ -141,7 +141,7 @@ def check_rigid(m: npt.NDArray[np.float64], path: Path, what: str) -> None:
 
 def pose_at(
     by_index: npt.NDArray[np.float64] | None,
-    trajectory: Trajectory | None,
+    trajectory: StampedTrajectory | None,
     index: int,
     stamp_ns: int,
 ) -> npt.NDArray[np.float64] | None:

@@ -27,7 +27,7 @@ from cvtstream.sources.datasets._common import (
     report_skip,
 )
 from cvtstream.sources.pose_files import read_pose_file
-from cvtstream.sources.poses import Trajectory
+from cvtstream.sources.trajectory import StampedTrajectory
 
 __all__ = [
     "AXES_CAM_FROM_VELO",
@@ -164,7 +164,7 @@ def iter_frames(
             seq_times = sequence / "times.txt"
 
     by_index: npt.NDArray[np.float64] | None = None
-    trajectory: Trajectory | None = None
+    trajectory: StampedTrajectory | None = None
     file_times: list[int] | None = None
     if poses is not None:
         pf = read_pose_file(poses, time_offset_ns=start_ns)
@@ -182,7 +182,7 @@ def iter_frames(
             if by_index is not None:
                 by_index = camera_to_lidar_poses(by_index, tr)
             elif trajectory is not None:
-                trajectory = Trajectory(
+                trajectory = StampedTrajectory(
                     trajectory.stamps_ns, camera_to_lidar_poses(trajectory.matrices, tr)
                 )
     elif calib is not None:
@@ -211,7 +211,7 @@ def _frames(
     start_ns: int,
     rate: float,
     by_index: npt.NDArray[np.float64] | None,
-    trajectory: Trajectory | None,
+    trajectory: StampedTrajectory | None,
     on_skip: SkipHandler | None,
 ) -> Iterator[Frame]:
     for index in order:

@@ -29,6 +29,7 @@ import numpy as np
 import numpy.typing as npt
 
 from cvtstream.errors import ConfigError, PoseFileError, SourceError
+from cvtstream.geometry import rotation_from_rpy
 from cvtstream.sources.datasets._common import (
     Frame,
     SkipHandler,
@@ -38,7 +39,7 @@ from cvtstream.sources.datasets._common import (
     report_skip,
 )
 from cvtstream.sources.pose_files import read_pose_file
-from cvtstream.sources.poses import Trajectory
+from cvtstream.sources.trajectory import StampedTrajectory
 
 __all__ = [
     "AXES",
@@ -92,18 +93,10 @@ def pose_from_xyzrpy(
     x: float, y: float, z: float, roll: float, pitch: float, yaw: float
 ) -> npt.NDArray[np.float64]:
     """NCLT pose (metres, radians) as a 4x4: R = Rz(yaw) Ry(pitch) Rx(roll), as NCLT defines it."""
-    cr, sr = math.cos(roll), math.sin(roll)
-    cp, sp = math.cos(pitch), math.sin(pitch)
-    cy, sy = math.cos(yaw), math.sin(yaw)
-    return np.array(
-        [
-            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr, x],
-            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr, y],
-            [-sp, cp * sr, cp * cr, z],
-            [0.0, 0.0, 0.0, 1.0],
-        ],
-        dtype=np.float64,
-    )
+    out = np.eye(4)
+    out[:3, :3] = rotation_from_rpy(roll, pitch, yaw)
+    out[:3, 3] = (x, y, z)
+    return out
 
 
 def _is_groundtruth(path: Path) -> bool:
@@ -126,7 +119,7 @@ def read_groundtruth(
     *,
     axes: Axes = "flu",
     body_from_lidar: npt.NDArray[np.float64] | None = None,
-) -> Trajectory:
+) -> StampedTrajectory:
     """NCLT ground truth (utime, x, y, z, roll, pitch, yaw per line) in the chosen axes.
 
     Rows with NaN (NCLT's files start with some) are skipped. ``body_from_lidar`` (NCLT body
@@ -166,7 +159,7 @@ def read_groundtruth(
         mats.append(m @ pose_from_xyzrpy(*values) @ extra @ m)
     if not mats:
         raise PoseFileError(p, "no valid ground-truth rows")
-    return Trajectory(np.asarray(stamps, dtype=np.int64), np.stack(mats))
+    return StampedTrajectory(np.asarray(stamps, dtype=np.int64), np.stack(mats))
 
 
 def _scan_folder(src: Path) -> Path:
@@ -209,7 +202,7 @@ def iter_frames(
     if not timed:
         raise SourceError(folder, "no <utime>.bin scan files in this folder")
 
-    trajectory: Trajectory | None = None
+    trajectory: StampedTrajectory | None = None
     by_index: npt.NDArray[np.float64] | None = None
     if poses is not None:
         pose_path = Path(poses)
@@ -224,7 +217,7 @@ def iter_frames(
 def _frames(
     timed: dict[int, Path],
     axes: Axes,
-    trajectory: Trajectory | None,
+    trajectory: StampedTrajectory | None,
     by_index: npt.NDArray[np.float64] | None,
     on_skip: SkipHandler | None,
 ) -> Iterator[Frame]:

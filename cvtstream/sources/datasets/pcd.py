@@ -24,7 +24,7 @@ from cvtstream.sources.datasets._common import (
     report_skip,
 )
 from cvtstream.sources.pose_files import read_pose_file
-from cvtstream.sources.poses import Trajectory
+from cvtstream.sources.trajectory import StampedTrajectory
 
 __all__ = ["FRAME_ID", "LIDAR_TOPIC", "iter_frames", "read_pcd", "stamp_from_stem"]
 
@@ -213,7 +213,7 @@ def iter_frames(
     else:
         ordered = sorted(files, key=lambda f: natural_key(f.name))
         pairs = [(start_ns + round(i * 1e9 / rate), f) for i, f in enumerate(ordered)]
-    trajectory: Trajectory | None = None
+    trajectory: StampedTrajectory | None = None
     by_index: npt.NDArray[np.float64] | None = None
     if poses is not None:
         pf = read_pose_file(poses)
@@ -223,7 +223,7 @@ def iter_frames(
 
 def _frames(
     pairs: list[tuple[int, Path]],
-    trajectory: Trajectory | None,
+    trajectory: StampedTrajectory | None,
     by_index: npt.NDArray[np.float64] | None,
     on_skip: SkipHandler | None,
 ) -> Iterator[Frame]:

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from cvtstream.errors import ConfigError, PoseFileError, SourceError
+from cvtstream.geometry import matrix_to_quat, quat_to_matrix
 from cvtstream.sources.datasets import IMPORTERS, ConvertResult, convert, kitti
-from cvtstream.sources.poses import matrix_to_quat, quat_to_matrix
 from tests.conftest import read_session, shared_path
 
 REAL_FRAMES = [0, 5, 15, 52, 88, 94, 95, 198, 199, 850]

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from cvtstream.errors import ConfigError, PoseFileError, SourceError
+from cvtstream.geometry import quat_to_matrix
 from cvtstream.sources.datasets import IMPORTERS, convert, nclt
-from cvtstream.sources.poses import quat_to_matrix
 from tests.conftest import read_session, shared_path
 
 REAL_SCAN = "2012-01-15_1326652795280148.bin"
