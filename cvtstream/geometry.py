@@ -8,8 +8,11 @@ coordinates are degrees and ellipsoidal metres; ENU is east-north-up metres.
 Single poses (one per message, scan or lookup) are converted in plain float arithmetic: scipy's
 ``Rotation`` costs several times more per call there, and rounds the last bit differently, which
 would change every pose an index records. Arrays of rotations go through ``Rotation``.
-Geodesy is pymap3d's (WGS-84). scipy and pymap3d are imported on first use: a reader that
-only decodes poses does not wait for them.
+scipy is imported on first use, so a reader that only decodes poses does not wait for it.
+
+Geodesy is WGS-84 through ECEF, in numpy. pymap3d agrees with it to micrometres (its inverse is
+the closer round trip), but not to the bit, and the fleets the simulator writes with GNSS fixes
+are pinned to the byte; so the package keeps its own.
 """
 
 from __future__ import annotations
@@ -217,6 +220,34 @@ def rotation_from_rpy(roll: float, pitch: float, yaw: float) -> npt.NDArray[np.f
     )
 
 
+_WGS84_A = 6378137.0
+_WGS84_F = 1.0 / 298.257223563
+_WGS84_E2 = _WGS84_F * (2.0 - _WGS84_F)
+
+
+def _geodetic_to_ecef(
+    lat: npt.ArrayLike, lon: npt.ArrayLike, alt: npt.ArrayLike
+) -> npt.NDArray[np.float64]:
+    phi = np.radians(np.asarray(lat, dtype=np.float64))
+    lam = np.radians(np.asarray(lon, dtype=np.float64))
+    h = np.asarray(alt, dtype=np.float64)
+    sin_phi = np.sin(phi)
+    n = _WGS84_A / np.sqrt(1.0 - _WGS84_E2 * sin_phi * sin_phi)
+    x = (n + h) * np.cos(phi) * np.cos(lam)
+    y = (n + h) * np.cos(phi) * np.sin(lam)
+    z = (n * (1.0 - _WGS84_E2) + h) * sin_phi
+    return np.stack(np.broadcast_arrays(x, y, z), axis=-1)
+
+
+def _enu_rotation(lat0: float, lon0: float) -> npt.NDArray[np.float64]:
+    """ENU-from-ECEF rotation at (lat0, lon0) degrees."""
+    sp, cp = math.sin(math.radians(lat0)), math.cos(math.radians(lat0))
+    sl, cl = math.sin(math.radians(lon0)), math.cos(math.radians(lon0))
+    return np.array(
+        [[-sl, cl, 0.0], [-sp * cl, -sp * sl, cp], [cp * cl, cp * sl, sp]], dtype=np.float64
+    )
+
+
 def geodetic_to_enu(
     lat: npt.ArrayLike,
     lon: npt.ArrayLike,
@@ -225,27 +256,34 @@ def geodetic_to_enu(
     lon0: float,
     alt0: float,
 ) -> npt.NDArray[np.float64]:
-    """East-north-up metres of (lat, lon, alt) relative to (lat0, lon0, alt0), through ECEF.
+    """East-north-up metres of (lat, lon, alt) relative to (lat0, lon0, alt0), WGS-84 via ECEF.
 
     Degrees and ellipsoidal metres, as NavSatFix carries them. Exact (no flat-earth
     approximation), so it stays right over kilometres. Arrays broadcast; result shape (..., 3).
     """
-    import pymap3d
-
-    e, n, u = pymap3d.geodetic2enu(
-        np.asarray(lat, np.float64), np.asarray(lon, np.float64), np.asarray(alt, np.float64),
-        lat0, lon0, alt0,
-    )  # fmt: skip
-    return np.stack(np.broadcast_arrays(e, n, u), axis=-1).astype(np.float64)
+    d = _geodetic_to_ecef(lat, lon, alt) - _geodetic_to_ecef(lat0, lon0, alt0)
+    enu: npt.NDArray[np.float64] = d @ _enu_rotation(lat0, lon0).T
+    return enu
 
 
 def enu_to_geodetic(
     enu: npt.ArrayLike, lat0: float, lon0: float, alt0: float
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64]]:
-    """Latitude, longitude (degrees) and ellipsoidal altitude of ENU metres ``enu`` (..., 3):
-    the inverse of :func:`geodetic_to_enu`."""
-    import pymap3d
+    """Latitude, longitude (degrees) and ellipsoidal altitude of ENU metres ``enu`` (..., 3).
 
-    a = np.asarray(enu, dtype=np.float64)
-    lat, lon, alt = pymap3d.enu2geodetic(a[..., 0], a[..., 1], a[..., 2], lat0, lon0, alt0)
-    return np.asarray(lat, np.float64), np.asarray(lon, np.float64), np.asarray(alt, np.float64)
+    The inverse of :func:`geodetic_to_enu` (to well under a millimetre): ENU to ECEF, then
+    ECEF to geodetic by Bowring's method with three refinements.
+    """
+    rot = _enu_rotation(lat0, lon0)
+    ecef = np.asarray(enu, dtype=np.float64) @ rot + _geodetic_to_ecef(lat0, lon0, alt0)
+    x, y, z = ecef[..., 0], ecef[..., 1], ecef[..., 2]
+    lon = np.arctan2(y, x)
+    p = np.hypot(x, y)
+    lat = np.arctan2(z, p * (1.0 - _WGS84_E2))
+    for _ in range(3):
+        n = _WGS84_A / np.sqrt(1.0 - _WGS84_E2 * np.sin(lat) ** 2)
+        alt = p / np.cos(lat) - n
+        lat = np.arctan2(z, p * (1.0 - _WGS84_E2 * n / (n + alt)))
+    n = _WGS84_A / np.sqrt(1.0 - _WGS84_E2 * np.sin(lat) ** 2)
+    alt = p / np.cos(lat) - n
+    return np.degrees(lat), np.degrees(lon), alt

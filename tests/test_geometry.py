@@ -258,7 +258,7 @@ def test_enu_to_geodetic_inverts_geodetic_to_enu(
 
 
 def test_geodesy_agrees_with_the_textbook_ecef_formulas() -> None:
-    """Independent of pymap3d: WGS-84 geodetic to ECEF, then the ENU rotation at the origin."""
+    """Written out here: WGS-84 geodetic to ECEF, then the ENU rotation at the origin."""
     a, f = 6378137.0, 1 / 298.257223563
     e2 = f * (2 - f)
 
