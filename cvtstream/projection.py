@@ -335,10 +335,9 @@ GUESS_SCANS: Final = 5
 def guess_log_preset(log: str | Path, topic: str | None = None) -> PresetGuess:
     """:func:`guess_preset` on the first :data:`GUESS_SCANS` scans of ``log``; the
     ConfigError names the log."""
-    from cvtstream.sources.pose_source import NoPoses
     from cvtstream.sources.scans import read_scans
 
-    reader = read_scans([log], topic=topic, poses=NoPoses(), quiet=True)
+    reader = read_scans([log], topic=topic, poses="none", quiet=True)
     clouds = [scan.points for scan in itertools.islice(reader, GUESS_SCANS)]
     try:
         return guess_preset(clouds)
