@@ -34,6 +34,7 @@ __all__ = [
     "pose_from_quat",
     "quat_from_yaw",
     "quat_to_matrix",
+    "quats_from_rotations",
     "rotation_from_rpy",
     "rotation_z",
     "rotations_from_quats",
@@ -126,6 +127,16 @@ def rotations_from_quats(q_xyzw: npt.ArrayLike) -> npt.NDArray[np.float64]:
     from scipy.spatial.transform import Rotation
 
     out: npt.NDArray[np.float64] = Rotation.from_quat(np.asarray(q_xyzw, np.float64)).as_matrix()
+    return out
+
+
+def quats_from_rotations(rotations: npt.ArrayLike) -> npt.NDArray[np.float64]:
+    """[N, 4] unit quaternions (x, y, z, w; w >= 0, and where w is 0 the first non-zero
+    component positive) of [N, 3, 3] rotations."""
+    from scipy.spatial.transform import Rotation
+
+    turns = Rotation.from_matrix(np.asarray(rotations, np.float64))
+    out: npt.NDArray[np.float64] = turns.as_quat(canonical=True)
     return out
 
 

@@ -22,6 +22,7 @@ from cvtstream.geometry import (
     pose_from_quat,
     quat_from_yaw,
     quat_to_matrix,
+    quats_from_rotations,
     rotation_from_rpy,
     rotation_z,
     rotations_from_quats,
@@ -122,6 +123,9 @@ def test_quaternions_agree_with_scipy_in_the_xyzw_order() -> None:
     ours = np.stack([quat_to_matrix(v, [0, 0, 0])[:3, :3] for v in q])
     np.testing.assert_allclose(ours, Rotation.from_quat(q).as_matrix(), atol=2e-15)
     np.testing.assert_allclose(rotations_from_quats(q), ours, atol=2e-15)
+    unit = q / np.linalg.norm(q, axis=1, keepdims=True)
+    unit *= np.where(unit[:, 3:] < 0, -1.0, 1.0)
+    np.testing.assert_allclose(quats_from_rotations(ours), unit, atol=2e-15)
     for pose in _random_poses(500):
         got, t = matrix_to_quat(pose)
         want = Rotation.from_matrix(pose[:3, :3]).as_quat(canonical=True)

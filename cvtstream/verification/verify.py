@@ -30,7 +30,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from cvtstream.errors import ConfigError
-from cvtstream.geometry import matrix_to_quat, scale_rotations
+from cvtstream.geometry import quats_from_rotations, scale_rotations
 from cvtstream.sources.readback import ScanRef, Unreadable, read_back
 from cvtstream.store.descriptors import pose_matrices, read_session
 from cvtstream.store.importer import imported
@@ -341,6 +341,7 @@ def _fill(table: pa.Table, outcomes: list[Outcome], known: _Known) -> pa.Table:
     fitness = np.full(n, np.nan, np.float32)
     inliers = np.full(n, np.nan, np.float32)
     rel = np.full((n, 7), np.nan)
+    turns = np.full((n, 3, 3), np.nan)
     err = np.full((n, 2), np.nan)
     for i, o in enumerate(outcomes):
         r = o.row
@@ -355,11 +356,13 @@ def _fill(table: pa.Table, outcomes: list[Outcome], known: _Known) -> pa.Table:
             fitness[r], inliers[r] = o.fitness, o.inlier_ratio
         if o.transform is not None:
             found = known.to_stamps(i, o.transform)
-            rel[r, :3] = found[:3, 3]
-            rel[r, 3:] = matrix_to_quat(found)[0]
+            rel[r, :3], turns[r] = found[:3, 3], found[:3, :3]
             truth = known.truth(i)
             if truth is not None:
                 err[r] = pose_error(truth, found)
+    registered = np.isfinite(rel[:, 0])
+    if registered.any():
+        rel[registered, 3:] = quats_from_rotations(turns[registered])
 
     def floats(a: npt.NDArray[Any], kind: pa.DataType) -> pa.Array:
         return pa.array(a, kind, mask=~np.isfinite(a))
