@@ -33,7 +33,7 @@ Two worlds (``FleetConfig.world``):
   ``/tf_static`` as a full quaternion, and its own roof and bonnet hiding the lowest beams.
   The ground-truth pose is map -> sensor exactly as the tf tree composes it: position at that
   session's mount height, orientation the heading times the mount's pitch and roll (the
-  readers, :mod:`cvtstream.sources.poses`, take any rotation).
+  readers, :mod:`cvtstream.sources.pose_tracker`, take any rotation).
 
 In both worlds the body's own pitch and roll on the road (slopes, braking, cornering) tilt
 the beams but are in neither the tf tree nor the ground truth, as with a real vehicle whose
@@ -54,7 +54,7 @@ import numpy as np
 from pydantic import Field, field_validator
 
 from cvtstream.config import Settings
-from cvtstream.sources.poses import enu_to_geodetic
+from cvtstream.geometry import enu_to_geodetic, quat_from_yaw
 from cvtstream.sources.session_writer import SessionWriter
 from cvtstream.synth.motion import wheel_odometry
 from cvtstream.synth.raycast import cast_sweep
@@ -138,7 +138,7 @@ class SessionLog:
 
 
 def _quat_z(yaw: float) -> dict[str, float]:
-    return {"x": 0.0, "y": 0.0, "z": math.sin(yaw / 2), "w": math.cos(yaw / 2)}
+    return dict(zip("xyzw", quat_from_yaw(yaw), strict=True))
 
 
 def _merge(a: Scene, b: Scene) -> Scene:
