@@ -50,7 +50,7 @@ def child_ours(fleet: Path, weights: Path, workers: int, backend: str = "auto") 
     imports included) and, for the steady rate, from when the model is loaded and the work
     planned (the ``planned`` event)."""
     start = time.perf_counter()
-    from cvtstream.indexing.worker import IndexSpec
+    from cvtstream.indexing.spec import IndexSpec
     from cvtstream.pipeline import EngineSettings, IndexEvents, index_logs
 
     planned: list[float] = []

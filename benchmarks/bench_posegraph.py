@@ -58,7 +58,7 @@ if str(REPO / "benchmarks") not in sys.path:
 
 from common import machine  # noqa: E402
 
-from cvtstream.indexing.worker import IndexSpec  # noqa: E402
+from cvtstream.indexing.spec import IndexSpec  # noqa: E402
 from cvtstream.pipeline import index_logs  # noqa: E402
 from cvtstream.pipeline.match import MatchStage, match_index  # noqa: E402
 from cvtstream.posegraph import (  # noqa: E402

@@ -61,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from benchmarks.common import machine
     from cvtstream.evaluation.report import build_report, side_by_side, write_report
-    from cvtstream.indexing.worker import IndexSpec
+    from cvtstream.indexing.spec import IndexSpec
     from cvtstream.pipeline import index_logs
     from cvtstream.retrieval import search, write_matches
     from cvtstream.studies import parse_angles, rotation_study

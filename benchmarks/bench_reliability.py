@@ -109,7 +109,7 @@ def kills(fleet: Path, work: Path, seeds: int, per_seed: int) -> dict[str, Any]:
 
 
 def damaged(fleet: Path, work: Path, seeds: int) -> dict[str, Any]:
-    from cvtstream.indexing.worker import IndexSpec
+    from cvtstream.indexing.spec import IndexSpec
     from cvtstream.pipeline import index_logs
     from tests.faults import damaged_copies
 
@@ -146,7 +146,7 @@ def damaged(fleet: Path, work: Path, seeds: int) -> dict[str, Any]:
 
 
 def full_disk(fleet: Path, work: Path, runs: int) -> dict[str, Any]:
-    from cvtstream.indexing.worker import IndexSpec
+    from cvtstream.indexing.spec import IndexSpec
     from cvtstream.pipeline import index_logs
 
     index_logs([fleet], work / "clean-fleet", IndexSpec(descriptor="scancontext"))

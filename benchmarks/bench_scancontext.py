@@ -64,7 +64,7 @@ def ensure_index(out: Path) -> Path:
     """The demo's fleet, simulated once, indexed once with Scan Context; its search index."""
     import yaml
 
-    from cvtstream.indexing.worker import IndexSpec
+    from cvtstream.indexing.spec import IndexSpec
     from cvtstream.pipeline import index_logs
     from cvtstream.retrieval import FleetIndex
     from cvtstream.synth import FleetConfig, write_fleet

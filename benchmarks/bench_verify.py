@@ -27,7 +27,7 @@ import pyarrow.compute as pc
 
 from cvtstream.evaluation.direction import pair_label
 from cvtstream.evaluation.report import build_report
-from cvtstream.indexing.worker import IndexSpec
+from cvtstream.indexing.spec import IndexSpec
 from cvtstream.pipeline.index import index_logs
 from cvtstream.pipeline.match import MatchStage, match_index
 from cvtstream.retrieval import iter_parts, read_matches

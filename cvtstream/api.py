@@ -31,7 +31,7 @@ from cvtstream.errors import ConfigError, InvalidArgumentError, SourceError
 from cvtstream.store.index_dir import IndexDir
 
 if TYPE_CHECKING:
-    from cvtstream.indexing.worker import DescriptorJob
+    from cvtstream.descriptors import Embedding
     from cvtstream.pipeline.index import IndexResult
     from cvtstream.retrieval.fleet_index import FleetIndex
     from cvtstream.store.importer import Distance, ImportResult
@@ -49,7 +49,7 @@ class Index:
         self.root = root
         self.backend = backend
         self._store = IndexDir(root)
-        self._job: DescriptorJob | None = None
+        self._embedding: tuple[Embedding, int] | None = None
 
     @classmethod
     def open(cls, path: str | Path, *, backend: str = "auto") -> Index:
@@ -107,7 +107,7 @@ class Index:
         """Index ``logs`` into this folder with the index's own model and projection, exactly
         once (finished units are skipped, as ``cvtstream index`` skips them). ``options`` go
         to :func:`cvtstream.pipeline.index_logs` (``topic``, ``session``, ``engine``...)."""
-        from cvtstream.indexing.worker import IndexSpec
+        from cvtstream.indexing.spec import IndexSpec
         from cvtstream.pipeline import index_logs
 
         return index_logs(list(logs), self.root, IndexSpec.of_index(self.root, self.backend),
@@ -193,21 +193,24 @@ class Index:
         clouds = [_points(item) for item in x]
         if not clouds:
             raise InvalidArgumentError("nothing to search for: no scans given")
-        job = self._model()
+        embedding, batch_size = self._model()
         out, sigs = [], []
-        for start in range(0, len(clouds), job.spec.batch_size):
-            batch = clouds[start : start + job.spec.batch_size]
-            images = job.images(batch)
-            out.append(job.model.embed(images))
-            sigs.append(job.signatures(batch, images))
+        for start in range(0, len(clouds), batch_size):
+            descriptors, signatures = embedding.embed_with_signatures(
+                clouds[start : start + batch_size]
+            )
+            out.append(descriptors)
+            sigs.append(signatures)
         return np.ascontiguousarray(np.concatenate(out), dtype=np.float32), np.concatenate(sigs)
 
-    def _model(self) -> DescriptorJob:
-        if self._job is None:
-            from cvtstream.indexing.worker import DescriptorJob, IndexSpec
+    def _model(self) -> tuple[Embedding, int]:
+        """The index's own descriptor, loaded once, and how many scans it embeds at a time."""
+        if self._embedding is None:
+            from cvtstream.indexing.spec import IndexSpec
 
-            self._job = DescriptorJob.load(IndexSpec.of_index(self.root, self.backend))
-        return self._job
+            spec = IndexSpec.of_index(self.root, self.backend)
+            self._embedding = spec.load(), spec.batch_size
+        return self._embedding
 
     def _rows(
         self, fleet: FleetIndex, ids: np.ndarray, distance: np.ndarray, yaw: np.ndarray

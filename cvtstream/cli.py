@@ -18,8 +18,8 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from cvtstream.descriptors import DESCRIPTORS
 from cvtstream.errors import ConfigError, CvtstreamError, InvalidArgumentError
-from cvtstream.models.base import DESCRIPTORS
 
 app = typer.Typer(
     name="cvtstream",
@@ -642,7 +642,7 @@ def index(
     """Index every scan of the logs into Parquet descriptors; re-runs resume where they stopped."""
     import contextlib
 
-    from cvtstream.indexing.worker import IndexSpec
+    from cvtstream.indexing.spec import IndexSpec
     from cvtstream.pipeline import EngineSettings, IndexEvents, index_logs
 
     spec = IndexSpec.model_validate({

@@ -16,9 +16,10 @@ from typing import Any
 
 import numpy as np
 
+from cvtstream.descriptors import Embedding
 from cvtstream.errors import ConfigError
 from cvtstream.evaluation.ground_truth import SpatialIndex
-from cvtstream.indexing.worker import DescriptorJob, IndexSpec
+from cvtstream.indexing.spec import IndexSpec
 from cvtstream.retrieval import FleetIndex, load_sessions
 from cvtstream.retrieval.matching import nearest
 from cvtstream.sources.scans import read_scans
@@ -53,7 +54,7 @@ def _turn(points: np.ndarray, degrees: float) -> np.ndarray:
 
 
 def _top1_hits(
-    job: DescriptorJob,
+    embedding: Embedding,
     fleet: FleetIndex,
     db: str,
     pending: list[tuple[int, np.ndarray]],
@@ -62,7 +63,7 @@ def _top1_hits(
     hits: np.ndarray,
 ) -> None:
     """Embed a batch of (query row, turned cloud) and mark whose top-1 is a true match."""
-    desc = job.model.embed(job.images([cloud for _, cloud in pending]))
+    desc = embedding.embed([cloud for _, cloud in pending])
     found, _ = nearest(fleet, np.ascontiguousarray(desc, dtype=np.float32), 1, fleet.ranges([db]))
     for (i, _), j in zip(pending, found.ids[:, 0], strict=True):
         gap = float(np.linalg.norm(fleet.rows["xyz"][j] - query_xyz[i])) if j >= 0 else np.inf
@@ -83,7 +84,7 @@ def rotation_study(
     again by the index's own model (on ``backend``: the index does not record one, since both
     give descriptors within the same bound)."""
     root = Path(index_dir)
-    job = DescriptorJob.load(IndexSpec.of_index(root, backend))
+    embedding = IndexSpec.of_index(root, backend).load()
     base, q = load_sessions(root, [db, query])
     fleet = FleetIndex.open(root)  # exact search, ranked as match ranks (as released)
     has = SpatialIndex(base.position).any_within(q.position, radius)
@@ -103,9 +104,9 @@ def rotation_study(
                 continue
             pending.append((row, _turn(scan.points, angle)))
             if len(pending) == batch:
-                _top1_hits(job, fleet, db, pending, q.position, radius, hits)
+                _top1_hits(embedding, fleet, db, pending, q.position, radius, hits)
                 pending = []
         if pending:
-            _top1_hits(job, fleet, db, pending, q.position, radius, hits)
+            _top1_hits(embedding, fleet, db, pending, q.position, radius, hits)
         recall.append(float(hits[has].mean()) if has.any() else None)
     return {"angles_deg": [float(a) for a in angles], "recall_at_1": recall}

@@ -192,7 +192,7 @@ def bounded() -> Iterator[None]:
 @pytest.fixture(scope="session")
 def context_index(tmp_path_factory: pytest.TempPathFactory, small_fleet: Path) -> Path:
     """The small fleet indexed with Scan Context (read-only: tests that write copy it)."""
-    from cvtstream.indexing.worker import IndexSpec
+    from cvtstream.indexing.spec import IndexSpec
     from cvtstream.pipeline import index_logs
 
     out = tmp_path_factory.mktemp("ctx") / "idx"
@@ -203,7 +203,7 @@ def context_index(tmp_path_factory: pytest.TempPathFactory, small_fleet: Path) -
 @pytest.fixture(scope="session")
 def cvtnet_index(tmp_path_factory: pytest.TempPathFactory, small_fleet: Path) -> Path:
     """The small fleet indexed with random-weight CVTNet at fp32 (read-only)."""
-    from cvtstream.indexing.worker import IndexSpec
+    from cvtstream.indexing.spec import IndexSpec
     from cvtstream.pipeline import index_logs
 
     out = tmp_path_factory.mktemp("cvt") / "idx"

@@ -12,7 +12,7 @@ import pytest
 import cvtstream
 from cvtstream import Index, read_scans
 from cvtstream.errors import ConfigError, InvalidArgumentError, SourceError
-from cvtstream.indexing.worker import IndexSpec
+from cvtstream.indexing.spec import IndexSpec
 from cvtstream.pipeline import index_logs
 from tests.conftest import shared_path
 

@@ -19,7 +19,7 @@ import pyarrow as pa
 import pytest
 
 from cvtstream.errors import ConfigError
-from cvtstream.indexing.worker import IndexSpec
+from cvtstream.indexing.spec import IndexSpec
 from cvtstream.pipeline import EngineSettings, index_logs, load_pipeline, run_pipeline
 from cvtstream.store.parquet import part_metadata, read_table
 from tests.conftest import shared_path

@@ -8,7 +8,7 @@ import pytest
 
 from cvtstream.errors import ConfigError
 from cvtstream.evaluation.report import build_report
-from cvtstream.indexing.worker import IndexSpec
+from cvtstream.indexing.spec import IndexSpec
 from cvtstream.pipeline import index_logs
 from cvtstream.retrieval import search, write_matches
 from cvtstream.studies import parse_angles, rotation_study

@@ -19,18 +19,31 @@ from __future__ import annotations
 import contextlib
 import json
 from collections.abc import Callable, Iterable, Iterator
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from cvtstream.engine.local import OnFailure, OnOutput, UnitFailure, run_unit
+from cvtstream.engine.base import (
+    EngineSettings,
+    OnFailure,
+    OnOutput,
+    OnResult,
+    SessionMatcher,
+    UnitFailure,
+    run_unit,
+)
 from cvtstream.errors import ConfigError
 from cvtstream.indexing.plan import Unit
-from cvtstream.indexing.worker import DescriptorJob, IndexSpec, UnitOutput, UnitReport
+from cvtstream.indexing.spec import IndexSpec
+from cvtstream.indexing.worker import DescriptorJob, UnitOutput, UnitReport
 from cvtstream.store.schema import table_schema
 
-__all__ = ["run_ray", "run_ray_matching"]
+if TYPE_CHECKING:
+    from cvtstream.retrieval import Prepared, QueryTask, TaskResult
+    from cvtstream.verification import VerifySettings
+
+__all__ = ["RayEngine"]
 
 _UNIT = "_unit"
 _INFO = "_info"  # JSON on the first row of each unit: the report, the row count or the failure
@@ -81,42 +94,93 @@ def _marker(unit: Unit, info: dict[str, Any], job: DescriptorJob) -> pa.Table:
     return _tag(pa.Table.from_pydict(row, schema=schema), unit, info)
 
 
-def run_ray(
-    units: Iterable[Unit],
-    spec: IndexSpec,
-    *,
-    workers: int | None,
-    on_output: OnOutput,
-    on_failure: OnFailure,
-    progress: Callable[[int], None] | None = None,
-    address: str | None = None,
-    num_cpus: int | None = None,
-) -> None:
-    """Do ``units`` on Ray: a local cluster (``num_cpus``) or the one at ``address``."""
-    todo = list(units)
-    if not todo:
-        return
-    with _cluster(address, num_cpus):
-        import ray
-        import ray.data
+class RayEngine:
+    """A Ray cluster: the one at ``address``, or a local one of ``num_cpus`` CPUs."""
 
-        cpus = int(ray.cluster_resources().get("CPU", 1))
-        pool = max(1, min(workers or cpus - 1, len(todo), max(cpus - 1, 1)))
-        per_actor = max(1, (cpus - 1) // pool) if cpus > 1 else 1
-        spec = spec.model_copy(update={"threads": spec.threads or per_actor})
-        ctx = ray.data.DataContext.get_current()
-        ctx.enable_progress_bars = False
-        ctx.verbose_stats_logs = False
-        items = [{"unit": json.dumps(u.as_dict())} for u in todo]
-        data = ray.data.from_items(items, override_num_blocks=len(items)).map_batches(
-            _UnitIndexer,
-            fn_constructor_kwargs={"spec": spec.model_dump(mode="json")},
-            batch_size=1,
-            batch_format="pyarrow",
-            concurrency=pool,
-            num_cpus=per_actor,
-        )
-        _collect(data, on_output, on_failure, progress)
+    def __init__(self, settings: EngineSettings) -> None:
+        self.settings = settings
+
+    @property
+    def in_process(self) -> bool:
+        return False
+
+    def fit(self, spec: IndexSpec) -> IndexSpec:
+        """Unchanged: each actor's threads come from the cluster's CPUs, once it is up."""
+        return spec
+
+    def index(
+        self,
+        units: Iterable[Unit],
+        spec: IndexSpec,
+        *,
+        on_output: OnOutput,
+        on_failure: OnFailure,
+        progress: Callable[[int], None] | None = None,
+        job: DescriptorJob | None = None,
+    ) -> None:
+        todo = list(units)
+        if not todo:
+            return
+        with _cluster(self.settings):
+            import ray
+            import ray.data
+
+            cpus = int(ray.cluster_resources().get("CPU", 1))
+            workers = self.settings.workers
+            pool = max(1, min(workers or cpus - 1, len(todo), max(cpus - 1, 1)))
+            per_actor = max(1, (cpus - 1) // pool) if cpus > 1 else 1
+            spec = spec.model_copy(update={"threads": spec.threads or per_actor})
+            ctx = ray.data.DataContext.get_current()
+            ctx.enable_progress_bars = False
+            ctx.verbose_stats_logs = False
+            items = [{"unit": json.dumps(u.as_dict())} for u in todo]
+            data = ray.data.from_items(items, override_num_blocks=len(items)).map_batches(
+                _UnitIndexer,
+                fn_constructor_kwargs={"spec": spec.model_dump(mode="json")},
+                batch_size=1,
+                batch_format="pyarrow",
+                concurrency=pool,
+                num_cpus=per_actor,
+            )
+            _collect(data, on_output, on_failure, progress)
+
+    def match(
+        self,
+        run: Prepared,
+        tasks: Iterable[QueryTask],
+        verify: VerifySettings | None,
+        *,
+        on_result: OnResult,
+        on_verified: Callable[[int], None] | None = None,
+    ) -> set[str]:
+        """Query sessions on actors spread over the nodes (``on_verified`` is not heard: the
+        actors verify where they searched)."""
+        todo = list(tasks)
+        if not todo:
+            return set()
+        from cvtstream.retrieval import MatchSettings
+
+        fields = run.settings.model_dump(mode="json", include=set(MatchSettings.model_fields))
+        verify_fields = verify.model_dump(mode="json") if verify is not None else None
+        index_dir = str(run.fleet.index_dir)
+        with _cluster(self.settings):
+            import ray
+            from ray.util import ActorPool
+
+            nodes = [n for n in ray.nodes() if n.get("Alive")]  # type: ignore[no-untyped-call]
+            count = max(1, min(self.settings.workers or len(nodes), len(todo)))
+            actor = ray.remote(num_cpus=1, scheduling_strategy="SPREAD")(_QueryMatcher)
+            pool = ActorPool([
+                actor.remote(index_dir, fields, run.method, verify_fields)
+                for _ in range(count)
+            ])  # fmt: skip
+            seen: set[str] = set()
+            for result, node in pool.map_unordered(
+                lambda a, t: a.run.remote(t, run.sample.get(t.query)), todo
+            ):
+                seen.add(node)
+                on_result(result)
+            return seen
 
 
 def _collect(
@@ -162,8 +226,9 @@ def _schema(block: pa.Table) -> pa.Schema:
 
 
 @contextlib.contextmanager
-def _cluster(address: str | None, num_cpus: int | None) -> Iterator[None]:
+def _cluster(settings: EngineSettings) -> Iterator[None]:
     """Connected to the cluster at ``address``, or a local one of ``num_cpus`` CPUs."""
+    address = settings.address
     try:
         import ray
     except ImportError as exc:
@@ -174,7 +239,7 @@ def _cluster(address: str | None, num_cpus: int | None) -> Iterator[None]:
     if started:
         ray.init(
             address=address,
-            num_cpus=None if address else num_cpus,
+            num_cpus=None if address else settings.num_cpus,
             include_dashboard=False,
             log_to_driver=False,
             configure_logging=False,
@@ -198,61 +263,13 @@ class _QueryMatcher:
         from cvtstream.verification import VerifySettings
         from cvtstream.verification.verify import Verifier
 
-        self.fleet = FleetIndex.open(index_dir, update=False)
-        self.settings = MatchSettings(**settings)
-        self.method = method
-        self.index = self.fleet.ivfpq(self.settings.ivfpq) if method == "ivfpq" else None
-        self.verify = None if verify is None else Verifier(index_dir, VerifySettings(**verify))
+        fleet = FleetIndex.open(index_dir, update=False)
+        match = MatchSettings(**settings)
+        index = fleet.ivfpq(match.ivfpq) if method == "ivfpq" else None
+        verifier = None if verify is None else Verifier(index_dir, VerifySettings(**verify))
+        self.search = SessionMatcher(fleet, match, method, index, verifier)
 
-    def run(self, task: Any, sample: Any) -> tuple[Any, str]:
+    def run(self, task: QueryTask, sample: Any) -> tuple[TaskResult, str]:
         import ray
 
-        from cvtstream.retrieval import run_task
-
-        each = self.verify.settings.top if self.verify is not None else 0
-        result = run_task(self.fleet, task, self.settings, self.method, self.index, sample, each)
-        if self.verify is not None:
-            result.table = self.verify(result.table)
-        return result, ray.get_runtime_context().get_node_id()
-
-
-def run_ray_matching(
-    index_dir: str,
-    settings: Any,
-    method: str,
-    tasks: Iterable[Any],
-    samples: dict[str, Any],
-    *,
-    on_result: Callable[[Any], None],
-    workers: int | None = None,
-    address: str | None = None,
-    num_cpus: int | None = None,
-) -> set[str]:
-    """Match ``tasks`` (query sessions) on Ray actors spread over the nodes; hands each
-    :class:`~cvtstream.retrieval.TaskResult` to ``on_result``; the nodes that did work."""
-    todo = list(tasks)
-    if not todo:
-        return set()
-    from cvtstream.retrieval import MatchSettings
-
-    fields = settings.model_dump(mode="json", include=set(MatchSettings.model_fields))
-    verify = getattr(settings, "verify", None)
-    verify_fields = verify.model_dump(mode="json") if verify is not None else None
-    with _cluster(address, num_cpus):
-        import ray
-        from ray.util import ActorPool
-
-        nodes = [n for n in ray.nodes() if n.get("Alive")]  # type: ignore[no-untyped-call]
-        count = max(1, min(workers or len(nodes), len(todo)))
-        actor = ray.remote(num_cpus=1, scheduling_strategy="SPREAD")(_QueryMatcher)
-        pool = ActorPool([
-            actor.remote(str(index_dir), fields, method, verify_fields)
-            for _ in range(count)
-        ])  # fmt: skip
-        seen: set[str] = set()
-        for result, node in pool.map_unordered(
-            lambda a, t: a.run.remote(t, samples.get(t.query)), todo
-        ):
-            seen.add(node)
-            on_result(result)
-        return seen
+        return self.search(task, sample), ray.get_runtime_context().get_node_id()

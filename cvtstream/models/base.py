@@ -6,14 +6,9 @@ image shape to feed and metadata to record; they never see torch.
 
 from __future__ import annotations
 
-from typing import Any, Final, Literal, Protocol, get_args, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
-
-#: The descriptor kinds, declared once: the CLI's choices, the settings' type and the index
-#: worker's dispatch (:class:`cvtstream.indexing.worker.DescriptorJob`) all come from here.
-Descriptor = Literal["cvtnet", "scancontext"]
-DESCRIPTORS: Final[tuple[str, ...]] = get_args(Descriptor)
 
 
 @runtime_checkable

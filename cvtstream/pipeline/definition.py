@@ -19,7 +19,7 @@ from pydantic import Field, field_validator, model_validator
 from cvtstream.config import Settings, load_yaml
 from cvtstream.errors import ConfigError
 from cvtstream.indexing.plan import DEFAULT_SPLIT_BYTES
-from cvtstream.indexing.worker import IndexSpec
+from cvtstream.indexing.spec import IndexSpec
 from cvtstream.pipeline.index import (
     EngineSettings,
     IndexEvents,

@@ -6,44 +6,27 @@ done, run the rest on an engine, write each unit's part file and then its manife
 
 from __future__ import annotations
 
-import os
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, ClassVar, Literal
+from typing import Any
 
 import pyarrow as pa
-from pydantic import Field
 
-from cvtstream.config import Settings
+from cvtstream.engine import EngineSettings, engine_for
 from cvtstream.errors import ConfigError
 from cvtstream.indexing.plan import DEFAULT_SPLIT_BYTES, Unit, plan_units
-from cvtstream.indexing.worker import DescriptorJob, IndexSpec, UnitOutput, UnitReport
+from cvtstream.indexing.spec import IndexSpec
+from cvtstream.indexing.worker import DescriptorJob, UnitOutput, UnitReport
 from cvtstream.store.index_dir import IndexDir, check_session
 from cvtstream.store.parquet import PartWriter
 
 __all__ = ["EngineSettings", "IndexEvents", "IndexResult", "check_session", "index_logs"]
 
 ROW_GROUP = 4096
-
-
-class EngineSettings(Settings):
-    """Where the work runs."""
-
-    what: ClassVar[str] = "engine settings"
-
-    kind: Literal["local", "ray"] = "local"
-    workers: int | None = Field(
-        default=None,
-        ge=1,
-        le=1024,
-        description="default: local 1; ray: CPUs - 1 (index), nodes (match)",
-    )
-    address: str | None = Field(default=None, description="ray: an existing cluster")
-    num_cpus: int | None = Field(default=None, ge=1, description="ray: a local cluster's CPUs")
 
 
 @dataclass
@@ -92,13 +75,6 @@ class IndexResult:
     @property
     def exit_code(self) -> int:
         return 1 if self.failed or self.damaged else 0
-
-
-def _threads(spec: IndexSpec, engine: EngineSettings) -> IndexSpec:
-    if spec.threads is not None or engine.kind != "local":
-        return spec
-    workers = engine.workers or 1
-    return spec.model_copy(update={"threads": max(1, (os.cpu_count() or 1) // workers)})
 
 
 def _is_done(index: IndexDir, unit: Unit) -> bool:
@@ -168,8 +144,8 @@ def index_logs(
     damaged, are listed in the result and the rest is indexed.
     """
     clock = time.perf_counter()
-    engine = engine or EngineSettings()
-    spec = _threads(spec or IndexSpec(), engine)
+    runner = engine_for(engine or EngineSettings())
+    spec = runner.fit(spec or IndexSpec())
     spec.check_weights()  # before any work: a random CVTNet only when asked for
     events = events or IndexEvents()
     if session is not None:
@@ -190,8 +166,7 @@ def index_logs(
         result.already_done = len(plan.units) - len(todo)
         metadata = job.metadata()
         schema = job.schema
-        in_process = engine.kind == "local" and (engine.workers or 1) == 1
-        local_job = job if in_process else None  # workers load their own; free this one
+        local_job = job if runner.in_process else None  # workers load their own; free this one
         del job
         if events.planned is not None:
             events.planned(len(todo), result.already_done, sum(u.expected_scans or 0 for u in todo))
@@ -224,31 +199,8 @@ def index_logs(
         def fail(unit: Unit, reason: str) -> None:
             result.failed.append(reason)
 
-        if engine.kind == "ray":
-            from cvtstream.engine.ray import run_ray
-
-            run_ray(
-                todo,
-                spec,
-                workers=engine.workers,
-                on_output=write,
-                on_failure=fail,
-                progress=events.advance,
-                address=engine.address,
-                num_cpus=engine.num_cpus,
-            )
-        else:
-            from cvtstream.engine.local import run_local
-
-            run_local(
-                todo,
-                spec,
-                workers=engine.workers or 1,
-                on_output=write,
-                on_failure=fail,
-                progress=events.advance,
-                job=local_job,
-            )
+        runner.index(todo, spec, on_output=write, on_failure=fail, progress=events.advance,
+                     job=local_job)  # fmt: skip
         planned = {u.id for u in plan.units}
         for entry in index.entries():
             meta = entry.get("unit", {})

@@ -18,10 +18,8 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import time
 from collections.abc import Callable
-from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -30,8 +28,8 @@ from typing import Any, ClassVar
 from pydantic import Field, model_validator
 
 from cvtstream.atomic import output_error, write_text_atomic
+from cvtstream.engine import EngineSettings, engine_for
 from cvtstream.errors import ConfigError, CvtstreamError
-from cvtstream.pipeline.index import EngineSettings
 from cvtstream.retrieval import (
     MatchSettings,
     Prepared,
@@ -40,14 +38,13 @@ from cvtstream.retrieval import (
     TaskResult,
     part_path,
     prepare,
-    run_task,
     write_part,
 )
 from cvtstream.retrieval.matches import HIVE_PREFIX
 from cvtstream.store.index_dir import IndexDir, plain_partitions
 from cvtstream.store.parquet import part_metadata
 from cvtstream.verification import VerifySettings
-from cvtstream.verification.verify import Verifier, require_logs
+from cvtstream.verification.verify import require_logs
 
 __all__ = ["MatchResult", "MatchStage", "match_index"]
 
@@ -221,34 +218,8 @@ def match_index(
         if on_part is not None:
             on_part(done)
 
-    engine = stage.engine
-    yaw_each = stage.verify.top if stage.verify is not None else 0
-    if engine.kind == "ray":
-        from cvtstream.engine.ray import run_ray_matching
-
-        result.nodes = run_ray_matching(
-            str(root), stage, run.method, todo, run.sample, on_result=write,
-            workers=engine.workers, address=engine.address, num_cpus=engine.num_cpus,
-        )  # fmt: skip
-    else:
-        workers = engine.workers or os.cpu_count() or 1
-        # a part is compressed and fsynced while the next query session is searched (both
-        # mostly outside the GIL); at most one part waits, and its error surfaces here
-        with (
-            Verifier(root, stage.verify or VerifySettings(), workers) as verify,
-            ThreadPoolExecutor(max_workers=1, thread_name_prefix="match-writer") as writer,
-        ):
-            pending: Future[None] | None = None
-            for task in todo:
-                searched = run_task(run.fleet, task, stage, run.method, run.index,
-                                    run.sample.get(task.query), yaw_each)  # fmt: skip
-                if stage.verify is not None:
-                    searched.table = verify(searched.table, on_verified)
-                if pending is not None:
-                    pending.result()
-                pending = writer.submit(write, searched)
-            if pending is not None:
-                pending.result()
+    result.nodes = engine_for(stage.engine).match(run, todo, stage.verify, on_result=write,
+                                                  on_verified=on_verified)  # fmt: skip
     result.recall = recall.as_dict() if run.method != "exact" else {}
     summary = {
         "settings": stage.model_dump(mode="json", exclude={"out", "engine", "overwrite"}),

@@ -27,12 +27,13 @@ import pyarrow as pa
 from pydantic import Field, model_validator
 
 from cvtstream.config import Settings
+from cvtstream.descriptors.settings import RerankSettings
 from cvtstream.errors import ConfigError
 from cvtstream.retrieval import knn
 from cvtstream.retrieval.fleet_index import FleetIndex, SessionRange
 from cvtstream.retrieval.ivfpq import IvfPqSettings
 from cvtstream.retrieval.matches import upgrade
-from cvtstream.retrieval.rerank import RerankSettings, rerank, reranker_for
+from cvtstream.retrieval.rerank import rerank, reranker_for
 from cvtstream.retrieval.yaw import match_yaw, spectra
 from cvtstream.store.schema import table_schema
 

@@ -27,8 +27,8 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from cvtstream.descriptors import DESCRIPTORS
 from cvtstream.errors import ConfigError, SourceError
-from cvtstream.models.base import DESCRIPTORS
 from cvtstream.store.index_dir import IndexDir, check_session
 from cvtstream.store.parquet import PartWriter, part_metadata
 from cvtstream.store.schema import SCHEMA_VERSION, table_schema

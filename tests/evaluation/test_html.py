@@ -16,7 +16,7 @@ import pytest
 
 from cvtstream.evaluation.html import write_html
 from cvtstream.evaluation.report import build_report, write_report
-from cvtstream.indexing.worker import IndexSpec
+from cvtstream.indexing.spec import IndexSpec
 from cvtstream.pipeline import index_logs
 from cvtstream.retrieval import search, write_matches
 

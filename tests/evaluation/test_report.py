@@ -17,7 +17,7 @@ import pytest
 from cvtstream.errors import ConfigError, SourceError
 from cvtstream.evaluation.html import render_html
 from cvtstream.evaluation.report import build_report, render_markdown, side_by_side, write_report
-from cvtstream.indexing.worker import IndexSpec
+from cvtstream.indexing.spec import IndexSpec
 from cvtstream.pipeline import index_logs
 from cvtstream.retrieval import load_sessions, search, write_matches
 from cvtstream.store.parquet import part_metadata

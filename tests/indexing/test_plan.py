@@ -70,7 +70,7 @@ def test_the_fingerprint_follows_the_content(tmp_path: Path, small_fleet: Path) 
 def test_a_time_window_indexes_those_scans_numbered_as_in_the_whole_log(tmp_path: Path) -> None:
     import pyarrow.parquet as pq
 
-    from cvtstream.indexing.worker import IndexSpec
+    from cvtstream.indexing.spec import IndexSpec
     from cvtstream.pipeline import index_logs
     from cvtstream.sources.scans import read_scans
     from tests.conftest import shared_path

@@ -8,8 +8,9 @@ from pathlib import Path
 
 import pytest
 
+from cvtstream.descriptors.cvtnet import NO_WEIGHTS
 from cvtstream.errors import ConfigError
-from cvtstream.indexing.worker import NO_WEIGHTS, IndexSpec
+from cvtstream.indexing.spec import IndexSpec
 from cvtstream.models.registry import add_weights
 from cvtstream.pipeline import index_logs, load_pipeline
 from cvtstream.store.parquet import part_metadata

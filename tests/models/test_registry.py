@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from cvtstream.errors import CheckpointError, ConfigError
-from cvtstream.indexing.worker import IndexSpec
+from cvtstream.indexing.spec import IndexSpec
 from cvtstream.models.registry import add_weights, known_weights, sha256_of
 from cvtstream.training.trainer import TrainConfig
 

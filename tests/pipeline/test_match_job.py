@@ -17,7 +17,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from cvtstream.errors import ConfigError
-from cvtstream.indexing.worker import IndexSpec
+from cvtstream.indexing.spec import IndexSpec
 from cvtstream.pipeline import EngineSettings, MatchStage, index_logs, match_index
 from cvtstream.retrieval import read_matches
 from cvtstream.store.descriptors import read_session

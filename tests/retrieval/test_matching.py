@@ -14,7 +14,7 @@ import pytest
 
 from benchmarks.per_query_search import per_query_search
 from cvtstream.errors import ConfigError
-from cvtstream.indexing.worker import IndexSpec
+from cvtstream.indexing.spec import IndexSpec
 from cvtstream.pipeline import index_logs
 from cvtstream.retrieval import (
     IvfPqSettings,

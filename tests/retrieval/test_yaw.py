@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cvtstream.indexing.worker import IndexSpec
+from cvtstream.indexing.spec import IndexSpec
 from cvtstream.retrieval import estimate_yaw, load_sessions, match_yaw
 from cvtstream.retrieval.yaw import spectra
 from tests.conftest import shared_path
@@ -28,21 +28,20 @@ def test_yaw_is_the_column_shift_that_aligns_two_grids(columns: int) -> None:
 
 @pytest.mark.parametrize("descriptor", ["scancontext", "cvtnet"])
 def test_a_turned_real_scan_gives_its_turn_back(descriptor: str) -> None:
-    from cvtstream.indexing.worker import DescriptorJob
     from cvtstream.sources.scans import read_scans
 
     kitti = shared_path("data", "real", "kitti00_sessionA_first_pass.mcap")
     scan = next(iter(read_scans(kitti)))
     weights = "random" if descriptor == "cvtnet" else None
-    job = DescriptorJob.load(IndexSpec(descriptor=descriptor, weights=weights, preset="hdl64e",
-                                       precision="fp32"))  # fmt: skip
+    embedding = IndexSpec(descriptor=descriptor, weights=weights, preset="hdl64e",
+                          precision="fp32").load()  # fmt: skip
     for degrees in (37.0, -120.0, 179.0):
         a = np.radians(degrees)
         turn = np.array([[np.cos(a), np.sin(a), 0], [-np.sin(a), np.cos(a), 0], [0, 0, 1]])
         turned = scan.points.copy()  # the sensor turned by +a: points turn by -a
         turned[:, :3] = scan.points[:, :3] @ turn.T
         clouds = [scan.points, turned]
-        sigs = job.signatures(clouds, job.images(clouds)).reshape(2, 8, -1)
+        sigs = embedding.embed_with_signatures(clouds)[1].reshape(2, 8, -1)
         yaw = estimate_yaw(sigs[1], sigs[:1])[0]
         step = 360 / sigs.shape[-1]
         assert abs(((yaw - degrees) + 180) % 360 - 180) <= step + 0.01, (degrees, yaw)

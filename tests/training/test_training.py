@@ -293,7 +293,7 @@ def test_a_trained_checkpoint_carries_its_projection_and_provenance_into_index(
     tmp_path: Path, small_fleet: Path
 ) -> None:
     from cvtstream import __version__
-    from cvtstream.indexing.worker import IndexSpec
+    from cvtstream.indexing.spec import IndexSpec
     from cvtstream.pipeline import index_logs
     from tests.conftest import shared_path
 

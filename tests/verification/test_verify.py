@@ -18,7 +18,7 @@ import pyarrow.compute as pc
 import pytest
 
 from cvtstream.errors import ConfigError
-from cvtstream.indexing.worker import IndexSpec
+from cvtstream.indexing.spec import IndexSpec
 from cvtstream.pipeline import EngineSettings, MatchStage, index_logs, match_index
 from cvtstream.pipeline.match import MatchResult
 from cvtstream.retrieval import read_matches

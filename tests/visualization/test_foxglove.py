@@ -20,7 +20,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from cvtstream.errors import ConfigError, SourceError
-from cvtstream.indexing.worker import IndexSpec
+from cvtstream.indexing.spec import IndexSpec
 from cvtstream.pipeline import MatchStage, index_logs, match_index
 from cvtstream.retrieval import read_matches
 from cvtstream.retrieval.matches import iter_parts, upgrade, write_part
