@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from enum import Enum
 
-from cvtstream.models.base import DESCRIPTORS
+from cvtstream.descriptors import DESCRIPTORS
 
 
 def _names_in(data_file: str) -> list[str]:

@@ -142,7 +142,7 @@ def index(
     as_json: JsonFlag = False,
 ) -> None:
     """Index every scan of the logs into Parquet descriptors; re-runs resume where they stopped."""
-    from cvtstream.indexing.worker import IndexSpec
+    from cvtstream.indexing.spec import IndexSpec
     from cvtstream.pipeline import EngineSettings, IndexEvents, index_logs
 
     spec = IndexSpec.model_validate({
