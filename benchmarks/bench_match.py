@@ -284,8 +284,8 @@ def child(stage: str, fleet: Path, work: Path, extra: dict[str, Any]) -> dict[st
         name = extra.get("descriptor", "cvtnet")
         reports = report_models({name: (fleet, work / extra["of"])}, ReportStage(out=target))
         report = reports[name]
-        out.update(pairs=len(report["pairs"]), sessions=len(report["sessions"]),
-                   ar1=report["total"].get("ar1"), f1max=report["total"]["pr"]["f1_max"],
+        out.update(pairs=len(report.pairs), sessions=len(report.sessions),
+                   ar1=report.total.ar1, f1max=report.total.pr.f1_max,
                    html_mb=(target / "report.html").stat().st_size / MB,
                    json_mb=(target / "report.json").stat().st_size / MB)  # fmt: skip
     elif stage in ("one-old", "one-new"):

@@ -60,11 +60,14 @@ def main(argv: list[str] | None = None) -> int:
     models = set(args.models.split(","))
 
     from benchmarks.common import machine
-    from cvtstream.evaluation.report import build_report, side_by_side, write_report
+    from cvtstream.evaluation.cells import pct
+    from cvtstream.evaluation.markdown import side_by_side
+    from cvtstream.evaluation.report import build_report, write_report
+    from cvtstream.evaluation.types import Report
     from cvtstream.indexing.worker import IndexSpec
     from cvtstream.pipeline import index_logs
     from cvtstream.retrieval import search, write_matches
-    from cvtstream.studies import parse_angles, rotation_study
+    from cvtstream.studies import parse_angles, with_yaw_study
     from cvtstream.training.augment import Augmentation
     from cvtstream.training.trainer import TrainConfig, train
 
@@ -99,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     if "scancontext" in models:  # as published: 10 ring-key candidates, so AR@20 is AR@10
         specs["scancontext"] = IndexSpec(descriptor="scancontext")
     angles = parse_angles(args.angles)
-    reports: dict[str, dict[str, Any]] = {}
+    reports: dict[str, Report] = {}
     for name, spec in specs.items():
         for where, fleet in fleets.items():
             index = out / "index" / where / name
@@ -108,9 +111,7 @@ def main(argv: list[str] | None = None) -> int:
             write_matches(out / "matches" / where / name, found, {})
             report = build_report(index, out / "matches" / where / name, radius=15.0)
             if where == "home":
-                for pair in report["pairs"]:
-                    pair["rotation"] = rotation_study(index, db=pair["db"], query=pair["query"],
-                                                      angles=angles, radius=15.0)  # fmt: skip
+                report = with_yaw_study(report, index, angles)
             write_report(report, out / "report" / where / name, name)
             reports[f"{where}/{name}"] = report
             print(name, where, "done", flush=True)
@@ -134,10 +135,8 @@ def main(argv: list[str] | None = None) -> int:
         for query in QUERIES:
             cells = []
             for name in specs:
-                pair = next(p for p in reports[f"{where}/{name}"]["pairs"] if p["query"] == query)
-                cells.append(
-                    f"{100 * pair['ar1']:.1f} / {100 * pair['ar5']:.1f} / {100 * pair['ar20']:.1f}"
-                )
+                pair = next(p for p in reports[f"{where}/{name}"].pairs if p.query == query)
+                cells.append(f"{pct(pair.ar1)} / {pct(pair.ar5)} / {pct(pair.ar20)}")
             lines.append(f"| {where} | {query} | " + " | ".join(cells) + " |")
     turns = ", ".join(f"{a:g}°" for a in angles)
     lines += ["", f"AR@1 / AR@5 / AR@20 %. Yaw study (home fleet), Recall@1 % at {turns}:", ""]
@@ -145,9 +144,10 @@ def main(argv: list[str] | None = None) -> int:
     for name in specs:
         rots = []
         for query in QUERIES:
-            pair = next(p for p in reports[f"home/{name}"]["pairs"] if p["query"] == query)
+            pair = next(p for p in reports[f"home/{name}"].pairs if p.query == query)
+            assert pair.rotation is not None
             rots.append(" / ".join("–" if v is None else f"{100 * v:.0f}"
-                                   for v in pair["rotation"]["recall_at_1"]))  # fmt: skip
+                                   for v in pair.rotation.recall_at_1))  # fmt: skip
         lines.append(f"| {name} | " + " | ".join(rots) + " |")
     table = "\n".join(lines)
     print(table)
@@ -156,8 +156,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     (out / "quality_results.json").write_text(json.dumps(
         {"machine": info, "training": training,
-         "reports": {k: {kk: vv for kk, vv in v.items() if not kk.startswith("_")}
-                     for k, v in reports.items()}}, indent=1, default=str))  # fmt: skip
+         "reports": {k: v.to_json() for k, v in reports.items()}}, indent=1,
+        default=str))  # fmt: skip
     return 0
 
 

@@ -112,14 +112,14 @@ def match_and_report(index: Path, out: Path, candidates: int, shifts: str) -> di
     seconds = time.perf_counter() - clock
     report = build_report(index, out, protocol="nclt")
     pairs = {
-        f"{p['db']}>{p['query']}": {"ar1": p["ar1"], "with_true_match": p["with_true_match"]}
-        for p in report["pairs"]
+        f"{p.db}>{p.query}": {"ar1": p.ar1, "with_true_match": p.with_true_match}
+        for p in report.pairs
     }
     return {
         "seconds": seconds,
         "pairs": pairs,
-        "ar1": report["total"]["ar1"],
-        "with_true_match": report["total"]["with_true_match"],
+        "ar1": report.total.ar1,
+        "with_true_match": report.total.with_true_match,
     }
 
 

@@ -27,6 +27,7 @@ import pyarrow.compute as pc
 
 from cvtstream.evaluation.direction import pair_label
 from cvtstream.evaluation.report import build_report
+from cvtstream.evaluation.types import Verification
 from cvtstream.indexing.worker import IndexSpec
 from cvtstream.pipeline.index import index_logs
 from cvtstream.pipeline.match import MatchStage, match_index
@@ -80,15 +81,15 @@ def _match(index: Path, out: Path, verify: bool, queries: list[str], db: list[st
     return time.perf_counter() - clock
 
 
-def _row(name: str, pair: str, v: dict) -> str:  # type: ignore[type-arg]
-    b, a, e = v["before"], v["after"], v["pose_error"]
+def _row(name: str, pair: str, v: Verification) -> str:
+    b, a, e = v.before, v.after, v.pose_error
 
     def pct(x: float | None) -> str:
         return "–" if x is None else f"{100 * x:.1f}"
 
-    err = "–" if e["median_m"] is None else f"{e['median_m']:.3f} m / {e['median_deg']:.2f}°"
-    return (f"| {name} | {pair} | {v['candidates']} | {v['verified']} | {pct(b['precision'])} → "
-            f"{pct(a['precision'])} | {pct(v['kept_of_true_top1'])} | {err} |")  # fmt: skip
+    err = "–" if e.median_m is None else f"{e.median_m:.3f} m / {e.median_deg:.2f}°"
+    return (f"| {name} | {pair} | {v.candidates} | {v.verified} | {pct(b.precision)} → "
+            f"{pct(a.precision)} | {pct(v.kept_of_true_top1)} | {err} |")  # fmt: skip
 
 
 def _sweep(matches: Path) -> list[str]:
@@ -135,11 +136,13 @@ def main() -> None:
             plain = _match(index, root / "plain" / name, False, queries, db)
             checked = _match(index, root / "verified" / name, True, queries, db)
             report = build_report(index, root / "verified" / name)
-            for p in report["pairs"]:
-                print(_row(name, pair_label(p["query"], p["db"]), p["verification"]))
-            total = report["total"]["verification"]
+            for p in report.pairs:
+                assert p.verification is not None
+                print(_row(name, pair_label(p.query, p.db), p.verification))
+            total = report.total.verification
+            assert total is not None
             print(_row(name, "all pairs", total))
-            whole = (checked - plain) / max(total["candidates"], 1) * 1e3
+            whole = (checked - plain) / max(total.candidates, 1) * 1e3
             costs = {w: _cost(index, root / "plain" / name, w) for w in (1, 2)}
             said = ", ".join(f"{w} worker{'s' * (w > 1)} {s / n * 1e3:.1f}"
                              for w, (s, n) in costs.items())  # fmt: skip

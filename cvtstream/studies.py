@@ -10,14 +10,14 @@ at a time.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from cvtstream.errors import ConfigError
 from cvtstream.evaluation.ground_truth import SpatialIndex
+from cvtstream.evaluation.types import Pair, Report, YawStudy
 from cvtstream.indexing.worker import DescriptorJob, IndexSpec
 from cvtstream.retrieval import FleetIndex, load_sessions
 from cvtstream.retrieval.matching import nearest
@@ -26,7 +26,7 @@ from cvtstream.sources.scans import read_scans
 from cvtstream.store.descriptors import read_session
 from cvtstream.store.index_dir import IndexDir
 
-__all__ = ["parse_angles", "rotation_study"]
+__all__ = ["parse_angles", "rotation_study", "with_yaw_study"]
 
 
 def parse_angles(text: str) -> list[float]:
@@ -79,7 +79,7 @@ def rotation_study(
     radius: float,
     batch: int = 8,
     backend: str = "auto",
-) -> dict[str, Any]:
+) -> YawStudy:
     """Recall@1 of ``query`` against ``db`` with every query scan turned by each angle, embedded
     again by the index's own model (on ``backend``: the index does not record one, since both
     give descriptors within the same bound)."""
@@ -109,4 +109,24 @@ def rotation_study(
         if pending:
             _top1_hits(job, fleet, db, pending, q.position, radius, hits)
         recall.append(float(hits[has].mean()) if has.any() else None)
-    return {"angles_deg": [float(a) for a in angles], "recall_at_1": recall}
+    return YawStudy(angles_deg=[float(a) for a in angles], recall_at_1=recall)
+
+
+def with_yaw_study(
+    report: Report,
+    index_dir: str | Path,
+    angles: Sequence[float],
+    *,
+    backend: str = "auto",
+    on_pair: Callable[[Pair], None] | None = None,
+) -> Report:
+    """``report`` with the yaw study of each of its cross pairs (``on_pair`` is told of each
+    before it runs), judged by the report's radius."""
+    studies = {}
+    for i, pair in enumerate(report.pairs):
+        if pair.mode == "cross":
+            if on_pair is not None:
+                on_pair(pair)
+            studies[i] = rotation_study(index_dir, db=pair.db, query=pair.query, angles=angles,
+                                        radius=report.radius_m, backend=backend)  # fmt: skip
+    return report.with_yaw_studies(studies)

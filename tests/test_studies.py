@@ -28,11 +28,11 @@ def test_scan_context_is_yaw_invariant_for_whole_sectors_and_agrees_with_the_rep
     is the report's AR@1, and turns by whole sectors (6 degrees) roll the image alone."""
     write_matches(tmp_path / "m", search(context_index, queries=["01-reverse"], db=["00-base"],
                                          k=5), {})  # fmt: skip
-    ar1 = build_report(context_index, tmp_path / "m")["pairs"][0]["ar1"]
+    ar1 = build_report(context_index, tmp_path / "m").pairs[0].ar1
     study = rotation_study(context_index, db="00-base", query="01-reverse", angles=[0, 90, 180],
                            radius=15.0)  # fmt: skip
-    assert study["recall_at_1"][0] == pytest.approx(ar1)  # unturned: the matches' own AR@1
-    assert study["recall_at_1"] == pytest.approx([ar1] * 3)
+    assert study.recall_at_1[0] == pytest.approx(ar1)  # unturned: the matches' own AR@1
+    assert study.recall_at_1 == pytest.approx([ar1] * 3)
 
 
 def test_cvtnet_is_yaw_invariant_for_whole_columns(tmp_path: Path, small_fleet: Path) -> None:
@@ -44,5 +44,5 @@ def test_cvtnet_is_yaw_invariant_for_whole_columns(tmp_path: Path, small_fleet: 
     # 90 and 270 degrees are whole columns of the 900-column views: the same descriptors.
     study = rotation_study(index, db="00-base", query="02-lane", angles=[0, 90, 270],
                            radius=15.0)  # fmt: skip
-    first = study["recall_at_1"][0]
-    assert first is not None and all(v == pytest.approx(first) for v in study["recall_at_1"])
+    first = study.recall_at_1[0]
+    assert first is not None and all(v == pytest.approx(first) for v in study.recall_at_1)

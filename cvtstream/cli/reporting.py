@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated
 
 import typer
 
@@ -40,7 +40,8 @@ def report(
     report with the models side by side, and each model's own beside it.
     """
     from cvtstream.evaluation.direction import pair_label
-    from cvtstream.evaluation.report import render_markdown, side_by_side
+    from cvtstream.evaluation.markdown import render_markdown, side_by_side
+    from cvtstream.evaluation.types import Pair
     from cvtstream.pipeline import ReportStage, report_models
 
     if len(index_dir) != len(matches_dir):
@@ -52,21 +53,18 @@ def report(
                         rotate_queries=rotate_queries, backend=backend)  # fmt: skip
     models = dict(zip(names, zip(index_dir, matches_dir, strict=True), strict=True))
 
-    def study(name: str, pair: dict[str, Any]) -> None:
+    def study(name: str, pair: Pair) -> None:
         if as_json:
-            emit("yaw_study", model=name, query=pair["query"], db=pair["db"])
+            emit("yaw_study", model=name, query=pair.query, db=pair.db)
         else:
-            console.print(f"yaw study ({name}): {pair_label(pair['query'], pair['db'])}")
+            console.print(f"yaw study ({name}): {pair_label(pair.query, pair.db)}")
 
     reports = report_models(models, stage, on_study=study, command=command_line())
     if as_json:
         files = ["report.html", "report.md", "report.json"]
-        emit("summary", out=out, files=[str(out / f) for f in files], models={
-            name: {"pairs": len(rep["pairs"]), "ar1": rep["total"].get("ar1"),
-                   "f1_max": (rep["total"].get("pr") or {}).get("f1_max"),
-                   "auc": (rep["total"].get("pr") or {}).get("auc")}
-            for name, rep in reports.items()
-        }, exit_code=0)  # fmt: skip
+        emit("summary", out=out, files=[str(out / f) for f in files],
+             models={name: rep.summary() for name, rep in reports.items()},
+             exit_code=0)  # fmt: skip
         return
     if len(reports) == 1:
         ((name, only),) = reports.items()

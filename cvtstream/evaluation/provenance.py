@@ -12,43 +12,34 @@ import html
 import re
 import shlex
 import sys
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
+from cvtstream.evaluation.types import Distinct, ModelProvenance, Provenance
 from cvtstream.store.parquet import part_metadata
 
-__all__ = ["FIELDS", "html_lines", "markdown_lines", "model_cells", "of_run", "random_warnings"]
-
-FIELDS = {
-    "cvtstream_version": "the cvtstream that wrote the report",
-    "command": "the command line (or pipeline run) that made the report",
-    "created_utc": "when, UTC, ISO 8601",
-    "index": "the descriptor index folder (absolute)",
-    "matches": "the matches folder (absolute)",
-    "model": "name (the descriptor), weights ('FILE', 'random, seed N', 'none (handcrafted)' "
-    "or what is known), weights_sha256, weights_path, random_init, random_seed, projection "
-    "(the preset, or the Scan Context settings), projection_config, backend, precision, "
-    "descriptors_by (the cvtstream versions that wrote the descriptors); a value that differs "
-    "between the index's parts lists each",
-}
+__all__ = ["html_lines", "markdown_lines", "model_cells", "of_run", "random_warnings"]
 
 HANDCRAFTED = "none (handcrafted)"
 _COLUMNS = ("model", "descriptor", "weights", "sha256", "projection", "backend", "index",
             "matches")  # fmt: skip
 
 
-def _distinct(values: Iterable[Any]) -> Any:
+T = TypeVar("T")
+
+
+def _distinct(values: Iterable[T]) -> Distinct[T]:
     """One value where every part agrees, else each distinct one (in first-seen order)."""
-    seen: list[Any] = []
+    seen: list[T] = []
     for v in values:
         if v not in seen:
             seen.append(v)
     return seen[0] if len(seen) == 1 else seen or None
 
 
-def _weights_label(desc: dict[str, Any]) -> str:
+def _weights_label(desc: Mapping[str, Any]) -> str:
     if desc.get("random_init"):
         return f"random, seed {desc.get('random_seed')}"
     if desc.get("weights") or desc.get("weights_sha256"):
@@ -59,7 +50,7 @@ def _weights_label(desc: dict[str, Any]) -> str:
     return f"not recorded (descriptors of model {name!r}, made outside cvtstream)"
 
 
-def _projection_label(projection: dict[str, Any]) -> str:
+def _projection_label(projection: Mapping[str, Any]) -> str:
     if projection.get("preset"):
         return str(projection["preset"])
     if isinstance(projection.get("scan_context"), dict):
@@ -68,7 +59,7 @@ def _projection_label(projection: dict[str, Any]) -> str:
     return "not recorded"
 
 
-def _model(index_dir: Path) -> dict[str, Any]:
+def _model(index_dir: Path) -> ModelProvenance:
     """The model of an index, from every part's metadata (they may have been written by
     several runs: the same weights and projection, perhaps another backend)."""
     from cvtstream.store.index_dir import IndexDir
@@ -81,19 +72,19 @@ def _model(index_dir: Path) -> dict[str, Any]:
     backend = _distinct(d.get("backend") for d in descs)
     if backend is None and name.startswith("scancontext"):
         backend = "numpy"
-    return {
-        "name": name,
-        "weights": _distinct(_weights_label(d) for d in descs),
-        "weights_sha256": _distinct(d.get("weights_sha256") for d in descs),
-        "weights_path": _distinct(d.get("weights") for d in descs),
-        "random_init": _distinct(d.get("random_init") for d in descs),
-        "random_seed": _distinct(d.get("random_seed") for d in descs),
-        "projection": _distinct(_projection_label(p) for p in projections),
-        "projection_config": projections[0] if projections else None,
-        "backend": backend,
-        "precision": _distinct(d.get("precision") for d in descs),
-        "descriptors_by": _distinct(m.get("tool_version") for m in metas),
-    }
+    return ModelProvenance(
+        name=name,
+        weights=_distinct(_weights_label(d) for d in descs),
+        weights_sha256=_distinct(d.get("weights_sha256") for d in descs),
+        weights_path=_distinct(d.get("weights") for d in descs),
+        random_init=_distinct(d.get("random_init") for d in descs),
+        random_seed=_distinct(d.get("random_seed") for d in descs),
+        projection=_distinct(_projection_label(p) for p in projections),
+        projection_config=projections[0] if projections else None,
+        backend=backend,
+        precision=_distinct(d.get("precision") for d in descs),
+        descriptors_by=_distinct(m.get("tool_version") for m in metas),
+    )
 
 
 def default_command() -> str:
@@ -101,66 +92,59 @@ def default_command() -> str:
     return "python " + shlex.join(sys.argv) if sys.argv and sys.argv[0] else "python"
 
 
-def of_run(index_dir: str | Path, matches_dir: str | Path, command: str | None) -> dict[str, Any]:
-    """The provenance of one model's report (``report.json["provenance"]``)."""
+def of_run(index_dir: str | Path, matches_dir: str | Path, command: str | None) -> Provenance:
+    """The provenance of one model's report."""
     from cvtstream import __version__
 
-    return {
-        "cvtstream_version": __version__,
-        "command": command or default_command(),
-        "created_utc": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
-        "index": str(Path(index_dir).resolve()),
-        "matches": str(Path(matches_dir).resolve()),
-        "model": _model(Path(index_dir)),
-    }
+    return Provenance(
+        cvtstream_version=__version__,
+        command=command or default_command(),
+        created_utc=datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        index=str(Path(index_dir).resolve()),
+        matches=str(Path(matches_dir).resolve()),
+        model=_model(Path(index_dir)),
+    )
 
 
-def _text(value: Any) -> str:
+def _text(value: object) -> str:
     if value is None:
         return "–"
     return ", ".join(map(str, value)) if isinstance(value, list) else str(value)
 
 
-def model_cells(name: str, prov: dict[str, Any]) -> dict[str, str]:
+def model_cells(name: str, prov: Provenance) -> dict[str, str]:
     """The header's row for one model, column by column (md and html alike)."""
-    m = prov["model"]
-    backend = _text(m["backend"]) + (f" ({_text(m['precision'])})" if m.get("precision") else "")
-    weights = _text(m["weights"]) + (" (untrained)" if m.get("random_init") is True else "")
-    cells = [name, m["name"], weights, _text(m["weights_sha256"]), _text(m["projection"]),
-             backend, prov["index"], prov["matches"]]  # fmt: skip
+    m = prov.model
+    backend = _text(m.backend) + (f" ({_text(m.precision)})" if m.precision else "")
+    weights = _text(m.weights) + (" (untrained)" if m.random_init is True else "")
+    cells = [name, m.name, weights, _text(m.weights_sha256), _text(m.projection), backend,
+             prov.index, prov.matches]  # fmt: skip
     return dict(zip(_COLUMNS, cells, strict=True))
 
 
-def random_warnings(provs: dict[str, dict[str, Any]]) -> list[str]:
+def random_warnings(provs: Mapping[str, Provenance]) -> list[str]:
     """One sentence per randomly initialised model: numbers that must not be mistaken."""
     return [
-        f"{name} is a RANDOMLY INITIALISED (untrained) model ({_text(p['model']['weights'])}): "
+        f"{name} is a RANDOMLY INITIALISED (untrained) model ({_text(p.model.weights)}): "
         "its descriptors mean nothing for place recognition, and neither do its numbers."
         for name, p in provs.items()
-        if p["model"].get("random_init")
+        if p.model.random_init
     ]
 
 
-def _made(provs: dict[str, dict[str, Any]]) -> str:
+def _made(provs: Mapping[str, Provenance]) -> str:
     """Version, command and date in one sentence; what the models differ in is each listed."""
     version, command, date = (
-        [str(v) for v in dict.fromkeys(p[k] for p in provs.values())]
+        [str(v) for v in dict.fromkeys(getattr(p, k) for p in provs.values())]
         for k in ("cvtstream_version", "command", "created_utc")
     )
     return (f"Made by cvtstream {', '.join(version)} with `{'`; `'.join(command)}` on "
             f"{', '.join(date)} (UTC).")  # fmt: skip
 
 
-def _of(reports: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
-    return {name: r["provenance"] for name, r in reports.items() if r.get("provenance")}
-
-
-def markdown_lines(reports: dict[str, dict[str, Any]]) -> list[str]:
+def markdown_lines(provs: Mapping[str, Provenance]) -> list[str]:
     """The report.md header of these models' reports: any random model first, how they were
     made, a row per model."""
-    provs = _of(reports)
-    if not provs:
-        return []
     lines = ["## Provenance", ""]
     lines += [f"> **Warning: {w}**\n" for w in random_warnings(provs)]
     lines += [_made(provs), "", "| " + " | ".join(_COLUMNS) + " |", "|---" * len(_COLUMNS) + "|"]
@@ -171,11 +155,8 @@ def markdown_lines(reports: dict[str, dict[str, Any]]) -> list[str]:
     return [*lines, ""]
 
 
-def html_lines(reports: dict[str, dict[str, Any]]) -> list[str]:
+def html_lines(provs: Mapping[str, Provenance]) -> list[str]:
     """The report.html header, as :func:`markdown_lines`."""
-    provs = _of(reports)
-    if not provs:
-        return []
     esc = html.escape
     made = esc(_made(provs))
     made = re.sub(r"`([^`]*)`", r"<code>\1</code>", made)

@@ -9,14 +9,17 @@ those of verified true top-1s against the ground truth (``pose_error_m``/``_deg`
 
 from __future__ import annotations
 
+import html
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
+from cvtstream.evaluation.cells import NA, pct
 from cvtstream.evaluation.direction import PAIR_HEAD
 from cvtstream.evaluation.metrics import pr_curve
+from cvtstream.evaluation.types import Outcome, Pair, PoseError, Report, Verification
 
 __all__ = [
     "COLUMNS",
@@ -46,21 +49,24 @@ class Top1Checks:
     error_deg: F64
 
     @classmethod
-    def of(cls, n: int, qrow: npt.NDArray[np.int64], c: dict[str, Any]) -> Top1Checks:
-        top = c["rank"] == 0
-        status = c["verify_status"][top]
+    def of(
+        cls, n: int, qrow: npt.NDArray[np.int64], top: Bool, status: npt.NDArray[np.object_],
+        error_m: F64, error_deg: F64,
+    ) -> Top1Checks:  # fmt: skip
+        """From a search's rows: ``top`` marks the top-1s, the rest are the matches' columns."""
+        status = status[top]
         out = cls(np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, bool), np.full(n, np.nan),
                   np.full(n, np.nan))  # fmt: skip
         rows = qrow[top]
         out.attempted[rows] = np.array([s is not None for s in status], dtype=bool)
         out.verified[rows] = status == "verified"
         out.unverifiable[rows] = status == "unverifiable"
-        out.error_m[rows] = c["pose_error_m"][top]
-        out.error_deg[rows] = c["pose_error_deg"][top]
+        out.error_m[rows] = error_m[top]
+        out.error_deg[rows] = error_deg[top]
         return out
 
 
-def numbers(d: F64, true: Bool, has: Bool, checks: Top1Checks) -> dict[str, Any] | None:
+def numbers(d: F64, true: Bool, has: Bool, checks: Top1Checks) -> Verification | None:
     """The before/after numbers of one search (or pooled arrays); None when not verified."""
     a = checks.attempted
     if not a.any():
@@ -80,26 +86,26 @@ def numbers(d: F64, true: Bool, has: Bool, checks: Top1Checks) -> dict[str, Any]
         return None if np.isnan(x) else float(x)
 
     em, ed = checks.error_m[good], checks.error_deg[good]
-    return {
-        "candidates": int(a.sum()),
-        "verified": int(v.sum()),
-        "unverifiable": int((a & checks.unverifiable).sum()),
-        "with_true_match": wanted,
-        "before": {"precision": share(true_top1, int(a.sum())),
-                   "recall": share(true_top1, wanted), "f1_max": defined(before.f1_max)},
-        "after": {"precision": share(kept, int(v.sum())), "recall": share(kept, wanted),
-                  "f1_max": defined(after.f1_max)},
-        "kept_of_true_top1": share(kept, true_top1),
-        "pose_error": {
-            "pairs": int(good.sum()),
-            "median_m": float(np.median(em)) if len(em) else None,
-            "p90_m": float(np.percentile(em, 90)) if len(em) else None,
-            "median_deg": float(np.median(ed)) if len(ed) else None,
-            "p90_deg": float(np.percentile(ed, 90)) if len(ed) else None,
-            "edges_m": _ERROR_EDGES_M,
-            "counts": np.histogram(em, _ERROR_EDGES_M)[0].tolist(),
-        },
-    }  # fmt: skip
+    return Verification(
+        candidates=int(a.sum()),
+        verified=int(v.sum()),
+        unverifiable=int((a & checks.unverifiable).sum()),
+        with_true_match=wanted,
+        before=Outcome(precision=share(true_top1, int(a.sum())),
+                       recall=share(true_top1, wanted), f1_max=defined(before.f1_max)),
+        after=Outcome(precision=share(kept, int(v.sum())), recall=share(kept, wanted),
+                      f1_max=defined(after.f1_max)),
+        kept_of_true_top1=share(kept, true_top1),
+        pose_error=PoseError(
+            pairs=int(good.sum()),
+            median_m=float(np.median(em)) if len(em) else None,
+            p90_m=float(np.percentile(em, 90)) if len(em) else None,
+            median_deg=float(np.median(ed)) if len(ed) else None,
+            p90_deg=float(np.percentile(ed, 90)) if len(ed) else None,
+            edges_m=_ERROR_EDGES_M,
+            counts=np.histogram(em, _ERROR_EDGES_M)[0].tolist(),
+        ),
+    )  # fmt: skip
 
 
 @dataclass
@@ -112,7 +118,7 @@ class VerifyPool:
         if checks.attempted.any():
             self.parts.append((d, true, has, checks))
 
-    def numbers(self) -> dict[str, Any] | None:
+    def numbers(self) -> Verification | None:
         if not self.parts:
             return None
         cat = [np.concatenate(x) for x in zip(*[p[:3] for p in self.parts], strict=True)]
@@ -122,29 +128,24 @@ class VerifyPool:
         return numbers(cat[0], cat[1], cat[2], checks)
 
 
-def _pct(x: float | None) -> str:
-    return "–" if x is None else f"{100 * x:.1f}"
-
-
 def _f1(x: float | None) -> str:
-    return "n/a" if x is None else f"{x:.3f}"
+    return NA if x is None else f"{x:.3f}"
 
 
-def cell(v: dict[str, Any]) -> str:
+def cell(v: Verification) -> str:
     """Verified precision / share of true top-1s kept, for a side-by-side table."""
-    return f"{_pct(v['after']['precision'])} / {_pct(v['kept_of_true_top1'])}"
+    return f"{pct(v.after.precision)} / {pct(v.kept_of_true_top1)}"
 
 
-def _row(v: dict[str, Any]) -> list[str]:
-    b, a, e = v["before"], v["after"], v["pose_error"]
-    errors = ("–" if e["median_m"] is None
-              else f"{e['median_m']:.3f} m / {e['median_deg']:.2f}° "
-                   f"({e['p90_m']:.3f} m / {e['p90_deg']:.2f}°)")  # fmt: skip
+def _row(v: Verification) -> list[str]:
+    b, a, e = v.before, v.after, v.pose_error
+    errors = ("–" if e.median_m is None
+              else f"{e.median_m:.3f} m / {e.median_deg:.2f}° "
+                   f"({e.p90_m:.3f} m / {e.p90_deg:.2f}°)")  # fmt: skip
     return [
-        str(v["candidates"]), str(v["verified"]),
-        f"{_pct(b['precision'])} → {_pct(a['precision'])}",
-        f"{_pct(b['recall'])} → {_pct(a['recall'])}", f"{_f1(b['f1_max'])} → {_f1(a['f1_max'])}",
-        _pct(v["kept_of_true_top1"]), errors,
+        str(v.candidates), str(v.verified), f"{pct(b.precision)} → {pct(a.precision)}",
+        f"{pct(b.recall)} → {pct(a.recall)}", f"{_f1(b.f1_max)} → {_f1(a.f1_max)}",
+        pct(v.kept_of_true_top1), errors,
     ]  # fmt: skip
 
 
@@ -152,28 +153,26 @@ _HEAD = ["top-1s checked", "verified", "precision %", "recall %", "F1max", "true
          "pose error median (p90)"]  # fmt: skip
 
 
-def markdown_lines(report: dict[str, Any], pairs: list[dict[str, Any]]) -> list[str]:
-    """The report.md section (nothing when the matches were not verified)."""
-    total = report["total"].get("verification")
-    rows = [p for p in pairs if p.get("verification")]
+def markdown_lines(total: Verification | None, pairs: Sequence[Pair]) -> list[str]:
+    """The report.md section: ``pairs`` and their ``total`` (nothing when the matches were not
+    verified)."""
+    rows = [(p, p.verification) for p in pairs if p.verification]
     if total is None and not rows:
         return []
     lines = ["", "Loop closures before → after verification (top-1s put to registration; "
              "pose error of verified true top-1s against the ground truth)", "",
              f"{PAIR_HEAD} " + " | ".join(_HEAD) + " |",
              "|---|---" + "|---" * len(_HEAD) + "|"]  # fmt: skip
-    for p in rows:
-        lines.append(f"| {p['query']} | {p['db']} | " + " | ".join(_row(p["verification"])) + " |")
+    for p, v in rows:
+        lines.append(f"| {p.query} | {p.db} | " + " | ".join(_row(v)) + " |")
     if total is not None:
         lines.append("| **all pairs** | | " + " | ".join(_row(total)) + " |")
     return lines
 
 
-def html_table(reports: dict[str, dict[str, Any]]) -> list[str]:
+def html_table(reports: Mapping[str, Report]) -> list[str]:
     """The report.html section, models side by side (nothing when none was verified)."""
-    import html
-
-    if not any(r["total"].get("verification") for r in reports.values()):
+    if not any(r.total.verification for r in reports.values()):
         return []
     out = ["<h2>Loop closures before and after verification</h2>",
            "<p class='note'>Top-1s put to registration, before → after; the pose error is that "
@@ -181,11 +180,11 @@ def html_table(reports: dict[str, dict[str, Any]]) -> list[str]:
            "<table><tr><th>model</th><th>query</th><th>database</th>"
            + "".join(f"<th>{h}</th>" for h in _HEAD) + "</tr>"]  # fmt: skip
     for model, rep in reports.items():
-        for p in rep["pairs"]:
-            if p.get("verification"):
-                cells = [model, p["query"], p["db"], *_row(p["verification"])]
+        for p in rep.pairs:
+            if p.verification:
+                cells = [model, p.query, p.db, *_row(p.verification)]
                 out.append("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in cells) + "</tr>")
-        total = rep["total"].get("verification")
+        total = rep.total.verification
         if total:
             cells = [model, "all pairs", "", *_row(total)]
             out.append("<tr>" + "".join(f"<th>{html.escape(c)}</th>" for c in cells) + "</tr>")

@@ -11,13 +11,14 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import ClassVar
 
 import yaml
 from pydantic import Field, field_validator, model_validator
 
 from cvtstream.config import Settings, load_yaml
 from cvtstream.errors import ConfigError
+from cvtstream.evaluation.types import Report
 from cvtstream.indexing.plan import DEFAULT_SPLIT_BYTES
 from cvtstream.indexing.worker import IndexSpec
 from cvtstream.pipeline.index import (
@@ -132,7 +133,7 @@ class PipelineResult:
 
     index: dict[str, IndexResult] = field(default_factory=dict)
     matches: dict[str, MatchResult] = field(default_factory=dict)
-    reports: dict[str, dict[str, Any]] = field(default_factory=dict)
+    reports: dict[str, Report] = field(default_factory=dict)
 
 
 def run_pipeline(

@@ -8,15 +8,19 @@ What ``cvtstream report`` and a pipeline's ``report:`` stage run. One model's re
 from __future__ import annotations
 
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
-from typing import Any, ClassVar, Literal
+from typing import ClassVar
 
 from pydantic import Field, field_validator
 
 from cvtstream.atomic import write_text_atomic
+from cvtstream.choices import Backend, EvalProtocol
 from cvtstream.config import Settings
 from cvtstream.evaluation.html import write_html
-from cvtstream.evaluation.report import build_report, side_by_side, write_report
+from cvtstream.evaluation.markdown import side_by_side
+from cvtstream.evaluation.report import build_report, write_report
+from cvtstream.evaluation.types import Pair, Report
 
 __all__ = ["ReportStage", "report_models"]
 
@@ -28,12 +32,10 @@ class ReportStage(Settings):
 
     out: Path
     radius: float | None = Field(default=None, gt=0)
-    protocol: Literal["nclt", "oxford", "kitti"] = "nclt"
+    protocol: EvalProtocol = "nclt"
     logg3d: bool = False
     rotate_queries: str | None = Field(default=None, description="yaw study: start:stop:step")
-    backend: Literal["auto", "torch", "openvino"] = Field(
-        default="auto", description="the yaw study's model runtime"
-    )
+    backend: Backend = Field(default="auto", description="the yaw study's model runtime")
 
     @field_validator("rotate_queries")
     @classmethod
@@ -49,28 +51,23 @@ def report_models(
     models: dict[str, tuple[Path, Path]],
     stage: ReportStage,
     *,
-    on_study: Callable[[str, dict[str, Any]], None] | None = None,
+    on_study: Callable[[str, Pair], None] | None = None,
     command: str | None = None,
-) -> dict[str, dict[str, Any]]:
-    """Build and write the report of each model's (index folder, matches folder);
-    ``command`` (the command line or pipeline run) goes into each report's provenance."""
+) -> dict[str, Report]:
+    """Build and write the report of each model's (index folder, matches folder), with the
+    yaw study when asked (``on_study(model, pair)`` before each pair's); ``command`` (the
+    command line or pipeline run) goes into each report's provenance."""
     reports = {}
     for name, (index_dir, matches_dir) in models.items():
         built = build_report(index_dir, matches_dir, radius=stage.radius,
                              protocol=stage.protocol, logg3d=stage.logg3d,
                              command=command)  # fmt: skip
         if stage.rotate_queries is not None:
-            from cvtstream.studies import parse_angles, rotation_study
+            from cvtstream.studies import parse_angles, with_yaw_study
 
-            angles = parse_angles(stage.rotate_queries)
-            for pair in built["pairs"]:
-                if pair["mode"] == "cross":
-                    if on_study is not None:
-                        on_study(name, pair)
-                    pair["rotation"] = rotation_study(
-                        index_dir, db=pair["db"], query=pair["query"], angles=angles,
-                        radius=built["radius_m"], backend=stage.backend,
-                    )  # fmt: skip
+            told = None if on_study is None else partial(on_study, name)
+            built = with_yaw_study(built, index_dir, parse_angles(stage.rotate_queries),
+                                   backend=stage.backend, on_pair=told)  # fmt: skip
         reports[name] = built
     if len(reports) == 1:
         ((name, built),) = reports.items()

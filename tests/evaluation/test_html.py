@@ -16,9 +16,11 @@ import pytest
 
 from cvtstream.evaluation.html import write_html
 from cvtstream.evaluation.report import build_report, write_report
+from cvtstream.evaluation.types import PR, Histogram, PairPlot, Plots, Report, YawStudy
 from cvtstream.indexing.worker import IndexSpec
 from cvtstream.pipeline import index_logs
 from cvtstream.retrieval import search, write_matches
+from tests.evaluation import made
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 # No sandbox (CI runs as root), and none of Chromium's background services, which would try
@@ -100,8 +102,8 @@ def test_a_report_over_many_pairs_stays_small_and_plots_the_worst_and_best(
 
     match_index(wide_index, MatchStage(out=tmp_path / "m", queries=["*"], db=["*"], top_k=3))
     report = build_report(wide_index, tmp_path / "m")
-    assert len(report["pairs"]) == 40 * 39 and len(report["sessions"]) == 40
-    assert len(report["_plots"]) == 4  # the two worst and the two best pairs
+    assert len(report.pairs) == 40 * 39 and len(report.sessions) == 40
+    assert len(report.plots.pairs) == 4  # the two worst and the two best pairs
     write_report(report, tmp_path / "r", "wide")
     text = (tmp_path / "r" / "report.html").read_text()
     assert len(text) < 2_000_000
@@ -116,16 +118,16 @@ LAPS = [f"lap{i}" for i in range(1, 11)]  # ten queries against one database: a 
 MODELS = ("alpha", "beta-net")
 
 
-def _pr(shift: float) -> dict[str, Any]:
+def _pr(shift: float) -> PR:
     recall = np.linspace(0.0, 1.0, 40)
     precision = 1.0 - (0.2 + shift) * recall**2
     f1 = 2 * precision * recall / np.maximum(precision + recall, 1e-12)
-    return {"rule": "within 10 m", "f1_max": float(f1.max()), "threshold": 0.3 + shift,
-            "auc": float(precision.mean()), "thresholds": np.linspace(0, 1, 40).tolist(),
-            "precision": precision.tolist(), "recall": recall.tolist()}  # fmt: skip
+    return PR(rule="within 10 m", f1_max=float(f1.max()), threshold=0.3 + shift,
+              auc=float(precision.mean()), thresholds=np.linspace(0, 1, 40).tolist(),
+              precision=precision.tolist(), recall=recall.tolist())  # fmt: skip
 
 
-def _straight_report(shift: float) -> dict[str, Any]:
+def _straight_report(shift: float) -> Report:
     """A report as build_report gives it, over a straight 300 m route run east (the first map)
     and north (the last): every seventh query's top-1 false, 120 m along the same road."""
     rng = np.random.default_rng(0)
@@ -136,46 +138,24 @@ def _straight_report(shift: float) -> dict[str, Any]:
     to[~true, 0] = (q[~true, 0] + 120.0) % 300.0
     distance = np.where(true, rng.uniform(0.1, 0.4, 150), rng.uniform(0.3, 0.8, 150))
     at_n = [min(1.0, 0.6 - shift + 0.02 * n) for n in range(25)]
-    rotation = {"angles_deg": [0, 90, 180, 270], "recall_at_1": [0.9 - shift, 0.5, 0.4, 0.6]}
-    pairs = [{"query": name, "db": "base", "mode": "cross", "databases": 1, "queries": 150,
-              "with_true_match": 150, "ar1": at_n[0] - 0.01 * i, "ar5": at_n[4], "ar20": at_n[19],
-              "recall_at_1pct": {"value": at_n[2], "k": 3},
-              "recall_at_n": [v - 0.01 * i for v in at_n], "pr": _pr(shift + 0.02 * i),
-              "rotation": rotation if i < 2 else None} for i, name in enumerate(LAPS)]  # fmt: skip
+    rotation = YawStudy(angles_deg=[0, 90, 180, 270], recall_at_1=[0.9 - shift, 0.5, 0.4, 0.6])
+    pairs = [made.pair(name, "base", [v - 0.01 * i for v in at_n], _pr(shift + 0.02 * i),
+                       rotation=rotation if i < 2 else None)
+             for i, name in enumerate(LAPS)]  # fmt: skip
     edges = np.linspace(0, 1, 41)
 
-    def plot(axes: list[int]) -> dict[str, Any]:
-        return {"db_xy": db[:, axes].tolist(), "query_xy": q[:, axes].tolist(),
-                "top1_from": q[:, axes].tolist(), "top1_to": to[:, axes].tolist(),
-                "top1_true": true.tolist(), "top1_distance": distance.tolist(),
-                "connect": True}  # fmt: skip
+    def plot(axes: list[int]) -> PairPlot:
+        return PairPlot(db_xy=db[:, axes], query_xy=q[:, axes], top1_from=q[:, axes],
+                        top1_to=to[:, axes], top1_true=true, top1_distance=distance,
+                        connect=True)  # fmt: skip
 
-    return {
-        "radius_m": 10.0,
-        "protocol": "nclt",
-        "pairs": pairs,
-        "sessions": [],
-        "total": {
-            "queries": 150 * len(pairs),
-            "pairs": len(pairs),
-            "recall_at_n": at_n,
-            "with_true_match": 150 * len(pairs),
-            "ar1": at_n[0],
-            "ar5": at_n[4],
-            "ar20": at_n[19],
-            "pr": _pr(shift),
-        },
-        "ar1_matrix": {"query": LAPS, "db": ["base"], "values": [[p["ar1"]] for p in pairs]},
-        "_pooled": {
-            "edges": edges.tolist(),
-            "true": np.histogram(distance[true], edges)[0].tolist(),
-            "false": np.histogram(distance[~true], edges)[0].tolist(),
-        },
-        "_plots": {0: plot([0, 1]), len(pairs) - 1: plot([1, 0])},
-    }
+    pooled = Histogram(edges=edges.tolist(), true=np.histogram(distance[true], edges)[0].tolist(),
+                       false=np.histogram(distance[~true], edges)[0].tolist())  # fmt: skip
+    plots = Plots(pooled=pooled, pairs={0: plot([0, 1]), len(pairs) - 1: plot([1, 0])})
+    return made.report(pairs, _pr(shift), plots=plots)
 
 
-def _straight_reports() -> dict[str, dict[str, Any]]:
+def _straight_reports() -> dict[str, Report]:
     return {model: _straight_report(0.1 * i) for i, model in enumerate(MODELS)}
 
 

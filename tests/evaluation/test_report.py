@@ -16,12 +16,15 @@ import pytest
 
 from cvtstream.errors import ConfigError, SourceError
 from cvtstream.evaluation.html import render_html
-from cvtstream.evaluation.report import build_report, render_markdown, side_by_side, write_report
+from cvtstream.evaluation.markdown import render_markdown, side_by_side
+from cvtstream.evaluation.report import build_report, write_report
+from cvtstream.evaluation.types import PR, Outcome, PoseError, RecallAtOnePercent, Verification
 from cvtstream.indexing.worker import IndexSpec
 from cvtstream.pipeline import index_logs
 from cvtstream.retrieval import load_sessions, search, write_matches
 from cvtstream.store.parquet import part_metadata
 from tests import scancontext_reference as ref
+from tests.evaluation import made
 
 
 @pytest.fixture(scope="module")
@@ -107,38 +110,37 @@ def test_without_ground_truth_the_terminal_says_na(
 def test_pairs_total_and_matrix(matched: tuple[Path, Path]) -> None:
     index, matches = matched
     report = build_report(index, matches, radius=15.0)
-    pairs = {(p["db"], p["query"]): p for p in report["pairs"]}
+    pairs = {(p.db, p.query): p for p in report.pairs}
     assert set(pairs) == {("00-base", "01-reverse"), ("00-base", "02-lane"), ("00-base", "00-base")}
     lane = pairs[("00-base", "02-lane")]
-    assert lane["mode"] == "cross" and lane["queries"] == 30 and lane["with_true_match"] == 30
-    assert len(lane["recall_at_n"]) == 25 and lane["ar1"] == lane["recall_at_n"][0]
-    assert all(a <= b for a, b in zip(lane["recall_at_n"], lane["recall_at_n"][1:], strict=False))
-    assert lane["recall_at_1pct"] == {"value": lane["ar1"], "k": 1}  # 30 scans: k = 1
+    assert lane.mode == "cross" and lane.queries == 30 and lane.with_true_match == 30
+    assert len(lane.recall_at_n) == 25 and lane.ar1 == lane.recall_at_n[0]
+    assert all(a <= b for a, b in zip(lane.recall_at_n, lane.recall_at_n[1:], strict=False))
+    assert lane.recall_at_1pct == RecallAtOnePercent(lane.ar1, 1)  # 30 scans: k = 1
     loop = pairs[("00-base", "00-base")]
-    assert loop["mode"] == "loop" and loop["ar20"] is None  # top-5 only
-    assert loop["with_true_match"] == 19  # scans 11..29 have a scan > 10 frames older nearby
-    assert 0.0 <= loop["pr"]["auc"] <= 1.0 and loop["pr"]["thresholds"] == sorted(
-        loop["pr"]["thresholds"]
-    )
-    total = report["total"]
-    assert total["queries"] == 90 and total["pairs"] == 3
-    matrix = report["ar1_matrix"]
-    assert matrix["db"] == ["00-base"] and matrix["query"] == ["00-base", "01-reverse", "02-lane"]
-    assert matrix["values"][2][0] == lane["ar1"]  # rows: queries
+    assert loop.mode == "loop" and loop.ar20 is None  # top-5 only
+    assert loop.with_true_match == 19  # scans 11..29 have a scan > 10 frames older nearby
+    assert loop.pr.auc is not None and 0.0 <= loop.pr.auc <= 1.0
+    assert loop.pr.thresholds == sorted(loop.pr.thresholds)
+    total = report.total
+    assert total.queries == 90 and total.pairs == 3
+    matrix = report.ar1_matrix
+    assert matrix.db == ["00-base"] and matrix.query == ["00-base", "01-reverse", "02-lane"]
+    assert matrix.values[2][0] == lane.ar1  # rows: queries
 
 
 def test_recall_is_checked_against_a_direct_computation(matched: tuple[Path, Path]) -> None:
     index, matches = matched
     report = build_report(index, matches, radius=8.0)
-    pair = next(p for p in report["pairs"] if p["query"] == "01-reverse")
+    pair = next(p for p in report.pairs if p.query == "01-reverse")
     base, rev = load_sessions(index, ["00-base", "01-reverse"])
     database = list(base.descriptors.reshape(-1, 20, 60))  # Scan Context, as the paper ranks
     top1 = np.array([ref.retrieve(d.reshape(20, 60), database)[0] for d in rev.descriptors])
     geo = np.linalg.norm(rev.position[:, None] - base.position[None], axis=2)
     has = (geo <= 8.0).any(axis=1)
     expected = (geo[np.arange(len(rev)), top1] <= 8.0)[has].mean()
-    assert pair["with_true_match"] == int(has.sum())
-    assert pair["ar1"] == pytest.approx(expected)
+    assert pair.with_true_match == int(has.sum())
+    assert pair.ar1 == pytest.approx(expected)
 
 
 def test_files_and_errors(matched: tuple[Path, Path], tmp_path: Path) -> None:
@@ -173,18 +175,18 @@ def test_the_logg3d_rule_leaves_out_top1s_between_3_and_20_m(matched: tuple[Path
     index, matches = matched
     plain = build_report(index, matches, radius=15.0)
     rule = build_report(index, matches, radius=15.0, logg3d=True)
-    loop_plain = next(p for p in plain["pairs"] if p["mode"] == "loop")
-    loop_rule = next(p for p in rule["pairs"] if p["mode"] == "loop")
-    assert loop_rule["pr"]["rule"] == "logg3d 3 m / 20 m"
-    assert loop_plain["pr"]["rule"] == "within 15 m"
-    assert loop_rule["recall_at_n"] == loop_plain["recall_at_n"]  # Recall@N keeps the radius
+    loop_plain = next(p for p in plain.pairs if p.mode == "loop")
+    loop_rule = next(p for p in rule.pairs if p.mode == "loop")
+    assert loop_rule.pr.rule == "logg3d 3 m / 20 m"
+    assert loop_plain.pr.rule == "within 15 m"
+    assert loop_rule.recall_at_n == loop_plain.recall_at_n  # Recall@N keeps the radius
     # Scans 1 m apart, top-1s more than 10 scans back: no loop within 3 m, so every top-1
     # is either left out (3-20 m) or false (beyond 20 m); with no loop to find, recall, F1max
     # and AUC are undefined (null), not 0.
-    pr = loop_rule["pr"]
-    assert pr["f1_max"] is None and pr["auc"] is None and pr["threshold"] is None
-    assert all(r is None for r in pr["recall"])  # (every top-1 may be left out: no curve)
-    assert loop_rule["with_true_match"] == 19  # within 15 m there are: recall is measured
+    pr = loop_rule.pr
+    assert pr.f1_max is None and pr.auc is None and pr.threshold is None
+    assert all(r is None for r in pr.recall)  # (every top-1 may be left out: no curve)
+    assert loop_rule.with_true_match == 19  # within 15 m there are: recall is measured
     row = next(line for line in render_markdown(rule).splitlines() if "| loop |" in line)
     cells = [cell.strip() for cell in row.strip("|").split("|")]
     assert cells[5] != "n/a" and cells[-2:] == ["n/a", "n/a"]  # AR@1 a number, F1max and AUC not
@@ -356,13 +358,24 @@ def test_pairs_read_query_then_database_in_md_json_and_the_terminal(
 def test_the_verification_tables_name_the_query_before_the_database() -> None:
     from cvtstream.evaluation import verification
 
-    side = {"precision": 0.5, "recall": 0.4, "f1_max": 0.45}
-    checked = {"candidates": 30, "verified": 12, "before": side, "after": side,
-               "kept_of_true_top1": 0.9, "pose_error": {"median_m": 0.1, "median_deg": 0.2,
-                                                        "p90_m": 0.3, "p90_deg": 0.4}}  # fmt: skip
-    pair = {"query": "01-reverse", "db": "00-base", "verification": checked}
-    report = {"total": {"verification": checked}, "pairs": [pair]}
-    md = verification.markdown_lines(report, [pair])
+    side = Outcome(precision=0.5, recall=0.4, f1_max=0.45)
+    errors = PoseError(pairs=12, median_m=0.1, p90_m=0.3, median_deg=0.2, p90_deg=0.4,
+                       edges_m=[0.0, float("inf")], counts=[12])  # fmt: skip
+    checked = Verification(
+        candidates=30,
+        verified=12,
+        unverifiable=0,
+        with_true_match=30,
+        before=side,
+        after=side,
+        kept_of_true_top1=0.9,
+        pose_error=errors,
+    )
+    pr = PR(rule="within 15 m", f1_max=0.5, threshold=0.3, auc=0.4, thresholds=[0.3],
+            precision=[0.5], recall=[0.5])  # fmt: skip
+    pair = made.pair("01-reverse", "00-base", [0.5] * 25, pr, queries=30, verification=checked)
+    report = made.report([pair], pr, verification=checked)
+    md = verification.markdown_lines(report.total.verification, [pair])
     assert md[3].startswith("| query | database | top-1s checked |")
     assert md[5].startswith("| 01-reverse | 00-base | 30 | 12 |")
     page = "".join(verification.html_table({"ctx": report}))

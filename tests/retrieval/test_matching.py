@@ -283,13 +283,13 @@ def test_scan_context_ar1_per_pair_is_the_paper_definition_s(
     write_matches(tmp_path / "m", search(index, queries=names, db=names, k=10), {})
     report = build_report(index, tmp_path / "m", radius=15.0)
     sessions = {s.session: s for s in load_sessions(index)}
-    assert len(report["pairs"]) == 6
-    for pair in report["pairs"]:
-        q, d = sessions[pair["query"]], sessions[pair["db"]]
+    assert len(report.pairs) == 6
+    for pair in report.pairs:
+        q, d = sessions[pair.query], sessions[pair.db]
         database = list(d.descriptors.reshape(-1, 20, 60))
         has = SpatialIndex(d.position).any_within(q.position, 15.0)
         hits = []
         for i in np.flatnonzero(has):
             row, _, _ = ref.retrieve(q.descriptors[i].reshape(20, 60), database)
             hits.append(np.linalg.norm(d.position[row] - q.position[i]) <= 15.0)
-        assert pair["ar1"] == pytest.approx(float(np.mean(hits))), (pair["query"], pair["db"])
+        assert pair.ar1 == pytest.approx(float(np.mean(hits))), (pair.query, pair.db)
