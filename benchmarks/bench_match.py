@@ -282,7 +282,9 @@ def child(stage: str, fleet: Path, work: Path, extra: dict[str, Any]) -> dict[st
         target = work / f"report-{extra['of']}"
         shutil.rmtree(target, ignore_errors=True)
         name = extra.get("descriptor", "cvtnet")
-        reports = report_models({name: (fleet, work / extra["of"])}, ReportStage(out=target))
+        reports = report_models(
+            {name: (fleet, work / extra["of"])}, ReportStage(out=target)
+        ).reports
         report = reports[name]
         out.update(pairs=len(report.pairs), sessions=len(report.sessions),
                    ar1=report.total.ar1, f1max=report.total.pr.f1_max,

@@ -176,24 +176,22 @@ def run(
     pipeline: Annotated[Path, typer.Argument(help="Pipeline file (pipelines/*.yaml).")],
 ) -> None:
     """Run a whole job declared in YAML: simulate (optional), then index with each model."""
-    from cvtstream.pipeline import load_pipeline, run_pipeline
+    from cvtstream.pipeline import PipelineEvents, load_pipeline, run_pipeline
     from cvtstream.pipeline.train import TrainEvents
 
     config = load_pipeline(pipeline)
     with progress_bar() as bar:
-        results = run_pipeline(
-            config,
-            events=lambda name: _index_events(name, bar),
-            on_synth=lambda stage: console.print(f"writing the simulated fleet to {stage.out} ..."),
-            on_train=lambda stage: console.print(
+        results = run_pipeline(config, PipelineEvents(
+            synth=lambda stage: console.print(f"writing the simulated fleet to {stage.out} ..."),
+            train=lambda stage: console.print(
                 f"training CVTNet for {stage.epochs} epoch(s) "
                 + ("from random weights " if stage.weights is None else "")
                 + f"into {stage.out} (resumes, or skips when done) ..."
             ),
-            on_match=lambda name: console.print(f"matching with {name} ..."),
-            train_events=TrainEvents(epoch=print_epoch),
-            command=command_line(),
-        )
+            index=lambda name: _index_events(name, bar),
+            match=lambda name: console.print(f"matching with {name} ..."),
+            training=TrainEvents(epoch=print_epoch),
+        ), command=command_line())  # fmt: skip
     for name, result in results.index.items():
         print_index_result(name, result)
     for name, matched in results.matches.items():

@@ -153,7 +153,7 @@ def match(
     """
     from rich.progress import Progress
 
-    from cvtstream.pipeline import EngineSettings, MatchStage, match_index
+    from cvtstream.pipeline import EngineSettings, MatchEvents, MatchStage, match_index
     from cvtstream.retrieval import IvfPqSettings
     from cvtstream.retrieval.rerank import RerankSettings
     from cvtstream.verification import VerifySettings
@@ -173,14 +173,11 @@ def match(
         overwrite=overwrite, verify=checks if verify else None,
     )  # fmt: skip
     if as_json:
-        result = match_index(index_dir, stage, on_part=lambda part: emit(
+        result = match_index(index_dir, stage, MatchEvents(part=lambda part: emit(
             "part", query=part.task.query, db=list(part.task.dbs), rows=part.table.num_rows,
             method=part.method, **verify_counts(part.table),
-        ))  # fmt: skip
-        emit("summary", out=result.out, method=result.method, queries=len(result.queries),
-             searched=result.searched, already_done=result.already_done, rows=result.rows,
-             recall=result.recall, nodes=sorted(result.nodes), seconds=round(result.seconds, 3),
-             exit_code=0)  # fmt: skip
+        )))  # fmt: skip
+        emit("summary", **result.summary(), exit_code=0)
         return
     show = _part_printer()
 
@@ -190,5 +187,5 @@ def match(
 
     with Progress(console=err_console, transient=True) as bar:
         task = bar.add_task("matching", total=None)
-        result = match_index(index_dir, stage, on_part=done)
+        result = match_index(index_dir, stage, MatchEvents(part=done))
     print_match_result(result)

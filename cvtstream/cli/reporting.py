@@ -42,7 +42,7 @@ def report(
     from cvtstream.evaluation.direction import pair_label
     from cvtstream.evaluation.markdown import render_markdown, side_by_side
     from cvtstream.evaluation.types import Pair
-    from cvtstream.pipeline import ReportStage, report_models
+    from cvtstream.pipeline import ReportEvents, ReportStage, report_models
 
     if len(index_dir) != len(matches_dir):
         raise InvalidArgumentError("give one --matches folder for each --index")
@@ -59,12 +59,10 @@ def report(
         else:
             console.print(f"yaw study ({name}): {pair_label(pair.query, pair.db)}")
 
-    reports = report_models(models, stage, on_study=study, command=command_line())
+    result = report_models(models, stage, ReportEvents(study=study), command=command_line())
+    reports = result.reports
     if as_json:
-        files = ["report.html", "report.md", "report.json"]
-        emit("summary", out=out, files=[str(out / f) for f in files],
-             models={name: rep.summary() for name, rep in reports.items()},
-             exit_code=0)  # fmt: skip
+        emit("summary", **result.summary(), exit_code=0)
         return
     if len(reports) == 1:
         ((name, only),) = reports.items()

@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from cvtstream.pipeline.definition import (
         PipelineConfig,
+        PipelineEvents,
         PipelineResult,
         load_pipeline,
         run_pipeline,
@@ -25,14 +26,20 @@ if TYPE_CHECKING:
         LogSummary,
         index_logs,
     )
-    from cvtstream.pipeline.match import MatchResult, MatchStage, match_index
-    from cvtstream.pipeline.report import ReportStage, report_models
+    from cvtstream.pipeline.match import MatchEvents, MatchResult, MatchStage, match_index
+    from cvtstream.pipeline.report import ReportEvents, ReportResult, ReportStage, report_models
 
 _HOMES = {
-    "definition": ("PipelineConfig", "PipelineResult", "load_pipeline", "run_pipeline"),
+    "definition": (
+        "PipelineConfig",
+        "PipelineEvents",
+        "PipelineResult",
+        "load_pipeline",
+        "run_pipeline",
+    ),
     "index": ("EngineSettings", "IndexEvents", "IndexResult", "LogSummary", "index_logs"),
-    "match": ("MatchResult", "MatchStage", "match_index"),
-    "report": ("ReportStage", "report_models"),
+    "match": ("MatchEvents", "MatchResult", "MatchStage", "match_index"),
+    "report": ("ReportEvents", "ReportResult", "ReportStage", "report_models"),
 }
 _WHERE = {name: module for module, names in _HOMES.items() for name in names}
 
@@ -41,10 +48,14 @@ __all__ = [
     "IndexEvents",
     "IndexResult",
     "LogSummary",
+    "MatchEvents",
     "MatchResult",
     "MatchStage",
     "PipelineConfig",
+    "PipelineEvents",
     "PipelineResult",
+    "ReportEvents",
+    "ReportResult",
     "ReportStage",
     "index_logs",
     "load_pipeline",

@@ -34,7 +34,7 @@ from cvtstream.pipeline.synth import SynthStage, run_synth
 from cvtstream.pipeline.train import TrainEvents, TrainStage, run_train
 from cvtstream.sources.discovery import is_glob
 
-__all__ = ["PipelineConfig", "PipelineResult", "load_pipeline", "run_pipeline"]
+__all__ = ["PipelineConfig", "PipelineEvents", "PipelineResult", "load_pipeline", "run_pipeline"]
 
 
 class IndexStage(Settings):
@@ -136,21 +136,30 @@ class PipelineResult:
     reports: dict[str, Report] = field(default_factory=dict)
 
 
+@dataclass(frozen=True)
+class PipelineEvents:
+    """Progress: ``synth(stage)``, ``train(stage)`` and ``match(model)`` as those stages start;
+    ``index(model)`` gives each index its own events and ``training`` the train stage's."""
+
+    synth: Callable[[SynthStage], None] | None = None
+    train: Callable[[TrainStage], None] | None = None
+    index: Callable[[str], IndexEvents] | None = None
+    match: Callable[[str], None] | None = None
+    training: TrainEvents | None = None
+
+
 def run_pipeline(
     config: PipelineConfig,
+    events: PipelineEvents | None = None,
     *,
-    events: Callable[[str], IndexEvents] | None = None,
-    on_synth: Callable[[SynthStage], None] | None = None,
-    on_train: Callable[[TrainStage], None] | None = None,
-    on_match: Callable[[str], None] | None = None,
-    train_events: TrainEvents | None = None,
     command: str | None = None,
 ) -> PipelineResult:
-    """Run the stages in order; ``events(model name)`` gives each index its progress hooks;
-    ``command`` (what ran the pipeline) goes into the reports' provenance."""
+    """Run the stages in order; ``command`` (what ran the pipeline) goes into the reports'
+    provenance."""
+    events = events or PipelineEvents()
     if config.synth is not None and not config.synth.written():
-        if on_synth is not None:
-            on_synth(config.synth)
+        if events.synth is not None:
+            events.synth(config.synth)
         run_synth(config.synth)
     stage_i = config.index
     models = dict(stage_i.models)
@@ -159,9 +168,9 @@ def run_pipeline(
         unknown = [m for m in stage_t.for_models if m not in models]
         if unknown:
             raise ConfigError(f"train.for_models names no index model: {', '.join(unknown)}")
-        if on_train is not None:
-            on_train(stage_t)
-        run_train(stage_t, train_events)
+        if events.train is not None:
+            events.train(stage_t)
+        run_train(stage_t, events.training)
         for name in stage_t.for_models:  # validated anew: the checkpoint gives the preset
             given = models[name].model_dump(exclude_unset=True)
             models[name] = IndexSpec(**{**given, "weights": stage_t.out})
@@ -177,16 +186,16 @@ def run_pipeline(
             split_bytes=stage_i.split_mb * 2**20,
             start_ns=stage_i.start_ns,
             end_ns=stage_i.end_ns,
-            events=events(name) if events is not None else None,
+            events=events.index(name) if events.index is not None else None,
         )
     if config.match is None:
         return results
     for name in models:
-        if on_match is not None:
-            on_match(name)
+        if events.match is not None:
+            events.match(name)
         matching = config.match.model_copy(update={"out": config.match.out / name})
         results.matches[name] = match_index(stage_i.out / name, matching)
     if config.report is not None:
         pairs = {name: (stage_i.out / name, config.match.out / name) for name in models}
-        results.reports = report_models(pairs, config.report, command=command)
+        results.reports = report_models(pairs, config.report, command=command).reports
     return results

@@ -46,7 +46,7 @@ from cvtstream.store.parquet import part_metadata
 from cvtstream.verification import VerifySettings
 from cvtstream.verification.verify import require_logs
 
-__all__ = ["MatchResult", "MatchStage", "match_index"]
+__all__ = ["MatchEvents", "MatchResult", "MatchStage", "match_index"]
 
 
 class MatchStage(MatchSettings):
@@ -79,9 +79,18 @@ def verify_metadata(settings: VerifySettings) -> dict[str, Any]:
             "library_version": importlib.metadata.version("small_gicp")}  # fmt: skip
 
 
+@dataclass(frozen=True)
+class MatchEvents:
+    """Progress: ``part(result)`` after each query session's part is written,
+    ``verified(candidates)`` after each verified batch."""
+
+    part: Callable[[TaskResult], None] | None = None
+    verified: Callable[[int], None] | None = None
+
+
 @dataclass
 class MatchResult:
-    """What a match run did."""
+    """What a match run did; ``summary()`` is what ``match --json`` ends with."""
 
     out: Path
     method: str
@@ -92,6 +101,12 @@ class MatchResult:
     recall: dict[str, Any] = field(default_factory=dict)
     nodes: set[str] = field(default_factory=set)
     seconds: float = 0.0
+
+    def summary(self) -> dict[str, Any]:
+        return {"out": str(self.out), "method": self.method, "queries": len(self.queries),
+                "searched": self.searched, "already_done": self.already_done, "rows": self.rows,
+                "recall": self.recall, "nodes": sorted(self.nodes),
+                "seconds": round(self.seconds, 3)}  # fmt: skip
 
 
 def _task_settings(run: Prepared, task: QueryTask) -> dict[str, Any]:
@@ -169,12 +184,10 @@ def _refuse_other_settings(out: Path, task: QueryTask, meta: dict[str, Any] | No
 def match_index(
     index_dir: str | Path,
     stage: MatchStage,
-    *,
-    on_part: Callable[[TaskResult], None] | None = None,
-    on_verified: Callable[[int], None] | None = None,
+    events: MatchEvents | None = None,
 ) -> MatchResult:
-    """Match ``stage``'s query sessions of ``index_dir`` into ``stage.out`` (``on_verified``
-    hears how many candidates each verified batch held)."""
+    """Match ``stage``'s query sessions of ``index_dir`` into ``stage.out``."""
+    events = events or MatchEvents()
     clock = time.perf_counter()
     root = Path(index_dir)
     run = prepare(root, stage)
@@ -215,11 +228,11 @@ def match_index(
         recall.merge(done.recall)
         result.searched += 1
         result.rows += done.table.num_rows
-        if on_part is not None:
-            on_part(done)
+        if events.part is not None:
+            events.part(done)
 
     result.nodes = engine_for(stage.engine).match(run, todo, stage.verify, on_result=write,
-                                                  on_verified=on_verified)  # fmt: skip
+                                                  on_verified=events.verified)  # fmt: skip
     result.recall = recall.as_dict() if run.method != "exact" else {}
     summary = {
         "settings": stage.model_dump(mode="json", exclude={"out", "engine", "overwrite"}),

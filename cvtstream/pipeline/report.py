@@ -8,9 +8,10 @@ What ``cvtstream report`` and a pipeline's ``report:`` stage run. One model's re
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
-from typing import ClassVar
+from typing import Any, ClassVar
 
 from pydantic import Field, field_validator
 
@@ -22,7 +23,7 @@ from cvtstream.evaluation.markdown import side_by_side
 from cvtstream.evaluation.report import build_report, write_report
 from cvtstream.evaluation.types import Pair, Report
 
-__all__ = ["ReportStage", "report_models"]
+__all__ = ["ReportEvents", "ReportResult", "ReportStage", "report_models"]
 
 
 class ReportStage(Settings):
@@ -47,16 +48,41 @@ class ReportStage(Settings):
         return text
 
 
+@dataclass(frozen=True)
+class ReportEvents:
+    """Progress: ``study(model, pair)`` before each pair's yaw study."""
+
+    study: Callable[[str, Pair], None] | None = None
+
+
+@dataclass(frozen=True)
+class ReportResult:
+    """Each model's report, and where they were written."""
+
+    out: Path
+    reports: dict[str, Report]
+
+    @property
+    def files(self) -> list[Path]:
+        return [self.out / f for f in ("report.html", "report.md", "report.json")
+                if len(self.reports) == 1 or f != "report.json"]  # fmt: skip
+
+    def summary(self) -> dict[str, Any]:
+        return {"out": str(self.out), "files": [str(f) for f in self.files],
+                "models": {name: rep.summary() for name, rep in self.reports.items()}}  # fmt: skip
+
+
 def report_models(
     models: dict[str, tuple[Path, Path]],
     stage: ReportStage,
+    events: ReportEvents | None = None,
     *,
-    on_study: Callable[[str, Pair], None] | None = None,
     command: str | None = None,
-) -> dict[str, Report]:
+) -> ReportResult:
     """Build and write the report of each model's (index folder, matches folder), with the
-    yaw study when asked (``on_study(model, pair)`` before each pair's); ``command`` (the
-    command line or pipeline run) goes into each report's provenance."""
+    yaw study when asked; ``command`` (the command line or pipeline run) goes into each
+    report's provenance."""
+    events = events or ReportEvents()
     reports = {}
     for name, (index_dir, matches_dir) in models.items():
         built = build_report(index_dir, matches_dir, radius=stage.radius,
@@ -65,17 +91,17 @@ def report_models(
         if stage.rotate_queries is not None:
             from cvtstream.studies import parse_angles, with_yaw_study
 
-            told = None if on_study is None else partial(on_study, name)
+            told = None if events.study is None else partial(events.study, name)
             built = with_yaw_study(built, index_dir, parse_angles(stage.rotate_queries),
                                    backend=stage.backend, on_pair=told)  # fmt: skip
         reports[name] = built
     if len(reports) == 1:
         ((name, built),) = reports.items()
         write_report(built, stage.out, name)
-        return reports
+        return ReportResult(stage.out, reports)
     for name, built in reports.items():
         write_report(built, stage.out / name, name)
     stage.out.mkdir(parents=True, exist_ok=True)
     write_text_atomic(stage.out / "report.md", side_by_side(reports))
     write_html(reports, stage.out / "report.html")
-    return reports
+    return ReportResult(stage.out, reports)

@@ -15,7 +15,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from cvtstream.errors import ConfigError
-from cvtstream.pipeline import EngineSettings, MatchStage, match_index
+from cvtstream.pipeline import EngineSettings, MatchEvents, MatchStage, match_index
 from cvtstream.retrieval.matches import iter_parts, part_path, read_matches, upgrade
 from cvtstream.store.descriptors import read_session
 from cvtstream.store.index_dir import IndexDir
@@ -81,7 +81,7 @@ def test_a_rerun_with_the_same_verify_settings_does_no_work(
     part = part_path(tmp_path / "m", "02-lane")
     before = part.read_bytes()
     heard: list[int] = []
-    again = match_index(small_index, _stage(tmp_path / "m"), on_verified=heard.append)
+    again = match_index(small_index, _stage(tmp_path / "m"), MatchEvents(verified=heard.append))
     assert (again.searched, again.already_done) == (0, len(again.queries)) == (0, 1)
     assert heard == [] and part.read_bytes() == before
 

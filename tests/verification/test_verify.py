@@ -19,7 +19,7 @@ import pytest
 
 from cvtstream.errors import ConfigError
 from cvtstream.indexing.spec import IndexSpec
-from cvtstream.pipeline import EngineSettings, MatchStage, index_logs, match_index
+from cvtstream.pipeline import EngineSettings, MatchEvents, MatchStage, index_logs, match_index
 from cvtstream.pipeline.match import MatchResult
 from cvtstream.retrieval import read_matches
 from cvtstream.retrieval.matches import upgrade
@@ -85,7 +85,7 @@ def verified(tmp_path_factory: pytest.TempPathFactory, context_index: Path) -> R
     heard: list[int] = []
     stage = MatchStage(queries=["01-reverse", "02-lane"], db=["00-base"], out=tmp / "m",
                        verify=SETTINGS)  # fmt: skip
-    result = match_index(index, stage, on_verified=heard.append)
+    result = match_index(index, stage, MatchEvents(verified=heard.append))
     return Run(index, tmp / "m", result, _rows(tmp / "m"), heard)
 
 
