@@ -250,7 +250,7 @@ def preset_for(path: str | Path, asked: str | None, *, force: bool = False) -> s
     is refused, as is a recorded preset whose config has changed since, unless ``force``:
     images projected otherwise are not the ones the network learnt. None when the file
     records none (released files): then ``asked`` or the caller's default applies."""
-    from cvtstream.projection import preset
+    from cvtstream.projection.presets import preset
 
     recorded = read_checkpoint(path).projection
     if recorded is None:

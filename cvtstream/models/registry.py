@@ -126,7 +126,7 @@ def add_weights(
     ``preset`` is refused).
     """
     from cvtstream.models.checkpoints import preset_for
-    from cvtstream.projection import preset as check_preset
+    from cvtstream.projection.presets import preset as check_preset
 
     if not name or set(name) - _NAME_CHARS:
         raise ConfigError(f"weights name {name!r}: use lower-case letters, digits and - _ .")

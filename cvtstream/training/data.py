@@ -21,7 +21,8 @@ import numpy.typing as npt
 
 from cvtstream.atomic import AtomicFile, write_text_atomic
 from cvtstream.errors import ConfigError
-from cvtstream.projection import ProjectionConfig, project_batch
+from cvtstream.projection.config import ProjectionConfig
+from cvtstream.projection.riv_bev import project_batch
 from cvtstream.sources.scans import read_scans
 
 __all__ = ["ScanCache", "build_cache"]

@@ -42,7 +42,8 @@ from cvtstream.models.embedder import (
     resolve_backend,
     resolve_precision,
 )
-from cvtstream.projection import guess_log_preset, preset, project_batch
+from cvtstream.projection.presets import guess_log_preset, preset
+from cvtstream.projection.riv_bev import project_batch
 from cvtstream.training.augment import augment_points
 from cvtstream.training.config import TrainConfig
 from cvtstream.training.data import ScanCache, build_cache

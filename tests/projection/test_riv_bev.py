@@ -1,98 +1,21 @@
-"""Projection: bit-exact against the released CVTNet output, its rules one by one, the presets.
-
-The fixtures are the released gen_ri_bev.py output on real scans; the oracle below is a plain
-per-channel transcription of the same rules (cvtnet-reference.md section 2), so configurations
-the fixtures do not cover (other presets, edge cases, adversarial row borders) are checked too.
-"""
+"""The RIV/BEV projection: bit-exact against the released CVTNet output, its rules one by one,
+and the sensor presets' rows on real scans."""
 
 from __future__ import annotations
 
-import itertools
 import math
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 import pytest
 
-import cvtstream.projection as projection
-from cvtstream.errors import ConfigError, InvalidArgumentError
-from cvtstream.projection import (
-    ProjectionConfig,
-    load_presets,
-    preset,
-    project,
-    project_batch,
-    scan_context,
-)
+from cvtstream.errors import InvalidArgumentError
+from cvtstream.projection import ProjectionConfig, preset, project, project_batch, riv_bev
 from tests.conftest import shared_path
+from tests.projection.cases import FIXTURE_NAMES, SENSOR_PRESETS, fixture, official, oracle
 
-FIXTURE_NAMES = (
-    "kitti00_000052",
-    "kitti00_000088",
-    "kitti00_004501",
-    "nclt_2012-01-15_1326652795280148",
-)
-SENSOR_PRESETS = {
-    # name: (fov_up, fov_down, beams) given to for_sensor
-    "hdl32e": (10.67, -30.67, 32),
-    "vlp16": (15.0, -15.0, 16),
-    "os1-64": (22.5, -22.5, 64),
-    "os1-128": (22.5, -22.5, 128),
-    "hesai-xt32": (15.0, -16.0, 32),
-    "hesai-pandar64": (15.0, -25.0, 64),
-}
 NEBULA = "nebula_real_sensor_scans.mcap"
-
-
-def oracle(points: npt.NDArray[Any], cfg: ProjectionConfig) -> npt.NDArray[np.float32]:
-    """The released rules, one channel at a time, nearest/highest by sorting (slow, obvious)."""
-    xyz = np.asarray(points[:, :3], dtype=np.float64)
-    h, w = cfg.height, cfg.width
-    fov_up = cfg.fov_up_deg / 180.0 * np.pi
-    fov_down = cfg.fov_down_deg / 180.0 * np.pi
-    fov = abs(fov_down) + abs(fov_up)
-    riv = [(0.0, cfg.max_range)] if cfg.include_all_layers else []
-    riv += list(itertools.pairwise(cfg.range_bands))
-    bev = [(cfg.height_bands[0], cfg.height_bands[-1])] if cfg.include_all_layers else []
-    bev += list(itertools.pairwise(cfg.height_bands))
-    out = []
-    with np.errstate(invalid="ignore", divide="ignore"):
-        depth = np.linalg.norm(xyz, 2, axis=1)
-        for lo, hi in riv:
-            v = xyz[(depth > lo) & (depth < hi)]
-            d = depth[(depth > lo) & (depth < hi)]
-            col = 0.5 * (-np.arctan2(v[:, 1], v[:, 0]) / np.pi + 1.0) * w
-            row = (1.0 - (np.arcsin(v[:, 2] / d) + abs(fov_down)) / fov) * h
-            col_i = np.maximum(0, np.minimum(w - 1, np.floor(col))).astype(np.intp)
-            row_i = np.maximum(0, np.minimum(h - 1, np.floor(row))).astype(np.intp)
-            order = np.argsort(d)[::-1]
-            img = np.full((h, w), -1.0, dtype=np.float32)
-            img[row_i[order], col_i[order]] = d[order]
-            out.append(img)
-        for lo, hi in bev:
-            z_all = xyz[:, 2]
-            keep = (depth > 0) & (depth < cfg.max_range) & (z_all > lo) & (z_all < hi)
-            v, d = xyz[keep], depth[keep]
-            col = 0.5 * (-np.arctan2(v[:, 1], v[:, 0]) / np.pi + 1.0) * w
-            row = d * np.cos(np.arcsin(v[:, 2] / d)) / cfg.max_range * h
-            col_i = np.maximum(0, np.minimum(w - 1, np.floor(col))).astype(np.intp)
-            row_i = np.maximum(0, np.minimum(h - 1, np.floor(row))).astype(np.intp)
-            order = np.argsort(v[:, 2])
-            img = np.zeros((h, w), dtype=np.float32)
-            img[row_i[order], col_i[order]] = v[order, 2] + cfg.bev_height_offset
-            out.append(img)
-    return np.stack(out)
-
-
-def fixture(name: str) -> tuple[npt.NDArray[Any], npt.NDArray[np.float32]]:
-    data = np.load(shared_path("reference", "projection", f"{name}.npz"))
-    return data["points"], data["ri_bev"]
-
-
-def official(**changes: Any) -> ProjectionConfig:
-    return ProjectionConfig(**(preset("official-nclt").model_dump() | changes))
 
 
 def pixel(cfg: ProjectionConfig, point: tuple[float, float, float]) -> tuple[int, int, int]:
@@ -176,7 +99,7 @@ def test_float32_and_float64_inputs_and_extra_columns_agree() -> None:
 
 def test_chunking_does_not_change_the_image(monkeypatch: pytest.MonkeyPatch) -> None:
     points, expected = fixture("kitti00_004501")
-    monkeypatch.setattr(projection, "CHUNK_POINTS", 1000)
+    monkeypatch.setattr(riv_bev, "CHUNK_POINTS", 1000)
     assert np.array_equal(project(points, "official-nclt"), expected)
     assert np.array_equal(project_batch([points[:5], points], "official-nclt")[1], expected)
 
@@ -371,109 +294,6 @@ def test_fov_wholly_above_the_horizon_uses_the_signed_form() -> None:
         assert np.flatnonzero(image[0] != -1.0).tolist() == [row * 900 + 450], el_deg
 
 
-# --- configs and presets ----------------------------------------------------------------------
-
-
-def test_official_preset_is_the_released_configuration() -> None:
-    cfg = preset("official-nclt")
-    assert (cfg.fov_up_deg, cfg.fov_down_deg, cfg.height, cfg.width) == (30.67, -10.67, 32, 900)
-    assert cfg.range_bands == (0, 15, 30, 45, 60)
-    assert cfg.height_bands == (-4, 0, 4, 8, 12)
-    assert (cfg.max_range, cfg.bev_height_offset, cfg.include_all_layers) == (60, 2.0, True)
-    assert cfg.channels == 10 and cfg.shape == (10, 32, 900)
-
-
-def test_every_preset_loads_and_is_sane() -> None:
-    presets = load_presets()
-    assert set(presets) == {"official-nclt", "hdl64e", *SENSOR_PRESETS}
-    for name, cfg in presets.items():
-        assert preset(name) is cfg
-        assert cfg.height == 32 and cfg.width == 900 and cfg.channels == 10, name
-        assert cfg.range_bands[-1] == cfg.max_range, name
-        assert cfg.fov_up_deg > cfg.fov_down_deg, name
-    load_presets().clear()  # a fresh dict: clearing it does not lose the presets
-    assert "vlp16" in load_presets()
-
-
-@pytest.mark.parametrize("name", sorted(SENSOR_PRESETS))
-def test_sensor_presets_are_the_for_sensor_rule(name: str) -> None:
-    up, down, beams = SENSOR_PRESETS[name]
-    rule = ProjectionConfig.for_sensor(fov_up_deg=up, fov_down_deg=down, beams=beams)
-    assert preset(name) == rule
-    assert rule.fov_up_deg > 0 > rule.fov_down_deg  # z up, datasheet FOV, not mirrored
-
-
-def test_hdl64e_is_the_papers_kitti_setup() -> None:
-    cfg = preset("hdl64e")
-    assert (cfg.fov_up_deg, cfg.fov_down_deg) == (2.0, -24.8)
-    assert cfg.range_bands == (0, 15, 30, 45, 80) and cfg.max_range == 80
-    assert cfg.height_bands == (-3, -1.5, 0, 1.5, 5)
-
-
-def test_for_sensor_produces_sane_configs() -> None:
-    cfg = ProjectionConfig.for_sensor(fov_up_deg=7.0, fov_down_deg=-16.0, beams=128, max_range=100)
-    assert cfg.height == 32 and cfg.width == 900 and cfg.channels == 10
-    assert cfg.range_bands == (0, 25, 50, 75, 100) and cfg.max_range == 100
-    assert (cfg.fov_up_deg - cfg.fov_down_deg) / cfg.height == pytest.approx(23.0 / 32)
-    high = ProjectionConfig.for_sensor(fov_up_deg=15, fov_down_deg=-15, beams=16, sensor_height=3)
-    assert high.height_bands == (-4.25, -2.75, 0, 1.5, 5) and high.bev_height_offset == 3
-    kitti_like = ProjectionConfig.for_sensor(fov_up_deg=2, fov_down_deg=-24.8, beams=64)
-    assert kitti_like.height_bands == preset("hdl64e").height_bands
-    assert ProjectionConfig.for_sensor(
-        fov_up_deg=2, fov_down_deg=-24.8, beams=64, height=64
-    ).shape == (10, 64, 900)
-    for bad in ({"beams": 0}, {"beams": 2.5}, {"max_range": -1.0}, {"sensor_height": 0.1}):
-        args: dict[str, Any] = {"fov_up_deg": 10.0, "fov_down_deg": -10.0, "beams": 32} | bad
-        with pytest.raises(ConfigError):
-            ProjectionConfig.for_sensor(**args)
-    with pytest.raises(ConfigError, match="fov_up_deg"):
-        ProjectionConfig.for_sensor(fov_up_deg=-20, fov_down_deg=-10, beams=32)
-
-
-@pytest.mark.parametrize(
-    ("changes", "message"),
-    [
-        ({"range_bands": [0, 30, 15, 60]}, "range_bands must increase strictly"),
-        ({"height_bands": [-4, 0, 0, 8]}, "height_bands must increase strictly"),
-        ({"range_bands": [60]}, "range_bands needs at least 2 edges"),
-        ({"range_bands": [-5, 15, 30]}, "range_bands must start at 0 or above"),
-        ({"fov_up_deg": -10.67}, "fov_up_deg .* must be above fov_down_deg"),
-        ({"fov_up_deg": 95.0}, "fov_up_deg"),
-        ({"height": 0}, "height"),
-        ({"width": -900}, "width"),
-        ({"height": 32.0}, "height"),
-        ({"height": True}, "height"),
-        ({"max_range": 0}, "max_range"),
-        ({"max_range": float("inf")}, "max_range"),
-        ({"bev_height_offset": float("nan")}, "bev_height_offset"),
-        ({"fov_up": 30.0}, "fov_up: Extra inputs are not permitted"),
-        ({"include_all_layers": "yes"}, "include_all_layers"),
-    ],
-)
-def test_invalid_configs_raise_config_error(changes: dict[str, Any], message: str) -> None:
-    with pytest.raises(ConfigError, match=message):
-        official(**changes)
-
-
-def test_configs_are_frozen_and_hashable() -> None:
-    cfg = preset("official-nclt")
-    with pytest.raises(Exception, match="frozen"):
-        cfg.height = 64
-    assert hash(cfg) == hash(official())
-    assert cfg == official() and cfg != official(width=1024)
-
-
-def test_unknown_preset_names_the_known_ones() -> None:
-    with pytest.raises(ConfigError) as info:
-        preset("hdl-32e")
-    text = str(info.value)
-    assert "'hdl-32e'" in text
-    for name in load_presets():
-        assert name in text
-    with pytest.raises(ConfigError, match="known presets"):
-        project(np.zeros((1, 3)), "nclt")
-
-
 @pytest.mark.parametrize(
     "points",
     [
@@ -585,88 +405,3 @@ def test_official_preset_fits_the_nclt_scan_it_was_made_for() -> None:
     points, _ = fixture("nclt_2012-01-15_1326652795280148")
     rows = _rows(project(points, "official-nclt"))
     assert np.all(rows[:27] > 50) and np.all(rows[28:] == 0)
-
-
-# --- scan context -------------------------------------------------------------------------------
-
-
-def test_scan_context_shape_bins_and_values() -> None:
-    cloud = np.array(
-        [
-            [1.0, 0.1, 0.5],  # r ~1 -> ring 0; azimuth ~0 -> sector 0
-            [1.0, 0.1, -1.0],  # same bin, lower: max z wins
-            [0.0, 10.0, 3.0],  # r 10 -> ring 2 (80 m / 20 rings = 4 m); 90 deg -> sector 15
-            [-30.0, -0.001, 1.0],  # r 30 -> ring 7; azimuth just past 180 deg -> sector 30
-            [0.0, -50.0, -1.0],  # 270 deg -> sector 45, ring 12
-            [79.0, -0.5, 0.0],  # ring 19, sector 59 (azimuth just below 360)
-            [80.0, 0.0, 5.0],  # r == max_range: dropped
-            [0.0, 0.0, 1.0],  # r == 0: ring 0, sector 0 (atan2(0, 0) = 0)
-        ]
-    )
-    sc = scan_context(cloud)
-    assert sc.shape == (1, 20, 60) and sc.dtype == np.float32
-    expected = {(0, 0): 3.0, (2, 15): 5.0, (7, 30): 3.0, (12, 45): 1.0, (19, 59): 2.0}
-    got = {(int(r), int(s)): float(sc[0, r, s]) for r, s in np.argwhere(sc[0])}
-    assert got == expected
-    assert np.count_nonzero(sc) == len(expected)
-
-
-def test_scan_context_sectors_follow_yaw_and_empty_is_zero() -> None:
-    assert np.all(scan_context(np.zeros((0, 3))) == 0)
-    rng = np.random.default_rng(2)
-    sector = rng.integers(0, 60, 400)
-    ring = rng.integers(0, 20, 400)
-    theta = np.radians((sector + 0.5) * 6.0)
-    r = (ring + 0.5) * 4.0
-    cloud = np.stack([r * np.cos(theta), r * np.sin(theta), rng.uniform(-1.5, 3, 400)], 1)
-    sc = scan_context(cloud, z_offset=10.0)
-    assert np.count_nonzero(sc) == len(set(zip(ring.tolist(), sector.tolist(), strict=True)))
-    turned = np.stack([-cloud[:, 1], cloud[:, 0], cloud[:, 2]], 1)  # +90 deg = +15 sectors
-    assert np.array_equal(scan_context(turned, z_offset=10.0), np.roll(sc, 15, axis=-1))
-    small = scan_context(cloud, rings=5, sectors=12, max_range=40.0)
-    assert small.shape == (1, 5, 12)
-
-
-def test_scan_context_argument_errors() -> None:
-    for kwargs in ({"rings": 0}, {"sectors": -1}, {"max_range": 0.0}, {"z_offset": math.inf}):
-        with pytest.raises(InvalidArgumentError):
-            scan_context(np.zeros((3, 3)), **kwargs)
-    with pytest.raises(InvalidArgumentError):
-        scan_context(np.zeros((3, 2)))
-
-
-def test_presets_file_ships_with_the_package() -> None:
-    import importlib.resources
-
-    resource = importlib.resources.files("cvtstream").joinpath("presets/projection.yaml")
-    assert resource.is_file()
-    assert "official-nclt:" in resource.read_text("utf-8")
-    assert Path(projection.__file__).parent.joinpath("presets", "projection.yaml").is_file()
-
-
-@pytest.mark.parametrize(
-    ("log", "topic", "want"),
-    [
-        ("kitti00_sessionA_first_pass.mcap", "/velodyne_points", "hdl64e"),
-        ("ouster_real_sensor_scans.mcap", "/ouster/os_1_128/points", "os1-128"),
-        ("nebula_real_sensor_scans.mcap", "/hesai/xt32/points", "hesai-xt32"),
-        ("nebula_real_sensor_scans.mcap", "/hesai/xt16/points", "vlp16"),  # +-15 deg, as VLP-16
-        ("ouster_real_sensor_scans.mcap", "/ouster/os_0_32_u1/points", None),  # 90 deg: none
-    ],
-)
-def test_preset_auto_fits_the_real_sensors(log: str, topic: str, want: str | None) -> None:
-    import itertools
-
-    from cvtstream.errors import ConfigError
-    from cvtstream.projection import guess_preset
-    from cvtstream.sources.scans import read_scans
-    from tests.conftest import shared_path
-
-    path = shared_path("data", "real", log)
-    clouds = [s.points for s in itertools.islice(read_scans(path, topic=topic, poses="none"), 5)]
-    if want is None:
-        with pytest.raises(ConfigError, match="no preset fits the measured elevation"):
-            guess_preset(clouds)
-        return
-    guess = guess_preset(clouds)
-    assert guess.name == want and guess.miss_deg < 3.0, guess.note
