@@ -353,3 +353,33 @@ def test_rosbag2_written_files_read_like_the_mcap_package(name: str) -> None:
     log = McapLog(path)
     assert sum(1 for _ in log.messages()) == expected
     assert log.damage == []
+
+
+def test_damage_log_reports_orphans_once_where_the_first_was() -> None:
+    from cvtstream.sources.mcap_log.damage import Damage, DamageLog
+
+    found: list[Damage] = []
+    damage = DamageLog(found)
+    damage.orphan(120)
+    damage.report(300, "Chunk CRC mismatch (corrupt data)", stopped=False)
+    damage.orphan(400)
+    damage.close()
+    assert [(d.offset, d.stopped) for d in found] == [(300, False), (120, False)]
+    assert found[1].reason.startswith("2 messages from here on are on channels never defined")
+    assert str(found[0]) == "byte 300: Chunk CRC mismatch (corrupt data) (skipped)"
+
+
+def test_the_package_is_the_public_home_of_the_reader() -> None:
+    import cvtstream.sources.mcap_log as package
+    from cvtstream.sources.mcap_log import damage, reader, records, summary
+
+    homes = {
+        damage: ["Damage"],
+        reader: ["McapLog"],
+        records: ["MAGIC", "MAX_RECORD_BYTES", "LogMessage", "opcode_name"],
+        summary: ["ChunkSpan", "Summary"],
+    }
+    assert sorted(package.__all__) == sorted(n for names in homes.values() for n in names)
+    for module, names in homes.items():
+        for name in names:
+            assert getattr(package, name) is getattr(module, name), name

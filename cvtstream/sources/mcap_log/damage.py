@@ -1,0 +1,57 @@
+"""What reading finds wrong in a log: each problem with its byte offset, collected per pass."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+class DamagedRecord(Exception):
+    """A record cannot be trusted. Carries the byte offset for the report."""
+
+    def __init__(self, offset: int, reason: str) -> None:
+        super().__init__(reason)
+        self.offset = offset
+        self.reason = reason
+
+
+@dataclass(frozen=True)
+class Damage:
+    """One problem found in a log, where it is, and whether reading stopped there."""
+
+    offset: int
+    reason: str
+    stopped: bool
+
+    def __str__(self) -> str:
+        what = "reading stopped" if self.stopped else "skipped"
+        return f"byte {self.offset}: {self.reason} ({what})"
+
+
+class DamageLog:
+    """The damage of one pass over a log, appended to ``found`` in the order it is met.
+
+    Messages on channels never defined (their Channel record was in damaged data) are counted
+    and reported once, by :meth:`close`, where the first of them is.
+    """
+
+    def __init__(self, found: list[Damage]) -> None:
+        self.found = found
+        self._orphans = 0
+        self._first_orphan: int | None = None
+
+    def report(self, offset: int, reason: str, *, stopped: bool) -> None:
+        self.found.append(Damage(offset, reason, stopped))
+
+    def orphan(self, offset: int) -> None:
+        self._orphans += 1
+        if self._first_orphan is None:
+            self._first_orphan = offset
+
+    def close(self) -> None:
+        if self._first_orphan is not None:
+            self.report(
+                self._first_orphan,
+                f"{self._orphans} messages from here on are on channels never defined (their "
+                "Channel records were in damaged or missing data); skipped",
+                stopped=False,
+            )
