@@ -47,15 +47,15 @@ def print_index_result(name: str, result: IndexResult) -> None:
         "log", "session", "scans", "skipped", "no pose", "problems", title=f"{name}: {result.out}",
         box=None, pad_edge=False,
     )  # fmt: skip
-    for summary in sorted(result.logs.values(), key=lambda s: (s.sessions, s.log)):
-        skipped = ", ".join(f"{n} {why}" for why, n in summary.skipped.items()) or "0"
+    for log, read in sorted(result.logs.items(), key=lambda item: (item[1].sessions, item[0])):
+        skipped = ", ".join(f"{n} {why}" for why, n in read.skipped.items()) or "0"
         table.add_row(
-            Path(summary.log).name,
-            "\n".join(summary.sessions),
-            str(summary.scans),
+            Path(log).name,
+            "\n".join(read.sessions),
+            str(read.scans),
             skipped,
-            str(summary.without_pose),
-            str(len(summary.damage)) if summary.damage else "-",  # each is listed below
+            str(read.without_pose),
+            str(len(read.damage)) if read.damage else "-",  # each is listed below
         )
     console.print(table)
     rate = result.rows_written / result.seconds if result.seconds else 0.0
@@ -67,7 +67,7 @@ def print_index_result(name: str, result: IndexResult) -> None:
     console.print(f"descriptors: {result.out / 'descriptors'}/*/part-*.parquet")
     for line in result.empty:
         console.print(f"[yellow]nothing to index:[/] {line}")
-    messages = [p for s in result.logs.values() for p in s.problems]
+    messages = [p for read in result.logs.values() for p in read.problems]
     if messages:
         console.print("[yellow]messages skipped (the first of each log):[/]")
         for line in messages:
@@ -85,9 +85,7 @@ def _index_summary(result: IndexResult) -> dict[str, Any]:
         "already_done": result.already_done, "rows_written": result.rows_written,
         "scans": result.scans, "seconds": round(result.seconds, 3), "failed": result.failed,
         "damaged": result.damaged, "empty": result.empty, "exit_code": result.exit_code,
-        "logs": [{"log": s.log, "sessions": s.sessions, "scans": s.scans,
-                  "skipped": dict(s.skipped), "without_pose": s.without_pose,
-                  "damage": s.damage} for s in result.logs.values()],
+        "logs": [{"log": log, **read.summary()} for log, read in result.logs.items()],
     }  # fmt: skip
 
 

@@ -14,7 +14,7 @@ from cvtstream.cli.output import JsonFlag, console, emit, err_console, ns_to_s
 
 if TYPE_CHECKING:
     from cvtstream.sources.inspection import LogInspection
-    from cvtstream.sources.scans import ReadReport
+    from cvtstream.sources.read_report import ReadReport
 
 
 def _print_inspection(info: LogInspection) -> None:
@@ -160,12 +160,9 @@ def scans(
         if limit and i + 1 >= limit:
             stopped = True  # the rest is not decoded: --limit is for a quick look
             break
-    code = 1 if reader.report.failed or any(r.damage for r in reader.report.logs) else 0
+    code = 1 if reader.report.failed or reader.report.damage else 0
     if as_json:
-        from cvtstream.indexing.worker import UnitReport
-
-        logs = [{"path": r.path, "session": r.session, **UnitReport.of(r).model_dump()}
-                for r in reader.report.logs]  # fmt: skip
+        logs = [r.summary() for r in reader.report.logs]
         emit("summary", logs=logs,
              failed=reader.report.failed, stopped_at_limit=stopped, exit_code=code)  # fmt: skip
         raise typer.Exit(code)

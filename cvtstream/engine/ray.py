@@ -27,7 +27,8 @@ import pyarrow.compute as pc
 from cvtstream.engine.local import OnFailure, OnOutput, UnitFailure, run_unit
 from cvtstream.errors import ConfigError
 from cvtstream.indexing.plan import Unit
-from cvtstream.indexing.worker import DescriptorJob, IndexSpec, UnitOutput, UnitReport
+from cvtstream.indexing.worker import DescriptorJob, IndexSpec, UnitOutput
+from cvtstream.sources.read_report import LogReport
 from cvtstream.store.schema import table_schema
 
 __all__ = ["run_ray", "run_ray_matching"]
@@ -51,7 +52,7 @@ class _UnitIndexer:
             except UnitFailure as exc:
                 outs.append(_marker(unit, {"failure": str(exc)}, self.job))
                 continue
-            info = {"report": out.report.model_dump(), "rows": out.table.num_rows}
+            info = {"report": out.report.record(), "rows": out.table.num_rows}
             outs.append(_marker(unit, info, self.job))
             if out.table.num_rows:
                 outs.append(_tag(out.table, unit, None))
@@ -149,7 +150,8 @@ def _collect(
             elif sum(p.num_rows for p in parts) == info["rows"]:
                 del waiting[unit_id]
                 table = pa.concat_tables(parts) if parts else _schema(block).empty_table()
-                on_output(UnitOutput(unit, table, UnitReport.model_validate(info["report"])))
+                report = LogReport.from_record(info["report"], path=unit.log, session=unit.session)
+                on_output(UnitOutput(unit, table, report))
     for unit_id, (unit, _, _) in waiting.items():
         if unit is not None:
             on_failure(unit, f"{unit.log}: the Ray engine lost part of unit {unit_id}")

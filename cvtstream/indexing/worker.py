@@ -30,7 +30,8 @@ from cvtstream.models.base import Descriptor, PlaceModel
 from cvtstream.models.registry import RANDOM_WEIGHTS, resolve_named
 from cvtstream.projection import ProjectionConfig, preset, project_batch, scan_context
 from cvtstream.sources.pose_source import Auto, PoseSourceSetting
-from cvtstream.sources.scans import LogReport, Scan, read_scans
+from cvtstream.sources.read_report import LogReport
+from cvtstream.sources.scans import Scan, read_scans
 from cvtstream.store.schema import SCHEMA_VERSION, table_schema
 
 __all__ = ["NO_WEIGHTS", "DescriptorJob", "IndexSpec", "UnitOutput", "embed_unit"]
@@ -271,37 +272,7 @@ class UnitOutput:
 
     unit: Unit
     table: pa.Table
-    report: UnitReport
-
-
-class UnitReport(Settings):
-    """What reading one unit's log found: typed from the reader to the manifest (as JSON) and
-    back, so the index run's summary and the CLI read the same fields."""
-
-    what: ClassVar[str] = "unit report"
-
-    mode: str | None = None
-    scans: int = 0
-    skipped: dict[str, int] = Field(default_factory=dict)
-    problems: list[str] = Field(default_factory=list)
-    damage: list[str] = Field(default_factory=list)
-    without_pose: dict[str, int] = Field(default_factory=dict)
-    pose_sources: dict[str, int] = Field(default_factory=dict)
-    nonfinite_points: int = 0
-    no_return_points: int = 0
-    error: str | None = None
-
-    @classmethod
-    def of(cls, report: LogReport | None) -> UnitReport:
-        if report is None:
-            return cls(error="log was not read")
-        return cls(
-            mode=report.mode, scans=report.scans, skipped=dict(report.skipped),
-            problems=list(report.problems), damage=[str(d) for d in report.damage],
-            without_pose=dict(report.without_pose), pose_sources=dict(report.pose_sources),
-            nonfinite_points=report.nonfinite_points, no_return_points=report.no_return_points,
-            error=report.error,
-        )  # fmt: skip
+    report: LogReport
 
 
 _END = object()
@@ -438,6 +409,7 @@ def embed_unit(
         if n % _TRIM_EVERY == _TRIM_EVERY - 1:
             release_memory()
     table = pa.concat_tables(tables) if tables else schema.empty_table()
-    report = reader.report.logs[0] if reader.report.logs else None
+    logs = reader.report.logs
+    report = logs[0] if logs else LogReport(unit.log, unit.session, error="log was not read")
     release_memory()
-    return UnitOutput(unit, table, UnitReport.of(report))
+    return UnitOutput(unit, table, report)

@@ -22,7 +22,6 @@ if TYPE_CHECKING:
         EngineSettings,
         IndexEvents,
         IndexResult,
-        LogSummary,
         index_logs,
     )
     from cvtstream.pipeline.match import MatchResult, MatchStage, match_index
@@ -30,7 +29,7 @@ if TYPE_CHECKING:
 
 _HOMES = {
     "definition": ("PipelineConfig", "PipelineResult", "load_pipeline", "run_pipeline"),
-    "index": ("EngineSettings", "IndexEvents", "IndexResult", "LogSummary", "index_logs"),
+    "index": ("EngineSettings", "IndexEvents", "IndexResult", "index_logs"),
     "match": ("MatchResult", "MatchStage", "match_index"),
     "report": ("ReportStage", "report_models"),
 }
@@ -40,7 +39,6 @@ __all__ = [
     "EngineSettings",
     "IndexEvents",
     "IndexResult",
-    "LogSummary",
     "MatchResult",
     "MatchStage",
     "PipelineConfig",

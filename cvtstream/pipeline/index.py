@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import os
 import time
-from collections import Counter
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -21,7 +20,8 @@ from pydantic import Field
 from cvtstream.config import Settings
 from cvtstream.errors import ConfigError
 from cvtstream.indexing.plan import DEFAULT_SPLIT_BYTES, Unit, plan_units
-from cvtstream.indexing.worker import DescriptorJob, IndexSpec, UnitOutput, UnitReport
+from cvtstream.indexing.worker import DescriptorJob, IndexSpec, UnitOutput
+from cvtstream.sources.read_report import LogReport, ReadReport
 from cvtstream.store.index_dir import IndexDir, check_session
 from cvtstream.store.parquet import PartWriter
 
@@ -57,17 +57,6 @@ class IndexEvents:
 
 
 @dataclass
-class LogSummary:
-    log: str
-    sessions: list[str]  # one, or one per point cloud topic
-    scans: int = 0
-    skipped: Counter[str] = field(default_factory=Counter)
-    without_pose: int = 0
-    damage: list[str] = field(default_factory=list)
-    problems: list[str] = field(default_factory=list)  # messages skipped, the first few
-
-
-@dataclass
 class IndexResult:
     """What a run did and what it found; ``exit_code`` is 0 only when every input indexed."""
 
@@ -79,15 +68,15 @@ class IndexResult:
     seconds: float = 0.0
     failed: list[str] = field(default_factory=list)
     empty: list[str] = field(default_factory=list)
-    logs: dict[str, LogSummary] = field(default_factory=dict)
+    logs: dict[str, ReadReport] = field(default_factory=dict)  # by log
 
     @property
     def damaged(self) -> list[str]:
-        return [f"{s.log}: {d}" for s in self.logs.values() for d in s.damage]
+        return [f"{log}: {d}" for log, read in self.logs.items() for d in read.damage]
 
     @property
     def scans(self) -> int:
-        return sum(s.scans for s in self.logs.values())
+        return sum(read.scans for read in self.logs.values())
 
     @property
     def exit_code(self) -> int:
@@ -212,7 +201,7 @@ def index_logs(
                 "unit": unit.as_dict(),
                 "rows": output.table.num_rows,
                 "part": part,
-                "report": output.report.model_dump(),
+                "report": output.report.record(),
                 "finished_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
             }
             index.finish(unit.id, entry)
@@ -254,15 +243,10 @@ def index_logs(
             meta = entry.get("unit", {})
             if meta.get("id") not in planned:
                 continue
-            summary = result.logs.setdefault(meta["log"], LogSummary(meta["log"], []))
-            if meta["session"] not in summary.sessions:
-                summary.sessions.append(meta["session"])
-            report = UnitReport.model_validate(entry.get("report") or {})
-            summary.scans += int(entry.get("rows", 0))
-            summary.skipped.update(report.skipped)
-            summary.without_pose += sum(report.without_pose.values())
-            summary.damage.extend(d for d in report.damage if d not in summary.damage)
-            summary.problems.extend(report.problems)
+            report = LogReport.from_record(
+                entry.get("report") or {}, path=meta["log"], session=meta["session"]
+            )
+            result.logs.setdefault(meta["log"], ReadReport()).logs.append(report)
             if report.error:
                 result.failed.append(f"{meta['log']}: {report.error}")
     result.seconds = time.perf_counter() - clock

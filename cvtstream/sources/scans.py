@@ -10,14 +10,14 @@ from __future__ import annotations
 import logging
 from collections import Counter, deque
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 from cvtstream.errors import CvtstreamError, MessageDecodeError
 from cvtstream.sources.discovery import LogFile, expand_paths
-from cvtstream.sources.mcap_log import Damage, LogMessage, McapLog
+from cvtstream.sources.mcap_log import LogMessage, McapLog
 from cvtstream.sources.messages import POINT_CLOUD_SCHEMAS, MessageDecoder, decode_cloud
 from cvtstream.sources.pose_files import PoseFile, read_pose_file
 from cvtstream.sources.pose_messages import POSE_SCHEMAS, is_static_topic, samples_from_message
@@ -30,13 +30,13 @@ from cvtstream.sources.pose_source import (
     parse_pose_source,
 )
 from cvtstream.sources.pose_tracker import LookupStatus, PoseTracker
+from cvtstream.sources.read_report import LogReport, ReadReport
 
 log = logging.getLogger("cvtstream.sources")
 
 #: Pose messages are read this far outside a requested time window, so that scans at its
 #: edges can still be interpolated.
 POSE_MARGIN_NS = 2_000_000_000
-_MAX_PROBLEMS_KEPT = 20
 
 
 @dataclass(frozen=True)
@@ -57,52 +57,6 @@ class Scan:
     @property
     def num_points(self) -> int:
         return int(self.points.shape[0])
-
-
-@dataclass
-class LogReport:
-    """What happened while reading one log; the CLI prints it, the indexer records it."""
-
-    path: str
-    session: str
-    mode: str | None = None
-    messages: int = 0
-    scans: int = 0
-    skipped: Counter[str] = field(default_factory=Counter)
-    problems: list[str] = field(default_factory=list)
-    damage: list[Damage] = field(default_factory=list)
-    nonfinite_points: int = 0
-    no_return_points: int = 0
-    without_pose: Counter[str] = field(default_factory=Counter)
-    pose_sources: Counter[str] = field(default_factory=Counter)
-    error: str | None = None
-    #: Also log each problem as it is found (off where the caller lists them at the end).
-    echo: bool = True
-
-    def problem(self, category: str, message: str) -> None:
-        self.skipped[category] += 1
-        if len(self.problems) < _MAX_PROBLEMS_KEPT:
-            self.problems.append(message)
-        if self.echo:
-            log.warning(message)
-
-    @property
-    def ok(self) -> bool:
-        return self.error is None and not self.damage
-
-
-@dataclass
-class ReadReport:
-    logs: list[LogReport] = field(default_factory=list)
-    missing: list[str] = field(default_factory=list)
-
-    @property
-    def scans(self) -> int:
-        return sum(r.scans for r in self.logs)
-
-    @property
-    def failed(self) -> list[str]:
-        return self.missing + [f"{r.path}: {r.error}" for r in self.logs if r.error]
 
 
 def _has_pose_channel(mcap: McapLog) -> bool:
@@ -441,8 +395,6 @@ def iter_pose_samples(path: str | Path) -> Iterator[Sample]:
 
 
 __all__ = [
-    "LogReport",
-    "ReadReport",
     "Scan",
     "ScanReader",
     "iter_pose_samples",

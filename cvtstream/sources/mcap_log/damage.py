@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
+
+from cvtstream.errors import InvalidArgumentError
 
 
 class DamagedRecord(Exception):
@@ -25,6 +28,17 @@ class Damage:
     def __str__(self) -> str:
         what = "reading stopped" if self.stopped else "skipped"
         return f"byte {self.offset}: {self.reason} ({what})"
+
+    @classmethod
+    def parse(cls, text: str) -> Damage:
+        """The Damage whose ``str()`` is ``text`` (reports keep damage as text on disk)."""
+        found = _TEXT.fullmatch(text)
+        if found is None:
+            raise InvalidArgumentError(f"not a damage entry: {text!r}")
+        return cls(int(found[1]), found[2], found[3] == "reading stopped")
+
+
+_TEXT = re.compile(r"byte (\d+): (.*) \((skipped|reading stopped)\)", re.DOTALL)
 
 
 class DamageLog:
