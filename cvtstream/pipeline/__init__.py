@@ -23,7 +23,6 @@ if TYPE_CHECKING:
         EngineSettings,
         IndexEvents,
         IndexResult,
-        LogSummary,
         index_logs,
     )
     from cvtstream.pipeline.match import MatchEvents, MatchResult, MatchStage, match_index
@@ -37,7 +36,7 @@ _HOMES = {
         "load_pipeline",
         "run_pipeline",
     ),
-    "index": ("EngineSettings", "IndexEvents", "IndexResult", "LogSummary", "index_logs"),
+    "index": ("EngineSettings", "IndexEvents", "IndexResult", "index_logs"),
     "match": ("MatchEvents", "MatchResult", "MatchStage", "match_index"),
     "report": ("ReportEvents", "ReportResult", "ReportStage", "report_models"),
 }
@@ -47,7 +46,6 @@ __all__ = [
     "EngineSettings",
     "IndexEvents",
     "IndexResult",
-    "LogSummary",
     "MatchEvents",
     "MatchResult",
     "MatchStage",
