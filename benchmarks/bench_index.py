@@ -34,8 +34,6 @@ from pathlib import Path
 from typing import Any
 
 REPO = Path(__file__).resolve().parent.parent
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
 
 
 def _hwm_bytes() -> int:
@@ -86,9 +84,9 @@ def child_released(fleet: Path, weights: Path, limit: int) -> dict[str, Any]:
     import pyarrow as pa
     import pyarrow.parquet as pq
     import torch
+    from bench_model import ReleasedCVTNet
+    from bench_projection import released_equivalent
 
-    from benchmarks.bench_model import ReleasedCVTNet
-    from benchmarks.bench_projection import released_equivalent
     from cvtstream.projection import preset
     from cvtstream.sources.scans import read_scans
 
@@ -154,8 +152,8 @@ def main(argv: list[str] | None = None) -> int:
             print(json.dumps(child_released(Path(fleet), Path(weights), int(rest[0]))))
         return 0
 
-    from benchmarks.bench_model import reference_weights
-    from benchmarks.common import machine
+    from bench_model import reference_weights
+    from common import machine
 
     info = machine("numpy", "torch", "openvino", "pyarrow", "mcap")
     args.out.mkdir(parents=True, exist_ok=True)

@@ -50,8 +50,6 @@ import numpy as np
 from cvtstream import hardware
 
 REPO = Path(__file__).resolve().parent.parent
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
 
 #: Bump when the generated data changes, so an old log is not reused.
 GENERATOR_VERSION = 1

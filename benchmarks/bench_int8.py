@@ -38,17 +38,15 @@ from typing import Any
 import numpy as np
 import torch
 
-REPO = Path(__file__).resolve().parent.parent
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
+from cvtstream import hardware
+from cvtstream.models.cvtnet import prepare_for_inference
+from cvtstream.models.embedder import build_network
+from cvtstream.models.openvino_runtime import _parts
+from cvtstream.projection import preset
+from cvtstream.synth import FleetConfig, write_fleet
+from cvtstream.training.data import build_cache
 
-from cvtstream import hardware  # noqa: E402
-from cvtstream.models.cvtnet import prepare_for_inference  # noqa: E402
-from cvtstream.models.embedder import build_network  # noqa: E402
-from cvtstream.models.openvino_runtime import _parts  # noqa: E402
-from cvtstream.projection import preset  # noqa: E402
-from cvtstream.synth import FleetConfig, write_fleet  # noqa: E402
-from cvtstream.training.data import build_cache  # noqa: E402
+REPO = Path(__file__).resolve().parent.parent
 
 SHARED = REPO.parent / "shared" / "reference"
 BLOCKS = ("range view", "fused", "BEV")

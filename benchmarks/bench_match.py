@@ -55,8 +55,6 @@ from pathlib import Path
 from typing import Any
 
 REPO = Path(__file__).resolve().parent.parent
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
 
 SCANS = 1000
 ALL = 1000  # yaw_top that gives every match of one-vs-rest a yaw, as the per-query loop did
@@ -293,8 +291,8 @@ def child(stage: str, fleet: Path, work: Path, extra: dict[str, Any]) -> dict[st
         import pyarrow.parquet as pq
         import scipy.fft  # noqa: F401
 
-        from benchmarks.per_query_search import per_query_search
         from cvtstream.retrieval import FleetIndex, search
+        from cvtstream.testing.per_query_search import per_query_search
 
         names = FleetIndex.open(fleet).names
         query, dbs = names[0], names[1 : 1 + int(extra["against"])]
@@ -448,7 +446,8 @@ def _same_text(same: bool | dict[str, Any]) -> str:
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    from benchmarks.common import machine
+    from common import machine
+
     from cvtstream.retrieval import EXACT_LIMIT
 
     out: Path = args.out

@@ -52,15 +52,13 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-REPO = Path(__file__).resolve().parent.parent
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
+from cvtstream import hardware
+from cvtstream.models import load_model
+from cvtstream.models.cvtnet import prepare_for_inference
+from cvtstream.models.embedder import CVTNetModel, build_network
+from cvtstream.models.openvino_runtime import openvino_version
 
-from cvtstream import hardware  # noqa: E402
-from cvtstream.models import load_model  # noqa: E402
-from cvtstream.models.cvtnet import prepare_for_inference  # noqa: E402
-from cvtstream.models.embedder import CVTNetModel, build_network  # noqa: E402
-from cvtstream.models.openvino_runtime import openvino_version  # noqa: E402
+REPO = Path(__file__).resolve().parent.parent
 
 SHARED = REPO.parent / "shared" / "reference"
 

@@ -49,19 +49,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from common import machine
 
-REPO = Path(__file__).resolve().parent.parent
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
-if str(REPO / "benchmarks") not in sys.path:
-    sys.path.insert(0, str(REPO / "benchmarks"))
-
-from common import machine  # noqa: E402
-
-from cvtstream.indexing.worker import IndexSpec  # noqa: E402
-from cvtstream.pipeline import index_logs  # noqa: E402
-from cvtstream.pipeline.match import MatchStage, match_index  # noqa: E402
-from cvtstream.posegraph import (  # noqa: E402
+from cvtstream.indexing.worker import IndexSpec
+from cvtstream.pipeline import index_logs
+from cvtstream.pipeline.match import MatchStage, match_index
+from cvtstream.posegraph import (
     Edges,
     GnssSettings,
     NoiseModel,
@@ -76,8 +69,10 @@ from cvtstream.posegraph import (  # noqa: E402
     write_g2o,
     write_tum,
 )
-from cvtstream.synth import FleetConfig, write_fleet  # noqa: E402
-from cvtstream.verification import VerifySettings  # noqa: E402
+from cvtstream.synth import FleetConfig, write_fleet
+from cvtstream.verification import VerifySettings
+
+REPO = Path(__file__).resolve().parent.parent
 
 ODOMETRY = "topic:/odom"
 TRUTH = "topic:/ground_truth/pose"

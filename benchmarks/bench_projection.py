@@ -52,12 +52,9 @@ import numpy as np
 import numpy.typing as npt
 
 from cvtstream import hardware
+from cvtstream.projection import ProjectionConfig, preset, project, project_batch
 
 REPO = Path(__file__).resolve().parent.parent
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
-
-from cvtstream.projection import ProjectionConfig, preset, project, project_batch  # noqa: E402
 
 FIXTURES = REPO.parent / "shared" / "reference" / "projection"
 KITTI = ("kitti00_000052.npz", "kitti00_000088.npz", "kitti00_004501.npz")

@@ -21,14 +21,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
 from typing import Any
 
 REPO = Path(__file__).resolve().parent.parent
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
 
 QUERIES = ("01-reverse", "02-lane", "04-repeat")
 
@@ -59,7 +56,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     models = set(args.models.split(","))
 
-    from benchmarks.common import machine
+    from common import machine
+
     from cvtstream.evaluation.report import build_report, side_by_side, write_report
     from cvtstream.indexing.worker import IndexSpec
     from cvtstream.pipeline import index_logs

@@ -79,18 +79,11 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+from common import machine
 
-REPO = Path(__file__).resolve().parent.parent
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
-if str(REPO / "benchmarks") not in sys.path:
-    sys.path.insert(0, str(REPO / "benchmarks"))
-
-from common import machine  # noqa: E402
-
-from cvtstream.sources.scans import Scan, read_scans  # noqa: E402
-from cvtstream.synth import FleetConfig, sensors, write_fleet  # noqa: E402
-from cvtstream.verification.registration import (  # noqa: E402
+from cvtstream.sources.scans import Scan, read_scans
+from cvtstream.synth import FleetConfig, sensors, write_fleet
+from cvtstream.verification.registration import (
     Registration,
     VerifySettings,
     accepted,
@@ -98,6 +91,8 @@ from cvtstream.verification.registration import (  # noqa: E402
     register,
     yaw_transform,
 )
+
+REPO = Path(__file__).resolve().parent.parent
 
 SEED = 5
 TRUE_WITHIN_M = 10.0

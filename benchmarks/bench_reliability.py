@@ -5,10 +5,10 @@ many more of them:
 
 * **SIGKILL**: ``cvtstream index`` (CVTNet) killed at random moments, several times per output
   folder, then run again; the table must equal a clean run's, with no temporary file left.
-* **Damaged logs**: for each seed, damaged copies of a log (``tests/faults.py``: three random
-  cuts, flipped bits in chunk data, a flipped bit in a chunk header, a corrupt record length
-  without summary, a summary with wrong offsets and a valid CRC), plus an empty file and a
-  text file; every scan outside the damage must be indexed, each problem reported once.
+* **Damaged logs**: for each seed, damaged copies of a log (:mod:`cvtstream.testing.damage`:
+  three random cuts, flipped bits in chunk data, a flipped bit in a chunk header, a corrupt
+  record length without summary, a summary with wrong offsets and a valid CRC), plus an empty
+  file and a text file; every scan outside the damage must be indexed, each problem reported once.
 * **Full disk**: the index run under a random per-file size limit (RLIMIT_FSIZE), then again
   without; no partial part may be left, and the second run must end with the clean table.
 * **Fuzzing**: the hypothesis fuzz tests with ``--fuzz-examples`` examples each.
@@ -35,8 +35,6 @@ from pathlib import Path
 from typing import Any
 
 REPO = Path(__file__).resolve().parent.parent
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
 
 CVTNET_ARGS = ["--weights", "random", "--preset", "vlp16", "--precision", "fp32", "--threads",
                "1", "--batch-size", "4", "--split-mb", "1"]  # fmt: skip
@@ -111,7 +109,7 @@ def kills(fleet: Path, work: Path, seeds: int, per_seed: int) -> dict[str, Any]:
 def damaged(fleet: Path, work: Path, seeds: int) -> dict[str, Any]:
     from cvtstream.indexing.worker import IndexSpec
     from cvtstream.pipeline import index_logs
-    from tests.faults import damaged_copies
+    from cvtstream.testing.damage import damaged_copies
 
     spec = IndexSpec(descriptor="scancontext")
     clean = work / "clean-context"
@@ -207,7 +205,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "out" / "reliability")
     args = parser.parse_args(argv)
 
-    from benchmarks.common import machine
+    from common import machine
+
     from cvtstream.synth import FleetConfig, write_fleet
 
     info = machine("torch", "hypothesis")

@@ -47,8 +47,6 @@ from pathlib import Path
 from typing import Any
 
 REPO = Path(__file__).resolve().parent.parent
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
 
 RADIUS_M = 15.0  # the demo's report protocol (nclt)
 TOP_K = 25  # the demo's match stage
@@ -404,7 +402,7 @@ def shift_distance_alone(index: Path, repeat: int) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    from benchmarks.common import machine
+    from common import machine
 
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)

@@ -48,8 +48,6 @@ from typing import Any
 import numpy as np
 
 REPO = Path(__file__).resolve().parent.parent
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
 
 SENSORS = ("vlp16", "hdl32e", "hdl64e", "os1-128")
 KITTI = REPO.parent / "shared" / "data" / "real" / "kitti00_sessionA_first_pass.mcap"
@@ -322,7 +320,7 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(child(args.child, args.world, args.scans, args.seed)))
         return 0
 
-    from benchmarks.common import machine
+    from common import machine
 
     info = machine("numpy", "mcap", "zstandard")
     keys = [(n, w) for n in args.sensors for w in args.worlds]

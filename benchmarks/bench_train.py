@@ -24,14 +24,11 @@ import argparse
 import copy
 import json
 import statistics
-import sys
 import time
 from pathlib import Path
 from typing import Any
 
 REPO = Path(__file__).resolve().parent.parent
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -48,8 +45,8 @@ def main(argv: list[str] | None = None) -> int:
 
     import numpy as np
     import torch
+    from common import machine
 
-    from benchmarks.common import machine
     from cvtstream.models.embedder import build_network, resolve_precision
     from cvtstream.projection import preset
     from cvtstream.synth import FleetConfig, write_fleet

@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import shutil
 import statistics
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -38,8 +37,6 @@ from cvtstream.verification import VerifySettings
 from cvtstream.verification.verify import Verifier
 
 REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
 DEMO_WEIGHTS = REPO / "demo-output" / "model" / "cvtnet.pth.tar"
 KITTI = REPO.parent / "shared" / "data" / "real"
 
@@ -115,7 +112,7 @@ def main() -> None:
     parser.add_argument("--weights", type=Path, default=DEMO_WEIGHTS if DEMO_WEIGHTS.is_file()
                         else None)  # fmt: skip
     args = parser.parse_args()
-    from benchmarks.common import machine
+    from common import machine
 
     root = Path(tempfile.mkdtemp(prefix="bench-verify-"))
     try:

@@ -24,8 +24,8 @@ import pytest
 from cvtstream.indexing.worker import IndexSpec
 from cvtstream.pipeline import IndexResult, index_logs
 from cvtstream.store.parquet import read_table
+from cvtstream.testing.damage import damaged_copies
 from tests.conftest import unprivileged
-from tests.faults import damaged_copies
 
 CONTEXT = IndexSpec(descriptor="scancontext")
 TOPIC = "/velodyne_points"

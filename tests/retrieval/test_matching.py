@@ -12,7 +12,6 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pytest
 
-from benchmarks.per_query_search import per_query_search
 from cvtstream.errors import ConfigError
 from cvtstream.indexing.worker import IndexSpec
 from cvtstream.pipeline import index_logs
@@ -24,6 +23,7 @@ from cvtstream.retrieval import (
     search,
     write_matches,
 )
+from cvtstream.testing.per_query_search import per_query_search
 from tests import scancontext_reference as ref
 from tests.conftest import shared_path
 

@@ -14,8 +14,8 @@ from mcap.writer import CompressionType, Writer
 
 from cvtstream.errors import NotMcapError
 from cvtstream.sources.mcap_log import MAGIC, McapLog
+from cvtstream.testing.damage import no_summary, recompute_summary_crc
 from tests.conftest import DATA, shared_path
-from tests.faults import no_summary, recompute_summary_crc
 
 CONFORMANCE = sorted((DATA / "mcap-conformance").glob("*/*.mcap"))
 

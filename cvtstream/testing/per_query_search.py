@@ -81,7 +81,8 @@ def per_query_search(
                     lo, hi = starts[qname], starts[qname] + n
                 else:
                     lo, hi = starts[dname], starts[dname] + len(by_name[dname])
-                params = faiss.SearchParameters(sel=faiss.IDSelectorRange(lo, hi))
+                sel = faiss.IDSelectorRange(lo, hi)
+                params = faiss.SearchParameters(sel=sel)  # type: ignore[call-arg]
                 dist, ids = index.search(q.descriptors[i : i + 1], k, params=params)
                 found.append((i, ids[0], dist[0]))
             tables.append(_rows(q, found, owner, by_name, radius_m))
