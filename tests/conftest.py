@@ -200,6 +200,12 @@ def context_index(tmp_path_factory: pytest.TempPathFactory, small_fleet: Path) -
     return out
 
 
+def copy_index(index: Path, dst: Path) -> Path:
+    """A writable copy of a shared index at ``dst``, without its search files or lock."""
+    shutil.copytree(index, dst, ignore=shutil.ignore_patterns("search", ".lock"))
+    return dst
+
+
 @pytest.fixture(scope="session")
 def cvtnet_index(tmp_path_factory: pytest.TempPathFactory, small_fleet: Path) -> Path:
     """The small fleet indexed with random-weight CVTNet at fp32 (read-only)."""

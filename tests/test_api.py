@@ -14,7 +14,7 @@ from cvtstream import Index, read_scans
 from cvtstream.errors import ConfigError, InvalidArgumentError, SourceError
 from cvtstream.indexing.worker import IndexSpec
 from cvtstream.pipeline import index_logs
-from tests.conftest import shared_path
+from tests.conftest import copy_index, shared_path
 
 A, B = "kitti00_sessionA_first_pass", "kitti00_sessionB_revisit"
 FRAME_52 = 3  # session A holds frames 0, 5, 15, 52, ...: frame 52 is its fourth scan
@@ -58,11 +58,7 @@ def test_descriptors_search_as_rows_and_table_reads_columns(kitti: Path) -> None
 
 
 def test_add_indexes_new_logs_once_with_the_index_s_own_model(kitti: Path, tmp_path: Path) -> None:
-    import shutil
-
-    copy = tmp_path / "idx"
-    shutil.copytree(kitti, copy, ignore=shutil.ignore_patterns(".lock", "search"))
-    index = Index.open(copy)
+    index = Index.open(copy_index(kitti, tmp_path / "idx"))
     revisit = shared_path("data", "real", f"{B}.mcap")
     first = index.add([revisit])
     assert first.exit_code == 0 and first.indexed == 1
@@ -93,11 +89,8 @@ def test_bad_queries_and_folders_are_clear_errors(kitti: Path, tmp_path: Path) -
 def test_a_cvtnet_index_embeds_point_queries_with_its_own_model(
     cvtnet_index: Path, small_fleet: Path, tmp_path: Path
 ) -> None:
-    import shutil
-
-    copy = tmp_path / "idx"  # searching writes the search index beside the table
-    shutil.copytree(cvtnet_index, copy, ignore=shutil.ignore_patterns(".lock", "search"))
-    index = Index.open(copy)
+    # searching writes the search index beside the table
+    index = Index.open(copy_index(cvtnet_index, tmp_path / "idx"))
     scans = list(read_scans(small_fleet / "01-reverse.mcap"))[:3]
     with pytest.warns(UserWarning, match="RANDOMLY INITIALISED"):  # as the index was made
         hits = index.search(scans, k=1, sessions=["01-reverse"])
@@ -116,8 +109,7 @@ def test_the_readme_s_api_example_runs_as_written(
     section = readme.split("### Searching an index from Python", 1)[1]
     code = re.search(r"```python\n(.*?)```", section, re.S)
     assert code is not None
-    shutil.copytree(cvtnet_index, tmp_path / "index" / "cvtnet",
-                    ignore=shutil.ignore_patterns(".lock", "search"))  # fmt: skip
+    copy_index(cvtnet_index, tmp_path / "index" / "cvtnet")
     shutil.copytree(small_fleet, tmp_path / "fleet")
     shutil.copy(small_fleet / "02-lane.mcap", tmp_path / "fleet" / "05-new.mcap")
     monkeypatch.chdir(tmp_path)

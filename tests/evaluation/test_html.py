@@ -16,9 +16,8 @@ import pytest
 
 from cvtstream.evaluation.html import write_html
 from cvtstream.evaluation.report import build_report, write_report
-from cvtstream.indexing.worker import IndexSpec
-from cvtstream.pipeline import index_logs
 from cvtstream.retrieval import search, write_matches
+from tests.conftest import copy_index
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 # No sandbox (CI runs as root), and none of Chromium's background services, which would try
@@ -54,10 +53,9 @@ def _page(html_file: Path, errors: list[str] | None = None) -> Iterator[Any]:
 
 
 @pytest.fixture(scope="module")
-def report_html(tmp_path_factory: pytest.TempPathFactory, small_fleet: Path) -> Path:
+def report_html(tmp_path_factory: pytest.TempPathFactory, context_index: Path) -> Path:
     root = tmp_path_factory.mktemp("html")
-    index = root / "idx"
-    assert index_logs([small_fleet], index, IndexSpec(descriptor="scancontext")).exit_code == 0
+    index = copy_index(context_index, root / "idx")
     found = search(index, queries=["01-reverse", "02-lane"], db=["00-base"], k=25)
     found |= search(index, queries=["00-base"], loop=True, k=5, exclude_frames=10)
     write_matches(root / "m", found, {})

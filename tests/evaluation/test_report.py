@@ -22,13 +22,13 @@ from cvtstream.pipeline import index_logs
 from cvtstream.retrieval import load_sessions, search, write_matches
 from cvtstream.store.parquet import part_metadata
 from tests import scancontext_reference as ref
+from tests.conftest import copy_index
 
 
 @pytest.fixture(scope="module")
-def matched(tmp_path_factory: pytest.TempPathFactory, small_fleet: Path) -> tuple[Path, Path]:
+def matched(tmp_path_factory: pytest.TempPathFactory, context_index: Path) -> tuple[Path, Path]:
     root = tmp_path_factory.mktemp("report")
-    index = root / "idx"
-    assert index_logs([small_fleet], index, IndexSpec(descriptor="scancontext")).exit_code == 0
+    index = copy_index(context_index, root / "idx")
     cross = search(index, queries=["01-reverse", "02-lane"], db=["00-base"], k=25)
     loop = search(index, queries=["00-base"], loop=True, k=5, exclude_frames=10)
     write_matches(root / "m", {**cross, **loop}, {})

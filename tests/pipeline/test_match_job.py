@@ -4,7 +4,6 @@ cluster as here, and one-line usage errors on the command line."""
 from __future__ import annotations
 
 import json
-import shutil
 import signal
 import subprocess
 import sys
@@ -23,16 +22,11 @@ from cvtstream.retrieval import read_matches
 from cvtstream.store.descriptors import read_session
 from cvtstream.store.index_dir import IndexDir
 from cvtstream.store.parquet import part_metadata
+from tests.conftest import copy_index
 
 CLI = [sys.executable, "-m", "cvtstream"]
 ORDER = [("query_session", "ascending"), ("db_session", "ascending"),
          ("query_seq", "ascending"), ("rank", "ascending")]  # fmt: skip
-
-
-def _copy(index: Path, tmp_path: Path) -> Path:
-    dst = tmp_path / "idx"
-    shutil.copytree(index, dst, ignore=shutil.ignore_patterns("search", ".lock"))
-    return dst
 
 
 def _matches(out: Path) -> pa.Table:
@@ -42,7 +36,7 @@ def _matches(out: Path) -> pa.Table:
 def test_a_rerun_skips_finished_sessions_and_other_settings_redo_them_when_asked(
     context_index: Path, tmp_path: Path
 ) -> None:
-    index = _copy(context_index, tmp_path)
+    index = copy_index(context_index, tmp_path / "idx")
     stage = MatchStage(out=tmp_path / "m", queries=["*"], db=["*"], top_k=4)
     first = match_index(index, stage)
     assert (first.searched, first.already_done, first.method) == (3, 0, "exact")
@@ -124,7 +118,7 @@ def test_indexing_and_matching_on_a_multi_node_ray_cluster_give_the_local_result
     there = read_session(IndexDir(tmp_path / "ray-idx").sessions()["01-reverse"])
     assert there.select(["seq", "descriptor"]).equals(here.select(["seq", "descriptor"]))
 
-    index = _copy(context_index, tmp_path)
+    index = copy_index(context_index, tmp_path / "idx")
     stage = MatchStage(out=tmp_path / "local", queries=["*"], against="all-others", top_k=5)
     local = match_index(index, stage)
     remote = match_index(index, stage.model_copy(update={"out": tmp_path / "ray",
@@ -139,7 +133,7 @@ def _cli(*args: object) -> subprocess.CompletedProcess[str]:
 
 
 def test_usage_errors_are_one_line_with_exit_code_2(context_index: Path, tmp_path: Path) -> None:
-    index = _copy(context_index, tmp_path)
+    index = copy_index(context_index, tmp_path / "idx")
     base = ["match", "--index", index, "--out", tmp_path / "m"]
     cases = {
         ("--query", "00-base", "--db", "00-base"): "query session 00-base has no database "
@@ -162,7 +156,7 @@ def test_usage_errors_are_one_line_with_exit_code_2(context_index: Path, tmp_pat
 def test_a_second_run_with_other_settings_into_the_same_out_is_refused_not_mixed(
     context_index: Path, tmp_path: Path
 ) -> None:
-    index, out = _copy(context_index, tmp_path), tmp_path / "m"
+    index, out = copy_index(context_index, tmp_path / "idx"), tmp_path / "m"
     base = ["match", "--index", index, "--out", out, "--query", "01-reverse"]
     first = _cli(*base, "--db", "00-base")
     assert first.returncode == 0, first.stderr
@@ -182,7 +176,7 @@ def test_a_second_run_with_other_settings_into_the_same_out_is_refused_not_mixed
 
 
 def test_the_fleet_question_on_the_command_line(context_index: Path, tmp_path: Path) -> None:
-    index = _copy(context_index, tmp_path)
+    index = copy_index(context_index, tmp_path / "idx")
     done = _cli("match", "--index", index, "--out", tmp_path / "m", "--query", "0*",
                 "--against", "all-others", "--top-k", "3")  # fmt: skip
     assert done.returncode == 0, done.stderr

@@ -15,11 +15,11 @@ import pytest
 from cvtstream.models.scancontext import Spectra
 from cvtstream.retrieval import FleetIndex, IvfPqSettings, load_sessions, search
 from cvtstream.store.index_dir import IndexDir, IndexLockedError
+from tests.conftest import copy_index
 
 
 def _index_without(index: Path, tmp_path: Path, *held: str) -> tuple[Path, Path]:
-    dst = tmp_path / "idx"
-    shutil.copytree(index, dst, ignore=shutil.ignore_patterns("search", ".lock"))
+    dst = copy_index(index, tmp_path / "idx")
     away = tmp_path / "held"
     away.mkdir()
     for name in held:

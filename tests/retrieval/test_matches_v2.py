@@ -5,7 +5,6 @@ read with the new columns null, through cvtstream and through DuckDB."""
 from __future__ import annotations
 
 import json
-import shutil
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +21,7 @@ from cvtstream.store.index_dir import IndexDir
 from cvtstream.store.parquet import METADATA_KEY, PartWriter, part_metadata
 from cvtstream.store.schema import table_schema
 from cvtstream.verification import VerifySettings
+from tests.conftest import copy_index
 
 REPO = Path(__file__).resolve().parents[2]
 V1 = table_schema("matches", version=1)
@@ -34,8 +34,7 @@ KEEP = 8  # query scans per session: a few candidates to register
 @pytest.fixture(scope="module")
 def small_index(tmp_path_factory: pytest.TempPathFactory, context_index: Path) -> Path:
     """The small fleet's Scan Context index with 01-reverse and 02-lane cut to 8 scans."""
-    dst = tmp_path_factory.mktemp("v2") / "idx"
-    shutil.copytree(context_index, dst, ignore=shutil.ignore_patterns("search", ".lock"))
+    dst = copy_index(context_index, tmp_path_factory.mktemp("v2") / "idx")
     for session in ("01-reverse", "02-lane"):
         (part,) = IndexDir(dst).sessions()[session]
         table = read_session([part]).sort_by("seq").slice(0, KEEP)

@@ -4,7 +4,6 @@ its window, all-others is the merge of every database, globs and usage errors.""
 from __future__ import annotations
 
 import math
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -25,15 +24,9 @@ from cvtstream.retrieval import (
 )
 from cvtstream.testing.per_query_search import per_query_search
 from tests import scancontext_reference as ref
-from tests.conftest import shared_path
+from tests.conftest import copy_index, shared_path
 
 CONTEXT = IndexSpec(descriptor="scancontext")
-
-
-def _copy_index(index: Path, tmp_path: Path) -> Path:
-    dst = tmp_path / "idx"
-    shutil.copytree(index, dst, ignore=shutil.ignore_patterns("search", ".lock"))
-    return dst
 
 
 MATCH_KEYS = ["query_session", "query_seq", "db_session", "db_seq", "rank", "distance"]
@@ -62,7 +55,7 @@ def test_scan_context_ranks_its_ring_key_candidates_as_the_paper_defines(
 ) -> None:
     """Each query's matches: its 10 nearest ring keys in reach, scored by eq. (6) of the paper
     and sorted, the best shift its yaw (tests/scancontext_reference.py, query by query)."""
-    index = _copy_index(context_index, tmp_path)
+    index = copy_index(context_index, tmp_path / "idx")
     k = int(case["k"])  # type: ignore[call-overload]
     found = search(index, method="exact", **case)  # type: ignore[arg-type]
     sessions = {s.session: s for s in load_sessions(index)}
@@ -100,7 +93,7 @@ def test_scan_context_ranks_its_ring_key_candidates_as_the_paper_defines(
 def test_exact_search_gives_the_per_query_path_s_very_matches(
     case: dict[str, object], cvtnet_index: Path, tmp_path: Path
 ) -> None:
-    index = _copy_index(cvtnet_index, tmp_path)
+    index = copy_index(cvtnet_index, tmp_path / "idx")
     reference = per_query_search(index, **case)  # type: ignore[arg-type]
     batched = search(index, method="exact", yaw_top=1000, **case)  # type: ignore[arg-type]
     assert set(batched) == set(reference)
@@ -114,7 +107,7 @@ def test_exact_search_gives_the_per_query_path_s_very_matches(
 def test_all_others_is_the_merge_of_every_database_searched_alone(
     cvtnet_index: Path, tmp_path: Path
 ) -> None:
-    index = _copy_index(cvtnet_index, tmp_path)
+    index = copy_index(cvtnet_index, tmp_path / "idx")
     k = 6
     together = search(index, queries=["01-reverse"], against="all-others", k=k, method="exact")
     alone = search(index, queries=["01-reverse"], db=["00-base", "02-lane"], k=k, method="exact")
@@ -139,7 +132,7 @@ def test_all_others_is_the_merge_of_every_database_searched_alone(
 def test_globs_name_sessions_and_a_session_is_never_its_own_database(
     context_index: Path, tmp_path: Path
 ) -> None:
-    index = _copy_index(context_index, tmp_path)
+    index = copy_index(context_index, tmp_path / "idx")
     found = search(index, queries=["0*"], db=["0*"], k=2)
     assert set(found) == {"00-base", "01-reverse", "02-lane"}
     for name, m in found.items():
@@ -154,7 +147,7 @@ def test_globs_name_sessions_and_a_session_is_never_its_own_database(
 
 
 def test_exact_matches_are_the_brute_force_nearest(cvtnet_index: Path, tmp_path: Path) -> None:
-    index = _copy_index(cvtnet_index, tmp_path)
+    index = copy_index(cvtnet_index, tmp_path / "idx")
     found = search(index, queries=["01-reverse"], db=["00-base"], k=5, method="exact")
     table = found["01-reverse"].table
     base, rev = load_sessions(index, ["00-base", "01-reverse"])
@@ -177,7 +170,7 @@ def test_exact_matches_are_the_brute_force_nearest(cvtnet_index: Path, tmp_path:
 def test_loop_closure_only_looks_at_scans_older_than_the_window(
     context_index: Path, tmp_path: Path
 ) -> None:
-    index = _copy_index(context_index, tmp_path)
+    index = copy_index(context_index, tmp_path / "idx")
     found = search(index, queries=["00-base"], loop=True, k=3, exclude_frames=10)
     table = found["00-base"].table
     assert set(table.column("db_session").to_pylist()) == {"00-base"}
@@ -196,7 +189,7 @@ def test_loop_closure_only_looks_at_scans_older_than_the_window(
 def test_the_compressed_index_reports_its_recall_against_exact(
     context_index: Path, tmp_path: Path, against: str
 ) -> None:
-    index = _copy_index(context_index, tmp_path)
+    index = copy_index(context_index, tmp_path / "idx")
     found = search(index, queries=["02-lane"], db=["00-base", "01-reverse"], against=against,
                    k=5, method="ivfpq")  # fmt: skip
     meta = found["02-lane"].metadata["search"]
@@ -214,7 +207,7 @@ def test_the_compressed_index_searches_with_its_keys_own_defaults(
     request: pytest.FixtureRequest, tmp_path: Path, fixture: str, given: dict[str, int],
     used: tuple[int, int],
 ) -> None:  # fmt: skip
-    index = _copy_index(request.getfixturevalue(fixture), tmp_path)
+    index = copy_index(request.getfixturevalue(fixture), tmp_path / "idx")
     found = search(index, queries=["02-lane"], db=["00-base"], k=5, method="ivfpq",
                    ivfpq=IvfPqSettings(**given))  # fmt: skip
     meta = found["02-lane"].metadata["search"]
@@ -222,7 +215,7 @@ def test_the_compressed_index_searches_with_its_keys_own_defaults(
 
 
 def test_matches_round_trip_through_parquet(cvtnet_index: Path, tmp_path: Path) -> None:
-    index = _copy_index(cvtnet_index, tmp_path)
+    index = copy_index(cvtnet_index, tmp_path / "idx")
     found = search(index, queries=["01-reverse", "02-lane"], db=["00-base"], k=4, yaw_top=2)
     write_matches(tmp_path / "m", found, {"index": {"path": str(index)}})
     table = read_matches(tmp_path / "m")
@@ -235,7 +228,7 @@ def test_matches_round_trip_through_parquet(cvtnet_index: Path, tmp_path: Path) 
 
 
 def test_usage_errors_are_config_errors(context_index: Path, tmp_path: Path) -> None:
-    index = _copy_index(context_index, tmp_path)
+    index = copy_index(context_index, tmp_path / "idx")
     with pytest.raises(ConfigError, match="needs --db"):
         search(index, queries=["00-base"])
     with pytest.raises(ConfigError, match="no session nope"):
@@ -278,7 +271,7 @@ def test_scan_context_ar1_per_pair_is_the_paper_definition_s(
     from cvtstream.evaluation.ground_truth import SpatialIndex
     from cvtstream.evaluation.report import build_report
 
-    index = _copy_index(context_index, tmp_path)
+    index = copy_index(context_index, tmp_path / "idx")
     names = ["00-base", "01-reverse", "02-lane"]
     write_matches(tmp_path / "m", search(index, queries=names, db=names, k=10), {})
     report = build_report(index, tmp_path / "m", radius=15.0)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 
 import pyarrow.parquet as pq
@@ -11,14 +10,9 @@ import pytest
 from cvtstream.indexing.worker import IndexSpec
 from cvtstream.pipeline import MatchStage, index_logs, match_index
 from cvtstream.store.index_dir import IndexDir
+from tests.conftest import copy_index
 
 SESSIONS = {"00-base", "01-reverse", "02-lane"}
-
-
-def _copy(index: Path, tmp_path: Path) -> Path:
-    dst = tmp_path / "idx"
-    shutil.copytree(index, dst, ignore=shutil.ignore_patterns("search", ".lock"))
-    return dst
 
 
 def _read_five_ways(folder: Path, tmp_path: Path, column: str) -> dict[str, tuple[int, set[str]]]:
@@ -49,7 +43,7 @@ def test_the_descriptor_table_reads_in_every_reader(context_index: Path, tmp_pat
 
 
 def test_the_matches_table_reads_in_every_reader(context_index: Path, tmp_path: Path) -> None:
-    index = _copy(context_index, tmp_path)
+    index = copy_index(context_index, tmp_path / "idx")
     stage = MatchStage(out=tmp_path / "m", queries=["*"], against="all-others", top_k=3)
     match_index(index, stage)
     got = _read_five_ways(tmp_path / "m" / "matches", tmp_path, "query_session")
@@ -66,7 +60,7 @@ def test_a_part_is_one_row_group_not_one_per_model_batch(context_index: Path) ->
 def test_an_index_in_the_hive_layout_is_read_and_renamed_without_indexing_again(
     context_index: Path, small_fleet: Path, tmp_path: Path
 ) -> None:
-    index = _copy(context_index, tmp_path)
+    index = copy_index(context_index, tmp_path / "idx")
     descriptors = index / "descriptors"
     for folder in list(descriptors.iterdir()):
         folder.rename(descriptors / f"session={folder.name}")  # as earlier versions wrote it

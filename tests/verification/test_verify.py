@@ -31,6 +31,7 @@ from cvtstream.store.schema import table_schema
 from cvtstream.verification import VerifySettings
 from cvtstream.verification.registration import yaw_transform
 from cvtstream.verification.verify import ScanBook, Verifier, candidates, pose_error, verify_table
+from tests.conftest import copy_index
 
 V1_COLUMNS = ["query_session", "query_seq", "query_stamp_ns", "db_session", "db_seq",
               "db_stamp_ns", "rank", "distance", "yaw_deg", "geo_distance_m",
@@ -44,14 +45,9 @@ STATUSES = {"verified", "rejected", "unverifiable"}
 SETTINGS = VerifySettings()
 
 
-def _copy_index(index: Path, dst: Path) -> Path:
-    shutil.copytree(index, dst, ignore=shutil.ignore_patterns("search", ".lock"))
-    return dst
-
-
 def _trimmed_index(index: Path, dst: Path, session: str, keep: int) -> Path:
     """A copy of ``index`` whose ``session`` keeps only its first ``keep`` scans."""
-    _copy_index(index, dst)
+    copy_index(index, dst)
     (part,) = IndexDir(dst).sessions()[session]
     table = read_session([part]).sort_by("seq").slice(0, keep)
     with PartWriter(part, table.schema, part_metadata(part)) as writer:
@@ -81,7 +77,7 @@ class Run:
 def verified(tmp_path_factory: pytest.TempPathFactory, context_index: Path) -> Run:
     """01-reverse and 02-lane matched against 00-base and verified (default settings)."""
     tmp = tmp_path_factory.mktemp("verified")
-    index = _copy_index(context_index, tmp / "idx")
+    index = copy_index(context_index, tmp / "idx")
     heard: list[int] = []
     stage = MatchStage(queries=["01-reverse", "02-lane"], db=["00-base"], out=tmp / "m",
                        verify=SETTINGS)  # fmt: skip

@@ -4,7 +4,6 @@ and a view that is whole or absent whatever goes wrong on the way."""
 
 from __future__ import annotations
 
-import shutil
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -39,7 +38,7 @@ from cvtstream.visualization import (
     write_view,
 )
 from cvtstream.visualization import foxglove as fx
-from tests.conftest import shared_path
+from tests.conftest import copy_index, shared_path
 
 SESSIONS = ["00-base", "01-reverse", "02-lane"]
 
@@ -49,8 +48,7 @@ def fleet_view(tmp_path_factory: pytest.TempPathFactory, context_index: Path) ->
     """(index, matches): the small fleet's Scan Context index, every session against each of
     the others, top 3 (read-only)."""
     root = tmp_path_factory.mktemp("view")
-    index = root / "idx"
-    shutil.copytree(context_index, index, ignore=shutil.ignore_patterns("search", ".lock"))
+    index = copy_index(context_index, root / "idx")
     match_index(index, MatchStage(out=root / "m", queries=["*"], db=["*"], top_k=3))
     return index, root / "m"
 
