@@ -177,7 +177,8 @@ def test_a_second_run_on_the_same_index_is_refused_not_interleaved(
     tmp_path: Path, small_fleet: Path
 ) -> None:
     out = tmp_path / "idx"
-    first = _index_cli(small_fleet, out, "--weights", "random", "--preset", "vlp16",
+    log = small_fleet / "02-lane.mcap"  # one log: the first run need only outlast the second
+    first = _index_cli(log, out, "--weights", "random", "--preset", "vlp16",
                        "--precision", "fp32", "--threads", "1")  # fmt: skip
     lock = out / ".lock"
     deadline = time.monotonic() + 120
@@ -186,7 +187,7 @@ def test_a_second_run_on_the_same_index_is_refused_not_interleaved(
         time.sleep(0.05)
     os.kill(first.pid, signal.SIGSTOP)  # hold it mid-run, lock taken
     try:
-        second = _index_cli(small_fleet, out, "--descriptor", "scancontext")
+        second = _index_cli(log, out, "--descriptor", "scancontext")
         _, err = second.communicate(timeout=300)
     finally:
         os.kill(first.pid, signal.SIGCONT)
@@ -198,5 +199,5 @@ def test_a_second_run_on_the_same_index_is_refused_not_interleaved(
     _, err = first.communicate(timeout=600)
     assert first.returncode == 0, err
     table = _table(out)
-    assert table.num_rows == 90
-    assert len(list((out / "manifest").glob("*.json"))) == 3  # the second run wrote nothing
+    assert table.num_rows == 30
+    assert len(list((out / "manifest").glob("*.json"))) == 1  # the second run wrote nothing
