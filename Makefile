@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 DEMO_OUT ?= demo-output
 
-.PHONY: setup demo test lint typecheck bench clean
+.PHONY: setup demo test test-ci lint typecheck bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -18,8 +18,13 @@ setup: $(STAMP)
 demo: setup
 	$(VENV)/bin/cvtstream run pipelines/demo.yaml
 
+# Everything a change can break; the tests marked `ci` only repeat what it checks with more
+# seeds, and are what .ci/run adds.
 test: setup
-	$(PY) -m pytest -q -n 2 --dist loadfile
+	$(PY) -m pytest -q -n 2 --dist worksteal -m "not ci"
+
+test-ci: setup
+	$(PY) -m pytest -q -n 2 --dist worksteal
 
 lint: setup
 	$(VENV)/bin/ruff check cvtstream tests benchmarks

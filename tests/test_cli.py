@@ -13,7 +13,7 @@ from typing import Any
 
 import pytest
 
-from tests.conftest import shared_path
+from tests.conftest import copy_index, shared_path
 from tests.tolerances import cvtnet_atol
 
 REPO = Path(__file__).resolve().parents[1]
@@ -139,13 +139,15 @@ def test_unknown_command_is_a_usage_error() -> None:
 
 @pytest.mark.slow
 def test_make_demo_s_pipeline_runs_and_a_second_run_resumes(tmp_path: Path) -> None:
-    """The demo pipeline as `make demo` runs it, shrunk (12 scans a session, 2 training steps)."""
+    """The demo pipeline as `make demo` runs it, shrunk (12 scans a session, one epoch of 2
+    training steps)."""
     import yaml
 
     demo = Path(__file__).resolve().parents[1] / "pipelines" / "demo.yaml"
     config = yaml.safe_load(demo.read_text())
     config["synth"]["scans_per_session"] = 12
     config["train"]["max_steps"] = 2
+    config["train"]["epochs"] = 1
     pipeline = tmp_path / "demo.yaml"
     pipeline.write_text(yaml.safe_dump(config))
     result = _run("run", pipeline, cwd=tmp_path)
@@ -440,10 +442,9 @@ def test_index_preset_auto_says_what_it_chose_and_a_resume_keeps_it(tmp_path: Pa
 def test_match_verify_posegraph_and_foxglove_chain_on_the_command_line(
     tmp_path: Path, context_index: Path
 ) -> None:
-    import shutil
 
     index = tmp_path / "index"
-    shutil.copytree(context_index, index, ignore=shutil.ignore_patterns("search", ".lock"))
+    copy_index(context_index, index)
     out = tmp_path / "run"
     matched = _run("match", "--index", index, "--out", out, "--db", "00-base", "--query",
                    "02-lane", "--verify", "--workers", "1", "--json")  # fmt: skip

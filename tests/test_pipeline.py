@@ -118,34 +118,42 @@ def test_bad_inputs_are_reported_and_the_rest_is_indexed(tmp_path: Path, small_f
     assert proc.returncode == 1 and "readme.mcap" in stdout and "01-reverse.mcap" in stdout
 
 
-def test_sigkill_at_random_moments_then_a_rerun_gives_the_clean_table(
-    tmp_path: Path, small_fleet: Path
-) -> None:
-    args = ["--weights", "random", "--preset", "vlp16", "--precision", "fp32", "--threads", "1",
-            "--batch-size", "4", "--split-mb", "1"]  # fmt: skip
-    clean = tmp_path / "clean"
-    proc = _cli("index", small_fleet, "--out", clean, *args)
+@pytest.fixture(scope="module")
+def killed_reference(tmp_path_factory: pytest.TempPathFactory, small_fleet: Path) -> pa.Table:
+    """The table a clean CLI run makes with :data:`KILLED_ARGS`, for every seed to equal."""
+    clean = tmp_path_factory.mktemp("clean") / "idx"
+    proc = _cli("index", small_fleet, "--out", clean, *KILLED_ARGS)
     _, err = proc.communicate(timeout=600)
     assert proc.returncode == 0, err
-    expected = _table(clean)
-    assert expected.num_rows == 90
-    rng = random.Random(7)
+    return _table(clean)
+
+
+KILLED_ARGS = ["--weights", "random", "--preset", "vlp16", "--precision", "fp32", "--threads",
+               "1", "--batch-size", "4", "--split-mb", "1"]  # fmt: skip
+
+
+@pytest.mark.parametrize("seed", [0, pytest.param(1, marks=pytest.mark.ci),
+                                  pytest.param(2, marks=pytest.mark.ci)])  # fmt: skip
+def test_sigkill_at_random_moments_then_a_rerun_gives_the_clean_table(
+    tmp_path: Path, small_fleet: Path, killed_reference: pa.Table, seed: int
+) -> None:
+    assert killed_reference.num_rows == 90
+    rng = random.Random(7 + seed)
     killed_while_running = 0
-    for seed in range(3):
-        out = tmp_path / f"killed{seed}"
-        for _ in range(2):  # two kills per seed, at random moments
-            proc = _cli("index", small_fleet, "--out", out, *args)
-            time.sleep(rng.uniform(2.0, 9.0))
-            if proc.poll() is None:
-                killed_while_running += 1
-            os.kill(proc.pid, signal.SIGKILL)
-            proc.communicate()
-        proc = _cli("index", small_fleet, "--out", out, *args)
-        _, err = proc.communicate(timeout=600)
-        assert proc.returncode == 0, err
-        assert _table(out).equals(expected), seed
-        assert not list(out.rglob("*.tmp"))
-    assert killed_while_running >= 3  # the kills did land during runs
+    out = tmp_path / "killed"
+    for _ in range(2):  # two kills, at random moments
+        proc = _cli("index", small_fleet, "--out", out, *KILLED_ARGS)
+        time.sleep(rng.uniform(2.0, 9.0))
+        if proc.poll() is None:
+            killed_while_running += 1
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.communicate()
+    proc = _cli("index", small_fleet, "--out", out, *KILLED_ARGS)
+    _, err = proc.communicate(timeout=600)
+    assert proc.returncode == 0, err
+    assert _table(out).equals(killed_reference)
+    assert not list(out.rglob("*.tmp"))
+    assert killed_while_running >= 1  # a kill did land during a run
 
 
 @pytest.mark.slow
@@ -153,18 +161,19 @@ def test_one_worker_two_workers_and_ray_give_the_same_rows(
     tmp_path: Path, small_fleet: Path
 ) -> None:
     pytest.importorskip("ray")
-    one = index_logs([small_fleet], tmp_path / "one", CVTNET, split_bytes=2**20)
+    log = [small_fleet / "02-lane.mcap"]  # one log split into many parts: enough to interleave
+    one = index_logs(log, tmp_path / "one", CVTNET, split_bytes=2**20)
     two = index_logs(
-        [small_fleet], tmp_path / "two", CVTNET, split_bytes=2**20,
+        log, tmp_path / "two", CVTNET, split_bytes=2**20,
         engine=EngineSettings(kind="local", workers=2),
     )  # fmt: skip
     ray = index_logs(
-        [small_fleet], tmp_path / "ray", CVTNET, split_bytes=2**20,
+        log, tmp_path / "ray", CVTNET, split_bytes=2**20,
         engine=EngineSettings(kind="ray", workers=1, num_cpus=2),
     )  # fmt: skip
     assert one.exit_code == two.exit_code == ray.exit_code == 0
     reference = _table(tmp_path / "one")
-    assert reference.num_rows == 90 and one.units > 3  # logs were split into parts
+    assert reference.num_rows == 30 and one.units > 3  # the log was split into parts
     assert _table(tmp_path / "two").equals(reference)
     assert _table(tmp_path / "ray").equals(reference)
     descriptor = reference.schema.field("descriptor").type
@@ -289,7 +298,7 @@ def test_the_demo_pipeline_simulates_then_indexes_with_both_models(tmp_path: Pat
     match = config.match.model_copy(update={"out": tmp_path / "matches"})
     report = config.report.model_copy(update={"out": tmp_path / "report"})
     train = config.train.model_copy(
-        update={"out": tmp_path / "model.pth.tar", "max_steps": 1,
+        update={"out": tmp_path / "model.pth.tar", "max_steps": 1, "epochs": 1,
                 "sessions": [tmp_path / "fleet" / "00-base.mcap"],
                 "val": [tmp_path / "fleet" / "02-lane.mcap"]}
     )  # fmt: skip
