@@ -14,6 +14,7 @@ __all__ = [
     "Axes",
     "Backend",
     "BevHead",
+    "ComputePrecision",
     "DatasetKind",
     "Distance",
     "EngineKind",
@@ -22,6 +23,7 @@ __all__ = [
     "Labels",
     "Mining",
     "Precision",
+    "Runtime",
     "SearchMethod",
     "ShiftSearch",
     "VerifyInit",
@@ -29,10 +31,14 @@ __all__ = [
     "values",
 ]
 
+#: Model precision a network computes in.
+ComputePrecision = Literal["fp32", "bf16"]
 #: Model precision asked for; ``auto`` takes bf16 where the CPU computes it natively.
-Precision = Literal["auto", "fp32", "bf16"]
+Precision = Literal["auto", ComputePrecision]
+#: Model runtime a network runs on.
+Runtime = Literal["torch", "openvino"]
 #: Model runtime asked for; ``auto`` takes OpenVINO where bf16 is native, else torch.
-Backend = Literal["auto", "torch", "openvino"]
+Backend = Literal["auto", Runtime]
 #: CVTNet's bird's-eye-view NetVLAD head: as released, or as the paper describes it.
 BevHead = Literal["released", "corrected"]
 #: Training positives: within a distance, or by overlap of the range images.

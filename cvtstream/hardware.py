@@ -14,10 +14,10 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from cvtstream.choices import ComputePrecision as Precision
+
 #: Where the Linux flags come from; tests point this at a fixture file.
 CPUINFO_PATH = Path("/proc/cpuinfo")
-
-Precision = Literal["bf16", "fp32"]
 
 
 @dataclass(frozen=True)

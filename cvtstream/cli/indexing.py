@@ -78,17 +78,6 @@ def print_index_result(name: str, result: IndexResult) -> None:
             console.print(f"  {line}", markup=False, highlight=False, soft_wrap=True)
 
 
-def _index_summary(result: IndexResult) -> dict[str, Any]:
-    """What ``index --json`` ends with: the run's counts and every log's."""
-    return {
-        "out": result.out, "units": result.units, "indexed": result.indexed,
-        "already_done": result.already_done, "rows_written": result.rows_written,
-        "scans": result.scans, "seconds": round(result.seconds, 3), "failed": result.failed,
-        "damaged": result.damaged, "empty": result.empty, "exit_code": result.exit_code,
-        "logs": [{"log": log, **read.summary()} for log, read in result.logs.items()],
-    }  # fmt: skip
-
-
 def index(
     sources: Annotated[list[Path], typer.Argument(help="MCAP logs, folders or globs.")],
     out: Annotated[Path, typer.Option("--out", help="Index folder (created or resumed).")],
@@ -164,7 +153,7 @@ def index(
         with progress_bar() as bar:
             result = run(_index_events(descriptor.value, bar))
     if as_json:
-        emit("summary", **_index_summary(result))
+        emit("summary", **result.summary())
     else:
         print_index_result(descriptor.value, result)
     raise typer.Exit(result.exit_code)

@@ -8,7 +8,7 @@ from typing import Annotated, Any
 import typer
 from rich.table import Table
 
-from cvtstream.choices import Backend, BevHead, ExportFormat, Labels, Mining, Precision
+from cvtstream.choices import BevHead, ExportFormat, Labels, Mining, Precision, Runtime
 from cvtstream.cli.choices import OFFICIAL_NCLT, Preset
 from cvtstream.cli.output import JsonFlag, console, emit, err_console
 from cvtstream.errors import InvalidArgumentError
@@ -56,8 +56,8 @@ def train(
     precision: Annotated[Precision, typer.Option(help="bf16: autocast.")] = "auto",
     bev_head: Annotated[BevHead, typer.Option(help="BEV branch's NetVLAD.")] = "released",
     backend: Annotated[
-        Backend, typer.Option(help="Runtime of the validation embedding (auto: torch).")
-    ] = "auto",
+        Runtime, typer.Option(help="Runtime of the validation embedding.")
+    ] = "torch",
     patience: Annotated[
         int | None, typer.Option(help="Stop after N epochs without a better --val Recall@1.")
     ] = None,

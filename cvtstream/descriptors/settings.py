@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING, Any, ClassVar, Final, Literal
 
 from pydantic import Field, TypeAdapter, ValidationError, field_validator, model_validator
 
+from cvtstream.choices import Backend, BevHead, Precision
 from cvtstream.config import Settings, describe
 from cvtstream.models import scancontext
 from cvtstream.models.registry import RANDOM_WEIGHTS, resolve_named
@@ -40,8 +41,8 @@ class DescriptorSettings(Settings):
     weights: Literal["random"] | Path | None = Field(
         default=None, description="a checkpoint, a registered name, or random (untrained)"
     )
-    precision: Literal["auto", "fp32", "bf16"] = "auto"
-    backend: Literal["auto", "torch", "openvino"] = "auto"
+    precision: Precision = "auto"
+    backend: Backend = "auto"
     preset: str = Field(
         default=DEFAULT_PRESET,
         description="default: the one the weights were trained with, else official-nclt",
@@ -49,7 +50,7 @@ class DescriptorSettings(Settings):
     force_preset: bool = Field(
         default=False, strict=True, description="project with a preset the weights contradict"
     )
-    bev_head: Literal["released", "corrected"] | None = None
+    bev_head: BevHead | None = None
     threads: int | None = Field(default=None, ge=1, le=256)
     options: dict[str, Any] = Field(
         default_factory=dict,

@@ -5,12 +5,13 @@ session searched, then verified (:class:`SessionMatcher`)."""
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable
-from typing import TYPE_CHECKING, Any, ClassVar, Literal, Protocol
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol
 
 import numpy as np
 import numpy.typing as npt
 from pydantic import Field
 
+from cvtstream.choices import EngineKind
 from cvtstream.config import Settings
 from cvtstream.errors import CvtstreamError
 
@@ -31,7 +32,6 @@ __all__ = [
     "run_unit",
 ]
 
-EngineKind = Literal["local", "ray"]
 OnOutput = Callable[["UnitOutput"], None]
 OnFailure = Callable[["Unit", str], None]
 OnResult = Callable[["TaskResult"], None]

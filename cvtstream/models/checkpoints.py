@@ -30,8 +30,9 @@ import torch
 from torch import Tensor, nn
 
 from cvtstream.atomic import atomic_file
+from cvtstream.choices import BevHead
 from cvtstream.errors import CheckpointError, ConfigError, ModelError
-from cvtstream.models.cvtnet import BEV_HEADS, INPUT_HEIGHTS, BevHead, CVTNet
+from cvtstream.models.cvtnet import BEV_HEADS, INPUT_HEIGHTS, CVTNet
 
 #: The block this package adds to the files it writes; bump ``FORMAT`` on incompatible change.
 META_KEY = "cvtstream"

@@ -25,17 +25,17 @@ through ``net_vlad_bev``, for models trained that way.
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import get_args
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from cvtstream.choices import BevHead
 from cvtstream.errors import ModelError
 from cvtstream.models.netvlad import NetVLADLoupe
 
-BevHead = Literal["released", "corrected"]
-BEV_HEADS: tuple[BevHead, ...] = ("released", "corrected")
+BEV_HEADS: tuple[BevHead, ...] = get_args(BevHead)
 INPUT_HEIGHTS = (32, 64)
 CHANNELS = 10  # 5 range-view + 5 bird's-eye-view layers
 WIDTH = 900

@@ -18,12 +18,15 @@ from __future__ import annotations
 
 import warnings
 from pathlib import Path
-from typing import Any, Literal, cast
+from typing import Any, cast
 
 import numpy as np
 import torch
 
-from cvtstream import hardware
+from cvtstream import choices, hardware
+from cvtstream.choices import ComputePrecision as Precision
+from cvtstream.choices import Runtime as Backend
+from cvtstream.choices import values
 from cvtstream.errors import InvalidArgumentError, ModelError
 from cvtstream.models.base import check_images
 from cvtstream.models.checkpoints import Checkpoint, load_weights, read_checkpoint
@@ -37,10 +40,8 @@ from cvtstream.models.cvtnet import (
     prepare_for_inference,
 )
 
-Precision = Literal["fp32", "bf16"]
-PRECISIONS = ("auto", "fp32", "bf16")
-Backend = Literal["torch", "openvino"]
-BACKENDS = ("auto", "torch", "openvino")
+PRECISIONS = values(choices.Precision)
+BACKENDS = values(choices.Backend)
 _DTYPES: dict[Precision, torch.dtype] = {"fp32": torch.float32, "bf16": torch.bfloat16}
 #: Scans per forward pass: per-scan time is flat from batch 4 up (measured here), memory is not.
 MAX_BATCH = 16

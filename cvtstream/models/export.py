@@ -14,17 +14,17 @@ import tempfile
 import warnings
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Literal
+from typing import get_args
 
 import torch
 
 from cvtstream.atomic import atomic_file
+from cvtstream.choices import ExportFormat
 from cvtstream.errors import InvalidArgumentError, ModelError
 from cvtstream.models.cvtnet import CHANNELS, WIDTH, CVTNet, prepare_for_inference
 from cvtstream.models.embedder import build_network
 
-ExportFormat = Literal["torchscript", "onnx"]
-FORMATS: tuple[ExportFormat, ...] = ("torchscript", "onnx")
+FORMATS: tuple[ExportFormat, ...] = get_args(ExportFormat)
 #: Exported and eager descriptors must agree this well on the check example.
 CHECK_ATOL = 1e-4
 INPUT_NAME = "images"

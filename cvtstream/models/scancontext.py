@@ -17,12 +17,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Final, Literal
+from typing import Any, Final
 
 import numpy as np
 import numpy.typing as npt
 import scipy.fft
 
+from cvtstream.choices import ShiftSearch
 from cvtstream.errors import InvalidArgumentError
 from cvtstream.models.base import check_images
 
@@ -45,7 +46,6 @@ __all__ = [
 RINGS: Final = 20
 SECTORS: Final = 60
 SEARCH_RATIO: Final = 0.1  # the release's fast alignment: shifts within 10 % of a turn
-ShiftSearch = Literal["all", "sector-key"]
 _QUERY_BLOCK = 256  # queries per step: their candidates' products stay in cache
 
 F32 = npt.NDArray[np.float32]

@@ -65,6 +65,16 @@ class IndexResult:
     def exit_code(self) -> int:
         return 1 if self.failed or self.damaged else 0
 
+    def summary(self) -> dict[str, Any]:
+        """What ``index --json`` ends with: the run's counts and every log's."""
+        return {
+            "out": str(self.out), "units": self.units, "indexed": self.indexed,
+            "already_done": self.already_done, "rows_written": self.rows_written,
+            "scans": self.scans, "seconds": round(self.seconds, 3), "failed": self.failed,
+            "damaged": self.damaged, "empty": self.empty, "exit_code": self.exit_code,
+            "logs": [{"log": log, **read.summary()} for log, read in self.logs.items()],
+        }  # fmt: skip
+
 
 def _is_done(index: IndexDir, unit: Unit) -> bool:
     entry = index.done(unit.id)

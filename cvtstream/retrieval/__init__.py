@@ -13,11 +13,12 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
+from cvtstream.choices import Against, SearchMethod
 from cvtstream.retrieval.fleet_index import FleetIndex, SessionRange
 from cvtstream.retrieval.ivfpq import IvfPqSettings
 from cvtstream.retrieval.matches import iter_parts, part_path, read_matches, write_part
@@ -136,9 +137,9 @@ def search(
     queries: Sequence[str],
     db: Sequence[str] = (),
     k: int = 20,
-    method: Literal["auto", "exact", "ivfpq"] = "auto",
+    method: SearchMethod = "auto",
     loop: bool = False,
-    against: Literal["each", "all-others"] = "each",
+    against: Against = "each",
     exclude_frames: int | None = None,
     exclude_seconds: float | None = None,
     radius_m: float = 15.0,

@@ -26,6 +26,7 @@ import numpy.typing as npt
 import pyarrow as pa
 from pydantic import Field, model_validator
 
+from cvtstream.choices import Against, SearchMethod
 from cvtstream.config import Settings
 from cvtstream.descriptors.settings import RerankSettings
 from cvtstream.errors import ConfigError
@@ -67,10 +68,10 @@ class MatchSettings(Settings):
 
     queries: list[str] = Field(min_length=1)
     db: list[str] = Field(default_factory=list)
-    against: Literal["each", "all-others"] = "each"
+    against: Against = "each"
     loop: bool = False
     top_k: int = Field(default=20, ge=1, le=1000)
-    method: Literal["auto", "exact", "ivfpq"] = "auto"
+    method: SearchMethod = "auto"
     exclude_frames: int | None = Field(default=None, ge=0)
     exclude_seconds: float | None = Field(default=None, ge=0)
     radius: float = Field(default=15.0, gt=0)

@@ -48,11 +48,12 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar, Literal, get_args
+from typing import Any, ClassVar, get_args
 
 import numpy as np
 from pydantic import Field, field_validator
 
+from cvtstream.choices import World
 from cvtstream.config import Settings
 from cvtstream.geometry import enu_to_geodetic, quat_from_yaw
 from cvtstream.sources.session_writer import SessionWriter
@@ -75,7 +76,6 @@ _DATUM = (48.1374, 11.5755, 520.0)  # lat, lon, alt of the map origin
 _GNSS_HEIGHT = 1.9
 _RECEIPT_NS = 3_000_000  # driver + transport latency before the recorder logs a sweep
 GROUND_TRUTH_TOPIC = "/ground_truth/pose"
-World = Literal["classic", "realistic"]
 WORLDS: tuple[str, ...] = get_args(World)
 
 

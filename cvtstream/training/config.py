@@ -4,10 +4,11 @@ its ``train:`` stage with it without loading torch."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, ClassVar, Literal
+from typing import Any, ClassVar
 
 from pydantic import Field, field_validator, model_validator
 
+from cvtstream.choices import BevHead, Labels, Mining, Precision, Runtime
 from cvtstream.config import Settings
 from cvtstream.models.registry import RANDOM_WEIGHTS, resolve_named
 from cvtstream.training.augment import Augmentation
@@ -26,9 +27,9 @@ class TrainConfig(Settings):
     epochs: int = Field(default=10, ge=1, le=10_000)
     preset: str = "official-nclt"
     weights: Path | None = None
-    bev_head: Literal["released", "corrected"] = "released"
-    labels: Literal["distance", "overlap"] = "distance"
-    mining: Literal["random", "hard"] = Field(
+    bev_head: BevHead = "released"
+    labels: Labels = "distance"
+    mining: Mining = Field(
         default="random", description="negatives: random (as released), or half the hardest"
     )
     augment: Augmentation | None = Field(
@@ -44,10 +45,10 @@ class TrainConfig(Settings):
     lr: float = Field(default=5e-6, gt=0)
     lr_step_epochs: int = Field(default=5, ge=1)
     lr_gamma: float = Field(default=0.9, gt=0, le=1)
-    precision: Literal["auto", "fp32", "bf16"] = "auto"
-    backend: Literal["auto", "torch", "openvino"] = Field(
-        default="auto", description="runtime of the validation embedding (auto: torch)"
-    )
+    precision: Precision = "auto"
+    #: No ``auto`` here: the weights change every epoch, so OpenVINO would convert the network
+    #: every epoch (about 5 s), which its faster forward repays only past about 700 scans.
+    backend: Runtime = Field(default="torch", description="runtime of the validation embedding")
     val_radius_m: float = Field(default=15.0, gt=0)
     patience: int | None = Field(
         default=None, ge=1, description="stop after this many epochs without a better Recall@1"

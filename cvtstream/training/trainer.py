@@ -36,7 +36,6 @@ from cvtstream.errors import ConfigError
 from cvtstream.models.checkpoints import read_checkpoint, save_checkpoint
 from cvtstream.models.cvtnet import CVTNet
 from cvtstream.models.embedder import (
-    Backend,
     CVTNetModel,
     build_network,
     resolve_backend,
@@ -81,7 +80,7 @@ def _embed(net: CVTNet, caches: list[ScanCache], config: TrainConfig) -> list[np
     copy, so OpenVINO converts the weights once)."""
     model = CVTNetModel(
         copy.deepcopy(net).cpu(), precision=resolve_precision(config.precision),
-        checkpoint=None, backend=_validation_backend(config.backend), cached=False,
+        checkpoint=None, backend=resolve_backend(config.backend), cached=False,
     )  # fmt: skip
     step = model.max_batch
     return [
@@ -106,13 +105,6 @@ def _validate(
     if not has.any():
         return None, a
     return float((geo[np.arange(len(top1)), top1] <= radius)[has].mean()), a
-
-
-def _validation_backend(backend: str) -> Backend:
-    """ "auto" is torch here: the weights change every epoch, so OpenVINO converts every epoch
-    (about 5 s), which its faster forward repays only past about 700 scans (measured: 200
-    validation scans took 6.6 s on torch bf16, 10.5 s on OpenVINO bf16 with its conversion)."""
-    return "torch" if backend == "auto" else resolve_backend(backend)
 
 
 def _resumable_settings(config: TrainConfig) -> dict[str, Any]:
@@ -145,7 +137,7 @@ def check_inputs(config: TrainConfig) -> None:
         raise ConfigError(f"training sessions that do not exist: {', '.join(missing)}")
     resolve_precision(config.precision)
     if config.val:
-        _validation_backend(config.backend)
+        resolve_backend(config.backend)
 
 
 def train(

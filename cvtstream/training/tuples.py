@@ -11,17 +11,16 @@ from __future__ import annotations
 
 from collections import defaultdict
 from dataclasses import dataclass
-from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
 
+from cvtstream.choices import Labels
 from cvtstream.errors import InvalidArgumentError
 from cvtstream.training.data import ScanCache
 
 __all__ = ["TupleSampler", "overlap"]
 
-Labels = Literal["distance", "overlap"]
 OVERLAP_RANGE_M = 1.2
 OVERLAP_POSITIVE = 0.3
 

@@ -23,6 +23,7 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import Field
 
+from cvtstream.choices import VerifyInit
 from cvtstream.config import Settings
 from cvtstream.geometry import rotation_z
 
@@ -67,7 +68,7 @@ class VerifySettings(Settings):
         default=16.0, ge=0, description="how far the bird's-eye correlation looks for the offset"
     )
     max_iterations: int = Field(default=30, ge=1, le=500)
-    init: Literal["yaw", "prior"] = Field(
+    init: VerifyInit = Field(
         default="yaw",
         description="initial guess: the estimated yaw (no translation), or the poses' relative "
         "pose where both scans have one (the yaw where they do not)",

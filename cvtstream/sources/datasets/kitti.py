@@ -10,7 +10,7 @@ import logging
 import re
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Literal
+from typing import Literal, get_args
 
 import numpy as np
 import numpy.typing as npt
@@ -140,8 +140,9 @@ def iter_frames(
     """
     if rate <= 0:
         raise ConfigError(f"rate must be positive: {rate}")
-    if pose_frame not in ("auto", "camera", "lidar"):
-        raise ConfigError(f"pose_frame must be auto, camera or lidar: {pose_frame!r}")
+    if pose_frame not in get_args(PoseFrame):
+        raise ConfigError(f"pose_frame must be one of {', '.join(get_args(PoseFrame))}: "
+                          f"{pose_frame!r}")  # fmt: skip
     folder, sequence = _scan_folder(Path(src))
     indexed: dict[int, Path] = {}
     for path in list_scan_files(folder, ".bin"):

@@ -23,11 +23,11 @@ import math
 import re
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
 
+from cvtstream.choices import Axes
 from cvtstream.errors import ConfigError, PoseFileError, SourceError
 from cvtstream.geometry import rotation_from_rpy
 from cvtstream.sources.datasets._common import (
@@ -61,7 +61,6 @@ RECORD_SIZE = _RAW.itemsize
 SCALE = 0.005
 OFFSET = -100.0
 
-Axes = Literal["flu", "released"]
 AXES: dict[str, npt.NDArray[np.float64]] = {
     "flu": np.diag([1.0, -1.0, -1.0]),
     "released": np.diag([1.0, 1.0, -1.0]),
