@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextvars
 import functools
 import importlib.resources
+from pathlib import Path
 from typing import Any, ClassVar, TypeVar
 
 import yaml
@@ -18,7 +19,7 @@ from pydantic import BaseModel, ConfigDict, ValidationError
 
 from cvtstream.errors import ConfigError
 
-__all__ = ["Settings", "describe", "load_presets", "load_yaml", "pick"]
+__all__ = ["Settings", "describe", "load_presets", "load_yaml", "load_yaml_file", "pick"]
 
 
 def describe(exc: ValidationError) -> str:
@@ -77,6 +78,17 @@ class _StrictLoader(yaml.SafeLoader):
 def load_yaml(text: str) -> Any:
     """Safe YAML (no objects constructed) that refuses duplicate keys; raises yaml.YAMLError."""
     return yaml.load(text, Loader=_StrictLoader)  # a SafeLoader: no objects constructed
+
+
+def load_yaml_file(path: Path) -> Any:
+    """:func:`load_yaml` of a user's file; a file that cannot be read or parsed is a one-line
+    ConfigError naming it."""
+    try:
+        return load_yaml(path.read_text("utf-8"))
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror or exc}") from exc
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML: {exc}".replace("\n", " ")) from exc
 
 
 @functools.cache

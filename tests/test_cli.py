@@ -439,6 +439,30 @@ def test_index_preset_auto_says_what_it_chose_and_a_resume_keeps_it(tmp_path: Pa
     assert f"preset auto: hdl64e, as the index in {out} was made" in again.stderr
 
 
+def test_a_match_stage_file_gives_the_rare_settings_and_options_given_win(
+    tmp_path: Path, context_index: Path
+) -> None:
+    stage = tmp_path / "match.yaml"
+    stage.write_text("top_k: 3\nyaw_top: 2\nrerank:\n  candidates: 5\n  shift_search: sector-key\n")
+    out = tmp_path / "m"
+    base = ("match", "--index", context_index, "--query", "01-reverse", "--db", "00-base")
+    done = _run(*base, "--out", out, "--top-k", "4", "--config", stage)
+    assert done.returncode == 0, done.stderr
+    settings = json.loads((out / "match.json").read_text())["settings"]
+    assert settings["top_k"] == 4  # given on the command line: wins over the file
+    assert settings["yaw_top"] == 2 and settings["radius"] == 15.0  # the file's; the default
+    assert (settings["rerank"]["candidates"], settings["rerank"]["shift_search"]) == (
+        5,
+        "sector-key",
+    )
+    typo = tmp_path / "typo.yaml"
+    typo.write_text("top_kk: 3\n")
+    refused = _run(*base, "--out", tmp_path / "m2", "--config", typo)
+    assert refused.returncode == 2, refused.stderr
+    assert f"{typo}: invalid match stage: top_kk" in refused.stderr
+    assert len(refused.stderr.strip().splitlines()) == 1
+
+
 def test_match_verify_posegraph_and_foxglove_chain_on_the_command_line(
     tmp_path: Path, context_index: Path
 ) -> None:

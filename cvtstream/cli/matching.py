@@ -7,8 +7,10 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from cvtstream.choices import Against, EngineKind, SearchMethod, ShiftSearch, VerifyInit
+from cvtstream.choices import Against, EngineKind, SearchMethod
 from cvtstream.cli.output import JsonFlag, console, emit, err_console
+from cvtstream.cli.stage_file import ConfigFile, layered, validated
+from cvtstream.errors import ConfigError
 
 if TYPE_CHECKING:
     from collections.abc import Callable
@@ -65,9 +67,12 @@ def print_match_result(result: MatchResult) -> None:
 
 
 def match(
+    ctx: typer.Context,
     index_dir: Annotated[Path, typer.Option("--index", help="Descriptor index folder.")],
     out: Annotated[Path, typer.Option("--out", help="Folder for matches/ and match.json.")],
-    query: Annotated[list[str], typer.Option(help="Query sessions: names or globs (repeat).")],
+    query: Annotated[
+        list[str] | None, typer.Option(help="Query sessions: names or globs (repeat).")
+    ] = None,
     db: Annotated[
         list[str] | None,
         typer.Option(help="Database sessions: names or globs (repeat; all-others: default all)."),
@@ -79,38 +84,7 @@ def match(
     top_k: Annotated[int, typer.Option(help="Results per query (per database with each).")] = 20,
     method: Annotated[SearchMethod, typer.Option(help="FAISS search.")] = "auto",
     loop: Annotated[bool, typer.Option(help="Loop closure inside each query session.")] = False,
-    exclude_frames: Annotated[
-        int | None, typer.Option(help="Loop closure: skip the last N scans (default 100).")
-    ] = None,
-    exclude_seconds: Annotated[
-        float | None, typer.Option(help="Loop closure: skip the last S seconds.")
-    ] = None,
     radius: Annotated[float, typer.Option(help="is_true: within this many metres.")] = 15.0,
-    yaw_top: Annotated[int, typer.Option(help="Ranks given a relative yaw estimate.")] = 1,
-    exact_limit_gb: Annotated[
-        float, typer.Option(help="Refuse exact search holding more descriptors than this.")
-    ] = 2.0,
-    nprobe: Annotated[
-        int | None,
-        typer.Option(help="ivfpq: cells visited per query (default 8; Scan Context's keys 32)."),
-    ] = None,
-    candidates: Annotated[
-        int | None,
-        typer.Option(help="ivfpq: codes re-ranked exactly (default 400; 100 for Scan Context's)."),
-    ] = None,
-    rerank_candidates: Annotated[
-        int, typer.Option(help="Scan Context: ring-key candidates re-scored per query.")
-    ] = 10,
-    shift_search: Annotated[
-        ShiftSearch,
-        typer.Option(
-            help="Scan Context: every column shift, or the release's sector-key "
-            "alignment then shifts within --search-ratio of a turn."
-        ),
-    ] = "all",
-    search_ratio: Annotated[
-        float, typer.Option(help="Scan Context, sector-key: share of a turn searched.")
-    ] = 0.1,
     engine: Annotated[EngineKind, typer.Option(help="Where the searches run.")] = "local",
     workers: Annotated[
         int | None,
@@ -126,17 +100,7 @@ def match(
     verify: Annotated[
         bool, typer.Option(help="Register each query's best candidates against their scans.")
     ] = False,
-    verify_top: Annotated[int, typer.Option(help="Verify: ranks registered per search.")] = 1,
-    verify_init: Annotated[
-        VerifyInit, typer.Option(help="Verify: start from the estimated yaw, or the poses.")
-    ] = "yaw",
-    voxel: Annotated[float, typer.Option(help="Verify: downsampling voxel (m).")] = 0.5,
-    min_inlier_ratio: Annotated[
-        float, typer.Option(help="Verify: share of points within 1 m after registration.")
-    ] = 0.7,
-    max_fitness: Annotated[
-        float, typer.Option(help="Verify: RMS distance of those points (m) at most.")
-    ] = 0.6,
+    config: ConfigFile = None,
     as_json: JsonFlag = False,
 ) -> None:
     """Find each query scan's nearest database scans (FAISS) into Parquet.
@@ -150,28 +114,27 @@ def match(
 
     Resumable: a re-run with the same settings skips the query sessions already written; one
     with other settings (another --db, say) is refused rather than mixed, unless --overwrite.
+
+    The rarely changed settings (loop windows, IVF-PQ probes, Scan Context's re-ranking,
+    verification's thresholds) come from --config, a YAML of a pipeline's match: section.
     """
     from rich.progress import Progress
 
-    from cvtstream.pipeline import EngineSettings, MatchEvents, MatchStage, match_index
-    from cvtstream.retrieval import IvfPqSettings
-    from cvtstream.retrieval.rerank import RerankSettings
-    from cvtstream.verification import VerifySettings
+    from cvtstream.pipeline import MatchEvents, MatchStage, match_index
 
-    checks = VerifySettings(
-        top=verify_top, init=verify_init, voxel_m=voxel,
-        min_inlier_ratio=min_inlier_ratio, max_fitness_m=max_fitness,
-    )  # fmt: skip
-    stage = MatchStage(
-        out=out, queries=query, db=db or [], against=against, top_k=top_k,
-        method=method, loop=loop, exclude_frames=exclude_frames,
-        exclude_seconds=exclude_seconds, radius=radius, yaw_top=yaw_top,
-        exact_limit_gb=exact_limit_gb, ivfpq=IvfPqSettings(nprobe=nprobe, candidates=candidates),
-        rerank=RerankSettings(candidates=rerank_candidates, shift_search=shift_search,
-                              search_ratio=search_ratio),
-        engine=EngineSettings(kind=engine, workers=workers, address=ray_address),
-        overwrite=overwrite, verify=checks if verify else None,
-    )  # fmt: skip
+    fields = layered(ctx, config, {
+        "out": ("out", out), **({"query": ("queries", query)} if query else {}),
+        "db": ("db", db or []), "against": ("against", against), "top_k": ("top_k", top_k),
+        "method": ("method", method),
+        "loop": ("loop", loop), "radius": ("radius", radius), "engine": ("engine.kind", engine),
+        "workers": ("engine.workers", workers), "ray_address": ("engine.address", ray_address),
+        "overwrite": ("overwrite", overwrite),
+    })  # fmt: skip
+    if "queries" not in fields:
+        raise ConfigError("Missing option '--query' (or queries: in the --config file)")
+    if verify and not fields.get("verify"):
+        fields["verify"] = {}  # --verify with the file's verify: section, or the defaults
+    stage = validated(MatchStage, config, fields)
     if as_json:
         result = match_index(index_dir, stage, MatchEvents(part=lambda part: emit(
             "part", query=part.task.query, db=list(part.task.dbs), rows=part.table.num_rows,

@@ -13,10 +13,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import ClassVar
 
-import yaml
 from pydantic import Field, field_validator, model_validator
 
-from cvtstream.config import Settings, load_yaml
+from cvtstream.config import Settings, load_yaml_file
 from cvtstream.errors import ConfigError
 from cvtstream.evaluation.types import Report
 from cvtstream.indexing.plan import DEFAULT_SPLIT_BYTES
@@ -113,12 +112,7 @@ class PipelineConfig(Settings):
 def load_pipeline(path: str | Path) -> PipelineConfig:
     """Parse and validate a pipeline file; every problem is a ConfigError naming the file."""
     file = Path(path)
-    try:
-        data = load_yaml(file.read_text("utf-8"))
-    except OSError as exc:
-        raise ConfigError(f"{file}: cannot read: {exc.strerror or exc}") from exc
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{file}: not valid YAML: {exc}".replace("\n", " ")) from exc
+    data = load_yaml_file(file)
     if not isinstance(data, dict):
         raise ConfigError(f"{file}: a pipeline is a mapping with an 'index' section")
     try:

@@ -169,7 +169,7 @@ def resolve_method(
             raise ConfigError(
                 f"exact search over {rows:,} scans would hold {need:.1f} GiB of descriptors in "
                 f"memory, over the exact limit of {settings.exact_limit_gb:g} GiB: use --method "
-                "ivfpq (or auto), or raise --exact-limit-gb"
+                "ivfpq (or auto), or raise exact_limit_gb"
             )
     return settings.method
 

@@ -62,8 +62,10 @@ def _parts(out: Path) -> list[Path]:
 def test_a_killed_run_leaves_whole_parts_only_and_a_rerun_gives_a_clean_run_s_output(
     wide_index: Path, tmp_path: Path
 ) -> None:
+    every_rank = tmp_path / "yaw.yaml"
+    every_rank.write_text("yaw_top: 10\n")
     args = ["match", "--index", str(wide_index), "--query", "*", "--db", "*", "--top-k", "10",
-            "--yaw-top", "10"]  # fmt: skip
+            "--config", str(every_rank)]  # fmt: skip
     clean = tmp_path / "clean"
     done = subprocess.run([*CLI, *args, "--out", str(clean)], capture_output=True, text=True,
                           timeout=600)  # fmt: skip
@@ -135,13 +137,15 @@ def _cli(*args: object) -> subprocess.CompletedProcess[str]:
 def test_usage_errors_are_one_line_with_exit_code_2(context_index: Path, tmp_path: Path) -> None:
     index = copy_index(context_index, tmp_path / "idx")
     base = ["match", "--index", index, "--out", tmp_path / "m"]
+    tiny = tmp_path / "tiny.yaml"
+    tiny.write_text("exact_limit_gb: 0.000001\n")
     cases = {
         ("--query", "00-base", "--db", "00-base"): "query session 00-base has no database "
         "session but itself",
         ("--query", "x*", "--db", "00-base"): "no session x* (sessions: 00-base, 01-reverse, "
         "02-lane)",
         ("--query", "00-base", "--against", "all-others", "--method", "exact",
-         "--exact-limit-gb", "0.000001"): "would hold 0.0 GiB of descriptors in memory, over "
+         "--config", str(tiny)): "would hold 0.0 GiB of descriptors in memory, over "
         "the exact limit of 1e-06 GiB",
         ("--query", "00-base", "--loop", "--against", "all-others"): "cannot be combined",
     }  # fmt: skip
