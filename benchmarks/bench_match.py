@@ -301,9 +301,9 @@ def child(stage: str, fleet: Path, work: Path, extra: dict[str, Any]) -> dict[st
         for call in ("first", "second"):  # the first in a fresh process, then again, warm
             clock = time.perf_counter()
             if stage == "one-old":
-                table = per_query_search(fleet, queries=[query], db=dbs, k=20)[query]
+                table = per_query_search(fleet, queries=[query], db=dbs, top_k=20)[query]
             else:
-                table = search(fleet, queries=[query], db=dbs, k=20, method="exact",
+                table = search(fleet, queries=[query], db=dbs, top_k=20, method="exact",
                                yaw_top=int(extra["yaw_top"]))[query].table  # fmt: skip
             out[f"seconds_{call}"] = time.perf_counter() - clock
             if stage == "one-old":

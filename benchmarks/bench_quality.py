@@ -105,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
         for where, fleet in fleets.items():
             index = out / "index" / where / name
             assert index_logs([fleet], index, spec).exit_code == 0
-            found = search(index, queries=list(QUERIES), db=["00-base"], k=25)
+            found = search(index, queries=list(QUERIES), db=["00-base"], top_k=25)
             write_matches(out / "matches" / where / name, found, {})
             report = build_report(index, out / "matches" / where / name, radius=15.0)
             if where == "home":

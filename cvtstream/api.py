@@ -8,7 +8,7 @@ that needs it, and the search index beside the table is brought up to date as
     from cvtstream import Index, read_scans
     index = Index.open("index/")
     scan = next(iter(read_scans("drive.mcap")))
-    hits = index.search(scan, k=5, exclude=[scan.session])
+    hits = index.search(scan, top_k=5, exclude=[scan.session])
 
 Descriptors another method made become an index of their own, compared with CVTNet's in the
 same report (``cvtstream import`` does the same)::
@@ -27,6 +27,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.dataset as ds
 
+from cvtstream.choices import DEFAULT_TOP_K
 from cvtstream.errors import ConfigError, InvalidArgumentError, SourceError
 from cvtstream.store.index_dir import IndexDir
 
@@ -121,11 +122,11 @@ class Index:
         self,
         x: Any,
         *,
-        k: int = 5,
+        top_k: int = DEFAULT_TOP_K,
         sessions: Sequence[str] | None = None,
         exclude: Sequence[str] | None = None,
     ) -> pa.Table:
-        """The ``k`` nearest rows (squared L2, exact) of each query in ``x``.
+        """The ``top_k`` nearest rows (squared L2, exact) of each query in ``x``.
 
         ``x``: a :class:`~cvtstream.sources.scans.Scan` or a list of them, a point cloud
         ``[N, 3+]`` or a list of them (embedded by the index's own model), or descriptors
@@ -141,8 +142,8 @@ class Index:
         from cvtstream.retrieval.matching import nearest, select
         from cvtstream.retrieval.yaw import match_yaw, spectra
 
-        if isinstance(k, bool) or not isinstance(k, int) or k < 1:
-            raise InvalidArgumentError(f"k must be a positive integer, not {k!r}")
+        if isinstance(top_k, bool) or not isinstance(top_k, int) or top_k < 1:
+            raise InvalidArgumentError(f"top_k must be a positive integer, not {top_k!r}")
         fleet = FleetIndex.open(self.root)
         names = select(fleet.names, list(sessions), str(self.root)) if sessions else fleet.names
         dropped = set(select(fleet.names, list(exclude), str(self.root))) if exclude else set()
@@ -155,7 +156,7 @@ class Index:
                 f"descriptors of dimension {descriptors.shape[1]} given; {self.root} holds "
                 f"{fleet.dim}"
             )
-        found, shifted = nearest(fleet, descriptors, k, fleet.ranges(names))
+        found, shifted = nearest(fleet, descriptors, top_k, fleet.ranges(names))
         yaw = np.full(found.ids.shape, np.nan, dtype=np.float32) if shifted is None else shifted
         shape = fleet.signature_shape
         if shifted is None and signatures is not None and fleet.signatures is not None \

@@ -10,6 +10,7 @@ from __future__ import annotations
 from typing import Literal, get_args
 
 __all__ = [
+    "DEFAULT_TOP_K",
     "Against",
     "Axes",
     "Backend",
@@ -72,3 +73,7 @@ World = Literal["classic", "realistic"]
 def values(choice: object) -> tuple[str, ...]:
     """The values of one of these aliases, in declaration order."""
     return tuple(str(v) for v in get_args(choice))
+
+#: Results per query, the one default of ``match --top-k``, ``retrieval.search`` and
+#: ``Index.search``.
+DEFAULT_TOP_K = 20

@@ -33,7 +33,7 @@ def test_the_readme_example_finds_frame_52(kitti: Path) -> None:
     index = Index.open(kitti)
     assert index.sessions == [A] and cvtstream.Index is Index
     (scan,) = read_scans(shared_path("data", "real", f"{B}.mcap"))
-    hits = index.search(scan, k=3)
+    hits = index.search(scan, top_k=3)
     assert hits.num_rows == 3 and hits.column("rank").to_pylist() == [0, 1, 2]
     top = hits.to_pylist()[0]
     assert (top["session"], top["topic"], top["seq"]) == (A, "/velodyne_points", FRAME_52)
@@ -41,7 +41,7 @@ def test_the_readme_example_finds_frame_52(kitti: Path) -> None:
     assert top["x"] is not None and top["qw"] is not None  # frame 52's pose, from the table
     assert hits.column("distance").to_pylist() == sorted(hits.column("distance").to_pylist())
     # The same scan as a bare point cloud is the same query.
-    again = index.search(scan.points, k=3)
+    again = index.search(scan.points, top_k=3)
     assert again.equals(hits)
 
 
@@ -50,7 +50,7 @@ def test_descriptors_search_as_rows_and_table_reads_columns(kitti: Path) -> None
     table = index.table(columns=["session", "seq", "descriptor"])
     assert table.column_names == ["session", "seq", "descriptor"] and table.num_rows == 10
     own = np.asarray(table.column("descriptor").to_pylist()[FRAME_52], dtype=np.float32)
-    hits = index.search(own, k=1)
+    hits = index.search(own, top_k=1)
     assert hits.column("seq").to_pylist() == [FRAME_52]
     # Scan Context's own distance, by its column shifts: its own image at no shift
     assert hits.column("distance").to_pylist()[0] == pytest.approx(0.0, abs=1e-6)
@@ -64,9 +64,9 @@ def test_add_indexes_new_logs_once_with_the_index_s_own_model(kitti: Path, tmp_p
     assert first.exit_code == 0 and first.indexed == 1
     assert index.add([revisit]).already_done == 1  # exactly once
     assert index.sessions == [A, B]
-    (row,) = index.search(next(iter(read_scans(revisit))), k=1, exclude=[B]).to_pylist()
+    (row,) = index.search(next(iter(read_scans(revisit))), top_k=1, exclude=[B]).to_pylist()
     assert (row["session"], row["seq"]) == (A, FRAME_52)
-    mine = index.search(next(iter(read_scans(revisit))), k=1, sessions=[B]).to_pylist()
+    mine = index.search(next(iter(read_scans(revisit))), top_k=1, sessions=[B]).to_pylist()
     assert mine[0]["session"] == B and mine[0]["distance"] == pytest.approx(0.0, abs=1e-6)
 
 
@@ -81,8 +81,8 @@ def test_bad_queries_and_folders_are_clear_errors(kitti: Path, tmp_path: Path) -
     with pytest.raises(ConfigError, match="no session left"):
         index.search(np.ones(1200, dtype=np.float32), exclude=["*"])
     with pytest.raises(InvalidArgumentError, match="k must be a positive integer"):
-        index.search(np.ones(1200, dtype=np.float32), k=0)
-    every = index.search(np.ones(1200, dtype=np.float32), k=20)  # more than the 10 rows
+        index.search(np.ones(1200, dtype=np.float32), top_k=0)
+    every = index.search(np.ones(1200, dtype=np.float32), top_k=20)  # more than the 10 rows
     assert isinstance(every, pa.Table) and every.num_rows == 10
 
 
@@ -93,7 +93,7 @@ def test_a_cvtnet_index_embeds_point_queries_with_its_own_model(
     index = Index.open(copy_index(cvtnet_index, tmp_path / "idx"))
     scans = list(read_scans(small_fleet / "01-reverse.mcap"))[:3]
     with pytest.warns(UserWarning, match="RANDOMLY INITIALISED"):  # as the index was made
-        hits = index.search(scans, k=1, sessions=["01-reverse"])
+        hits = index.search(scans, top_k=1, sessions=["01-reverse"])
     assert hits.column("seq").to_pylist() == [s.seq for s in scans]  # each finds itself
     assert max(hits.column("distance").to_pylist()) < 1e-6
     assert [abs(v) for v in hits.column("yaw_deg").to_pylist()] == [0.0, 0.0, 0.0]
@@ -142,7 +142,7 @@ def test_create_and_add_descriptors_make_an_index_that_searches_by_cosine(tmp_pa
     assert opened.sessions == ["db"] and opened.identity["descriptor"]["model"] == "ours"
     # A query scaled up is the same direction: cosine finds its row at distance 0.
     query = 7.5 * db[[4, 11]]
-    hits = opened.search(query, k=3)
+    hits = opened.search(query, top_k=3)
     top = hits.filter(pa.compute.equal(hits.column("rank"), 0))
     assert top.column("seq").to_pylist() == [4, 11]
     np.testing.assert_allclose(top.column("distance").to_numpy(), 0, atol=1e-5)
@@ -154,7 +154,7 @@ def test_create_and_add_descriptors_make_an_index_that_searches_by_cosine(tmp_pa
     )
     assert hits.column("yaw_deg").null_count == hits.num_rows
     with pytest.raises(InvalidArgumentError, match="all zeros"):
-        opened.search(np.zeros(8), k=1)
+        opened.search(np.zeros(8), top_k=1)
 
 
 def test_an_imported_index_refuses_to_embed_scans_and_another_model(tmp_path: Path) -> None:
@@ -162,9 +162,9 @@ def test_an_imported_index_refuses_to_embed_scans_and_another_model(tmp_path: Pa
     index.add_descriptors(_descriptor_table("db", np.eye(4)), model="ours")
     (scan,) = read_scans(shared_path("data", "real", f"{B}.mcap"))
     with pytest.raises(ConfigError, match=r"imported from outside .* cannot embed scans"):
-        index.search(scan, k=1)
+        index.search(scan, top_k=1)
     with pytest.raises(InvalidArgumentError, match=r"dimension 3 given; .* holds 4"):
-        index.search(scan.points[:5, :3], k=1)  # an array: descriptors, here of the wrong size
+        index.search(scan.points[:5, :3], top_k=1)  # an array: descriptors, here of the wrong size
     with pytest.raises(ConfigError, match="imported from outside"):
         index.add([tmp_path / "drive.mcap"])
     with pytest.raises(ConfigError, match=r"holds descriptors of model 'ours' \(imported\)"):

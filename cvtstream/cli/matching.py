@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from cvtstream.choices import Against, EngineKind, SearchMethod
+from cvtstream.choices import DEFAULT_TOP_K, Against, EngineKind, SearchMethod
 from cvtstream.cli.output import JsonFlag, console, emit, err_console
 from cvtstream.cli.stage_file import ConfigFile, layered, validated
 from cvtstream.errors import ConfigError
@@ -81,7 +81,9 @@ def match(
         Against,
         typer.Option(help="each: every database on its own; all-others: all of them together."),
     ] = "each",
-    top_k: Annotated[int, typer.Option(help="Results per query (per database with each).")] = 20,
+    top_k: Annotated[
+        int, typer.Option(help="Results per query (per database with each).")
+    ] = DEFAULT_TOP_K,
     method: Annotated[SearchMethod, typer.Option(help="FAISS search.")] = "auto",
     loop: Annotated[bool, typer.Option(help="Loop closure inside each query session.")] = False,
     radius: Annotated[float, typer.Option(help="is_true: within this many metres.")] = 15.0,

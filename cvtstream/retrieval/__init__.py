@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from cvtstream.choices import Against, SearchMethod
+from cvtstream.choices import DEFAULT_TOP_K, Against, SearchMethod
 from cvtstream.retrieval.fleet_index import FleetIndex, SessionRange
 from cvtstream.retrieval.ivfpq import IvfPqSettings
 from cvtstream.retrieval.matches import iter_parts, part_path, read_matches, write_part
@@ -136,7 +136,7 @@ def search(
     *,
     queries: Sequence[str],
     db: Sequence[str] = (),
-    k: int = 20,
+    top_k: int = DEFAULT_TOP_K,
     method: SearchMethod = "auto",
     loop: bool = False,
     against: Against = "each",
@@ -150,7 +150,7 @@ def search(
     :class:`MatchSettings` for the modes. Loop closure excludes the last 100 scans unless
     ``exclude_frames`` or ``exclude_seconds`` say otherwise."""
     settings = MatchSettings(
-        queries=list(queries), db=list(db), top_k=k, method=method, loop=loop, against=against,
+        queries=list(queries), db=list(db), top_k=top_k, method=method, loop=loop, against=against,
         exclude_frames=exclude_frames, exclude_seconds=exclude_seconds, radius=radius_m,
         yaw_top=yaw_top, ivfpq=ivfpq or IvfPqSettings(),
     )  # fmt: skip

@@ -26,7 +26,7 @@ import numpy.typing as npt
 import pyarrow as pa
 from pydantic import Field, model_validator
 
-from cvtstream.choices import Against, SearchMethod
+from cvtstream.choices import DEFAULT_TOP_K, Against, SearchMethod
 from cvtstream.config import Settings
 from cvtstream.descriptors.settings import RerankSettings
 from cvtstream.errors import ConfigError
@@ -70,7 +70,7 @@ class MatchSettings(Settings):
     db: list[str] = Field(default_factory=list)
     against: Against = "each"
     loop: bool = False
-    top_k: int = Field(default=20, ge=1, le=1000)
+    top_k: int = Field(default=DEFAULT_TOP_K, ge=1, le=1000)
     method: SearchMethod = "auto"
     exclude_frames: int | None = Field(default=None, ge=0)
     exclude_seconds: float | None = Field(default=None, ge=0)

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
+from cvtstream.choices import DEFAULT_TOP_K
 from cvtstream.retrieval import SessionScans, load_sessions
 from cvtstream.retrieval.matches import upgrade
 from cvtstream.store.schema import table_schema
@@ -49,7 +50,7 @@ def per_query_search(
     *,
     queries: Sequence[str],
     db: Sequence[str] = (),
-    k: int = 20,
+    top_k: int = DEFAULT_TOP_K,
     loop: bool = False,
     exclude_frames: int | None = 100,
     exclude_seconds: float | None = None,
@@ -83,7 +84,7 @@ def per_query_search(
                     lo, hi = starts[dname], starts[dname] + len(by_name[dname])
                 sel = faiss.IDSelectorRange(lo, hi)
                 params = faiss.SearchParameters(sel=sel)  # type: ignore[call-arg]
-                dist, ids = index.search(q.descriptors[i : i + 1], k, params=params)
+                dist, ids = index.search(q.descriptors[i : i + 1], top_k, params=params)
                 found.append((i, ids[0], dist[0]))
             tables.append(_rows(q, found, owner, by_name, radius_m))
         out[qname] = pa.concat_tables(tables)

@@ -46,7 +46,7 @@ def test_a_descriptor_of_one_module_and_one_line_is_indexed_matched_and_reported
     again = IndexSpec.of_index(index)
     assert (again.descriptor, again.options) == ("ranges", {"bins": 24, "max_range": 80.0})
     scan = next(iter(read_scans([small_fleet / "01-reverse.mcap"])))
-    hits = Index.open(index).search(scan, k=2, exclude=["01-reverse"])
+    hits = Index.open(index).search(scan, top_k=2, exclude=["01-reverse"])
     assert hits.num_rows == 2 and set(hits.column("session").to_pylist()) <= {"00-base", "02-lane"}
 
 

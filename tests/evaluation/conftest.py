@@ -24,7 +24,7 @@ def index_cvtnet(fleet: Path, out: Path, weights: list[str]) -> Path:
            "--workers", "1", *weights]  # fmt: skip
     done = subprocess.run(run, capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stderr
-    found = search(out / "idx", queries=["01-reverse"], db=["00-base"], k=5)
+    found = search(out / "idx", queries=["01-reverse"], db=["00-base"], top_k=5)
     write_matches(out / "m", found, {})
     return out / "m"
 

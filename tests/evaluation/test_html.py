@@ -58,8 +58,8 @@ def _page(html_file: Path, errors: list[str] | None = None) -> Iterator[Any]:
 def report_html(tmp_path_factory: pytest.TempPathFactory, context_index: Path) -> Path:
     root = tmp_path_factory.mktemp("html")
     index = copy_index(context_index, root / "idx")
-    found = search(index, queries=["01-reverse", "02-lane"], db=["00-base"], k=25)
-    found |= search(index, queries=["00-base"], loop=True, k=5, exclude_frames=10)
+    found = search(index, queries=["01-reverse", "02-lane"], db=["00-base"], top_k=25)
+    found |= search(index, queries=["00-base"], loop=True, top_k=5, exclude_frames=10)
     write_matches(root / "m", found, {})
     write_report(build_report(index, root / "m"), root / "r", "scancontext")
     return root / "r" / "report.html"

@@ -32,8 +32,8 @@ from tests.evaluation import made
 def matched(tmp_path_factory: pytest.TempPathFactory, context_index: Path) -> tuple[Path, Path]:
     root = tmp_path_factory.mktemp("report")
     index = copy_index(context_index, root / "idx")
-    cross = search(index, queries=["01-reverse", "02-lane"], db=["00-base"], k=25)
-    loop = search(index, queries=["00-base"], loop=True, k=5, exclude_frames=10)
+    cross = search(index, queries=["01-reverse", "02-lane"], db=["00-base"], top_k=25)
+    loop = search(index, queries=["00-base"], loop=True, top_k=5, exclude_frames=10)
     write_matches(root / "m", {**cross, **loop}, {})
     return index, root / "m"
 
@@ -45,8 +45,8 @@ def unposed(tmp_path_factory: pytest.TempPathFactory, small_fleet: Path) -> tupl
     index = root / "idx"
     spec = IndexSpec(descriptor="scancontext", poses="none")
     assert index_logs([small_fleet], index, spec).exit_code == 0
-    cross = search(index, queries=["01-reverse", "02-lane"], db=["00-base"], k=5)
-    loop = search(index, queries=["00-base"], loop=True, k=5, exclude_frames=10)
+    cross = search(index, queries=["01-reverse", "02-lane"], db=["00-base"], top_k=5)
+    loop = search(index, queries=["00-base"], loop=True, top_k=5, exclude_frames=10)
     write_matches(root / "m", {**cross, **loop}, {})
     return index, root / "m"
 
@@ -200,7 +200,7 @@ def test_several_indexes_make_one_report_side_by_side(
     spec = IndexSpec(descriptor="scancontext")
     assert index_logs([small_fleet / "00-base.mcap", small_fleet / "02-lane.mcap"], other,
                       spec).exit_code == 0  # fmt: skip
-    write_matches(tmp_path / "m2", search(other, queries=["02-lane"], db=["00-base"], k=5), {})
+    write_matches(tmp_path / "m2", search(other, queries=["02-lane"], db=["00-base"], top_k=5), {})
     run = [sys.executable, "-m", "cvtstream", "report", "--index", str(index), "--matches",
            str(matches), "--index", str(other), "--matches", str(tmp_path / "m2"), "--out",
            str(tmp_path / "r")]  # fmt: skip

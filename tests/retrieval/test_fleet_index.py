@@ -125,7 +125,7 @@ def test_the_compressed_index_grows_without_training_again(
     )  # fmt: skip
     assert grown.ivfpq(IvfPqSettings()).ntotal == 90
     assert sorted(p.name for p in (index / "search").glob("ivfpq-*")) == [entry["file"]]
-    found = search(index, queries=["02-lane"], db=["00-base"], k=3, method="ivfpq")
+    found = search(index, queries=["02-lane"], db=["00-base"], top_k=3, method="ivfpq")
     assert found["02-lane"].metadata["search"]["recall_vs_exact"] >= 0.8
 
 

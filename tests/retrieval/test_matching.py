@@ -40,11 +40,11 @@ def _same_matches(batched: pa.Table, reference: pa.Table) -> None:
 
 
 CASES = [
-    {"queries": ["01-reverse", "02-lane"], "db": ["00-base", "02-lane"], "k": 20},
-    {"queries": ["00-base", "02-lane"], "loop": True, "k": 5, "exclude_frames": 3},
-    {"queries": ["01-reverse"], "loop": True, "k": 4, "exclude_frames": None,
+    {"queries": ["01-reverse", "02-lane"], "db": ["00-base", "02-lane"], "top_k": 20},
+    {"queries": ["00-base", "02-lane"], "loop": True, "top_k": 5, "exclude_frames": 3},
+    {"queries": ["01-reverse"], "loop": True, "top_k": 4, "exclude_frames": None,
      "exclude_seconds": 0.75},
-    {"queries": ["00-base"], "loop": True, "k": 3, "exclude_frames": 2, "exclude_seconds": 1.0},
+    {"queries": ["00-base"], "loop": True, "top_k": 3, "exclude_frames": 2, "exclude_seconds": 1.0},
 ]  # fmt: skip
 CASE_IDS = ["cross", "loop-frames", "loop-seconds", "loop-both"]
 
@@ -56,7 +56,7 @@ def test_scan_context_ranks_its_ring_key_candidates_as_the_paper_defines(
     """Each query's matches: its 10 nearest ring keys in reach, scored by eq. (6) of the paper
     and sorted, the best shift its yaw (tests/scancontext_reference.py, query by query)."""
     index = copy_index(context_index, tmp_path / "idx")
-    k = int(case["k"])  # type: ignore[call-overload]
+    k = int(case["top_k"])  # type: ignore[call-overload]
     found = search(index, method="exact", **case)  # type: ignore[arg-type]
     sessions = {s.session: s for s in load_sessions(index)}
     images = {n: s.descriptors.reshape(-1, 20, 60) for n, s in sessions.items()}
@@ -108,15 +108,17 @@ def test_all_others_is_the_merge_of_every_database_searched_alone(
     cvtnet_index: Path, tmp_path: Path
 ) -> None:
     index = copy_index(cvtnet_index, tmp_path / "idx")
-    k = 6
-    together = search(index, queries=["01-reverse"], against="all-others", k=k, method="exact")
-    alone = search(index, queries=["01-reverse"], db=["00-base", "02-lane"], k=k, method="exact")
+    top = 6
+    together = search(index, queries=["01-reverse"], against="all-others", top_k=top,
+                      method="exact")  # fmt: skip
+    alone = search(index, queries=["01-reverse"], db=["00-base", "02-lane"], top_k=top,
+                   method="exact")  # fmt: skip
     rows = alone["01-reverse"].table.to_pylist()
     merged = []
     for seq in sorted({r["query_seq"] for r in rows}):
         mine = sorted((r for r in rows if r["query_seq"] == seq),
                       key=lambda r: (r["distance"], r["db_session"], r["db_seq"]))  # fmt: skip
-        merged += [(seq, r["db_session"], r["db_seq"], r["distance"]) for r in mine[:k]]
+        merged += [(seq, r["db_session"], r["db_seq"], r["distance"]) for r in mine[:top]]
     got = together["01-reverse"].table
     assert set(got.column("db_session").to_pylist()) == {"00-base", "02-lane"}
     ranked = list(
@@ -133,7 +135,7 @@ def test_globs_name_sessions_and_a_session_is_never_its_own_database(
     context_index: Path, tmp_path: Path
 ) -> None:
     index = copy_index(context_index, tmp_path / "idx")
-    found = search(index, queries=["0*"], db=["0*"], k=2)
+    found = search(index, queries=["0*"], db=["0*"], top_k=2)
     assert set(found) == {"00-base", "01-reverse", "02-lane"}
     for name, m in found.items():
         assert name not in m.table.column("db_session").to_pylist()
@@ -148,7 +150,7 @@ def test_globs_name_sessions_and_a_session_is_never_its_own_database(
 
 def test_exact_matches_are_the_brute_force_nearest(cvtnet_index: Path, tmp_path: Path) -> None:
     index = copy_index(cvtnet_index, tmp_path / "idx")
-    found = search(index, queries=["01-reverse"], db=["00-base"], k=5, method="exact")
+    found = search(index, queries=["01-reverse"], db=["00-base"], top_k=5, method="exact")
     table = found["01-reverse"].table
     base, rev = load_sessions(index, ["00-base", "01-reverse"])
     d2 = ((rev.descriptors[:, None, :] - base.descriptors[None]) ** 2).sum(axis=2)
@@ -171,14 +173,14 @@ def test_loop_closure_only_looks_at_scans_older_than_the_window(
     context_index: Path, tmp_path: Path
 ) -> None:
     index = copy_index(context_index, tmp_path / "idx")
-    found = search(index, queries=["00-base"], loop=True, k=3, exclude_frames=10)
+    found = search(index, queries=["00-base"], loop=True, top_k=3, exclude_frames=10)
     table = found["00-base"].table
     assert set(table.column("db_session").to_pylist()) == {"00-base"}
     q = table.column("query_seq").to_numpy()
     d = table.column("db_seq").to_numpy()
     # As the KITTI protocol: query i searches frames 0 .. i - window - 1.
     assert (d <= q - 11).all() and q.min() == 11
-    by_seconds = search(index, queries=["00-base"], loop=True, k=3, exclude_frames=None,
+    by_seconds = search(index, queries=["00-base"], loop=True, top_k=3, exclude_frames=None,
                         exclude_seconds=2.0)["00-base"].table  # fmt: skip
     qs = by_seconds.column("query_stamp_ns").to_numpy()
     ds = by_seconds.column("db_stamp_ns").to_numpy()
@@ -191,7 +193,7 @@ def test_the_compressed_index_reports_its_recall_against_exact(
 ) -> None:
     index = copy_index(context_index, tmp_path / "idx")
     found = search(index, queries=["02-lane"], db=["00-base", "01-reverse"], against=against,
-                   k=5, method="ivfpq")  # fmt: skip
+                   top_k=5, method="ivfpq")  # fmt: skip
     meta = found["02-lane"].metadata["search"]
     assert meta["method"] == "ivfpq" and meta["factory"].startswith("IVF")
     assert 0.8 <= meta["recall_vs_exact"] <= 1.0 and 0.8 <= meta["recall_at_1_vs_exact"] <= 1.0
@@ -208,7 +210,7 @@ def test_the_compressed_index_searches_with_its_keys_own_defaults(
     used: tuple[int, int],
 ) -> None:  # fmt: skip
     index = copy_index(request.getfixturevalue(fixture), tmp_path / "idx")
-    found = search(index, queries=["02-lane"], db=["00-base"], k=5, method="ivfpq",
+    found = search(index, queries=["02-lane"], db=["00-base"], top_k=5, method="ivfpq",
                    ivfpq=IvfPqSettings(**given))  # fmt: skip
     meta = found["02-lane"].metadata["search"]
     assert (meta["nprobe"], meta["candidates"]) == used
@@ -216,7 +218,7 @@ def test_the_compressed_index_searches_with_its_keys_own_defaults(
 
 def test_matches_round_trip_through_parquet(cvtnet_index: Path, tmp_path: Path) -> None:
     index = copy_index(cvtnet_index, tmp_path / "idx")
-    found = search(index, queries=["01-reverse", "02-lane"], db=["00-base"], k=4, yaw_top=2)
+    found = search(index, queries=["01-reverse", "02-lane"], db=["00-base"], top_k=4, yaw_top=2)
     write_matches(tmp_path / "m", found, {"index": {"path": str(index)}})
     table = read_matches(tmp_path / "m")
     assert table.num_rows == 2 * 30 * 4
@@ -234,7 +236,7 @@ def test_usage_errors_are_config_errors(context_index: Path, tmp_path: Path) -> 
     with pytest.raises(ConfigError, match="no session nope"):
         search(index, queries=["nope"], db=["00-base"])
     with pytest.raises(ConfigError, match="top_k"):
-        search(index, queries=["00-base"], db=["02-lane"], k=0)
+        search(index, queries=["00-base"], db=["02-lane"], top_k=0)
     with pytest.raises(ConfigError, match="cannot be combined"):
         search(index, queries=["00-base"], loop=True, against="all-others")
     with pytest.raises(ConfigError, match=r"would hold 0\.0 GiB .* over the exact limit"):
@@ -252,12 +254,12 @@ def test_kitti_frame_4501_finds_frame_52_and_the_08_reverse_pair_matches(tmp_pat
     logs = [real / f"{n}.mcap" for n in names]
     assert index_logs(logs, out, CONTEXT).exit_code == 0
     found = search(out, queries=["kitti00_sessionB_revisit"], db=["kitti00_sessionA_first_pass"],
-                   k=1)["kitti00_sessionB_revisit"].table.to_pylist()  # fmt: skip
+                   top_k=1)["kitti00_sessionB_revisit"].table.to_pylist()  # fmt: skip
     (top,) = found
     assert top["db_seq"] == 3  # session A's fourth scan is KITTI 00 frame 52
     assert top["is_true"] and top["geo_distance_m"] == pytest.approx(3.0, abs=0.2)
     pair = search(out, queries=["kitti08_sessionB_reverse_revisit"], db=["kitti08_sessionA"],
-                  k=1)["kitti08_sessionB_reverse_revisit"].table  # fmt: skip
+                  top_k=1)["kitti08_sessionB_reverse_revisit"].table  # fmt: skip
     top1 = pair.filter(pc.equal(pair.column("rank"), 0))
     assert top1.num_rows >= 1 and all(top1.column("is_true").to_pylist())
     assert math.isfinite(top1.column("distance").to_pylist()[0])
@@ -273,7 +275,7 @@ def test_scan_context_ar1_per_pair_is_the_paper_definition_s(
 
     index = copy_index(context_index, tmp_path / "idx")
     names = ["00-base", "01-reverse", "02-lane"]
-    write_matches(tmp_path / "m", search(index, queries=names, db=names, k=10), {})
+    write_matches(tmp_path / "m", search(index, queries=names, db=names, top_k=10), {})
     report = build_report(index, tmp_path / "m", radius=15.0)
     sessions = {s.session: s for s in load_sessions(index)}
     assert len(report.pairs) == 6

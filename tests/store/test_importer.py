@@ -91,7 +91,7 @@ def test_descriptors_read_back_as_they_were_given_and_search_without_yaw(tmp_pat
     given = np.asarray(table.column("descriptor").to_pylist(), dtype=np.float32)
     np.testing.assert_array_equal(got.descriptors, given)
     assert got.signatures is None
-    found = search(tmp_path / "idx", queries=["a"], loop=True, exclude_frames=1, k=2)["a"]
+    found = search(tmp_path / "idx", queries=["a"], loop=True, exclude_frames=1, top_k=2)["a"]
     assert found.table.num_rows and found.table.column("yaw_deg").null_count == found.table.num_rows
 
 
