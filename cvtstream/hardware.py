@@ -83,6 +83,14 @@ def _from_flags(model: str, flags: frozenset[str]) -> CpuFeatures:
     )
 
 
+def usable_cpus() -> int:
+    """The CPUs this process may run on (its affinity: taskset, a container's cpuset), which
+    is what threads should be sized by; ``os.cpu_count`` counts the machine's."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0)) or 1
+    return os.cpu_count() or 1
+
+
 def _torch_probe(name: str) -> bool:
     """One of torch's private cpuinfo probes, or False where this torch has none."""
     try:

@@ -22,6 +22,23 @@ SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 DATA = SHARED / "data"
 
 
+def pytest_configure(config: pytest.Config) -> None:
+    """Under ``pytest -n N`` each worker gets its own share of the CPUs (subprocesses inherit
+    it), so that N workers' torch, FAISS and OpenMP pools do not each size themselves for the
+    whole machine and spin against each other."""
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "")
+    count = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    if not worker.startswith("gw") or count < 2 or not hasattr(os, "sched_setaffinity"):
+        return
+    cpus = sorted(os.sched_getaffinity(0))
+    share = cpus[int(worker[2:]) % count :: count]
+    if len(cpus) < count or not share:
+        return
+    os.sched_setaffinity(0, share)
+    if "torch" in sys.modules:  # its pool was sized when it loaded
+        sys.modules["torch"].set_num_threads(len(share))
+
+
 @pytest.fixture(scope="session", autouse=True)
 def _model_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
     """Converted and compiled models go to a folder of the run, not the user's cache (worker

@@ -157,25 +157,18 @@ def test_sigkill_at_random_moments_then_a_rerun_gives_the_clean_table(
 
 
 @pytest.mark.slow
-def test_one_worker_two_workers_and_ray_give_the_same_rows(
-    tmp_path: Path, small_fleet: Path
-) -> None:
-    pytest.importorskip("ray")
+def test_one_worker_and_two_workers_give_the_same_rows(tmp_path: Path, small_fleet: Path) -> None:
+    # Ray's workers give the same rows too: tests/pipeline/test_match_job.py, on a cluster
     log = [small_fleet / "02-lane.mcap"]  # one log split into many parts: enough to interleave
     one = index_logs(log, tmp_path / "one", CVTNET, split_bytes=2**20)
     two = index_logs(
         log, tmp_path / "two", CVTNET, split_bytes=2**20,
         engine=EngineSettings(kind="local", workers=2),
     )  # fmt: skip
-    ray = index_logs(
-        log, tmp_path / "ray", CVTNET, split_bytes=2**20,
-        engine=EngineSettings(kind="ray", workers=1, num_cpus=2),
-    )  # fmt: skip
-    assert one.exit_code == two.exit_code == ray.exit_code == 0
+    assert one.exit_code == two.exit_code == 0
     reference = _table(tmp_path / "one")
     assert reference.num_rows == 30 and one.units > 3  # the log was split into parts
     assert _table(tmp_path / "two").equals(reference)
-    assert _table(tmp_path / "ray").equals(reference)
     descriptor = reference.schema.field("descriptor").type
     assert pa.types.is_fixed_size_list(descriptor) and descriptor.list_size == 768
 

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing as mp
-import os
 import queue
 from collections.abc import Callable, Iterable
 from concurrent.futures import (
@@ -34,6 +33,7 @@ from cvtstream.engine.base import (
     UnitFailure,
     run_unit,
 )
+from cvtstream.hardware import usable_cpus
 from cvtstream.indexing.plan import Unit
 from cvtstream.indexing.spec import IndexSpec
 from cvtstream.indexing.worker import DescriptorJob, UnitOutput
@@ -75,7 +75,7 @@ class LocalEngine:
         if spec.threads is not None:
             return spec
         workers = self.settings.workers or 1
-        return spec.model_copy(update={"threads": max(1, (os.cpu_count() or 1) // workers)})
+        return spec.model_copy(update={"threads": max(1, usable_cpus() // workers)})
 
     def index(
         self,
@@ -140,7 +140,7 @@ class LocalEngine:
     ) -> set[str]:
         from cvtstream.verification.verify import Verifier
 
-        workers = self.settings.workers or os.cpu_count() or 1
+        workers = self.settings.workers or usable_cpus()
         with contextlib.ExitStack() as stack:
             verifier = None
             if verify is not None:

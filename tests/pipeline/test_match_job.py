@@ -119,6 +119,17 @@ def test_indexing_and_matching_on_a_multi_node_ray_cluster_give_the_local_result
     here = read_session(IndexDir(context_index).sessions()["01-reverse"])
     there = read_session(IndexDir(tmp_path / "ray-idx").sessions()["01-reverse"])
     assert there.select(["seq", "descriptor"]).equals(here.select(["seq", "descriptor"]))
+    # CVTNet in the actors, one log split into parts spread over the nodes
+    cvtnet = IndexSpec(descriptor="cvtnet", weights="random", preset="vlp16", precision="fp32",
+                       threads=1, batch_size=4)  # fmt: skip
+    lane = [small_fleet / "02-lane.mcap"]
+    alone = index_logs(lane, tmp_path / "cvt-local", cvtnet, split_bytes=2**20)
+    spread = index_logs(lane, tmp_path / "cvt-ray", cvtnet, split_bytes=2**20, engine=ray_engine)
+    assert alone.exit_code == spread.exit_code == 0 and spread.units > 3
+    rows = [read_session(IndexDir(tmp_path / name).sessions()["02-lane"])
+            for name in ("cvt-local", "cvt-ray")]  # fmt: skip
+    rows = [r.select(["seq", "descriptor"]) for r in rows]
+    assert rows[0].num_rows == 30 and rows[1].equals(rows[0])
 
     index = copy_index(context_index, tmp_path / "idx")
     stage = MatchStage(out=tmp_path / "local", queries=["*"], against="all-others", top_k=5)

@@ -96,7 +96,8 @@ def test_a_short_run_checkpoints_in_the_released_format_and_resumes(
     out = tmp_path / "model.pth.tar"
     config = TrainConfig(
         sessions=[small_fleet / "00-base.mcap"], val=[small_fleet / "02-lane.mcap"], out=out,
-        epochs=1, preset="vlp16", anchors_every=10, max_steps=2, precision="fp32",
+        epochs=1, preset="vlp16", anchors_every=10, max_steps=2, precision="fp32", positives=2,
+        negatives=2,
     )  # fmt: skip
     first = train(config)
     start, epoch = first.history
@@ -126,7 +127,7 @@ def test_validation_without_a_true_match_keeps_the_latest(
     out = tmp_path / "m.pth.tar"
     config = TrainConfig(sessions=[small_fleet / "00-base.mcap"],
                          val=[small_fleet / "02-lane.mcap"], out=out, epochs=1, preset="vlp16",
-                         anchors_every=10, max_steps=1, precision="fp32",
+                         anchors_every=10, max_steps=1, precision="fp32", positives=2, negatives=2,
                          val_radius_m=0.001)  # fmt: skip
     done = train(config)  # no lane scan lies within 1 mm of a training scan: nothing to measure
     assert [r["recall_at_1"] for r in done.history] == [None, None]
@@ -219,8 +220,8 @@ def test_patience_stops_by_validation_and_the_checkpoint_records_the_schedule(
     # the best, and patience 1 stops after the first epoch.
     config = TrainConfig(
         sessions=[small_fleet / "00-base.mcap"], val=[small_fleet / "02-lane.mcap"], out=out,
-        epochs=3, preset="vlp16", anchors_every=10, max_steps=1, precision="fp32", lr=1e-12,
-        patience=1,
+        epochs=3, preset="vlp16", anchors_every=10, max_steps=1, precision="fp32", positives=2,
+        negatives=2, lr=1e-12, patience=1,
     )  # fmt: skip
     done = train(config)
     assert done.stopped_early and done.epochs_run == 1 and done.best_epoch == 0
@@ -272,7 +273,8 @@ def test_hard_mining_refreshes_every_epoch_from_the_validation_embedding(
     config = TrainConfig(sessions=[small_fleet / "00-base.mcap"],
                          val=[small_fleet / "02-lane.mcap"], out=tmp_path / "m.pth.tar",
                          preset="vlp16", epochs=2, anchors_every=10, max_steps=2,
-                         precision="fp32", mining="hard", lr=1e-3)  # fmt: skip
+                         precision="fp32", positives=2, negatives=2, mining="hard",
+                         lr=1e-3)  # fmt: skip
     done = train(config)
     assert done.history[1]["loss"] > 0  # epoch 1 had a gradient
     # Each epoch's negatives come from the embedding validation made of the weights it
@@ -300,7 +302,8 @@ def test_a_trained_checkpoint_carries_its_projection_and_provenance_into_index(
     out = tmp_path / "model.pth.tar"
     base, lane = small_fleet / "00-base.mcap", small_fleet / "02-lane.mcap"
     config = TrainConfig(sessions=[base], val=[lane], out=out, epochs=1, preset="vlp16",
-                         anchors_every=10, max_steps=1, precision="fp32")  # fmt: skip
+                         anchors_every=10, max_steps=1, precision="fp32", positives=2,
+                         negatives=2)  # fmt: skip
     done = train(config)
     for path in (out, out.with_name(out.name + ".last")):
         block = torch.load(path, weights_only=True)["cvtstream"]  # as the strict loader reads
