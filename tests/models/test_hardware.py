@@ -3,6 +3,9 @@ AVX512-BF16."""
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -82,3 +85,20 @@ def test_this_machine_is_detected() -> None:
     assert feats.logical_cpus >= 1
     if Path("/proc/cpuinfo").exists():
         assert feats.source == "proc-cpuinfo"
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="no CPU affinity on this OS")
+def test_threads_are_sized_by_the_cpus_the_process_may_use() -> None:
+    # taskset or a container's cpuset: one CPU allowed of the machine's, one thread a worker
+    code = (
+        "import os; os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})\n"
+        "from cvtstream.engine.local import LocalEngine\n"
+        "from cvtstream.engine.base import EngineSettings\n"
+        "from cvtstream.hardware import usable_cpus\n"
+        "from cvtstream.indexing.spec import IndexSpec\n"
+        "spec = LocalEngine(EngineSettings(workers=1)).fit(IndexSpec(descriptor='scancontext'))\n"
+        "print(usable_cpus(), spec.threads)\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=120, check=True)  # fmt: skip
+    assert done.stdout.split() == ["1", "1"]
