@@ -13,7 +13,7 @@ from typing import Any
 
 import pytest
 
-from tests.conftest import copy_index, shared_path
+from tests.conftest import copy_index, shared_path, trained_like
 from tests.tolerances import cvtnet_atol
 
 REPO = Path(__file__).resolve().parents[1]
@@ -138,41 +138,64 @@ def test_unknown_command_is_a_usage_error() -> None:
 
 
 @pytest.mark.slow
-def test_make_demo_s_pipeline_runs_and_a_second_run_resumes(tmp_path: Path) -> None:
+def test_make_demo_s_pipeline_runs_and_a_second_run_resumes(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """The demo pipeline as `make demo` runs it, shrunk (12 scans a session, one epoch of 2
-    training steps)."""
+    training steps), in this process (typer's runner) so that the CLI and the jobs it calls are
+    measured by coverage."""
+    import hashlib
+
+    import pyarrow.dataset as ds
     import yaml
+    from typer.testing import CliRunner
+
+    from cvtstream.cli import app
 
     demo = Path(__file__).resolve().parents[1] / "pipelines" / "demo.yaml"
     config = yaml.safe_load(demo.read_text())
     config["synth"]["scans_per_session"] = 12
-    config["train"]["max_steps"] = 2
-    config["train"]["epochs"] = 1
+    config["train"].update(max_steps=2, epochs=1, positives=2, negatives=2)
     pipeline = tmp_path / "demo.yaml"
     pipeline.write_text(yaml.safe_dump(config))
-    result = _run("run", pipeline, cwd=tmp_path)
-    assert result.returncode == 0, result.stderr
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sys, "argv", ["cvtstream", "run", str(pipeline)])  # the provenance's
+    result = CliRunner().invoke(app, ["run", str(pipeline)])
+    assert result.exit_code == 0, (result.output, result.exception)
     assert "writing the simulated fleet" in result.stdout
     assert "training CVTNet" in result.stdout and "epoch 1: loss" in result.stdout
     assert "from random weights" in result.stdout  # the start says what it is
-    import pyarrow.dataset as ds
-
+    out = tmp_path / "demo-output"
     for model, dim in (("cvtnet", 768), ("scancontext", 1200)):
-        table = ds.dataset(tmp_path / "demo-output" / "index" / model / "descriptors").to_table()
+        table = ds.dataset(out / "index" / model / "descriptors").to_table()
         assert table.num_rows == 36 and table.schema.field("descriptor").type.list_size == dim
         assert f"{model}: demo-output/index/{model}" in result.stdout
-    cvt = json.loads((tmp_path / "demo-output" / "index" / "cvtnet" / "index.json").read_text())
+        assert (out / "matches" / model / "matches").is_dir()
+    cvt = json.loads((out / "index" / "cvtnet" / "index.json").read_text())
     assert cvt["descriptor"]["weights_sha256"]  # indexed with the trained checkpoint
     assert "report: demo-output/report/report.html" in result.stdout
-    report = json.loads(
-        (tmp_path / "demo-output" / "report" / "cvtnet" / "report.json").read_text()
-    )
-    assert report["total"]["verification"]["candidates"] == 6 * 12  # every pair's top-1s
-    prov = report["provenance"]  # what made it: the pipeline run as typed, the trained weights
-    assert prov["command"] == shlex.join(["cvtstream", "run", str(pipeline)])
-    assert prov["model"]["weights_sha256"] == cvt["descriptor"]["weights_sha256"]
-    again = _run("run", pipeline, cwd=tmp_path)
-    assert again.returncode == 0 and "writing the simulated fleet" not in again.stdout
+    # Each model's provenance: in its report.json, and both in the side-by-side md and html.
+    side = (out / "report" / "report.md").read_text()
+    page = (out / "report" / "report.html").read_text()
+    assert "| 01-reverse | 00-base |" in side  # query → database
+    assert "| query | database | cvtnet | scancontext |" in side
+    sha = hashlib.sha256((out / "model" / "cvtnet.pth.tar").read_bytes()).hexdigest()
+    assert cvt["descriptor"]["weights_sha256"] == sha
+    for model, weights, digest in (("cvtnet", "cvtnet.pth.tar", sha),
+                                   ("scancontext", "none (handcrafted)", "–")):  # fmt: skip
+        report = json.loads((out / "report" / model / "report.json").read_text())
+        assert report["total"]["verification"]["candidates"] == 6 * 12  # every pair's top-1s
+        prov = report["provenance"]  # what made it: the pipeline run as typed, the weights
+        assert prov["command"] == shlex.join(["cvtstream", "run", str(pipeline)])
+        assert prov["model"]["weights"] == weights
+        assert Path(prov["index"]) == (out / "index" / model).resolve()
+        assert prov["model"]["weights_sha256"] == (None if digest == "–" else digest)
+        assert f"| {model} | {model} | {weights} | {digest} |" in side
+        assert f"<td>{model}</td><td>{model}</td><td>{weights}</td><td>{digest}</td>" in page
+    assert side.index("## Provenance") < side.index("| query | database |")
+    assert "RANDOMLY" not in side
+    again = CliRunner().invoke(app, ["run", str(pipeline)])
+    assert again.exit_code == 0 and "writing the simulated fleet" not in again.stdout
     assert "epoch 1: loss" not in again.stdout  # training is done: nothing more to train
     assert again.stdout.count("0 indexed now") == 2  # both indexes: every unit already done
     assert again.stdout.count("0 searched now") == 2  # both models' matches: already written
@@ -712,13 +735,9 @@ def test_an_imported_index_verifies_and_builds_a_pose_graph_only_when_it_can(
 
 
 def test_index_takes_the_trained_preset_and_refuses_a_contradicting_one_unless_forced(
-    tmp_path: Path, small_fleet: Path, reference_weights: Path
+    tmp_path: Path, reference_weights: Path
 ) -> None:
-    model = tmp_path / "m.pth.tar"
-    trained = _run("train", small_fleet / "00-base.mcap", "--out", model, "--epochs", "1",
-                   "--preset", "vlp16", "--anchors-every", "15", "--max-steps", "1",
-                   "--precision", "fp32")  # fmt: skip
-    assert trained.returncode == 0, trained.stderr
+    model = trained_like(tmp_path / "m.pth.tar")  # as training writes it: vlp16 recorded
     log = shared_path("data", "real", "kitti00_sessionB_revisit.mcap")
 
     def index(out: str, *args: str | Path) -> subprocess.CompletedProcess[str]:

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
-import json
 import os
 import random
 import shutil
@@ -20,7 +18,7 @@ import pytest
 
 from cvtstream.errors import ConfigError
 from cvtstream.indexing.spec import IndexSpec
-from cvtstream.pipeline import EngineSettings, index_logs, load_pipeline, run_pipeline
+from cvtstream.pipeline import EngineSettings, index_logs, load_pipeline
 from cvtstream.store.parquet import part_metadata, read_table
 from tests.conftest import shared_path
 from tests.tolerances import cvtnet_atol
@@ -278,53 +276,3 @@ def test_inputs_the_synth_stage_will_write_need_not_exist_yet(
                   "out: m}\nindex: {sources: [fleet, 'more/*.mcap'], out: y}\n")  # fmt: skip
     config = load_pipeline(ok)
     assert config.train is not None and config.train.sessions == [Path("fleet/00-base.mcap")]
-
-
-def test_the_demo_pipeline_simulates_then_indexes_with_both_models(tmp_path: Path) -> None:
-    config = load_pipeline(REPO / "pipelines" / "demo.yaml")
-    assert config.synth is not None
-    synth = config.synth.model_copy(update={"out": tmp_path / "fleet", "scans_per_session": 6})
-    index = config.index.model_copy(
-        update={"sources": [str(tmp_path / "fleet")], "out": tmp_path / "index"}
-    )
-    assert config.match is not None and config.report is not None and config.train is not None
-    match = config.match.model_copy(update={"out": tmp_path / "matches"})
-    report = config.report.model_copy(update={"out": tmp_path / "report"})
-    train = config.train.model_copy(
-        update={"out": tmp_path / "model.pth.tar", "max_steps": 1, "epochs": 1,
-                "sessions": [tmp_path / "fleet" / "00-base.mcap"],
-                "val": [tmp_path / "fleet" / "02-lane.mcap"]}
-    )  # fmt: skip
-    results = run_pipeline(
-        config.model_copy(update={"synth": synth, "index": index, "match": match,
-                                  "report": report, "train": train}),
-        command="cvtstream run pipelines/demo.yaml",
-    )  # fmt: skip
-    assert (tmp_path / "model.pth.tar").exists()
-    assert {name: r.scans for name, r in results.index.items()} == {"cvtnet": 18, "scancontext": 18}
-    assert set(results.matches) == set(results.reports) == {"cvtnet", "scancontext"}
-    side = (tmp_path / "report" / "report.md").read_text()
-    assert "| 01-reverse | 00-base |" in side  # query → database
-    assert "| query | database | cvtnet | scancontext |" in side
-    for model in ("cvtnet", "scancontext"):
-        assert (tmp_path / "report" / model / "report.json").exists()
-        assert (tmp_path / "matches" / model / "matches").is_dir()
-    # Each model's provenance: in its report.json, and both in the side-by-side md and html.
-    sha = hashlib.sha256((tmp_path / "model.pth.tar").read_bytes()).hexdigest()
-    page = (tmp_path / "report" / "report.html").read_text()
-    for model, weights, digest in (("cvtnet", "model.pth.tar", sha),
-                                   ("scancontext", "none (handcrafted)", "–")):  # fmt: skip
-        data = json.loads((tmp_path / "report" / model / "report.json").read_text())
-        prov = data["provenance"]
-        assert prov["command"] == "cvtstream run pipelines/demo.yaml"
-        assert prov["model"]["weights"] == weights
-        assert Path(prov["index"]) == (tmp_path / "index" / model).resolve()
-        assert prov["model"]["weights_sha256"] == (None if digest == "–" else digest)
-        assert f"| {model} | {model} | {weights} | {digest} |" in side
-        assert f"<td>{model}</td><td>{model}</td><td>{weights}</td><td>{digest}</td>" in page
-    assert side.index("## Provenance") < side.index("| query | database |")
-    assert "`cvtstream run pipelines/demo.yaml`" in side and "RANDOMLY" not in side
-    cvtnet = read_table(tmp_path / "index" / "cvtnet" / "descriptors")
-    assert cvtnet.schema.field("descriptor").type.list_size == 768
-    context = read_table(tmp_path / "index" / "scancontext" / "descriptors")
-    assert context.schema.field("descriptor").type.list_size == 1200

@@ -27,7 +27,7 @@ def test_scan_context_is_yaw_invariant_for_whole_sectors_and_agrees_with_the_rep
     """The study ranks as match ranks (ring-key candidates, column-shift distance): unturned it
     is the report's AR@1, and turns by whole sectors (6 degrees) roll the image alone."""
     write_matches(tmp_path / "m", search(context_index, queries=["01-reverse"], db=["00-base"],
-                                         k=5), {})  # fmt: skip
+                                         top_k=5), {})  # fmt: skip
     ar1 = build_report(context_index, tmp_path / "m").pairs[0].ar1
     study = rotation_study(context_index, db="00-base", query="01-reverse", angles=[0, 90, 180],
                            radius=15.0)  # fmt: skip
