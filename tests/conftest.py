@@ -3,6 +3,8 @@ written session back, and the ROS 1 PointCloud2 definition the ROS 1 tests gener
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
 import pickle
 import shutil
@@ -263,3 +265,29 @@ def wide_index(tmp_path_factory: pytest.TempPathFactory, context_index: Path) ->
         with PartWriter(IndexDir(out).part_path(f"s{i:02d}", "u"), t.schema, meta) as w:
             w.write(t)
     return out
+
+
+def run_cli(*args: str | Path, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
+    """``cvtstream ARGS`` through its console entry point, in this process: the same parsing,
+    error mapping, output and exit code as the installed command, without a fresh interpreter
+    importing torch for every call (the tests that need a process of their own spawn one)."""
+    from cvtstream.cli import main
+
+    argv = ["cvtstream", *map(str, args)]
+    out, err = io.StringIO(), io.StringIO()
+    here, saved_argv = Path.cwd(), sys.argv
+    code: int | str | None = 0
+    try:
+        if cwd is not None:
+            os.chdir(cwd)
+        sys.argv = argv
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                main()
+            except SystemExit as exc:
+                code = exc.code
+    finally:
+        sys.argv = saved_argv
+        os.chdir(here)
+    returncode = code if isinstance(code, int) else (0 if code is None else 1)
+    return subprocess.CompletedProcess(argv, returncode, out.getvalue(), err.getvalue())

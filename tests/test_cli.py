@@ -13,20 +13,12 @@ from typing import Any
 
 import pytest
 
-from tests.conftest import copy_index, shared_path, trained_like
+from tests.conftest import copy_index, run_cli, shared_path, trained_like
 from tests.tolerances import cvtnet_atol
 
+_run = run_cli
+
 REPO = Path(__file__).resolve().parents[1]
-
-
-def _run(*args: str | Path, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "cvtstream", *map(str, args)],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        cwd=cwd,
-    )
 
 
 def test_help_lists_the_commands() -> None:

@@ -22,7 +22,7 @@ from cvtstream.retrieval import read_matches
 from cvtstream.store.descriptors import read_session
 from cvtstream.store.index_dir import IndexDir
 from cvtstream.store.parquet import part_metadata
-from tests.conftest import copy_index
+from tests.conftest import copy_index, run_cli
 
 CLI = [sys.executable, "-m", "cvtstream"]
 ORDER = [("query_session", "ascending"), ("db_session", "ascending"),
@@ -141,8 +141,8 @@ def test_indexing_and_matching_on_a_multi_node_ray_cluster_give_the_local_result
     assert _matches(tmp_path / "ray").equals(_matches(tmp_path / "local"))
 
 
-def _cli(*args: object) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([*CLI, *map(str, args)], capture_output=True, text=True, timeout=300)
+def _cli(*args: str | Path) -> subprocess.CompletedProcess[str]:
+    return run_cli(*args)
 
 
 def test_usage_errors_are_one_line_with_exit_code_2(context_index: Path, tmp_path: Path) -> None:

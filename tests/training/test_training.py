@@ -36,23 +36,35 @@ def test_overlap_counts_pixels_whose_ranges_agree() -> None:
 
 
 @pytest.fixture(scope="module")
-def cache(tmp_path_factory: pytest.TempPathFactory, small_fleet: Path):  # type: ignore[no-untyped-def]
+def training_fleet(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Three VLP-16 sessions of 18 scans (base, reverse, lane): about 18 m of road, so
+    the tests that need far negatives take them past 8 m; three fifths of the small fleet's
+    embedding work."""
+    from cvtstream.synth import FleetConfig, write_fleet
+
+    out = tmp_path_factory.mktemp("training_fleet")
+    write_fleet(out, FleetConfig(sessions=3, scans_per_session=18, sensor="vlp16", seed=2))
+    return out
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory: pytest.TempPathFactory, training_fleet: Path):  # type: ignore[no-untyped-def]
     out = tmp_path_factory.mktemp("cache") / "c"
-    return build_cache([small_fleet / "00-base.mcap"], out, preset("vlp16"))
+    return build_cache([training_fleet / "00-base.mcap"], out, preset("vlp16"))
 
 
 def test_validation_embeds_a_copy_alike_on_either_runtime_and_caches_nothing(
-    cache: ScanCache, tmp_path: Path, small_fleet: Path, monkeypatch: pytest.MonkeyPatch
+    cache: ScanCache, tmp_path: Path, training_fleet: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     from cvtstream.models.cvtnet import CVTNet
 
     monkeypatch.setenv("CVTSTREAM_CACHE", str(tmp_path / "model-cache"))
     pytest.importorskip("openvino")
-    val = build_cache([small_fleet / "01-reverse.mcap"], tmp_path / "v", preset("vlp16"))
+    val = build_cache([training_fleet / "01-reverse.mcap"], tmp_path / "v", preset("vlp16"))
     torch.manual_seed(3)
     net = CVTNet().train()
     before = {k: v.clone() for k, v in net.state_dict().items()}
-    config = TrainConfig(sessions=[small_fleet / "00-base.mcap"], out=tmp_path / "m.pth.tar",
+    config = TrainConfig(sessions=[training_fleet / "00-base.mcap"], out=tmp_path / "m.pth.tar",
                          precision="fp32", backend="torch")  # fmt: skip
     on_torch, descriptors = _validate(net, cache, val, 15.0, config)
     on_openvino, _ = _validate(
@@ -66,8 +78,10 @@ def test_validation_embeds_a_copy_alike_on_either_runtime_and_caches_nothing(
     assert not list((tmp_path / "model-cache").glob("openvino/cvtnet-*"))
 
 
-def test_the_cache_holds_every_scan_and_is_reused(cache, tmp_path: Path, small_fleet: Path) -> None:  # type: ignore[no-untyped-def]
-    assert len(cache) == 30 and cache.images.shape == (30, 10, 32, 900)
+def test_the_cache_holds_every_scan_and_is_reused(  # type: ignore[no-untyped-def]
+    cache, tmp_path: Path, training_fleet: Path
+) -> None:
+    assert len(cache) == 18 and cache.images.shape == (18, 10, 32, 900)
     assert cache.images.dtype == np.float16
     assert np.isfinite(cache.position).all() and set(cache.session.tolist()) == {"00-base"}
 
@@ -91,13 +105,13 @@ def test_tuples_hold_positives_near_and_negatives_far(cache, labels: str) -> Non
 
 
 def test_a_short_run_checkpoints_in_the_released_format_and_resumes(
-    tmp_path: Path, small_fleet: Path
+    tmp_path: Path, training_fleet: Path
 ) -> None:
     out = tmp_path / "model.pth.tar"
     config = TrainConfig(
-        sessions=[small_fleet / "00-base.mcap"], val=[small_fleet / "02-lane.mcap"], out=out,
+        sessions=[training_fleet / "00-base.mcap"], val=[training_fleet / "02-lane.mcap"], out=out,
         epochs=1, preset="vlp16", anchors_every=10, max_steps=2, precision="fp32", positives=2,
-        negatives=2,
+        negatives=2, positive_m=3.0, negative_m=8.0,
     )  # fmt: skip
     first = train(config)
     start, epoch = first.history
@@ -122,11 +136,11 @@ def test_a_short_run_checkpoints_in_the_released_format_and_resumes(
 
 
 def test_validation_without_a_true_match_keeps_the_latest(
-    tmp_path: Path, small_fleet: Path
+    tmp_path: Path, training_fleet: Path
 ) -> None:
     out = tmp_path / "m.pth.tar"
-    config = TrainConfig(sessions=[small_fleet / "00-base.mcap"],
-                         val=[small_fleet / "02-lane.mcap"], out=out, epochs=1, preset="vlp16",
+    config = TrainConfig(sessions=[training_fleet / "00-base.mcap"],
+                         val=[training_fleet / "02-lane.mcap"], out=out, epochs=1, preset="vlp16",
                          anchors_every=10, max_steps=1, precision="fp32", positives=2, negatives=2,
                          val_radius_m=0.001)  # fmt: skip
     done = train(config)  # no lane scan lies within 1 mm of a training scan: nothing to measure
@@ -134,19 +148,19 @@ def test_validation_without_a_true_match_keeps_the_latest(
     assert done.best_epoch == 1 and torch.load(out, weights_only=True)["epoch"] == 1
 
 
-def test_no_positives_is_a_clear_error(tmp_path: Path, small_fleet: Path) -> None:
-    config = TrainConfig(sessions=[small_fleet / "00-base.mcap"], out=tmp_path / "m.pth.tar",
+def test_no_positives_is_a_clear_error(tmp_path: Path, training_fleet: Path) -> None:
+    config = TrainConfig(sessions=[training_fleet / "00-base.mcap"], out=tmp_path / "m.pth.tar",
                          preset="vlp16", positive_m=0.01, epochs=1)  # fmt: skip
     with pytest.raises(ConfigError, match=r"no scan has another within 0\.01 m"):
         train(config)
 
 
-def test_train_on_the_command_line(tmp_path: Path, small_fleet: Path) -> None:
+def test_train_on_the_command_line(tmp_path: Path, training_fleet: Path) -> None:
     out = tmp_path / "cli.pth.tar"
-    log = str(small_fleet / "00-base.mcap")
+    log = str(training_fleet / "00-base.mcap")
     run = [sys.executable, "-m", "cvtstream", "train", "--sessions", log, "--out", str(out)]
     run += ["--epochs", "1", "--preset", "vlp16", "--anchors-every", "15", "--max-steps", "1"]
-    run += ["--precision", "fp32", "--augment", "--val", str(small_fleet / "02-lane.mcap")]
+    run += ["--precision", "fp32", "--augment", "--val", str(training_fleet / "02-lane.mcap")]
     done = subprocess.run(run, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
     assert "start: Recall@1" in done.stdout and "epoch 1: loss" in done.stdout and out.exists()
@@ -189,21 +203,23 @@ def _log(path: Path, poses: list[np.ndarray] | None, count: int = 2) -> Path:
     return path
 
 
-def test_a_session_without_poses_is_refused_in_one_line(tmp_path: Path, small_fleet: Path) -> None:
+def test_a_session_without_poses_is_refused_in_one_line(
+    tmp_path: Path, training_fleet: Path
+) -> None:
     blind = _log(tmp_path / "blind.mcap", None)
     with pytest.raises(
         ConfigError, match=r"training sessions without poses: blind \(2 scans, none posed\)"
     ) as err:
-        build_cache([small_fleet / "00-base.mcap", blind], tmp_path / "c", preset("vlp16"))
+        build_cache([training_fleet / "00-base.mcap", blind], tmp_path / "c", preset("vlp16"))
     assert "\n" not in str(err.value)
     assert not (tmp_path / "c.f16").exists()  # nothing half-written left behind
 
 
-def test_sessions_that_give_no_positives_are_named(tmp_path: Path, small_fleet: Path) -> None:
+def test_sessions_that_give_no_positives_are_named(tmp_path: Path, training_fleet: Path) -> None:
     far = [np.eye(4), np.eye(4)]
     far[0][:3, 3], far[1][:3, 3] = (5000.0, 0.0, 0.0), (5100.0, 0.0, 0.0)  # 100 m apart
     lonely = _log(tmp_path / "lonely.mcap", far)
-    config = TrainConfig(sessions=[small_fleet / "00-base.mcap", lonely],
+    config = TrainConfig(sessions=[training_fleet / "00-base.mcap", lonely],
                          out=tmp_path / "m.pth.tar", preset="vlp16", epochs=1, max_steps=1,
                          precision="fp32")  # fmt: skip
     assert train(config).without_positives == ["lonely"]
@@ -213,13 +229,13 @@ def test_sessions_that_give_no_positives_are_named(tmp_path: Path, small_fleet: 
 
 
 def test_patience_stops_by_validation_and_the_checkpoint_records_the_schedule(
-    tmp_path: Path, small_fleet: Path
+    tmp_path: Path, training_fleet: Path
 ) -> None:
     out = tmp_path / "model.pth.tar"
     # A learning rate too small to change Recall@1: no epoch beats the start, which stays
     # the best, and patience 1 stops after the first epoch.
     config = TrainConfig(
-        sessions=[small_fleet / "00-base.mcap"], val=[small_fleet / "02-lane.mcap"], out=out,
+        sessions=[training_fleet / "00-base.mcap"], val=[training_fleet / "02-lane.mcap"], out=out,
         epochs=3, preset="vlp16", anchors_every=10, max_steps=1, precision="fp32", positives=2,
         negatives=2, lr=1e-12, patience=1,
     )  # fmt: skip
@@ -237,15 +253,15 @@ def test_patience_stops_by_validation_and_the_checkpoint_records_the_schedule(
     more = train(config.model_copy(update={"patience": None}))  # without patience it goes on
     assert more.epochs_run == 2 and not more.stopped_early and more.best_epoch == 0
     with pytest.raises(ConfigError, match="patience stops by validation"):
-        TrainConfig(sessions=[small_fleet / "00-base.mcap"], out=out, patience=1)
+        TrainConfig(sessions=[training_fleet / "00-base.mcap"], out=out, patience=1)
 
 
 def test_hard_negatives_are_the_nearest_far_scans_in_descriptor_space(cache) -> None:  # type: ignore[no-untyped-def]
     from cvtstream.errors import InvalidArgumentError
 
-    sampler = TupleSampler(cache, positive_m=5.0, negative_m=20.0, negatives=6)
+    sampler = TupleSampler(cache, positive_m=3.0, negative_m=8.0, negatives=6)
     q = sampler.anchors()[0]
-    far = np.flatnonzero(np.linalg.norm(cache.position - cache.position[q], axis=1) > 20.0)
+    far = np.flatnonzero(np.linalg.norm(cache.position - cache.position[q], axis=1) > 8.0)
     assert len(far) >= 6
     descriptors = np.ones((len(cache), 4), np.float32)
     descriptors[q] = 0.0
@@ -254,13 +270,13 @@ def test_hard_negatives_are_the_nearest_far_scans_in_descriptor_space(cache) -> 
     sampler.refresh(descriptors)
     _, _, negatives = sampler.tuple(q)
     assert negatives[:3] == chosen.tolist() and len(set(negatives)) == 6
-    assert all(np.linalg.norm(cache.position[j] - cache.position[q]) > 20.0 for j in negatives)
-    with pytest.raises(InvalidArgumentError, match="3 descriptors for 30 scans"):
+    assert all(np.linalg.norm(cache.position[j] - cache.position[q]) > 8.0 for j in negatives)
+    with pytest.raises(InvalidArgumentError, match="3 descriptors for 18 scans"):
         sampler.refresh(descriptors[:3])
 
 
 def test_hard_mining_refreshes_every_epoch_from_the_validation_embedding(
-    tmp_path: Path, small_fleet: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, training_fleet: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     refreshed: list[np.ndarray] = []
     original = TupleSampler.refresh
@@ -270,16 +286,16 @@ def test_hard_mining_refreshes_every_epoch_from_the_validation_embedding(
         original(self, descriptors)
 
     monkeypatch.setattr(TupleSampler, "refresh", spy)
-    config = TrainConfig(sessions=[small_fleet / "00-base.mcap"],
-                         val=[small_fleet / "02-lane.mcap"], out=tmp_path / "m.pth.tar",
+    config = TrainConfig(sessions=[training_fleet / "00-base.mcap"],
+                         val=[training_fleet / "02-lane.mcap"], out=tmp_path / "m.pth.tar",
                          preset="vlp16", epochs=2, anchors_every=10, max_steps=2,
                          precision="fp32", positives=2, negatives=2, mining="hard",
-                         lr=1e-3)  # fmt: skip
+                         positive_m=3.0, negative_m=8.0, lr=1e-3)  # fmt: skip
     done = train(config)
     assert done.history[1]["loss"] > 0  # epoch 1 had a gradient
     # Each epoch's negatives come from the embedding validation made of the weights it
     # starts with (the start's, then epoch 1's), not from a second embedding.
-    assert len(refreshed) == 2 and all(d.shape == (30, 768) for d in refreshed)
+    assert len(refreshed) == 2 and all(d.shape == (18, 768) for d in refreshed)
     assert not np.array_equal(refreshed[0], refreshed[1])  # epoch 1 changed the weights
     assert all(r["mining_seconds"] < 0.05 for r in done.history)
     # A resumed run has no embedding of its start yet: it makes one.
@@ -292,7 +308,7 @@ def test_hard_mining_refreshes_every_epoch_from_the_validation_embedding(
 
 
 def test_a_trained_checkpoint_carries_its_projection_and_provenance_into_index(
-    tmp_path: Path, small_fleet: Path
+    tmp_path: Path, training_fleet: Path
 ) -> None:
     from cvtstream import __version__
     from cvtstream.indexing.spec import IndexSpec
@@ -300,7 +316,7 @@ def test_a_trained_checkpoint_carries_its_projection_and_provenance_into_index(
     from tests.conftest import shared_path
 
     out = tmp_path / "model.pth.tar"
-    base, lane = small_fleet / "00-base.mcap", small_fleet / "02-lane.mcap"
+    base, lane = training_fleet / "00-base.mcap", training_fleet / "02-lane.mcap"
     config = TrainConfig(sessions=[base], val=[lane], out=out, epochs=1, preset="vlp16",
                          anchors_every=10, max_steps=1, precision="fp32", positives=2,
                          negatives=2)  # fmt: skip
