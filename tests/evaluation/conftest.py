@@ -3,13 +3,12 @@ randomly initialised model, one with the reference checkpoint, each with its mat
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
 from cvtstream.retrieval import search, write_matches
+from tests.conftest import run_cli
 
 # The index options that ask for a randomly initialised CVTNet (it must be asked for by name).
 RANDOM_CVTNET: list[str] = ["--weights", "random"]
@@ -19,10 +18,10 @@ LOGS = ("00-base.mcap", "01-reverse.mcap")
 def index_cvtnet(fleet: Path, out: Path, weights: list[str]) -> Path:
     """``cvtstream index`` of two of the small fleet's sessions with CVTNet and ``weights``
     (options), then 01-reverse matched against 00-base; returns the matches folder."""
-    run = [sys.executable, "-m", "cvtstream", "index", *(str(fleet / log) for log in LOGS),
+    run = ["index", *(str(fleet / log) for log in LOGS),
            "--out", str(out / "idx"), "--descriptor", "cvtnet", "--precision", "fp32",
            "--workers", "1", *weights]  # fmt: skip
-    done = subprocess.run(run, capture_output=True, text=True, timeout=900)
+    done = run_cli(*run)
     assert done.returncode == 0, done.stderr
     found = search(out / "idx", queries=["01-reverse"], db=["00-base"], top_k=5)
     write_matches(out / "m", found, {})

@@ -24,7 +24,7 @@ from cvtstream.pipeline import index_logs
 from cvtstream.retrieval import load_sessions, search, write_matches
 from cvtstream.store.parquet import part_metadata
 from tests import scancontext_reference as ref
-from tests.conftest import copy_index
+from tests.conftest import copy_index, run_cli
 from tests.evaluation import made
 
 
@@ -93,16 +93,15 @@ def test_without_ground_truth_the_terminal_says_na(
     unposed: tuple[Path, Path], tmp_path: Path
 ) -> None:
     index, matches = unposed
-    run = [sys.executable, "-m", "cvtstream", "report", "--index", str(index), "--matches",
+    run = ["report", "--index", str(index), "--matches",
            str(matches)]  # fmt: skip
-    one = subprocess.run([*run, "--out", str(tmp_path / "one")], capture_output=True, text=True,
-                         timeout=300)  # fmt: skip
+    one = run_cli(*run, "--out", str(tmp_path / "one"))
     assert one.returncode == 0, one.stderr
     assert "| **all pairs** | | | 90 | 0 | n/a | n/a | n/a | | n/a | n/a |" in one.stdout
     assert "0.000" not in one.stdout
-    two = subprocess.run([*run, "--index", str(index), "--matches", str(matches), "--out",
-                          str(tmp_path / "two")], capture_output=True, text=True,
-                         timeout=300)  # fmt: skip
+    two = run_cli(
+        *run, "--index", str(index), "--matches", str(matches), "--out", str(tmp_path / "two")
+    )
     assert two.returncode == 0, two.stderr
     assert "| **all pairs, F1max** | | n/a | n/a |" in two.stdout and "0.000" not in two.stdout
 
@@ -158,15 +157,33 @@ def test_files_and_errors(matched: tuple[Path, Path], tmp_path: Path) -> None:
 
 def test_match_and_report_on_the_command_line(matched: tuple[Path, Path], tmp_path: Path) -> None:
     index, _ = matched
-    run = [sys.executable, "-m", "cvtstream"]
-    m = subprocess.run([*run, "match", "--index", str(index), "--out", str(tmp_path),
-                        "--query", "02-lane", "--db", "00-base", "--top-k", "5"],
-                       capture_output=True, text=True, timeout=300)  # fmt: skip
+    run: list[str] = []
+    m = run_cli(
+        *run,
+        "match",
+        "--index",
+        str(index),
+        "--out",
+        str(tmp_path),
+        "--query",
+        "02-lane",
+        "--db",
+        "00-base",
+        "--top-k",
+        "5",
+    )
     assert m.returncode == 0, m.stderr
     assert "02-lane: 150 matches against 00-base (exact)" in m.stdout
-    r = subprocess.run([*run, "report", "--index", str(index), "--matches", str(tmp_path),
-                        "--out", str(tmp_path / "r")], capture_output=True, text=True,
-                       timeout=300)  # fmt: skip
+    r = run_cli(
+        *run,
+        "report",
+        "--index",
+        str(index),
+        "--matches",
+        str(tmp_path),
+        "--out",
+        str(tmp_path / "r"),
+    )
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "r" / "report.json").exists() and "| 02-lane | 00-base |" in r.stdout
 
@@ -201,10 +218,10 @@ def test_several_indexes_make_one_report_side_by_side(
     assert index_logs([small_fleet / "00-base.mcap", small_fleet / "02-lane.mcap"], other,
                       spec).exit_code == 0  # fmt: skip
     write_matches(tmp_path / "m2", search(other, queries=["02-lane"], db=["00-base"], top_k=5), {})
-    run = [sys.executable, "-m", "cvtstream", "report", "--index", str(index), "--matches",
+    run = ["report", "--index", str(index), "--matches",
            str(matches), "--index", str(other), "--matches", str(tmp_path / "m2"), "--out",
            str(tmp_path / "r")]  # fmt: skip
-    done = subprocess.run(run, capture_output=True, text=True, timeout=300)
+    done = run_cli(*run)
     assert done.returncode == 0, done.stderr
     text = (tmp_path / "r" / "report.md").read_text()
     assert f"| query | database | {index.name} | ctx2 |" in text
@@ -295,10 +312,10 @@ def test_models_side_by_side_each_carry_their_provenance_and_only_random_ones_a_
 ) -> None:  # fmt: skip
     from cvtstream.models.embedder import RANDOM_SEED
 
-    run = [sys.executable, "-m", "cvtstream", "report", "--index", str(random_run[0]),
+    run = ["report", "--index", str(random_run[0]),
            "--matches", str(random_run[1]), "--index", str(trained_run[0]), "--matches",
            str(trained_run[1]), "--out", str(tmp_path)]  # fmt: skip
-    done = subprocess.run(run, capture_output=True, text=True, timeout=300)
+    done = run_cli(*run)
     assert done.returncode == 0, done.stderr
     sha = hashlib.sha256(reference_weights.read_bytes()).hexdigest()
     for text in ((tmp_path / "report.md").read_text(), done.stdout):
@@ -331,9 +348,9 @@ def test_pairs_read_query_then_database_in_md_json_and_the_terminal(
     matched: tuple[Path, Path], tmp_path: Path
 ) -> None:
     index, matches = matched
-    run = [sys.executable, "-m", "cvtstream", "report", "--index", str(index), "--matches",
+    run = ["report", "--index", str(index), "--matches",
            str(matches), "--out", str(tmp_path), "--rotate-queries", "0:360:180"]  # fmt: skip
-    done = subprocess.run(run, capture_output=True, text=True, timeout=300)
+    done = run_cli(*run)
     assert done.returncode == 0, done.stderr
     for query in ("01-reverse", "02-lane"):  # the yaw study's progress, in the terminal
         assert f"yaw study (idx): {query} → 00-base" in done.stdout

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -13,6 +11,7 @@ from cvtstream.errors import CheckpointError, ConfigError
 from cvtstream.indexing.spec import IndexSpec
 from cvtstream.models.registry import add_weights, known_weights, sha256_of
 from cvtstream.training.trainer import TrainConfig
+from tests.conftest import run_cli
 
 
 @pytest.fixture
@@ -66,17 +65,15 @@ def test_unknown_names_and_bad_adds_are_refused(
 
 
 def test_weights_on_the_command_line(cache: Path, reference_weights: Path) -> None:
-    run = [sys.executable, "-m", "cvtstream", "weights"]
-    added = subprocess.run([*run, "add", "fleet-v2", str(reference_weights), "--preset", "vlp16",
-                            "--json"], capture_output=True, text=True, timeout=120)  # fmt: skip
+    run = ["weights"]
+    added = run_cli(*run, "add", "fleet-v2", str(reference_weights), "--preset", "vlp16", "--json")
     assert added.returncode == 0, added.stderr
     assert json.loads(added.stdout)["sha256"] == sha256_of(reference_weights)
-    listed = subprocess.run([*run, "list", "--json"], capture_output=True, text=True, timeout=120)
+    listed = run_cli(*run, "list", "--json")
     names = {e["name"]: e for e in map(json.loads, listed.stdout.splitlines())}
     assert names["fleet-v2"]["here"] and names["fleet-v2"]["preset"] == "vlp16"
     assert not names["cvtnet-nclt-released"]["here"]
     junk = cache.parent / "junk.pth.tar"
     junk.write_bytes(b"junk")
-    refused = subprocess.run([*run, "add", "j", str(junk), "--preset", "vlp16"],
-                             capture_output=True, text=True, timeout=120)  # fmt: skip
+    refused = run_cli(*run, "add", "j", str(junk), "--preset", "vlp16")
     assert refused.returncode != 0 and len(refused.stderr.strip().splitlines()) == 1

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
 import pyarrow.parquet as pq
@@ -11,9 +9,8 @@ import pyarrow.parquet as pq
 from cvtstream.indexing.plan import plan_units
 from cvtstream.indexing.spec import IndexSpec
 from cvtstream.pipeline import index_logs
-from tests.conftest import shared_path
+from tests.conftest import run_cli, shared_path
 
-CLI = [sys.executable, "-m", "cvtstream"]
 SENSORS = ("os_0_128_u1", "os_0_32_u1", "os_1_128", "os_1_32_g", "os_2_128_u1", "os_2_32_u0")
 TOPICS = [f"/ouster/{name}/points" for name in SENSORS]
 
@@ -47,13 +44,21 @@ def test_index_match_and_report_on_the_real_six_topic_log(tmp_path: Path) -> Non
                               table.column("topic").to_pylist(), strict=True):  # fmt: skip
         assert session.endswith(topic.strip("/").replace("/", "."))
     matches = tmp_path / "m"
-    done = subprocess.run([*CLI, "match", "--index", str(index), "--query", "*", "--against",
-                           "all-others", "--out", str(matches)], capture_output=True, text=True,
-                          timeout=300)  # fmt: skip
+    done = run_cli(
+        "match",
+        "--index",
+        str(index),
+        "--query",
+        "*",
+        "--against",
+        "all-others",
+        "--out",
+        str(matches),
+    )
     assert done.returncode == 0, done.stderr
-    report = subprocess.run([*CLI, "report", "--index", str(index), "--matches", str(matches),
-                             "--out", str(tmp_path / "r")], capture_output=True, text=True,
-                            timeout=300)  # fmt: skip
+    report = run_cli(
+        "report", "--index", str(index), "--matches", str(matches), "--out", str(tmp_path / "r")
+    )
     assert report.returncode == 0, report.stderr
     html = (tmp_path / "r" / "report.html").read_text()
     assert "ouster_real_sensor_scans@ouster.os_1_128.points" in html

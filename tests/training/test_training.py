@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 import re
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +17,7 @@ from cvtstream.training.data import ScanCache, build_cache
 from cvtstream.training.step import tuple_loss
 from cvtstream.training.trainer import TrainConfig, _validate, train
 from cvtstream.training.tuples import TupleSampler, overlap
+from tests.conftest import run_cli
 
 
 def test_the_loss_is_the_paper_s() -> None:
@@ -158,10 +157,10 @@ def test_no_positives_is_a_clear_error(tmp_path: Path, training_fleet: Path) -> 
 def test_train_on_the_command_line(tmp_path: Path, training_fleet: Path) -> None:
     out = tmp_path / "cli.pth.tar"
     log = str(training_fleet / "00-base.mcap")
-    run = [sys.executable, "-m", "cvtstream", "train", "--sessions", log, "--out", str(out)]
+    run = ["train", "--sessions", log, "--out", str(out)]
     run += ["--epochs", "1", "--preset", "vlp16", "--anchors-every", "15", "--max-steps", "1"]
     run += ["--precision", "fp32", "--augment", "--val", str(training_fleet / "02-lane.mcap")]
-    done = subprocess.run(run, capture_output=True, text=True, timeout=600)
+    done = run_cli(*run)
     assert done.returncode == 0, done.stderr
     assert "start: Recall@1" in done.stdout and "epoch 1: loss" in done.stdout and out.exists()
     assert re.search(r"best: (epoch 1|the start: no epoch beat it) \(Recall@1", done.stdout)
@@ -169,8 +168,7 @@ def test_train_on_the_command_line(tmp_path: Path, training_fleet: Path) -> None
     assert out.with_name(out.name + ".train-cache.xyz").stat().st_size > 0
     settings = torch.load(out.with_name(out.name + ".last"), weights_only=True)["optimizer"]
     assert settings["cvtstream_settings"]["augment"]["dropout"] == 0.2
-    bad_run = [*run[:4], "--sessions", "x.mcap", "--out", str(out), "--labels", "vibes"]
-    bad = subprocess.run(bad_run, capture_output=True, text=True, timeout=120)
+    bad = run_cli("train", "--sessions", "x.mcap", "--out", out, "--labels", "vibes")
     assert bad.returncode == 2 and "labels" in bad.stderr
 
 
