@@ -74,6 +74,7 @@ def values(choice: object) -> tuple[str, ...]:
     """The values of one of these aliases, in declaration order."""
     return tuple(str(v) for v in get_args(choice))
 
+
 #: Results per query, the one default of ``match --top-k``, ``retrieval.search`` and
 #: ``Index.search``.
 DEFAULT_TOP_K = 20
