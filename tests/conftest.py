@@ -116,6 +116,18 @@ def small_fleet(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="session")
+def training_fleet(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Three VLP-16 sessions of 18 scans (base, reverse, lane): about 18 m of road, so
+    the tests that need far negatives take them past 8 m; three fifths of the small fleet's
+    embedding work."""
+    from cvtstream.synth import FleetConfig, write_fleet
+
+    out = tmp_path_factory.mktemp("training_fleet")
+    write_fleet(out, FleetConfig(sessions=3, scans_per_session=18, sensor="vlp16", seed=2))
+    return out
+
+
+@pytest.fixture(scope="session")
 def reference_weights(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """``make_reference_weights.py`` run into a temporary folder (released checkpoint layout)."""
     script = shared_path("reference", "make_reference_weights.py")

@@ -8,10 +8,9 @@ import pytest
 
 from cvtstream.errors import ConfigError
 from cvtstream.evaluation.report import build_report
-from cvtstream.indexing.spec import IndexSpec
-from cvtstream.pipeline import index_logs
 from cvtstream.retrieval import search, write_matches
 from cvtstream.studies import parse_angles, rotation_study
+from tests.conftest import copy_index
 
 
 def test_angles_parse_as_ranges_or_lists() -> None:
@@ -35,12 +34,8 @@ def test_scan_context_is_yaw_invariant_for_whole_sectors_and_agrees_with_the_rep
     assert study.recall_at_1 == pytest.approx([ar1] * 3)
 
 
-def test_cvtnet_is_yaw_invariant_for_whole_columns(tmp_path: Path, small_fleet: Path) -> None:
-    index = tmp_path / "cvt"
-    spec = IndexSpec(descriptor="cvtnet", weights="random", preset="vlp16", precision="fp32",
-                     batch_size=8)  # fmt: skip
-    logs = [small_fleet / "00-base.mcap", small_fleet / "02-lane.mcap"]
-    assert index_logs(logs, index, spec).exit_code == 0
+def test_cvtnet_is_yaw_invariant_for_whole_columns(cvtnet_index: Path, tmp_path: Path) -> None:
+    index = copy_index(cvtnet_index, tmp_path / "cvt")  # random-weight CVTNet, fp32
     # 90 and 270 degrees are whole columns of the 900-column views: the same descriptors.
     study = rotation_study(index, db="00-base", query="02-lane", angles=[0, 90, 270],
                            radius=15.0)  # fmt: skip

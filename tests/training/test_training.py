@@ -35,18 +35,6 @@ def test_overlap_counts_pixels_whose_ranges_agree() -> None:
 
 
 @pytest.fixture(scope="module")
-def training_fleet(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """Three VLP-16 sessions of 18 scans (base, reverse, lane): about 18 m of road, so
-    the tests that need far negatives take them past 8 m; three fifths of the small fleet's
-    embedding work."""
-    from cvtstream.synth import FleetConfig, write_fleet
-
-    out = tmp_path_factory.mktemp("training_fleet")
-    write_fleet(out, FleetConfig(sessions=3, scans_per_session=18, sensor="vlp16", seed=2))
-    return out
-
-
-@pytest.fixture(scope="module")
 def cache(tmp_path_factory: pytest.TempPathFactory, training_fleet: Path):  # type: ignore[no-untyped-def]
     out = tmp_path_factory.mktemp("cache") / "c"
     return build_cache([training_fleet / "00-base.mcap"], out, preset("vlp16"))
