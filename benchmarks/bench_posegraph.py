@@ -25,6 +25,11 @@ says are false (more than 2 m off). Also: loop edges and how far each is from th
 relative pose, which loops the optimiser dropped, times of every step, and the optimised ATE
 for other odometry sigmas. Goal: optimised ATE at most half the odometry's.
 
+**Poses that are right stay right.** The ground-truth index as the odometry, with the same
+verified loops, solved with the default noise model and with the former one (5 cm and 0.2
+degrees a step on every axis); distances to the truth without alignment. Goal: no worse than
+the loops' own few centimetres, and no height bias.
+
 **With ``--gnss``** the fleet also records ``/gnss/fix`` (a fix 10 times a second: 0.4 m of
 white noise on a bias that wanders with a 5 s time constant, 0.5 m a side; see
 ``cvtstream/synth/fleet.py``), written to ``OUT`` = ``benchmarks/out/posegraph-gnss`` by
@@ -244,6 +249,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         },
         "ate_m": {name: _ate(trajectory_error(t, truth)) for name, t in ate.items()},
         "odometry_sigma_sweep": _sweep(out, truth),
+        "exact_odometry": _exact_odometry(out, truth),
         "gnss": gnss,
         "seconds": seconds,
     }
@@ -263,6 +269,28 @@ def _every_sweep(
             row[f"{name}_joint"] = round(err.joint, 3)
         sweep[f"{every}"] = row
     return sweep
+
+
+#: The noise model before the vertical and tilt sigmas: 5 cm and 0.2 degrees on every axis.
+FORMER_NOISE = NoiseModel(odometry_vertical_sigma_m=0.05, odometry_tilt_sigma_deg=0.2)
+
+
+def _exact_odometry(out: Path, truth: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """The graph of the ground-truth index with the same verified loops, solved: poses that
+    are right must stay right. Distances without any alignment (the anchor's frame is the
+    truth's), per session: RMSE, worst, and the mean height offset, m."""
+    rows = {}
+    for name, noise in (("defaults", NoiseModel()), ("former", FORMER_NOISE)):
+        solved = optimize(build_graph(out / "truth", out / "matches", noise=noise))
+        per = {}
+        for s, t in truth.items():
+            d = solved.poses[s][:, :3, 3] - t.poses[:, :3, 3]
+            dist = np.linalg.norm(d, axis=1)
+            rmse = float(np.sqrt(np.mean(dist**2)))
+            per[s] = {"rmse": round(rmse, 3), "max": round(float(dist.max()), 3),
+                      "dz": round(float(d[:, 2].mean()), 3)}  # fmt: skip
+        rows[name] = per
+    return rows
 
 
 def _sweep(out: Path, truth: dict[str, Any]) -> dict[str, dict[str, float]]:
@@ -333,6 +361,19 @@ def markdown(results: dict[str, Any]) -> str:
         )
         + ".",
     ]
+    exact = results["exact_odometry"]
+    lines += [
+        "",
+        "The ground truth as odometry, with the same verified loops (no alignment; RMSE / worst "
+        "/ mean height offset, m): poses that are right must stay right.",
+        "",
+        "| noise model | " + " | ".join(f"`{s}`" for s in sessions) + " |",
+        "|---|" + "---|" * len(sessions),
+    ]
+    for label, key in (("defaults", "defaults"), ("former: 5 cm, 0.2 deg on every axis", "former")):
+        cells = [f"{v['rmse']:.3f} / {v['max']:.3f} / {v['dz']:+.3f}"
+                 for v in (exact[key][s] for s in sessions)]  # fmt: skip
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
     if results["gnss"]:
         g = results["gnss"]
         with_gnss = ate["gnss_loops"]["pooled"] / before["pooled"] if before["pooled"] else math.nan

@@ -27,6 +27,7 @@ __all__ = [
     "Runtime",
     "SearchMethod",
     "ShiftSearch",
+    "TrajectoryFormat",
     "VerifyInit",
     "World",
     "values",
@@ -68,6 +69,9 @@ Axes = Literal["flu", "released"]
 ExportFormat = Literal["torchscript", "onnx"]
 #: The simulated town: clean, or with traffic, people and irregular streets.
 World = Literal["classic", "realistic"]
+
+#: What ``cvtstream poses`` writes: TUM (stamped) or KITTI (3x4 a line), as evo reads them.
+TrajectoryFormat = Literal["tum", "kitti"]
 
 
 def values(choice: object) -> tuple[str, ...]:

@@ -21,6 +21,7 @@ for _command in (
     indexing.run,
     matching.match,
     mapping.posegraph,
+    mapping.poses,
     mapping.foxglove,
     reporting.report,
     training.train,

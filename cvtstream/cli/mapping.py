@@ -1,4 +1,4 @@
-"""Commands that turn matches into maps and views: ``posegraph`` and ``foxglove``."""
+"""Commands that turn matches into maps and views: ``posegraph``, ``poses`` and ``foxglove``."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ from typing import Annotated
 
 import typer
 
+from cvtstream.choices import TrajectoryFormat
 from cvtstream.cli.output import JsonFlag, console, emit, err_console
 from cvtstream.errors import ConfigError
 
@@ -27,19 +28,23 @@ def posegraph(
     matches_dir: Annotated[
         Path, typer.Option("--matches", help="Matches folder made with match --verify.")
     ],
-    out: Annotated[Path, typer.Option("--out", help="The g2o file to write.")],
+    out: Annotated[Path, typer.Option("--out", help="The g2o file to write: the graph as built.")],
     session: Annotated[
         list[str] | None, typer.Option(help="Sessions in the graph (names or globs; repeat).")
     ] = None,
     optimize: Annotated[
-        bool, typer.Option(help="Solve it with GTSAM; write a TUM file per session.")
+        bool,
+        typer.Option(help="Solve it with GTSAM: OUT-optimized.g2o and a TUM file per session."),
     ] = False,
     anchor: Annotated[
         str | None, typer.Option(help="--optimize: the session whose frame is kept.")
     ] = None,
     tum_dir: Annotated[
         Path | None,
-        typer.Option(help="--optimize: folder for SESSION.tum (default: OUT's name + '-tum')."),
+        typer.Option(
+            help="--optimize: folder for SESSION.tum (default: OUT's stem + '-tum' "
+            "beside it, e.g. graph-tum/ for graph.g2o)."
+        ),
     ] = None,
     gnss: Annotated[
         str | None,
@@ -59,12 +64,15 @@ def posegraph(
 ) -> None:
     """Write the pose graph of an index and its verified loop closures as g2o.
 
-    A vertex per posed scan (VERTEX_SE3:QUAT), odometry edges between a session's consecutive
-    scans and a loop edge per verified match (EDGE_SE3:QUAT, information from the fitness).
-    With --optimize (pip install 'cvtstream[optimize]'), the sessions are merged into the
-    anchor's frame through their loop edges and solved; the optimised poses are written as
-    g2o values and a TUM file per session. With --gnss, fixes read from the logs hold the
-    graph instead of the anchor, and the poses are east-north-up metres from the datum.
+    A vertex per posed scan (VERTEX_SE3:QUAT, the index's poses), odometry edges between a
+    session's consecutive scans and a loop edge per verified match (EDGE_SE3:QUAT, information
+    from the fitness); OUT-vertices.csv beside it names the scan behind each vertex. The
+    matches must come from match --verify. With --optimize (pip install
+    'cvtstream\\[optimize]'), the sessions are merged into the anchor's frame through their
+    loop edges and solved; the same graph with the optimised values goes to
+    OUT-optimized.g2o, and a TUM file per session to OUT-tum/. With --gnss, fixes read from
+    the logs hold the graph instead of the anchor, and the poses are east-north-up metres
+    from the datum.
     """
     from cvtstream.pipeline.posegraph import PosegraphStage, run_posegraph
     from cvtstream.posegraph import GnssSettings
@@ -85,7 +93,7 @@ def posegraph(
         return
     edges = f"{facts['odometry_edges']} odometry and {facts['loop_edges']} loop edges"
     console.print(f"{out}: {facts['vertices']} vertices in {len(facts['sessions'])} sessions, "
-                  f"{edges}")  # fmt: skip
+                  f"{edges}; vertex map {facts['vertex_map']}")  # fmt: skip
     for reason, n in result.graph.skipped.items():
         console.print(f"  skipped {n}: {reason}")
     for name, problem in facts.get("gnss_problems", {}).items():
@@ -98,12 +106,68 @@ def posegraph(
     console.print(f"optimised in {facts['iterations']} iterations (error "
                   f"{facts['initial_error']:.4g} -> {facts['final_error']:.4g}; "
                   f"{facts['outlier_loops']} loop edges dropped as outliers); merged into "
-                  f"{frame}: {', '.join(facts['merged'])}; TUM files in "
-                  f"{stage.tum_folder}")  # fmt: skip
+                  f"{frame}: {', '.join(facts['merged'])}; solved graph "
+                  f"{facts['optimized_out']}, TUM files in {stage.tum_folder}")  # fmt: skip
     if facts["unconnected"]:
         alone = ", ".join(facts["unconnected"])
         console.print("[yellow]not linked to the anchor by any verified loop closure "
                       f"(left in their own frames): {alone}")  # fmt: skip
+
+
+def poses(
+    out: Annotated[Path, typer.Option("--out", help="Folder for one file per session.")],
+    logs: Annotated[
+        list[str] | None,
+        typer.Argument(
+            help="Logs (files, folders, globs) to read the poses from.", show_default=False
+        ),
+    ] = None,
+    index_dir: Annotated[
+        Path | None, typer.Option("--index", help="Export an index's scan poses instead.")
+    ] = None,
+    graph: Annotated[
+        Path | None,
+        typer.Option(help="Export a g2o file posegraph wrote (built or -optimized) instead."),
+    ] = None,
+    pose_source: Annotated[
+        str, typer.Option("--poses", help="LOGS: the pose source (auto, tf, topic:/name, ...).")
+    ] = "auto",
+    fmt: Annotated[
+        TrajectoryFormat, typer.Option("--format", help="tum (stamped) or kitti (3x4 a line).")
+    ] = "tum",
+    session: Annotated[
+        list[str] | None, typer.Option(help="Sessions to export (names or globs; repeat).")
+    ] = None,
+    as_json: JsonFlag = False,
+) -> None:
+    """Export each session's trajectory as TUM or KITTI files, for evo.
+
+    From logs with any pose source (the ground truth, the odometry) at every scan's stamp,
+    from an index (the poses it was indexed with), or from a pose graph's g2o file (the
+    optimised one included). For example:
+    cvtstream poses fleet/ --poses topic:/ground_truth/pose --out gt;
+    cvtstream posegraph ... --out graph.g2o --optimize;
+    cvtstream poses --graph graph-optimized.g2o --out opt;
+    evo_ape tum gt/00-base.tum opt/00-base.tum
+    """
+    from cvtstream.pipeline.poses import PosesStage, export_poses
+
+    stage = PosesStage(out=out, format=fmt, index=index_dir, logs=logs or None, poses=pose_source,
+                       graph=graph, sessions=session)  # fmt: skip
+    result = export_poses(stage)
+    facts = result.summary()
+    for problem in result.problems:
+        err_console.print(f"[yellow]{problem}", markup=False)
+    if as_json:
+        emit("summary", **facts, exit_code=1 if result.problems else 0)
+    else:
+        total = sum(result.poses.values())
+        files = "file" if len(result.files) == 1 else "files"
+        console.print(f"{out}: {len(result.files)} {fmt.upper()} {files}, {total} poses")
+        for reason, n in result.skipped.items():
+            console.print(f"  skipped {n}: {reason}")
+    if result.problems:
+        raise typer.Exit(1)
 
 
 def foxglove(

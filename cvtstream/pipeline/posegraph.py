@@ -1,8 +1,10 @@
 """The pose-graph job: an index's odometry and its verified loops as g2o, optionally solved.
 
 What ``cvtstream posegraph`` runs: build the graph, add GNSS priors when asked, solve with
-GTSAM when asked, and write the g2o file (with the optimised values then) and a TUM file per
-session.
+GTSAM when asked. It writes the graph as built (``OUT``: the index's poses as vertices, the
+initial guess kept), the vertex map beside it (``OUT``'s stem + ``-vertices.csv``: the scan
+behind each vertex) and, when solved, the same graph with the optimised values (stem +
+``-optimized.g2o``) and a TUM file per session (stem + ``-tum/``).
 """
 
 from __future__ import annotations
@@ -26,11 +28,13 @@ class PosegraphStage(Settings):
 
     index: Path
     matches: Path = Field(description="a matches folder made with verification")
-    out: Path = Field(description="the g2o file to write")
+    out: Path = Field(description="the g2o file to write (the graph as built)")
     sessions: list[str] | None = Field(default=None, description="names or globs")
     optimize: bool = False
     anchor: str | None = Field(default=None, description="the session whose frame is kept")
-    tum_dir: Path | None = Field(default=None, description="default: OUT's stem + '-tum'")
+    tum_dir: Path | None = Field(
+        default=None, description="default: beside OUT, its stem + '-tum' (graph-tum/)"
+    )
     gnss: GnssSettings | None = Field(default=None, description="fixes that hold the graph")
 
     @model_validator(mode="after")
@@ -42,6 +46,16 @@ class PosegraphStage(Settings):
     @property
     def tum_folder(self) -> Path:
         return self.tum_dir or self.out.parent / f"{self.out.stem}-tum"
+
+    @property
+    def optimized_out(self) -> Path:
+        """The solved graph's g2o file: ``graph.g2o`` -> ``graph-optimized.g2o``."""
+        return self.out.with_name(f"{self.out.stem}-optimized{self.out.suffix or '.g2o'}")
+
+    @property
+    def vertex_map(self) -> Path:
+        """Which scan each vertex is: ``graph.g2o`` -> ``graph-vertices.csv``."""
+        return self.out.with_name(f"{self.out.stem}-vertices.csv")
 
 
 @dataclass(frozen=True)
@@ -59,7 +73,8 @@ class PosegraphResult:
         """What ``posegraph --json`` ends with."""
         graph = self.graph
         facts: dict[str, Any] = {
-            "out": str(self.stage.out), "sessions": graph.sessions,
+            "out": str(self.stage.out), "vertex_map": str(self.stage.vertex_map),
+            "sessions": graph.sessions,
             "vertices": graph.num_vertices, "odometry_edges": len(graph.odometry),
             "loop_edges": len(graph.loops), "skipped": graph.skipped,
         }  # fmt: skip
@@ -71,6 +86,7 @@ class PosegraphResult:
             facts.update(optimized=True, merged=solved.merged, unconnected=solved.unconnected,
                          iterations=solved.iterations, initial_error=solved.initial_error,
                          final_error=solved.final_error, tum=[str(p) for p in self.tum],
+                         optimized_out=str(self.stage.optimized_out),
                          outlier_loops=len(solved.rejected), datum=solved.datum,
                          gnss_priors_used=solved.gnss_priors)  # fmt: skip
         return facts
@@ -79,13 +95,16 @@ class PosegraphResult:
 def run_posegraph(stage: PosegraphStage) -> PosegraphResult:
     """Build, (solve,) write; GTSAM is imported only to solve."""
     from cvtstream.posegraph import build_graph, gnss_priors, optimize, write_g2o, write_tum
+    from cvtstream.posegraph.g2o import write_vertex_map
 
-    graph = build_graph(stage.index, stage.matches, sessions=stage.sessions)
+    graph = build_graph(stage.index, stage.matches, sessions=stage.sessions,
+                        unverified_ok=stage.gnss is not None)  # fmt: skip
     priors = gnss_priors(graph, stage.index, stage.gnss) if stage.gnss is not None else None
+    write_g2o(graph, stage.out)
+    write_vertex_map(graph, stage.vertex_map)
     if not stage.optimize:
-        write_g2o(graph, stage.out)
         return PosegraphResult(stage, graph, priors)
     solved = optimize(graph, anchor=stage.anchor, gnss=priors)
-    write_g2o(graph, stage.out, values=solved.poses)
+    write_g2o(graph, stage.optimized_out, values=solved.poses)
     tum = write_tum(solved, stage.tum_folder)
     return PosegraphResult(stage, graph, priors, solved, tum)

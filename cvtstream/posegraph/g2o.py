@@ -13,10 +13,16 @@ rotation vector (rad) as GTSAM's reader takes it. Vertices hold the index's pose
 session in its own pose frame, unless other values (an optimised graph's) are given; ``FIX``
 names the first vertex, the gauge g2o's optimiser keeps. Numbers are written in Python's
 shortest round-tripping form, so reading the file back gives the same floats.
+
+g2o has no place for what a vertex is, so a vertex map (CSV, :data:`VERTEX_MAP_COLUMNS`, a
+row per vertex in id order) says which scan each one is: a file any tool reads, where g2o
+comments are dropped or refused by some readers.
 """
 
 from __future__ import annotations
 
+import csv
+import io
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 
@@ -24,12 +30,14 @@ import numpy as np
 import numpy.typing as npt
 
 from cvtstream.atomic import atomic_file
-from cvtstream.errors import InvalidArgumentError
-from cvtstream.geometry import matrix_to_quat
+from cvtstream.errors import InvalidArgumentError, SourceError
+from cvtstream.geometry import pose_from_quat
 from cvtstream.posegraph.graph import Edges, PoseGraph
+from cvtstream.sources.pose_files import tum_fields
 
-__all__ = ["pose_fields", "write_g2o"]
+__all__ = ["VERTEX_MAP_COLUMNS", "read_g2o_vertices", "write_g2o", "write_vertex_map"]
 
+VERTEX_MAP_COLUMNS = ("vertex", "session", "topic", "seq", "stamp_ns")
 _UPPER = np.triu_indices(6)
 _LINES_PER_WRITE = 4096
 
@@ -38,24 +46,18 @@ def _number(value: float) -> str:
     return repr(float(value))
 
 
-def pose_fields(pose: npt.NDArray[np.float64]) -> str:
-    """``x y z qx qy qz qw`` of a 4x4 pose."""
-    q, t = matrix_to_quat(pose)
-    return " ".join(_number(v) for v in (*t, *q))
-
-
 def _edge_lines(edges: Edges) -> Iterator[str]:
     for k in range(len(edges)):
         info = " ".join(_number(v) for v in edges.information[k][_UPPER])
         yield (
             f"EDGE_SE3:QUAT {int(edges.source[k])} {int(edges.target[k])} "
-            f"{pose_fields(edges.measurement[k])} {info}\n"
+            f"{tum_fields(edges.measurement[k])} {info}\n"
         )
 
 
 def _lines(graph: PoseGraph, values: npt.NDArray[np.float64]) -> Iterator[str]:
     for vertex in range(len(values)):
-        yield f"VERTEX_SE3:QUAT {vertex} {pose_fields(values[vertex])}\n"
+        yield f"VERTEX_SE3:QUAT {vertex} {tum_fields(values[vertex])}\n"
     if len(values):
         yield "FIX 0\n"
     yield from _edge_lines(graph.odometry)
@@ -94,3 +96,47 @@ def write_g2o(
                 batch.clear()
         f.write("".join(batch).encode("ascii"))
     return path
+
+
+def write_vertex_map(graph: PoseGraph, out: str | Path) -> Path:
+    """The scan behind each vertex, as CSV (whole or not at all)."""
+    text = io.StringIO()
+    writer = csv.writer(text, lineterminator="\n")
+    writer.writerow(VERTEX_MAP_COLUMNS)
+    vertex = 0
+    for name, trajectory in graph.vertices.items():
+        for seq, stamp in zip(trajectory.seq.tolist(), trajectory.stamp_ns.tolist(), strict=True):
+            writer.writerow((vertex, name, trajectory.topic or "", seq, stamp))
+            vertex += 1
+    path = Path(out)
+    with atomic_file(path) as f:
+        f.write(text.getvalue().encode("utf-8"))
+    return path
+
+
+def read_g2o_vertices(path: str | Path) -> dict[int, npt.NDArray[np.float64]]:
+    """The ``VERTEX_SE3:QUAT`` poses of a g2o file by id (edges and other lines are passed
+    over), for exporting a graph's values as trajectories."""
+    out: dict[int, npt.NDArray[np.float64]] = {}
+    try:
+        with open(path, encoding="ascii") as f:
+            for number, line in enumerate(f, 1):
+                if not line.startswith("VERTEX_SE3:QUAT"):
+                    continue
+                fields = line.split()
+                if len(fields) != 9:
+                    raise SourceError(path, f"line {number}: VERTEX_SE3:QUAT needs 8 numbers")
+                try:
+                    x, y, z, qx, qy, qz, qw = (float(v) for v in fields[2:])
+                    vertex = int(fields[1])
+                except ValueError:
+                    raise SourceError(path, f"line {number}: not a number") from None
+                pose = pose_from_quat(qx, qy, qz, qw, x, y, z)
+                if pose is None:
+                    raise SourceError(path, f"line {number}: not a pose (zero quaternion)")
+                out[vertex] = pose
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SourceError(path, f"cannot read the g2o file: {exc}") from exc
+    if not out:
+        raise SourceError(path, "no VERTEX_SE3:QUAT line: not a 3-D g2o pose graph")
+    return out

@@ -27,6 +27,7 @@ import numpy as np
 import numpy.typing as npt
 import pyarrow as pa
 import pyarrow.compute as pc
+import pyarrow.parquet as pq
 from pydantic import Field
 
 from cvtstream.config import Settings
@@ -58,6 +59,7 @@ MATCH_COLUMNS = [
     "query_seq",
     "db_session",
     "db_seq",
+    "verify_status",
     "verified",
     "fitness",
     "rel_x",
@@ -73,9 +75,18 @@ MATCH_COLUMNS = [
 class NoiseModel(Settings):
     """How sure each edge is (standard deviations, per axis).
 
-    Odometry: a fixed ``odometry_sigma_m`` per axis and ``odometry_sigma_deg`` per axis for
-    every step between consecutive scans (defaults: 5 cm and 0.2 degrees a step, loose enough
-    for 1 % wheel-odometry scale error at 10 Hz and a few metres a second).
+    Odometry, per step between consecutive scans and in the sensor's frame: ``odometry_sigma_m``
+    along x and y and ``odometry_sigma_deg`` in yaw (defaults 5 cm and 0.2 degrees: loose
+    enough for wheel odometry a few per cent off in scale, with a yaw-rate bias), but
+    ``odometry_vertical_sigma_m`` along z and ``odometry_tilt_sigma_deg`` in roll and pitch
+    (1 cm and 0.02 degrees): a vehicle's height and tilt barely change from one scan to the
+    next, and odometry loose in them lets the solution bend each trajectory to fit the loops'
+    own small errors. Registration leaves centimetres of height and a tenth of a degree of
+    pitch, which need not average out along a street, and a pitch of 0.3 degrees at a street's
+    end, where no loop holds it, is 0.2 m of height 40 m on. With 5 cm and 0.2 degrees on every
+    axis, a fleet's ground-truth poses came out of the solver 0.10-0.12 m off (RMSE, 0.06-0.08
+    m of it a height bias); with these, 0.04-0.06 m, with no height bias above 0.025 m
+    (``benchmarks/bench_posegraph.py``, the ground-truth rows).
 
     Loops: the registration's fitness (RMS inlier distance, m) sets the translation sigma,
     ``sigma_t = max(fitness, loop_floor_m)``; the rotation sigma is the angle that moves a
@@ -86,7 +97,9 @@ class NoiseModel(Settings):
     what: ClassVar[str] = "noise model"
 
     odometry_sigma_m: float = Field(default=0.05, gt=0.0)
+    odometry_vertical_sigma_m: float = Field(default=0.01, gt=0.0)
     odometry_sigma_deg: float = Field(default=0.2, gt=0.0)
+    odometry_tilt_sigma_deg: float = Field(default=0.02, gt=0.0)
     loop_floor_m: float = Field(default=0.05, gt=0.0)
     loop_lever_m: float = Field(default=10.0, gt=0.0)
     loop_missing_m: float = Field(default=0.5, gt=0.0)
@@ -94,7 +107,8 @@ class NoiseModel(Settings):
 
 def odometry_information(noise: NoiseModel) -> F64:
     """The 6x6 information (g2o order) of every odometry edge."""
-    sigmas = [noise.odometry_sigma_m] * 3 + [math.radians(noise.odometry_sigma_deg)] * 3
+    tilt, yaw = math.radians(noise.odometry_tilt_sigma_deg), math.radians(noise.odometry_sigma_deg)
+    sigmas = [noise.odometry_sigma_m] * 2 + [noise.odometry_vertical_sigma_m, tilt, tilt, yaw]
     return np.diag(1.0 / np.square(sigmas))
 
 
@@ -113,12 +127,14 @@ def loop_information(fitness: npt.ArrayLike, noise: NoiseModel) -> F64:
 
 @dataclass(frozen=True)
 class SessionTrajectory:
-    """One session's posed scans in ``seq`` order: ``poses`` [N, 4, 4] world_from_sensor."""
+    """One session's posed scans in ``seq`` order: ``poses`` [N, 4, 4] world_from_sensor;
+    ``topic`` the point cloud topic they came from (None for an import without one)."""
 
     session: str
     seq: I64
     stamp_ns: I64
     poses: F64
+    topic: str | None = None
 
     def __len__(self) -> int:
         return int(self.seq.shape[0])
@@ -129,7 +145,7 @@ class SessionTrajectory:
         return self.poses[:, :3, 3]
 
     def with_poses(self, poses: F64) -> SessionTrajectory:
-        return SessionTrajectory(self.session, self.seq, self.stamp_ns, poses)
+        return SessionTrajectory(self.session, self.seq, self.stamp_ns, poses, self.topic)
 
 
 _EDGE_FIELDS = ("source", "target", "measurement", "information", "fitness")
@@ -242,7 +258,8 @@ def read_trajectories(
     out: dict[str, SessionTrajectory] = {}
     chosen = list(parts) if sessions is None else select(list(parts), sessions, str(root))
     for name in chosen:
-        table = read_session(parts[name], columns=POSE_COLUMNS)
+        has_topic = "topic" in pq.read_schema(parts[name][0]).names
+        table = read_session(parts[name], columns=POSE_COLUMNS + ["topic"] * has_topic)
         poses, ok = pose_matrices(table)
         if not ok.any():
             how = "index it with a pose source (--poses)"
@@ -264,7 +281,8 @@ def read_trajectories(
             skipped["scan without a pose"] = skipped.get("scan without a pose", 0) + int(
                 (~ok).sum()
             )
-        out[name] = SessionTrajectory(name, seq[order], stamp[order], poses[ok][order])
+        topic = table.column("topic")[0].as_py() if has_topic and table.num_rows else None
+        out[name] = SessionTrajectory(name, seq[order], stamp[order], poses[ok][order], topic)
     return out
 
 
@@ -295,11 +313,16 @@ def _count(skipped: dict[str, int], reason: str, n: int) -> None:
         skipped[reason] = skipped.get(reason, 0) + n
 
 
-def _loops(graph: PoseGraph, matches_dir: str | Path, noise: NoiseModel) -> Edges:
+def _loops(
+    graph: PoseGraph, matches_dir: str | Path, noise: NoiseModel, unverified_ok: bool
+) -> Edges:
     """Verified matches as edges from the database scan to the query scan (T_db_query)."""
     only = set(graph.sessions)
     parts = []
+    rows = judged = 0
     for _, table in iter_parts(matches_dir, only=only, columns=MATCH_COLUMNS):
+        rows += table.num_rows
+        judged += table.num_rows - table.column("verify_status").null_count
         table = table.filter(pc.fill_null(table.column("verified"), False))
         if not table.num_rows:
             continue
@@ -325,6 +348,11 @@ def _loops(graph: PoseGraph, matches_dir: str | Path, noise: NoiseModel) -> Edge
         parts.append(
             Edges(source[keep], target[keep], relative[keep], loop_information(f, noise), f)
         )
+    if rows and not judged and not unverified_ok:
+        raise ConfigError(
+            f"{matches_dir}: none of its {rows} matches was verified, so there is no loop "
+            "closure to build a pose graph from: make them with cvtstream match --verify"
+        )
     return Edges.concat(parts)
 
 
@@ -334,16 +362,20 @@ def build_graph(
     *,
     sessions: Sequence[str] | None = None,
     noise: NoiseModel | None = None,
+    unverified_ok: bool = False,
 ) -> PoseGraph:
     """The pose graph of ``sessions`` (all the index's by default): a vertex per posed scan,
     odometry edges between consecutive scans, a loop edge per verified match.
 
     Matches of other sessions are ignored (counted in ``skipped``); ``matches_dir`` is the
-    folder ``cvtstream match --out`` wrote (holding ``matches/``).
+    folder ``cvtstream match --verify --out`` wrote (holding ``matches/``). Matches that were
+    never verified are a :class:`ConfigError` unless ``unverified_ok`` (GNSS priors hold the
+    graph then): a graph from them would hold no loop at all, which looks like a fleet that
+    never revisited a place.
     """
     noise = noise or NoiseModel()
     skipped: dict[str, int] = {}
     vertices = read_trajectories(index_dir, sessions, skipped=skipped)
     graph = PoseGraph(vertices, _odometry(vertices, noise), Edges.empty(), noise, skipped)
-    graph.loops = _loops(graph, matches_dir, noise)
+    graph.loops = _loops(graph, matches_dir, noise, unverified_ok)
     return graph

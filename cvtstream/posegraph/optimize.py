@@ -36,13 +36,12 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import Field
 
-from cvtstream.atomic import atomic_file
 from cvtstream.config import Settings
 from cvtstream.errors import ConfigError, InvalidArgumentError
 from cvtstream.geometry import inverse, rotation_z
-from cvtstream.posegraph.g2o import pose_fields
 from cvtstream.posegraph.gnss import GnssPriors
 from cvtstream.posegraph.graph import Edges, PoseGraph, SessionTrajectory
+from cvtstream.sources.pose_files import write_pose_file
 
 __all__ = [
     "OptimizeSettings",
@@ -431,23 +430,10 @@ def _between(gtsam: Any, edges: Edges) -> list[Any]:
     return out
 
 
-def _stamp(ns: int) -> str:
-    sec, nsec = divmod(int(ns), 1_000_000_000)
-    return f"{sec}.{nsec:09d}"
-
-
 def write_tum(optimized: OptimizedGraph, folder: str | Path) -> list[Path]:
     """One ``SESSION.tum`` per session in ``folder``, each whole or not at all."""
     root = Path(folder)
-    paths = []
-    for session, trajectory in optimized.graph.vertices.items():
-        path = root / f"{session}.tum"
-        poses = optimized.poses[session]
-        with atomic_file(path) as f:
-            text = "".join(
-                f"{_stamp(ns)} {pose_fields(pose)}\n"
-                for ns, pose in zip(trajectory.stamp_ns.tolist(), poses, strict=True)
-            )
-            f.write(text.encode("ascii"))
-        paths.append(path)
-    return paths
+    return [
+        write_pose_file(root / f"{session}.tum", trajectory.stamp_ns, optimized.poses[session])
+        for session, trajectory in optimized.graph.vertices.items()
+    ]

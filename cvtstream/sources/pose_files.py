@@ -1,4 +1,5 @@
-"""External pose files (ground truth, SLAM output) as an alternative pose source for scans.
+"""Pose files (ground truth, SLAM output): read as an alternative pose source for scans, and
+written (:func:`write_pose_file`) as the trajectories evo and other tools take.
 
 Formats: KITTI (12 numbers a line, 3x4 row-major world_from_frame, one line per scan in
 sequence order), KITTI with times (13 numbers, seconds first), TUM (``t tx ty tz qx qy qz qw``)
@@ -11,6 +12,7 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import Iterator
 from dataclasses import dataclass
 from decimal import Decimal, InvalidOperation
 from pathlib import Path
@@ -18,11 +20,15 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from cvtstream.errors import PoseFileError
-from cvtstream.geometry import pose_from_quat
+from cvtstream.atomic import atomic_file
+from cvtstream.errors import InvalidArgumentError, PoseFileError
+from cvtstream.geometry import matrix_to_quat, pose_from_quat
 from cvtstream.sources.trajectory import StampedTrajectory
 
 FORMATS = ("kitti", "kitti-times", "tum", "csv")
+#: What :func:`write_pose_file` writes: TUM (stamped) and plain KITTI (3x4 a line, no time).
+WRITE_FORMATS = ("tum", "kitti")
+_LINES_PER_WRITE = 4096
 
 _NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
 _SPLIT = re.compile(r"[,\s]+")
@@ -276,3 +282,59 @@ def read_pose_file(path: str | Path, *, format: str = "auto", time_offset_ns: in
             raise parser.error(number, f"time {stamp} ns does not fit in 64 bits")
     trajectory = StampedTrajectory(np.asarray(shifted, dtype=np.int64), mats)
     return PoseFile(name, fmt, trajectory, None)
+
+
+def _number(value: float) -> str:
+    return repr(float(value))  # shortest round-trip form: reading back gives the same floats
+
+
+def stamp_seconds(ns: int) -> str:
+    """Nanoseconds as decimal seconds, exact (TUM's time column)."""
+    sec, nsec = divmod(int(ns), 1_000_000_000)
+    return f"{sec}.{nsec:09d}"
+
+
+def tum_fields(pose: npt.NDArray[np.float64]) -> str:
+    """``x y z qx qy qz qw`` of a 4x4 pose (TUM's and g2o's order)."""
+    q, t = matrix_to_quat(pose)
+    return " ".join(_number(v) for v in (*t, *q))
+
+
+def _pose_lines(
+    stamps_ns: npt.NDArray[np.int64], poses: npt.NDArray[np.float64], fmt: str
+) -> Iterator[str]:
+    for ns, pose in zip(stamps_ns.tolist(), poses, strict=True):
+        if fmt == "tum":
+            yield f"{stamp_seconds(ns)} {tum_fields(pose)}\n"
+        else:
+            yield " ".join(_number(v) for v in pose[:3, :].reshape(-1)) + "\n"
+
+
+def write_pose_file(
+    path: str | Path, stamps_ns: npt.ArrayLike, poses: npt.ArrayLike, *, format: str = "tum"
+) -> Path:
+    """One trajectory as a pose file, whole or not at all: ``tum`` (``t x y z qx qy qz qw``,
+    seconds exact to the ns) or ``kitti`` (the 3x4 ``world_from_sensor`` row-major a line; the
+    stamps are not written). :func:`read_pose_file` reads either back to the same floats."""
+    if format not in WRITE_FORMATS:
+        raise InvalidArgumentError(
+            f"format {format!r}: pose files are written as {' or '.join(WRITE_FORMATS)}"
+        )
+    stamps = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
+    mats = np.asarray(poses, dtype=np.float64)
+    if mats.ndim != 3 or mats.shape[1:] != (4, 4) or len(mats) != len(stamps):
+        raise InvalidArgumentError(
+            f"poses: expected [{len(stamps)}, 4, 4] beside {len(stamps)} stamps, got {mats.shape}"
+        )
+    if not np.isfinite(mats).all():
+        raise InvalidArgumentError("poses: every pose must be finite (leave unposed scans out)")
+    target = Path(path)
+    with atomic_file(target) as f:
+        batch: list[str] = []
+        for line in _pose_lines(stamps, mats, format):
+            batch.append(line)
+            if len(batch) >= _LINES_PER_WRITE:
+                f.write("".join(batch).encode("ascii"))
+                batch.clear()
+        f.write("".join(batch).encode("ascii"))
+    return target

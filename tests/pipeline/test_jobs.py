@@ -64,6 +64,25 @@ def test_the_posegraph_job_solves_into_tum_files_beside_the_graph(
     assert sorted(Path(p).name for p in facts["tum"]) == ["drive.tum", "other.tum"]
     assert all(Path(p).parent == tmp_path / "g-tum" and Path(p).is_file() for p in facts["tum"])
     assert facts["unconnected"] == []  # the loops between the sessions joined them
+    # The graph as built keeps the index's poses (the initial guess); the solution goes beside
+    # it, with the same edges; the vertex map names each vertex's scan.
+    from cvtstream.posegraph import read_trajectories
+    from cvtstream.posegraph.g2o import read_g2o_vertices
+
+    built, optimised = read_g2o_vertices(stage.out), read_g2o_vertices(stage.optimized_out)
+    assert facts["optimized_out"] == str(tmp_path / "g-optimized.g2o")
+    index_poses = np.concatenate([t.poses for t in read_trajectories(index).values()])
+    np.testing.assert_allclose(np.array(list(built.values())), index_poses, atol=1e-12)
+    moved = np.array(list(optimised.values()))[:, :3, 3] - index_poses[:, :3, 3]
+    assert np.linalg.norm(moved, axis=1).max() > 0.01  # the solution, not a copy
+    edges = [[x for x in f.read_text().splitlines() if x.startswith("EDGE")]
+             for f in (stage.out, stage.optimized_out)]  # fmt: skip
+    assert edges[0] == edges[1] and len(edges[0]) == facts["odometry_edges"] + facts["loop_edges"]
+    rows = stage.vertex_map.read_text().splitlines()
+    assert rows[0] == "vertex,session,topic,seq,stamp_ns" and len(rows) == 1 + len(built)
+    assert rows[1].startswith("0,drive,/points,") and rows[-1].startswith(
+        f"{len(built) - 1},other,"
+    )
 
 
 def test_a_posegraph_stage_with_gnss_but_no_solve_is_refused() -> None:

@@ -5,6 +5,7 @@ output whole or absent."""
 
 from __future__ import annotations
 
+import dataclasses
 import errno
 import os
 import sys
@@ -13,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from cvtstream.errors import ConfigError, OutputError
 from cvtstream.posegraph import (
@@ -175,6 +177,58 @@ def test_loops_halve_the_drift_and_a_false_loop_does_not_wreck_it(
     plain = optimize(noisy_graph, settings=OptimizeSettings(kernel="none", reject_chi2=None))
     assert trajectory_error(plain.trajectories(), truth).per_session["drive"] > before
     assert len(clean.rejected) == 0
+
+
+def _registered(matches: Sequence[Match], seed: int = 3) -> list[Match]:
+    """The loops as registration measures them: 3 cm of noise on each axis, 0.15 degrees on
+    roll and pitch and 0.04 on yaw, and a pitch bias of -0.07 degrees (what verification left
+    on a simulated fleet's true loops: ``benchmarks/bench_posegraph.py``)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for m in matches:
+        truth = np.linalg.inv(m.db.truth[m.db_row]) @ m.query.truth[m.q_row]
+        turn = np.radians([rng.normal(0, 0.15), rng.normal(-0.07, 0.15), rng.normal(0, 0.04)])
+        error = np.eye(4)
+        error[:3, :3] = Rotation.from_rotvec(turn).as_matrix()
+        error[:3, 3] = rng.normal(0.0, 0.03, 3)
+        out.append(dataclasses.replace(m, relative=truth @ error, fitness=0.4))
+    return out
+
+
+@pytest.mark.parametrize("noise", [NoiseModel(), None], ids=["defaults", "loose in z and tilt"])
+def test_exact_odometry_and_true_loops_do_not_move_the_poses(
+    tmp_path: Path, loop_session: Session, noise: NoiseModel | None
+) -> None:
+    """Poses that are already right (the ground truth as odometry) stay right: the solution
+    is no farther from them than the loops' own noise, and gains no height bias."""
+    s = Session("drive", loop_session.truth, loop_session.truth.copy())
+    # Every fourth scan of the second lap closes a loop with the first, as a fleet revisits.
+    loops = _registered(_revisits(s, s, every=4))
+    index = _write_index(tmp_path / "idx", [s])
+    loose = NoiseModel(odometry_vertical_sigma_m=0.05, odometry_tilt_sigma_deg=0.2)
+    graph = build_graph(index, _write_matches(tmp_path / "m", loops), noise=noise or loose)
+    assert len(graph.loops) == len(loops) > 30
+    solved = optimize(graph)
+    offset = solved.poses["drive"][:, :3, 3] - s.truth[:, :3, 3]  # no alignment: same frame
+    distance = np.linalg.norm(offset, axis=1)
+    # Measured: 0.9 cm on average, 1.9 cm at worst, 0.7 cm of height at worst; the former
+    # defaults (5 cm and 0.2 degrees on every axis) gave 4.3, 9.0 and 9.0 cm.
+    height = np.abs(offset[:, 2]).max()
+    within = distance.mean() <= 0.02 and distance.max() <= 0.04 and height <= 0.02
+    assert within == (noise is not None)
+
+
+def test_matches_made_without_verify_are_refused_in_one_line(
+    tmp_path: Path, loop_session: Session
+) -> None:
+    s = loop_session
+    index = _write_index(tmp_path / "idx", [s])
+    unverified = _write_matches(tmp_path / "m", [Match(s, 300, s, 100, status=None)] * 3)
+    with pytest.raises(ConfigError, match=r"none of its 3 matches was verified.*--verify"):
+        build_graph(index, unverified)
+    # Verified ones that registration rejected are a graph without loops, not an error.
+    rejected = _write_matches(tmp_path / "r", [Match(s, 300, s, 100, status="rejected")])
+    assert len(build_graph(index, rejected).loops) == 0
 
 
 def test_tum_files_parse_and_hold_one_line_per_scan(tmp_path: Path, loop_session: Session) -> None:
