@@ -60,8 +60,8 @@ VerifyInit = Literal["yaw", "prior"]
 EvalProtocol = Literal["nclt", "oxford", "kitti"]
 #: How an imported method's descriptors compare.
 Distance = Literal["l2", "cosine"]
-#: Dataset folders ``convert`` reads.
-DatasetKind = Literal["kitti", "nclt", "pcd"]
+#: What ``convert`` reads: dataset folders, or a rosbag2 / ROS 1 bag (rosbag).
+DatasetKind = Literal["kitti", "nclt", "pcd", "rosbag"]
 #: NCLT's axes: x forward, y left, z up; or the release's own.
 Axes = Literal["flu", "released"]
 #: How CVTNet is exported for deployment.

@@ -15,8 +15,13 @@ from cvtstream.cli.output import JsonFlag, console, emit, err_console
 
 
 def convert(
-    kind: Annotated[DatasetKind, typer.Argument(help="Dataset layout of SRC.")],
-    src: Annotated[Path, typer.Argument(help="Folder of .bin or .pcd scans.")],
+    kind: Annotated[
+        DatasetKind, typer.Argument(help="Dataset layout of SRC, or rosbag for a bag.")
+    ],
+    src: Annotated[
+        Path,
+        typer.Argument(help="Folder of .bin or .pcd scans; a .bag or rosbag2 folder (rosbag)."),
+    ],
     out: Annotated[Path, typer.Option("--out", help="Session log to write (.mcap).")],
     poses: Annotated[Path | None, typer.Option(help="Pose file (KITTI, NCLT, TUM, CSV).")] = None,
     calib: Annotated[Path | None, typer.Option(help="KITTI calib.txt (Tr: velo->cam).")] = None,
@@ -26,11 +31,18 @@ def convert(
     ] = None,
     axes: Annotated[Axes, typer.Option(help="NCLT axes.")] = "flu",
 ) -> None:
-    """Turn a KITTI, NCLT or PCD folder into a ROS 2 MCAP session."""
+    """Turn a KITTI, NCLT or PCD folder into a ROS 2 MCAP session; ``rosbag``: copy a ROS 1
+    .bag or a rosbag2 .db3 folder into an MCAP log, every topic as it is."""
     from cvtstream.pipeline.convert import ConvertStage, run_convert
 
     result = run_convert(ConvertStage(kind=kind, src=src, out=out, poses=poses, calib=calib,
                                       times=times, start_ns=start_ns, axes=axes))  # fmt: skip
+    if result.messages is not None:
+        console.print(f"wrote {result.out}: {result.messages} messages, {result.scans} point "
+                      "clouds")  # fmt: skip
+        for damage in result.damage:
+            err_console.print(f"[red]damage:[/] {src}: {damage}")
+        raise typer.Exit(1 if result.damage else 0)
     console.print(
         f"wrote {result.out}: {result.scans} scans ({result.with_pose} with pose, "
         f"{result.without_pose} without, {result.skipped} skipped)"

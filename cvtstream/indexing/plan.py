@@ -21,7 +21,8 @@ from typing import Any
 
 from cvtstream.errors import CvtstreamError
 from cvtstream.sources.discovery import LogFile, expand_paths, topic_session
-from cvtstream.sources.mcap_log import ChunkSpan, McapLog
+from cvtstream.sources.logs import AnyLog, open_log
+from cvtstream.sources.mcap_log import ChunkSpan
 from cvtstream.sources.messages import POINT_CLOUD_SCHEMAS
 
 __all__ = ["DEFAULT_SPLIT_BYTES", "Plan", "Unit", "fingerprint", "plan_units"]
@@ -61,8 +62,13 @@ class Plan:
 
 def fingerprint(path: Path) -> str:
     """Size plus the first and last MiB: cheap, and changes whenever a recorder appends to a
-    log, rewrites it or a copy is cut short (the summary and footer live at the end)."""
+    log, rewrites it or a copy is cut short (the summary and footer live at the end). A rosbag2
+    folder is fingerprinted over its files, in name order."""
     digest = hashlib.sha256()
+    if path.is_dir():
+        for part in sorted(p for p in path.iterdir() if p.is_file()):
+            digest.update(f"{part.name}\0{fingerprint(part)}\0".encode())
+        return digest.hexdigest()[:32]
     size = path.stat().st_size
     digest.update(str(size).encode())
     with path.open("rb") as f:
@@ -100,7 +106,7 @@ def _splits(
     return out
 
 
-def _cloud_topics(mcap: McapLog) -> list[str] | None:
+def _cloud_topics(mcap: AnyLog) -> list[str] | None:
     """Point cloud topics the summary names; None without a summary (read to find out)."""
     if mcap.summary is None or mcap.mode != "indexed":
         return None
@@ -156,7 +162,7 @@ def _log_units(
     window: tuple[int | None, int | None] = (None, None),
 ) -> list[Unit]:
     path = logfile.path.resolve()
-    mcap = McapLog(path)
+    mcap = open_log(path)
     found = _cloud_topics(mcap)
     if found is not None and not found:
         plan.empty.append(f"{path}: no point cloud topics")

@@ -1,4 +1,5 @@
-"""The convert job: a KITTI, NCLT or PCD folder as a ROS 2 MCAP session log."""
+"""The convert job: a KITTI, NCLT or PCD folder as a ROS 2 MCAP session log, or a rosbag2 /
+ROS 1 bag copied into an MCAP log message for message."""
 
 from __future__ import annotations
 
@@ -30,6 +31,13 @@ class ConvertStage(Settings):
 
     @model_validator(mode="after")
     def _only_what_the_layout_reads(self) -> ConvertStage:
+        if self.kind == "rosbag":
+            given = [k for k in ("poses", "calib", "times", "start_ns") if getattr(self, k)]
+            if given:
+                raise ValueError(
+                    f"{', '.join(given)}: a bag is copied as it is, with its own poses and times"
+                )
+            return self
         if self.kind != "kitti" and (self.calib is not None or self.times is not None):
             raise ValueError("calib and times are KITTI's files")
         if self.kind == "nclt" and self.start_ns is not None:
@@ -47,6 +55,10 @@ class ConvertStage(Settings):
 
 
 def run_convert(stage: ConvertStage) -> ConvertResult:
+    if stage.kind == "rosbag":
+        from cvtstream.sources.bag_convert import convert_bag
+
+        return convert_bag(stage.src, stage.out)
     from cvtstream.sources.datasets import convert
 
     return convert(stage.kind, stage.src, stage.out, poses=stage.poses, **stage.options())

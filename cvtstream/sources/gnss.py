@@ -18,7 +18,7 @@ import numpy.typing as npt
 
 from cvtstream.errors import MessageDecodeError, SourceError
 from cvtstream.geometry import Matrix, inverse
-from cvtstream.sources.mcap_log import McapLog
+from cvtstream.sources.logs import AnyLog, open_log
 from cvtstream.sources.messages import MessageDecoder
 from cvtstream.sources.pose_messages import FIX_SCHEMAS, is_static_topic, samples_from_message
 from cvtstream.sources.pose_samples import FixSample, TransformSample
@@ -105,7 +105,7 @@ class Fixes:
 def read_fixes(path: str | Path, topic: str) -> Fixes:
     """The fixes of ``topic`` in the log at ``path``; SourceError (naming the log) when it
     cannot be read, has no such topic, or no usable fix on it."""
-    mcap = McapLog(path)
+    mcap = open_log(path)
     channels = {c.topic for c in mcap.topics().values()}
     if channels and topic not in channels:
         fix_topics = _fix_topics(mcap)
@@ -154,7 +154,7 @@ def read_fixes(path: str | Path, topic: str) -> Fixes:
     )
 
 
-def _fix_topics(mcap: McapLog) -> list[str]:
+def _fix_topics(mcap: AnyLog) -> list[str]:
     schemas = mcap.summary.schemas if mcap.summary else {}
     return sorted(
         c.topic

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from cvtstream.errors import CvtstreamError, FileError, MessageDecodeError
-from cvtstream.sources.mcap_log import McapLog
+from cvtstream.sources.logs import open_log
 from cvtstream.sources.messages import POINT_CLOUD_SCHEMAS, MessageDecoder, decode_cloud
 from cvtstream.sources.pointcloud import layout_from_pointcloud2
 from cvtstream.sources.pose_messages import POSE_SCHEMAS, samples_from_message
@@ -81,7 +81,7 @@ def inspect_log(path: str | Path) -> LogInspection:
     """Inspect one log; never raises for a bad file: ``error`` and ``damage`` say what is wrong."""
     info = LogInspection(path=str(path))
     try:
-        mcap = McapLog(path)
+        mcap = open_log(path)
     except CvtstreamError as exc:
         info.error = exc.reason if isinstance(exc, FileError) else str(exc)
         info.size_bytes = _file_size(Path(path))

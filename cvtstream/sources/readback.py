@@ -18,7 +18,7 @@ import numpy as np
 import numpy.typing as npt
 
 from cvtstream.errors import CvtstreamError, MessageDecodeError
-from cvtstream.sources.mcap_log import McapLog
+from cvtstream.sources.logs import open_log
 from cvtstream.sources.messages import POINT_CLOUD_SCHEMAS, MessageDecoder, decode_cloud
 
 __all__ = ["ScanRef", "Unreadable", "read_back"]
@@ -84,7 +84,7 @@ def _read_log(path: str, topic: str, refs: Sequence[ScanRef]) -> list[Points | U
             refs
         )
     try:
-        mcap = McapLog(path)
+        mcap = open_log(path)
         decoder = MessageDecoder()
         for group in _windows(refs):
             at: dict[int, list[int]] = defaultdict(list)

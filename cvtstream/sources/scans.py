@@ -17,7 +17,8 @@ import numpy as np
 
 from cvtstream.errors import CvtstreamError, MessageDecodeError
 from cvtstream.sources.discovery import LogFile, expand_paths
-from cvtstream.sources.mcap_log import LogMessage, McapLog
+from cvtstream.sources.logs import AnyLog, open_log
+from cvtstream.sources.mcap_log import LogMessage
 from cvtstream.sources.messages import POINT_CLOUD_SCHEMAS, MessageDecoder, decode_cloud
 from cvtstream.sources.pose_files import PoseFile, read_pose_file
 from cvtstream.sources.pose_messages import POSE_SCHEMAS, is_static_topic, samples_from_message
@@ -59,7 +60,7 @@ class Scan:
         return int(self.points.shape[0])
 
 
-def _has_pose_channel(mcap: McapLog) -> bool:
+def _has_pose_channel(mcap: AnyLog) -> bool:
     summary = mcap.summary
     assert summary is not None
     return any(
@@ -107,7 +108,7 @@ class _LogScans:
     def __iter__(self) -> Iterator[Scan]:
         path = self.logfile.path
         try:
-            mcap = McapLog(path)
+            mcap = open_log(path)
         except CvtstreamError as exc:
             self.report.error = str(exc).removeprefix(f"{path}: ")
             if self.report.echo:
@@ -155,7 +156,7 @@ class _LogScans:
                     ", ".join(sorted(w.removeprefix("tf:") for w in worlds)),
                 )
 
-    def _refuse_poses_by_order(self, mcap: McapLog) -> str | None:
+    def _refuse_poses_by_order(self, mcap: AnyLog) -> str | None:
         """Why a pose file without times cannot serve this log, or None when it can.
 
         Such a file (plain KITTI) gives the n-th pose to the n-th scan. That is right only when
@@ -188,7 +189,7 @@ class _LogScans:
                 f"their order, but the log holds other numbers of scans ({held}), so which "
                 f"pose is whose cannot be told; {fix}")  # fmt: skip
 
-    def _static_before(self, mcap: McapLog, start: int, decoder: MessageDecoder) -> None:
+    def _static_before(self, mcap: AnyLog, start: int, decoder: MessageDecoder) -> None:
         """A window read from mid-log still needs the static transforms (base_link to the
         sensor) that recorders write once, at the start: read those first."""
         static = [t for t in (c.topic for c in mcap.topics().values()) if is_static_topic(t)]
@@ -197,7 +198,7 @@ class _LogScans:
             if schema in POSE_SCHEMAS:
                 self._on_pose(msg, schema, decoder)
 
-    def _read_from(self, mcap: McapLog, margin: int) -> int | None:
+    def _read_from(self, mcap: AnyLog, margin: int) -> int | None:
         """Where reading starts so that ``seq`` still counts from the start of the log.
 
         Without a window, the start. With one, the first chunk holding anything in the pose
@@ -380,7 +381,7 @@ def iter_pose_samples(path: str | Path) -> Iterator[Sample]:
     For logs without point clouds (a robot's localisation log) and for ground truth kept
     apart from the LiDAR logs; feed them to a :class:`PoseTracker` to look poses up.
     """
-    mcap = McapLog(path)
+    mcap = open_log(path)
     decoder = MessageDecoder()
     for msg in mcap.messages():
         schema = msg.schema.name if msg.schema is not None else ""

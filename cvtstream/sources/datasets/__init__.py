@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import inspect
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -88,6 +88,10 @@ class ConvertResult:
     with_pose: int
     without_pose: int
     skipped: int = 0
+    #: Messages copied, for a bag rewritten as MCAP (None for a dataset folder).
+    messages: int | None = None
+    #: What was wrong in a bag copied up to its damage.
+    damage: list[str] = field(default_factory=list)
 
 
 def convert(

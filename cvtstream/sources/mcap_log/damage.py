@@ -19,15 +19,20 @@ class DamagedRecord(Exception):
 
 @dataclass(frozen=True)
 class Damage:
-    """One problem found in a log, where it is, and whether reading stopped there."""
+    """One problem found in a log, where it is, and whether reading stopped there.
 
-    offset: int
+    ``offset`` is None where a log has no byte offsets to give (a bag read through its
+    library): the reason then says where.
+    """
+
+    offset: int | None
     reason: str
     stopped: bool
 
     def __str__(self) -> str:
         what = "reading stopped" if self.stopped else "skipped"
-        return f"byte {self.offset}: {self.reason} ({what})"
+        at = "" if self.offset is None else f"byte {self.offset}: "
+        return f"{at}{self.reason} ({what})"
 
     @classmethod
     def parse(cls, text: str) -> Damage:
@@ -35,10 +40,11 @@ class Damage:
         found = _TEXT.fullmatch(text)
         if found is None:
             raise InvalidArgumentError(f"not a damage entry: {text!r}")
-        return cls(int(found[1]), found[2], found[3] == "reading stopped")
+        offset = None if found[1] is None else int(found[1])
+        return cls(offset, found[2], found[3] == "reading stopped")
 
 
-_TEXT = re.compile(r"byte (\d+): (.*) \((skipped|reading stopped)\)", re.DOTALL)
+_TEXT = re.compile(r"(?:byte (\d+): )?(.*) \((skipped|reading stopped)\)", re.DOTALL)
 
 
 class DamageLog:

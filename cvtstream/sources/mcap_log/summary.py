@@ -174,11 +174,11 @@ def _indexable(check: SummaryCheck, path: Path, size: int) -> bool:
                 )
     if mismatched and not (check.verified and 2 * len(mismatched) < len(summary.chunk_indexes)):
         check.damaged(
-            mismatched[0].offset,
+            mismatched[0].offset or 0,  # always set: these are MCAP records
             "summary's chunk index does not point at a chunk; summary ignored",
         )
         return False
-    check.header_damage = sorted(mismatched, key=lambda d: d.offset)
+    check.header_damage = sorted(mismatched, key=lambda d: d.offset or 0)
     return True
 
 
