@@ -79,7 +79,10 @@ def print_index_result(name: str, result: IndexResult) -> None:
 
 
 def index(
-    sources: Annotated[list[Path], typer.Argument(help="MCAP logs, folders or globs.")],
+    sources: Annotated[
+        list[Path],
+        typer.Argument(help="Logs (.mcap, .bag, rosbag2 .db3 folders), folders or globs."),
+    ],
     out: Annotated[Path, typer.Option("--out", help="Index folder (created or resumed).")],
     session: Annotated[str | None, typer.Option(help="Session name for every log.")] = None,
     topic: Annotated[str | None, typer.Option(help="Point cloud topic (default: all).")] = None,

@@ -88,7 +88,10 @@ def _print_inspection(info: LogInspection) -> None:
 
 
 def inspect(
-    files: Annotated[list[Path], typer.Argument(help="MCAP files, folders or globs.")],
+    files: Annotated[
+        list[Path],
+        typer.Argument(help="Logs (.mcap, .bag, rosbag2 .db3 folders), folders or globs."),
+    ],
     as_json: Annotated[bool, typer.Option("--json", help="One JSON object per file.")] = False,
 ) -> None:
     """Say what a log holds: topics, point clouds, pose sources, time span, damage.
@@ -123,7 +126,10 @@ def inspect(
 
 
 def scans(
-    paths: Annotated[list[Path], typer.Argument(help="MCAP files, folders or globs.")],
+    paths: Annotated[
+        list[Path],
+        typer.Argument(help="Logs (.mcap, .bag, rosbag2 .db3 folders), folders or globs."),
+    ],
     topic: Annotated[str | None, typer.Option(help="Point cloud topic (default: all).")] = None,
     poses: Annotated[
         str,

@@ -63,7 +63,7 @@ def is_glob(text: str) -> bool:
     return bool(_GLOB_CHARS.search(text))
 
 
-_LOG_SUFFIXES = (".mcap", BAG_SUFFIX)
+_LOG_SUFFIXES = (".mcap", BAG_SUFFIX, DB3_SUFFIX)  # .db3 outside a bag folder: read alone
 
 
 def _as_log(path: Path) -> Path:
@@ -74,9 +74,9 @@ def _as_log(path: Path) -> Path:
 
 
 def _walk(folder: Path) -> tuple[list[Path], list[SourceError]]:
-    """Logs under ``folder`` (``.mcap`` and ``.bag`` files, rosbag2 ``.db3`` bag folders), and
-    one error per folder that cannot be listed (``Path.rglob`` passes over those in silence,
-    which would lose their logs unreported)."""
+    """Logs under ``folder`` (``.mcap``, ``.bag`` and lone ``.db3`` files, rosbag2 bag
+    folders), and one error per folder that cannot be listed (``Path.rglob`` passes over those
+    in silence, which would lose their logs unreported)."""
     unreadable: list[SourceError] = []
 
     def report(exc: OSError) -> None:
@@ -121,7 +121,7 @@ def expand_paths(paths: Iterable[str | Path]) -> tuple[list[LogFile], list[Sourc
             problems.extend(unreadable)
             if not files and not unreadable:
                 problems.append(
-                    SourceError(text, "folder holds no log (.mcap, .bag or rosbag2 .db3 bag)")
+                    SourceError(text, "folder holds no .mcap, .bag or rosbag2 .db3 log")
                 )
         elif Path(text).exists():
             files = [_as_log(Path(text))]

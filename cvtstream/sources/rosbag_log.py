@@ -81,13 +81,13 @@ class RosbagLog:
     """
 
     def __init__(self, path: str | Path) -> None:
+        self._reader: Any = None
         self.path = Path(path)
         self.kind = "rosbag1" if self.path.suffix == BAG_SUFFIX else "rosbag2"
         self.size = _size(self.path)
         self.damage: list[Damage] = []
         self.summary_problem: str | None = None
         self.mode = "indexed"
-        self._reader: Any = None
         try:
             self._reader = self._open()
         except SourceError:

@@ -90,3 +90,39 @@ def test_a_folder_that_cannot_be_listed_is_reported_not_passed_over(
         folder.chmod(0o755)
     assert [log.path.name for log in logs] == ([] if folder == root else ["a.mcap"])
     assert [str(p) for p in problems] == [f"{folder}: cannot list folder: Permission denied"]
+
+
+def test_a_folder_of_mixed_formats(tmp_path: Path) -> None:
+    """MCAP files, ROS 1 bags and rosbag2 SQLite folders (one log each, split or not) are found
+    together; a rosbag2 folder of MCAP parts stays one log per part."""
+    a = _touch(tmp_path / "a.mcap")
+    b = _touch(tmp_path / "sub" / "b.bag")
+    drive = tmp_path / "sub" / "drive"
+    for name in ("metadata.yaml", "drive_0.db3", "drive_1.db3", "drive_10.db3"):
+        _touch(drive / name)
+    lone = _touch(tmp_path / "other" / "lone.db3")  # no metadata.yaml: a storage file alone
+    mcap_bag = tmp_path / "mcapbag"
+    parts = [_touch(mcap_bag / "mcapbag_0.mcap"), _touch(mcap_bag / "mcapbag_1.mcap")]
+    _touch(mcap_bag / "metadata.yaml")
+    _touch(tmp_path / "sub" / "notes.txt")
+    logs, problems = expand_paths([tmp_path])
+    assert problems == []
+    assert {(log.path, log.session) for log in logs} == {
+        (a, "a"),
+        (b, "b"),
+        (drive, "drive"),
+        (lone, "lone"),
+        (parts[0], "mcapbag"),
+        (parts[1], "mcapbag"),
+    }
+    # The bag folder itself, one of its parts, or a glob over them: the same single log.
+    for named in ([drive], [drive / "drive_1.db3"], [str(drive / "*.db3")]):
+        found, problems = expand_paths(named)
+        assert [(log.path, log.session) for log in found] == [(drive, "drive")], named
+        assert problems == []
+    found, _ = expand_paths([str(tmp_path / "**" / "*.bag"), b])
+    assert [log.path for log in found] == [b]
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    _, problems = expand_paths([empty])
+    assert "holds no .mcap, .bag or rosbag2 .db3 log" in str(problems[0])
