@@ -211,7 +211,7 @@ class RosbagLog:
             except StopIteration:
                 break
             except Exception as exc:  # a damaged page, chunk or record: what came before stands
-                where = f"after {count} messages" + (f" (log time {last})" if last else "")
+                where = f"after {count} messages" + ("" if last is None else f" (log time {last})")
                 self.damage.append(
                     Damage(None, f"{self._what} damaged {where}: {_reason(exc)}", stopped=True)
                 )

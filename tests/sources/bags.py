@@ -6,6 +6,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 from pathlib import Path
 
+import yaml
 from mcap.reader import make_reader
 from rosbags.rosbag1 import Writer as Bag1Writer
 from rosbags.rosbag2 import StoragePlugin
@@ -38,8 +39,6 @@ def mcap_to_db3(src: Path, dst: Path, *, split_every: int | None = None) -> Path
         _write_db3(dst, parts[0])
         return dst
     # rosbags writes one file per bag: write each part as its own bag, then merge the folders.
-    import yaml
-
     dst.mkdir()
     files, topics, count, start, end = [], {}, 0, None, 0
     for k, part in enumerate(parts):

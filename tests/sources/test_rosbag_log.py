@@ -80,6 +80,10 @@ def test_a_bag_indexes_to_the_descriptors_of_its_mcap_bit_for_bit(
     for column in ("descriptor", "yaw_signature"):
         for got, want in zip(bag[column], mcap_index[column], strict=True):
             assert np.array_equal(np.asarray(got), np.asarray(want)), column  # exact, not close
+    # A re-run finds every unit done: a bag folder's fingerprint is stable.
+    again = run_cli("index", *logs[fmt].values(), "--out", tmp_path / "i",
+                    "--descriptor", "scancontext", "--workers", "1")  # fmt: skip
+    assert again.returncode == 0 and "0 indexed now" in again.stdout, again.stdout
 
 
 @pytest.mark.parametrize("fmt", ["db3", "bag"])
