@@ -99,14 +99,22 @@ def test_a_cvtnet_index_embeds_point_queries_with_its_own_model(
     assert [abs(v) for v in hits.column("yaw_deg").to_pylist()] == [0.0, 0.0, 0.0]
 
 
-def test_the_readme_s_api_example_runs_as_written(
-    cvtnet_index: Path, small_fleet: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+@pytest.mark.parametrize(
+    ("page", "heading"), [("README.md", "## Python"), ("docs/python.md", "## Searching an index")]
+)
+def test_the_documented_api_examples_run_as_written(
+    cvtnet_index: Path,
+    small_fleet: Path,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    page: str,
+    heading: str,
 ) -> None:
     import re
     import shutil
 
-    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    section = readme.split("### Searching an index from Python", 1)[1]
+    text = (Path(__file__).resolve().parents[1] / page).read_text()
+    section = text.split(f"\n{heading}\n", 1)[1]
     code = re.search(r"```python\n(.*?)```", section, re.S)
     assert code is not None
     copy_index(cvtnet_index, tmp_path / "index" / "cvtnet")
@@ -115,11 +123,12 @@ def test_the_readme_s_api_example_runs_as_written(
     monkeypatch.chdir(tmp_path)
     scope: dict[str, object] = {}
     with pytest.warns(UserWarning, match="RANDOMLY INITIALISED"):
-        exec(compile(code.group(1), "README.md", "exec"), scope)
+        exec(compile(code.group(1), page, "exec"), scope)
     hits = scope["hits"]
     assert isinstance(hits, pa.Table) and hits.num_rows == 5
     assert "01-reverse" not in hits.column("session").to_pylist()
-    assert "05-new" in scope["index"].sessions  # type: ignore[attr-defined]
+    if page == "docs/python.md":
+        assert "05-new" in scope["index"].sessions  # type: ignore[attr-defined]
 
 
 def _descriptor_table(session: str, vectors: np.ndarray) -> pa.Table:

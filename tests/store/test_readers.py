@@ -1,4 +1,5 @@
-"""The tables as users read them: the one-liners of the README in five real Parquet readers."""
+"""The tables as users read them: the one-liners of docs/indexing.md and the README in five real
+Parquet readers."""
 
 from __future__ import annotations
 
