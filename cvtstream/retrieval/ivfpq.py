@@ -7,7 +7,7 @@ rows, and the training is recorded in the catalog; sessions indexed later are ad
 without training again, until the fleet outgrows ``RETRAIN_GROWTH`` times the rows it was
 trained for (its cells would then hold too many scans each to search fast). It is opened by
 memory map, so every worker shares one copy in the page cache. The defaults are the
-measured choice of benchmarks/README.md ("Search index parameters").
+measured choice of benchmarks/README.md (`bench_match.py`, "Choosing the parameters").
 """
 
 from __future__ import annotations
