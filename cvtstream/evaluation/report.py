@@ -483,6 +483,7 @@ def _plots(
             if len(track) > BACKGROUND_POINTS:
                 track = track[np.linspace(0, len(track) - 1, BACKGROUND_POINTS).astype(int)]
             geo = c.geo[top]
+            status = c.verify_status[top]
             out[i] = PairPlot(
                 db_xy=track,
                 query_xy=q.position[:, :2],
@@ -491,6 +492,7 @@ def _plots(
                 top1_true=np.isfinite(geo) & (geo <= radius),
                 top1_distance=c.distance[top],
                 connect=len(db_names) == 1,
+                top1_status=status if any(v is not None for v in status) else None,
             )
     return out
 

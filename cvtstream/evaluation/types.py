@@ -290,6 +290,9 @@ class PairPlot:
     top1_true: Bool
     top1_distance: F64
     connect: bool  # the database is one session, drawn as a line
+    #: each top-1's verify_status (verified | rejected | unverifiable | None); None when the
+    #: matches were not verified, so the map need not say so of every arc
+    top1_status: npt.NDArray[np.object_] | None = None
 
 
 @dataclass(frozen=True)

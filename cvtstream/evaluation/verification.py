@@ -171,11 +171,11 @@ def markdown_lines(total: Verification | None, pairs: Sequence[Pair]) -> list[st
 
 
 def html_table(reports: Mapping[str, Report]) -> list[str]:
-    """The report.html section, models side by side (nothing when none was verified)."""
+    """The report.html section's body, models side by side (nothing when none was
+    verified); the page heads it."""
     if not any(r.total.verification for r in reports.values()):
         return []
-    out = ["<h2>Loop closures before and after verification</h2>",
-           "<p class='note'>Top-1s put to registration, before → after; the pose error is that "
+    out = ["<p class='note'>Top-1s put to registration, before → after; the pose error is that "
            "of verified true top-1s against the ground truth, median (90th percentile).</p>",
            "<table><tr><th>model</th><th>query</th><th>database</th>"
            + "".join(f"<th>{h}</th>" for h in _HEAD) + "</tr>"]  # fmt: skip
