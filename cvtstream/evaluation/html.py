@@ -46,12 +46,14 @@ __all__ = ["render_html", "write_html"]
 _STYLE = """
 body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;margin:1em 2em;color:#222}
 h1{margin-bottom:.2em} h2{margin-top:1.6em;border-bottom:1px solid #ddd}
-table{border-collapse:collapse;margin:.6em 0;display:block;overflow-x:auto;max-width:100%}
+table{border-collapse:collapse;margin:.6em 0;display:block;overflow-x:auto;max-width:100%;
+font-size:.92em}
 td,th{border:1px solid #ccc;padding:.25em .6em;text-align:right;white-space:nowrap}
 th{background:#f4f4f4} #provenance td{white-space:normal}
 td:first-child,td:nth-child(2){text-align:left} .note{color:#666;font-size:.9em}
 .plots{display:grid;grid-template-columns:repeat(auto-fill,minmax(min(100%,34em),1fr));
 gap:.6em 1.2em;align-items:start}
+.row{display:flex;flex-wrap:wrap;gap:.6em 1.2em;align-items:flex-start;justify-content:space-around}
 img{max-width:100%;max-height:34em;height:auto;display:block;margin:.4em auto}
 nav ol{columns:22em;margin:.4em 0;padding-left:0;list-style:none}
 nav li.sub{margin-left:1.2em;font-size:.92em} nav a,.outputs a{text-decoration:none}
@@ -85,8 +87,12 @@ def _legend(ax: Any, below: bool = False) -> None:
     and shown at full size its type stays readable."""
     rows = len(ax.get_legend_handles_labels()[1])
     if below:
-        ax.legend(fontsize=9, loc="upper center", bbox_to_anchor=(0.5, -0.2), borderaxespad=0.0,
-                  ncol=1 + rows // 13, frameon=False)  # fmt: skip
+        from matplotlib.transforms import ScaledTranslation
+
+        # Half an inch under the axes, clear of the ticks and the x label at any axes height.
+        under = ax.transAxes + ScaledTranslation(0, -0.5, ax.figure.dpi_scale_trans)
+        ax.legend(fontsize=9, loc="upper center", bbox_to_anchor=(0.5, 0.0), bbox_transform=under,
+                  borderaxespad=0.0, ncol=1 + rows // 13, frameon=False)  # fmt: skip
         return
     ax.legend(fontsize=9, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0,
               ncol=1 + rows // 25)  # fmt: skip
@@ -327,7 +333,7 @@ def _map_plot(model: str, pair: Pair, plot: PairPlot) -> str:
     ax.set_xlim(centre[0] - size[0] / 2, centre[0] + size[0] / 2)
     ax.set_ylim(centre[1] - size[1] / 2, centre[1] + size[1] / 2)
     ax.set(aspect="equal", title=f"{model}: {_pair_name(pair)}", xlabel="x (m)", ylabel="y (m)")
-    _legend(ax)
+    _legend(ax, below=wide < 1)  # beside a tall map, the legend would make it square
     alt = (f"{model}: trajectory map of {_pair_name(pair)}, the database and query tracks with "
            f"each query's top-1 drawn as an arc, {int(true.sum())} true in green and "
            f"{int((~true).sum())} false in red")  # fmt: skip
@@ -337,10 +343,10 @@ def _map_plot(model: str, pair: Pair, plot: PairPlot) -> str:
     return _png(fig, alt)
 
 
-def _histogram(title: str, h: Histogram, alt: str) -> str:
+def _histogram(title: str, h: Histogram, alt: str, size: tuple[float, float] = (6, 3)) -> str:
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 3))
+    fig, ax = plt.subplots(figsize=size)
     e = np.asarray(h.edges)
     width = np.diff(e)
     ax.bar(e[:-1], h.true, width=width, align="edge", alpha=0.6, color="tab:green",
@@ -358,8 +364,9 @@ def _pair_histogram(model: str, pair: Pair, plot: PairPlot) -> str:
     name = f"{model}: {_pair_name(pair)}"
     counts = Histogram(edges=edges.tolist(), true=np.histogram(d[t], edges)[0].tolist(),
                        false=np.histogram(d[~t], edges)[0].tolist())  # fmt: skip
+    # Small enough to sit beside its map on a narrow page.
     return _histogram(name, counts, f"{name}: histogram of the top-1 descriptor distances, "
-                      "true and false matches apart")  # fmt: skip
+                      "true and false matches apart", size=(3.8, 2.6))  # fmt: skip
 
 
 def _cells(values: Sequence[object]) -> str:
@@ -452,7 +459,8 @@ class _Page:
 
     def __init__(self) -> None:
         self.body: list[str] = []
-        self.contents: list[str] = []
+        # The provenance section comes first, from :mod:`.provenance`.
+        self.contents = ["<li><a href='#provenance'>Provenance</a></li>"]
 
     def section(self, key: str, title: str, body: Sequence[str], grid: bool = False) -> None:
         """A section headed ``title``, listed in the contents; ``grid``: its body is plots,
@@ -465,7 +473,7 @@ class _Page:
         """A sub-section that folds away, listed in the contents under the last section."""
         self.contents.append(f"<li class='sub'><a href='#{key}'>{html.escape(title)}</a></li>")
         self.body += [f"<details id='{key}'{' open' if open_ else ''}><summary>"
-                      f"{html.escape(title)}</summary><div class='plots'>", *body,
+                      f"{html.escape(title)}</summary><div class='row'>", *body,
                       "</div></details>"]  # fmt: skip
 
 

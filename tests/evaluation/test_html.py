@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import shutil
 from collections.abc import Iterator
 from html.parser import HTMLParser
@@ -36,13 +37,13 @@ FLAGS = [
 
 
 @contextlib.contextmanager
-def _page(html_file: Path, errors: list[str] | None = None) -> Iterator[Any]:
-    """``html_file`` loaded in headless Chromium at 1200 x 900; console and page errors go to
-    ``errors`` when given."""
+def _page(html_file: Path, errors: list[str] | None = None, width: int = 1200) -> Iterator[Any]:
+    """``html_file`` loaded in headless Chromium at ``width`` x 900; console and page errors go
+    to ``errors`` when given."""
     sync_api = pytest.importorskip("playwright.sync_api")
     with sync_api.sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=FLAGS)
-        page = browser.new_page(viewport={"width": 1200, "height": 900})
+        page = browser.new_page(viewport={"width": width, "height": 900})
         if errors is not None:
             page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
             page.on("pageerror", lambda e: errors.append(str(e)))
@@ -142,10 +143,15 @@ def _straight_report(shift: float) -> Report:
              for i, name in enumerate(LAPS)]  # fmt: skip
     edges = np.linspace(0, 1, 41)
 
+    # The second model's top-1s were put to registration: every false one and every fifth true
+    # one rejected.
+    said = np.where(true & (np.arange(150) % 5 != 0), "verified", "rejected").astype(object)
+    status = said if shift else None
+
     def plot(axes: list[int]) -> PairPlot:
         return PairPlot(db_xy=db[:, axes], query_xy=q[:, axes], top1_from=q[:, axes],
                         top1_to=to[:, axes], top1_true=true, top1_distance=distance,
-                        connect=True)  # fmt: skip
+                        connect=True, top1_status=status)  # fmt: skip
 
     pooled = Histogram(edges=edges.tolist(), true=np.histogram(distance[true], edges)[0].tolist(),
                        false=np.histogram(distance[~true], edges)[0].tolist())  # fmt: skip
@@ -211,8 +217,9 @@ def test_no_plot_of_a_straight_route_is_a_sliver_in_headless_chromium(
         )
         shot = Path(os.environ.get("CVTSTREAM_SCREENSHOT_STRAIGHT", tmp_path / "straight.png"))
         page.screenshot(path=str(shot), full_page=True)
-    assert len(images) == 1 + 1 + 1 + 2 * (1 + 1 + 2 * 2)  # recall, PR, yaw; per model a
-    # matrix, a pooled histogram, and a map and a histogram for each of two pairs
+    assert len(images) == 3 + 3 + 1 + 2 * (1 + 1 + 2 * 2)  # recall and PR pooled and of each
+    # model's pairs, yaw; per model a matrix, a pooled histogram, and a map and a histogram for
+    # each of two pairs
     for alt, width, height, shown_w, shown_h in images:
         assert width > 100 and 1 / 4 <= width / height <= 4, (alt, width, height)
         assert shown_w > 100 and 1 / 4 <= shown_w / shown_h <= 4, (alt, shown_w, shown_h)
@@ -225,7 +232,7 @@ def test_no_plot_of_a_straight_route_is_a_sliver_in_headless_chromium(
 
 def test_every_image_says_what_it_shows_and_for_which_model(straight_html: Path) -> None:
     alts = _alts(straight_html.read_text())
-    assert len(alts) == 15 and all(alts)
+    assert len(alts) == 19 and all(alts)
     assert all(any(m in alt for m in MODELS) for alt in alts), alts
     assert not [alt for alt in alts if alt.strip().lower() in {"plot", "image", "figure"}]
     assert len(set(alts)) == len(alts)  # each tells its plot apart from the others
@@ -252,19 +259,21 @@ def test_legends_lie_outside_the_axes(figures: list[Any]) -> None:
                 box, axes_box = legend.get_window_extent(renderer), ax.get_window_extent(renderer)
                 assert not box.overlaps(axes_box), ax.get_title()
                 checked += 1
-    assert checked == 3 + 2 * (1 + 2 * 2)  # recall, PR, yaw; histograms and maps of each model
+    assert checked == 7 + 2 * (1 + 2 * 2)  # 3 recall, 3 PR, yaw; histograms and maps of each
+    # model
 
 
 def test_each_model_keeps_one_line_style_in_every_plot(figures: list[Any]) -> None:
     lines: dict[str, set[str]] = {m: set() for m in MODELS}
     markers: dict[str, set[str]] = {m: set() for m in MODELS}
-    for title in ("Recall@N", "Precision and recall", "Yaw study"):
-        (ax,) = _titled(figures, title)
-        for line in ax.get_lines():
+    for title in ("ecall@N", "recision and recall", "Yaw study"):
+        axes = [f.axes[0] for f in figures if title in f.axes[0].get_title()]
+        assert len(axes) == (1 if title == "Yaw study" else 3)  # pooled, and each model's pairs
+        for line in [line for ax in axes for line in ax.get_lines()]:
             model = line.get_label().split(":")[0]
             if model in lines:
                 lines[model].add(line.get_linestyle())
-                if title != "Precision and recall":  # PR curves: a marker at F1max only
+                if title != "recision and recall":  # PR curves: a marker at F1max only
                     markers[model].add(line.get_marker())
     assert all(len(s) == 1 for s in [*lines.values(), *markers.values()]), (lines, markers)
     assert lines["alpha"] != lines["beta-net"] and markers["alpha"] != markers["beta-net"]
@@ -273,10 +282,17 @@ def test_each_model_keeps_one_line_style_in_every_plot(figures: list[Any]) -> No
 def test_the_f1max_of_each_curve_is_in_the_legend_not_crowded_at_its_point(
     figures: list[Any],
 ) -> None:
-    (ax,) = _titled(figures, "Precision and recall")
-    assert not ax.texts  # no label at the points, where the curves end together
-    labels = [t.get_text() for t in ax.get_legend().get_texts()]
-    assert len(labels) == 2 * (1 + len(LAPS)) and all("F1max 0." in t for t in labels)
+    (pooled,) = _titled(figures, "Precision and recall: all pairs pooled")
+    assert [t.get_text().split(",")[0] for t in pooled.get_legend().get_texts()] == [
+        f"{m}: all pairs" for m in MODELS
+    ]
+    for model in MODELS:  # a plot of each model's pairs: a legend of 11 lines, not of 22
+        (ax,) = _titled(figures, f"{model}: precision and recall of each pair")
+        assert not ax.texts  # no label at the points, where the curves end together
+        labels = [t.get_text() for t in ax.get_legend().get_texts()]
+        assert len(labels) == 1 + len(LAPS) and all("F1max 0." in t for t in labels)
+        assert all(t.startswith(f"{model}: ") for t in labels)
+        assert ax.get_legend().get_texts()[0].get_fontsize() >= 9  # readable type
 
 
 def test_false_matches_along_a_straight_route_are_drawn_off_it(figures: list[Any]) -> None:
@@ -348,3 +364,103 @@ def test_a_random_model_s_warning_is_shown_first_in_headless_chromium(random_htm
     assert top is not None and first_table is not None
     assert top["y"] + top["height"] <= first_table["y"]  # above every number
     assert top["y"] < 900  # on the first screen, not scrolled to
+
+
+def test_maps_of_verified_matches_tell_verified_from_rejected(figures: list[Any]) -> None:
+    (plain, *_) = _titled(figures, "alpha: lap1 → base")  # not verified: no word of it
+    assert [t.get_text() for t in plain.get_legend().get_texts()][2:] == [
+        "top-1 true (128)",
+        "top-1 false (22)",
+    ]
+    (ax, *_) = _titled(figures, "beta-net: lap1 → base")
+    labels = [t.get_text() for t in ax.get_legend().get_texts()][2:]
+    # 128 true top-1s, every fifth rejected (25 of them); all 22 false ones rejected
+    assert labels == [
+        "top-1 true, verified (103)",
+        "top-1 true, rejected (25)",
+        "top-1 false, rejected (22)",
+    ]
+    dotted = [c for c in ax.collections if c.get_label().endswith(("rejected (25)", "(22)"))]
+    solid = [c for c in ax.collections if c.get_label().endswith("verified (103)")]
+    assert len(dotted) == 2 and all(c.get_linestyle()[0][1] for c in dotted)  # dashes
+    assert len(solid) == 1 and solid[0].get_linestyle()[0][1] is None
+
+
+def test_the_page_links_the_outputs_that_exist_by_relative_paths(tmp_path: Path) -> None:
+    from dataclasses import replace
+
+    from cvtstream.evaluation import html
+
+    matches = tmp_path / "run"
+    matches.mkdir()
+    (matches / "view.mcap").write_bytes(b"")  # where `cvtstream foxglove --out` writes it
+    reports = {m: replace(r, matches=str(matches)) for m, r in _straight_reports().items()}
+    out = tmp_path / "report"
+    out.mkdir()
+    (out / "report.md").write_text("# report")  # report.json is not there: not linked
+    (out / "alpha").mkdir()
+    (out / "alpha" / "report.json").write_text("{}")
+    page = write_html(reports, out / "report.html").read_text()
+    links = html._links(reports, out / "report.html")
+    assert links == {
+        "report.md": "report.md",
+        "alpha/report.json": "alpha/report.json",
+        "alpha: Foxglove view view.mcap": "../run/view.mcap",
+        "beta-net: Foxglove view view.mcap": "../run/view.mcap",
+    }
+    hrefs = re.findall(r"href='([^'#][^']*)'", page)
+    assert hrefs == list(links.values())
+    assert all((out / h).resolve().is_file() for h in hrefs)
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="Chromium is not installed (apt install chromium)")
+@pytest.mark.parametrize(("width", "tallest"), [(1280, 6_000), (800, 9_000)])
+def test_the_page_fits_its_width_leads_to_every_section_and_folds_in_headless_chromium(
+    straight_html: Path, tmp_path: Path, width: int, tallest: int
+) -> None:
+    """Before the grid, contents and folding, this page was 7,326 px tall at 1280 px and
+    1,009 px wide at 800 px."""
+    with _page(straight_html, width=width) as page:
+        contents = page.eval_on_selector_all(
+            "nav#contents a",
+            "els => els.map(a => a.getAttribute('href'))"
+            ".map(h => [h, !!document.querySelector(h + ':is(section, details)')])",
+        )
+        rights = page.eval_on_selector_all(
+            "img", "els => els.map(e => e.getBoundingClientRect().right)"
+        )
+        wide = page.evaluate("document.documentElement.scrollWidth")
+        tall = page.evaluate("document.documentElement.scrollHeight")
+        opened = page.eval_on_selector_all("details[open]", "els => els.map(e => e.id)")
+        (key, *_) = opened
+        pictures = page.locator(f"#{key} img")
+        before = pictures.first.is_visible()
+        page.locator(f"#{key} > summary").click()
+        folded = pictures.first.is_visible()
+        shorter = page.evaluate("document.documentElement.scrollHeight")
+        page.locator(f"#{key} > summary").click()
+        again = pictures.first.is_visible()
+        page.locator("nav#contents a[href='#matrix']").click()
+        top = page.locator("#matrix").bounding_box()
+        shot = tmp_path / f"report-{width}.png"
+        page.screenshot(path=str(shot), full_page=True)
+    sections = [
+        "#provenance",
+        "#summary",
+        "#sessions",
+        "#curves",
+        "#yaw",
+        "#matrix",
+        "#distances",
+        "#maps",
+    ]
+    assert [h for h, _ in contents][: len(sections)] == sections
+    assert len(contents) == len(sections) + 2 * 2 and all(found for _, found in contents)
+    assert opened == ["pair-0-9", "pair-1-9"]  # each model's worst pair (lap10) open, the rest
+    # folded
+    assert before and not folded and again and shorter < tall
+    assert top is not None and abs(top["y"]) < 100  # the contents lead to the section
+    assert len(rights) == 19 and max(rights) <= width  # no plot wider than the viewport
+    assert wide <= width  # nor any table: they scroll within themselves
+    assert tall < tallest
+    assert shot.stat().st_size > 20_000
