@@ -464,3 +464,34 @@ def test_the_page_fits_its_width_leads_to_every_section_and_folds_in_headless_ch
     assert wide <= width  # nor any table: they scroll within themselves
     assert tall < tallest
     assert shot.stat().st_size > 20_000
+
+
+def test_a_report_of_verified_matches_maps_what_registration_said(
+    tmp_path: Path, context_index: Path
+) -> None:
+    """build_report hands each plotted top-1's verify_status to the map, read from the matches
+    as `match --verify` writes them (here: a true top-1 verified, a false one rejected)."""
+    import pyarrow as pa
+
+    from cvtstream.retrieval import Matches
+
+    index = copy_index(context_index, tmp_path / "idx")
+    found = search(index, queries=["01-reverse"], db=["00-base"], top_k=5)
+    for name, m in found.items():
+        t = m.table
+        top = np.asarray(t.column("rank")) == 0
+        true = np.asarray(t.column("is_true").to_pylist(), dtype=bool)
+        said = np.where(top, np.where(true, "verified", "rejected"), None)
+        at = t.schema.get_field_index("verify_status")
+        found[name] = Matches(t.set_column(at, "verify_status", pa.array(said, pa.string())),
+                              m.metadata)  # fmt: skip
+    write_matches(tmp_path / "m", found, {})
+    report = build_report(index, tmp_path / "m")
+    (plot,) = report.plots.pairs.values()
+    assert plot.top1_status is not None
+    assert list(plot.top1_status) == ["verified" if t else "rejected" for t in plot.top1_true]
+    alt = next(a for a in _alts(write_html({"ctx": report}, tmp_path / "r.html").read_text())
+               if "trajectory map" in a)  # fmt: skip
+    verified = int(plot.top1_true.sum())
+    assert alt.endswith(f"; {verified} verified by registration (solid) and "
+                        f"{len(plot.top1_true) - verified} rejected (dotted)")  # fmt: skip
