@@ -140,6 +140,8 @@ def _groups(reports: Mapping[str, Report]) -> list[tuple[dict[str, Report], bool
 
 
 def _title(models: Mapping[str, Report], each: bool, what: str) -> str:
+    """A curve plot's title, saying whose pairs it draws: the tests and readers tell the
+    plots apart by it."""
     if not each:
         return f"{what}: all pairs pooled"
     return f"{', '.join(models)}: {what[0].lower() + what[1:]} of each pair"
@@ -478,6 +480,7 @@ class _Page:
 
 
 def _outputs(links: Mapping[str, str]) -> list[str]:
+    """The line of links to the other outputs, so the page leads to the numbers behind it."""
     if not links:
         return []
     items = ", ".join(f"<a href='{html.escape(quote(href))}'>{html.escape(label)}</a>"
