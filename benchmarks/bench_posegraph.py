@@ -26,9 +26,11 @@ relative pose, which loops the optimiser dropped, times of every step, and the o
 for other odometry sigmas. Goal: optimised ATE at most half the odometry's.
 
 **Poses that are right stay right.** The ground-truth index as the odometry, with the same
-verified loops, solved with the default noise model and with the former one (5 cm and 0.2
-degrees a step on every axis); distances to the truth without alignment. Goal: no worse than
-the loops' own few centimetres, and no height bias.
+verified loops, solved with the default noise model (the odometry's sigmas measured from the
+loops), with its fixed sigmas alone (5 cm, 1 cm, 0.2 and 0.02 degrees a step) and with the
+former model (5 cm and 0.2 degrees a step on every axis); distances to the truth without
+alignment. Goal: no worse than the loops' own few centimetres, and no height bias. The sweep
+of odometry sigmas uses fixed sigmas.
 
 **With ``--gnss``** the fleet also records ``/gnss/fix`` (a fix 10 times a second: 0.4 m of
 white noise on a bias that wanders with a 5 s time constant, 0.5 m a side; see
@@ -272,7 +274,11 @@ def _every_sweep(
 
 
 #: The noise model before the vertical and tilt sigmas: 5 cm and 0.2 degrees on every axis.
-FORMER_NOISE = NoiseModel(odometry_vertical_sigma_m=0.05, odometry_tilt_sigma_deg=0.2)
+FORMER_NOISE = NoiseModel(
+    odometry="fixed", odometry_vertical_sigma_m=0.05, odometry_tilt_sigma_deg=0.2
+)
+#: The fixed sigmas alone (5 cm, 1 cm, 0.2 and 0.02 degrees a step), not measured.
+FIXED_NOISE = NoiseModel(odometry="fixed")
 
 
 def _exact_odometry(out: Path, truth: dict[str, Any]) -> dict[str, dict[str, Any]]:
@@ -280,7 +286,8 @@ def _exact_odometry(out: Path, truth: dict[str, Any]) -> dict[str, dict[str, Any
     are right must stay right. Distances without any alignment (the anchor's frame is the
     truth's), per session: RMSE, worst, and the mean height offset, m."""
     rows = {}
-    for name, noise in (("defaults", NoiseModel()), ("former", FORMER_NOISE)):
+    for name, noise in (("defaults", NoiseModel()), ("fixed", FIXED_NOISE),
+                        ("former", FORMER_NOISE)):  # fmt: skip
         solved = optimize(build_graph(out / "truth", out / "matches", noise=noise))
         per = {}
         for s, t in truth.items():
@@ -298,7 +305,9 @@ def _sweep(out: Path, truth: dict[str, Any]) -> dict[str, dict[str, float]]:
     sweep = {}
     for sigma in SWEEP_M:
         graph = build_graph(
-            out / "odometry", out / "matches", noise=NoiseModel(odometry_sigma_m=sigma)
+            out / "odometry",
+            out / "matches",
+            noise=NoiseModel(odometry="fixed", odometry_sigma_m=sigma),
         )
         err = trajectory_error(optimize(graph).trajectories(), truth)
         sweep[f"{sigma}"] = {"pooled": round(err.separate, 3), "joint": round(err.joint, 3)}
@@ -370,7 +379,11 @@ def markdown(results: dict[str, Any]) -> str:
         "| noise model | " + " | ".join(f"`{s}`" for s in sessions) + " |",
         "|---|" + "---|" * len(sessions),
     ]
-    for label, key in (("defaults", "defaults"), ("former: 5 cm, 0.2 deg on every axis", "former")):
+    for label, key in (
+        ("defaults: odometry measured from the loops", "defaults"),
+        ("fixed: 5 cm, 1 cm, 0.2 and 0.02 deg a step", "fixed"),
+        ("former: 5 cm and 0.2 deg a step on every axis", "former"),
+    ):
         cells = [f"{v['rmse']:.3f} / {v['max']:.3f} / {v['dz']:+.3f}"
                  for v in (exact[key][s] for s in sessions)]  # fmt: skip
         lines.append(f"| {label} | " + " | ".join(cells) + " |")

@@ -87,6 +87,7 @@ class PosegraphResult:
                          iterations=solved.iterations, initial_error=solved.initial_error,
                          final_error=solved.final_error, tum=[str(p) for p in self.tum],
                          optimized_out=str(self.stage.optimized_out),
+                         odometry_noise=solved.graph.noise.odometry_sigmas(),
                          outlier_loops=len(solved.rejected), datum=solved.datum,
                          gnss_priors_used=solved.gnss_priors)  # fmt: skip
         return facts
@@ -105,6 +106,6 @@ def run_posegraph(stage: PosegraphStage) -> PosegraphResult:
     if not stage.optimize:
         return PosegraphResult(stage, graph, priors)
     solved = optimize(graph, anchor=stage.anchor, gnss=priors)
-    write_g2o(graph, stage.optimized_out, values=solved.poses)
+    write_g2o(solved.graph, stage.optimized_out, values=solved.poses)
     tum = write_tum(solved, stage.tum_folder)
     return PosegraphResult(stage, graph, priors, solved, tum)

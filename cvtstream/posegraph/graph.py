@@ -21,7 +21,7 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import ClassVar
+from typing import ClassVar, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -75,18 +75,30 @@ MATCH_COLUMNS = [
 class NoiseModel(Settings):
     """How sure each edge is (standard deviations, per axis).
 
-    Odometry, per step between consecutive scans and in the sensor's frame: ``odometry_sigma_m``
-    along x and y and ``odometry_sigma_deg`` in yaw (defaults 5 cm and 0.2 degrees: loose
-    enough for wheel odometry a few per cent off in scale, with a yaw-rate bias), but
-    ``odometry_vertical_sigma_m`` along z and ``odometry_tilt_sigma_deg`` in roll and pitch
-    (1 cm and 0.02 degrees): a vehicle's height and tilt barely change from one scan to the
-    next, and odometry loose in them lets the solution bend each trajectory to fit the loops'
-    own small errors. Registration leaves centimetres of height and a tenth of a degree of
-    pitch, which need not average out along a street, and a pitch of 0.3 degrees at a street's
-    end, where no loop holds it, is 0.2 m of height 40 m on. With 5 cm and 0.2 degrees on every
-    axis, a fleet's ground-truth poses came out of the solver 0.10-0.12 m off (RMSE, 0.06-0.08
-    m of it a height bias); with these, 0.04-0.06 m, with no height bias above 0.025 m
-    (``benchmarks/bench_posegraph.py``, the ground-truth rows).
+    Odometry, per step between consecutive scans and in the sensor's frame: a sigma along x and
+    y, along z, in yaw, and in roll and pitch. How good odometry is depends on where the
+    index's poses came from (wheel odometry drifts by metres, a SLAM result or the ground truth
+    hardly at all), so by default (``odometry="from_loops"``) :func:`~cvtstream.posegraph.
+    optimize` measures it: with the sessions merged rigidly over their loops, what is left of
+    each loop (the median over all of them, per axis group) is the drift the odometry
+    gathered, which over a session of N steps is a random walk of N steps, so each step's
+    sigma is that over sqrt(N) (never below ``odometry_floor_m`` and ``odometry_floor_deg``).
+    Fewer than ``min_loops_to_measure`` loops, GNSS priors (which correct drift that loops
+    between sessions cannot see), or ``odometry="fixed"`` give the fixed sigmas:
+    ``odometry_sigma_m`` along x and y, ``odometry_vertical_sigma_m`` along z,
+    ``odometry_sigma_deg`` in yaw and ``odometry_tilt_sigma_deg`` in roll and pitch (5 cm,
+    1 cm, 0.2 and 0.02 degrees: wheel odometry a few per cent off in scale, a vehicle whose
+    height and tilt barely change between two scans). The g2o file of the graph as built
+    holds the fixed sigmas; the solved one holds those used.
+
+    Why: odometry looser than it is lets the solution bend each trajectory to fit the loops'
+    own errors (registration leaves centimetres along the street and tenths of a degree of
+    roll and pitch, which need not average out), and a bend of a few hundredths of a degree a
+    step costs nothing under a sigma of 0.2 degrees while it lifts a street's far end by
+    decimetres. With 5 cm and 0.2 degrees on every axis, ground-truth poses came out of the
+    solver 0.16-0.27 m off (RMSE, up to 0.09 m of it a height bias) on five HDL-32E sessions;
+    measured from the loops, 0.02-0.04 m, while drifting wheel odometry is corrected as much
+    as before (``benchmarks/bench_posegraph.py``).
 
     Loops: the registration's fitness (RMS inlier distance, m) sets the translation sigma,
     ``sigma_t = max(fitness, loop_floor_m)``; the rotation sigma is the angle that moves a
@@ -96,6 +108,7 @@ class NoiseModel(Settings):
 
     what: ClassVar[str] = "noise model"
 
+    odometry: Literal["from_loops", "fixed"] = "from_loops"
     odometry_sigma_m: float = Field(default=0.05, gt=0.0)
     odometry_vertical_sigma_m: float = Field(default=0.01, gt=0.0)
     odometry_sigma_deg: float = Field(default=0.2, gt=0.0)
@@ -103,6 +116,15 @@ class NoiseModel(Settings):
     loop_floor_m: float = Field(default=0.05, gt=0.0)
     loop_lever_m: float = Field(default=10.0, gt=0.0)
     loop_missing_m: float = Field(default=0.5, gt=0.0)
+    odometry_floor_m: float = Field(default=0.001, gt=0.0)
+    odometry_floor_deg: float = Field(default=0.001, gt=0.0)
+    min_loops_to_measure: int = Field(default=10, ge=1)
+
+    def odometry_sigmas(self) -> dict[str, float]:
+        """The fixed odometry sigmas (m and degrees a step), for summaries."""
+        return {"xy_m": self.odometry_sigma_m, "z_m": self.odometry_vertical_sigma_m,
+                "yaw_deg": self.odometry_sigma_deg,
+                "tilt_deg": self.odometry_tilt_sigma_deg}  # fmt: skip
 
 
 def odometry_information(noise: NoiseModel) -> F64:

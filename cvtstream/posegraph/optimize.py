@@ -24,6 +24,7 @@ unconnected one).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections import deque
@@ -35,18 +36,26 @@ from typing import Any, ClassVar, Literal
 import numpy as np
 import numpy.typing as npt
 from pydantic import Field
+from scipy.spatial.transform import Rotation
 
 from cvtstream.config import Settings
 from cvtstream.errors import ConfigError, InvalidArgumentError
 from cvtstream.geometry import inverse, rotation_z
 from cvtstream.posegraph.gnss import GnssPriors
-from cvtstream.posegraph.graph import Edges, PoseGraph, SessionTrajectory
+from cvtstream.posegraph.graph import (
+    Edges,
+    NoiseModel,
+    PoseGraph,
+    SessionTrajectory,
+    odometry_information,
+)
 from cvtstream.sources.pose_files import write_pose_file
 
 __all__ = [
     "OptimizeSettings",
     "OptimizedGraph",
     "gnss_placement",
+    "measured_odometry",
     "merge_sessions",
     "optimize",
     "write_tum",
@@ -94,6 +103,10 @@ class OptimizeSettings(Settings):
 @dataclass
 class OptimizedGraph:
     """What :func:`optimize` found.
+
+    ``graph`` is the graph as solved: the one given, with its odometry edges' information
+    measured from the loops when its noise model says so (then ``graph.noise`` holds the
+    sigmas used, ``odometry="fixed"``).
 
     ``poses`` and ``initial`` (session -> [N, 4, 4] world_from_sensor) are the optimised and
     the merged initial values; ``merged`` lists the sessions in the anchor's frame (the anchor
@@ -253,6 +266,38 @@ def _place(
     return _placement(implied, mine, fitness, inlier_m)
 
 
+def measured_odometry(
+    graph: PoseGraph, initial: Mapping[str, F64], sessions: list[str]
+) -> NoiseModel | None:
+    """The odometry sigmas the loops imply (see :class:`NoiseModel`), from what is left of
+    each loop between ``sessions`` (the merged ones) at the rigidly merged ``initial`` values;
+    None when too few loops say."""
+    noise = graph.noise
+    owner = graph.owner()
+    inside = np.isin(owner, [graph.sessions.index(s) for s in sessions])
+    loops = graph.loops.subset(inside[graph.loops.source] & inside[graph.loops.target])
+    if noise.odometry != "from_loops" or len(loops) < noise.min_loops_to_measure:
+        return None
+    values = np.concatenate([initial[s] for s in graph.sessions])
+    left = inverse(inverse(values[loops.source]) @ values[loops.target]) @ loops.measurement
+    turn = Rotation.from_matrix(left[:, :3, :3]).as_rotvec()
+    steps = math.sqrt(max(1.0, float(np.mean([len(graph.vertices[s]) for s in sessions]))))
+
+    def per_step(values: F64, floor: float) -> float:
+        return max(floor, float(np.median(values)) / steps)
+
+    deg, floor_m = math.degrees(1.0), noise.odometry_floor_m
+    return noise.model_copy(update={
+        "odometry": "fixed",
+        "odometry_sigma_m": per_step(np.linalg.norm(left[:, :2, 3], axis=1), floor_m),
+        "odometry_vertical_sigma_m": per_step(np.abs(left[:, 2, 3]), floor_m),
+        "odometry_sigma_deg": per_step(np.abs(turn[:, 2]) * deg, noise.odometry_floor_deg),
+        "odometry_tilt_sigma_deg": per_step(
+            np.linalg.norm(turn[:, :2], axis=1) * deg, noise.odometry_floor_deg
+        ),
+    })  # fmt: skip
+
+
 def _gtsam() -> Any:
     try:
         import gtsam
@@ -309,6 +354,14 @@ def optimize(
     )
     first = graph.first_id
     initial = {s: placement[s] @ t.poses for s, t in graph.vertices.items()}
+    # GNSS priors correct drift the loops between sessions cannot see, so the loops are no
+    # measure of the odometry then.
+    measured = None if placed else measured_odometry(graph, initial, merged)
+    if measured is not None:
+        info = np.repeat(odometry_information(measured)[None], len(graph.odometry), 0)
+        odometry = Edges(graph.odometry.source, graph.odometry.target,
+                         graph.odometry.measurement, info, graph.odometry.fitness)  # fmt: skip
+        graph = dataclasses.replace(graph, odometry=odometry, noise=measured)
     values = gtsam.Values()
     for s in graph.sessions:
         for k, pose in enumerate(initial[s]):

@@ -75,9 +75,12 @@ def test_the_posegraph_job_solves_into_tum_files_beside_the_graph(
     np.testing.assert_allclose(np.array(list(built.values())), index_poses, atol=1e-12)
     moved = np.array(list(optimised.values()))[:, :3, 3] - index_poses[:, :3, 3]
     assert np.linalg.norm(moved, axis=1).max() > 0.01  # the solution, not a copy
-    edges = [[x for x in f.read_text().splitlines() if x.startswith("EDGE")]
+    # The same edges (ends and measurements); the solved graph's odometry information is what
+    # the solver used, measured from the loops.
+    edges = [[x.split()[:10] for x in f.read_text().splitlines() if x.startswith("EDGE")]
              for f in (stage.out, stage.optimized_out)]  # fmt: skip
     assert edges[0] == edges[1] and len(edges[0]) == facts["odometry_edges"] + facts["loop_edges"]
+    assert set(facts["odometry_noise"]) == {"xy_m", "z_m", "yaw_deg", "tilt_deg"}
     rows = stage.vertex_map.read_text().splitlines()
     assert rows[0] == "vertex,session,topic,seq,stamp_ns" and len(rows) == 1 + len(built)
     assert rows[1].startswith("0,drive,/points,") and rows[-1].startswith(

@@ -195,9 +195,14 @@ def _registered(matches: Sequence[Match], seed: int = 3) -> list[Match]:
     return out
 
 
-@pytest.mark.parametrize("noise", [NoiseModel(), None], ids=["defaults", "loose in z and tilt"])
+#: The noise model before odometry was measured from the loops: 5 cm and 0.2 degrees a step on
+#: every axis.
+FORMER = NoiseModel(odometry="fixed", odometry_vertical_sigma_m=0.05, odometry_tilt_sigma_deg=0.2)
+
+
+@pytest.mark.parametrize("noise", [NoiseModel(), FORMER], ids=["defaults", "former"])
 def test_exact_odometry_and_true_loops_do_not_move_the_poses(
-    tmp_path: Path, loop_session: Session, noise: NoiseModel | None
+    tmp_path: Path, loop_session: Session, noise: NoiseModel
 ) -> None:
     """Poses that are already right (the ground truth as odometry) stay right: the solution
     is no farther from them than the loops' own noise, and gains no height bias."""
@@ -205,17 +210,40 @@ def test_exact_odometry_and_true_loops_do_not_move_the_poses(
     # Every fourth scan of the second lap closes a loop with the first, as a fleet revisits.
     loops = _registered(_revisits(s, s, every=4))
     index = _write_index(tmp_path / "idx", [s])
-    loose = NoiseModel(odometry_vertical_sigma_m=0.05, odometry_tilt_sigma_deg=0.2)
-    graph = build_graph(index, _write_matches(tmp_path / "m", loops), noise=noise or loose)
+    graph = build_graph(index, _write_matches(tmp_path / "m", loops), noise=noise)
     assert len(graph.loops) == len(loops) > 30
     solved = optimize(graph)
     offset = solved.poses["drive"][:, :3, 3] - s.truth[:, :3, 3]  # no alignment: same frame
     distance = np.linalg.norm(offset, axis=1)
-    # Measured: 0.9 cm on average, 1.9 cm at worst, 0.7 cm of height at worst; the former
-    # defaults (5 cm and 0.2 degrees on every axis) gave 4.3, 9.0 and 9.0 cm.
     height = np.abs(offset[:, 2]).max()
-    within = distance.mean() <= 0.02 and distance.max() <= 0.04 and height <= 0.02
-    assert within == (noise is not None)
+    # Measured: 1.2 mm on average, 2.4 mm at worst, 1.6 mm of height at worst (the loops' own
+    # noise is 3 cm); the former model gave 4.3, 9.0 and 9.0 cm.
+    within = distance.mean() <= 0.01 and distance.max() <= 0.02 and height <= 0.01
+    assert within == (noise is not FORMER)  # the former model bends them out of those bounds
+
+
+def test_odometry_measured_from_the_loops_is_tight_when_it_is_right_and_loose_when_it_drifts(
+    tmp_path: Path, loop_session: Session
+) -> None:
+    exact = Session("drive", loop_session.truth, loop_session.truth.copy())
+    sigmas = {}
+    for name, s in (("exact", exact), ("drifting", loop_session)):
+        index = _write_index(tmp_path / name / "idx", [s])
+        loops = _registered(_revisits(s, s, every=4))
+        graph = build_graph(index, _write_matches(tmp_path / name / "m", loops))
+        solved = optimize(graph)
+        sigmas[name] = solved.graph.noise.odometry_sigmas()
+        assert solved.graph.noise.odometry == "fixed" and graph.noise.odometry == "from_loops"
+        info = solved.graph.odometry.information[0]
+        assert info[0, 0] == pytest.approx(1 / sigmas[name]["xy_m"] ** 2)
+    # Drifting odometry (1 % scale, a yaw-rate bias) leaves metres on the loops; exact odometry
+    # the registration's centimetres.
+    assert sigmas["drifting"]["xy_m"] > 10 * sigmas["exact"]["xy_m"]
+    assert sigmas["drifting"]["yaw_deg"] > 10 * sigmas["exact"]["yaw_deg"]
+    assert sigmas["exact"]["xy_m"] < 0.005
+    fixed = build_graph(tmp_path / "exact" / "idx", tmp_path / "exact" / "m",
+                        noise=NoiseModel(odometry="fixed"))  # fmt: skip
+    assert optimize(fixed).graph.noise.odometry_sigmas() == NoiseModel().odometry_sigmas()
 
 
 def test_matches_made_without_verify_are_refused_in_one_line(
