@@ -22,12 +22,13 @@ the plain layout by the first run that writes them, and read either way until th
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import json
 import os
 from pathlib import Path
 from types import TracebackType
 from typing import IO, Any
+
+from filelock import lock_descriptor, unlock_descriptor
 
 from cvtstream.atomic import fsync_dir, write_text_atomic
 from cvtstream.errors import ConfigError, SourceError
@@ -71,6 +72,16 @@ def _folder_session(folder: Path, prefix: str) -> str:
     return folder.name.removeprefix(prefix)
 
 
+def _holder(lock: IO[str]) -> str:
+    """Who holds the lock, as the holder wrote it ("pid N"); Windows refuses to read a locked
+    byte range, so there it is "another process"."""
+    try:
+        lock.seek(0)
+        return lock.read().strip() or "another process"
+    except OSError:
+        return "another process"
+
+
 class IndexLockedError(ConfigError):
     """Another run holds the index folder."""
 
@@ -92,11 +103,16 @@ class IndexDir:
             lock = (self.root / ".lock").open("a+")
         except OSError as exc:
             raise SourceError(self.root, f"cannot write the index folder: {exc.strerror}") from exc
+        # An OS lock on the open file (flock on Unix, LockFileEx on Windows): the OS drops it
+        # when the holder dies, so a run killed with SIGKILL never leaves a stale lock.
         try:
-            fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            lock.seek(0)
-            holder = lock.read().strip() or "another process"
+            taken = lock_descriptor(lock.fileno(), blocking=False)
+        except OSError as exc:
+            lock.close()
+            raise SourceError(self.root, f"cannot lock the index folder: {exc.strerror or exc}"
+                              ) from exc  # fmt: skip
+        if not taken:
+            holder = _holder(lock)
             lock.close()
             raise IndexLockedError(
                 f"{self.root}: another run is writing this index ({holder}); wait for it or "
@@ -122,7 +138,8 @@ class IndexDir:
         tb: TracebackType | None,
     ) -> None:
         if self._lock is not None:
-            fcntl.flock(self._lock.fileno(), fcntl.LOCK_UN)
+            with contextlib.suppress(OSError):  # closing it releases the lock anyway
+                unlock_descriptor(self._lock.fileno())
             self._lock.close()
             self._lock = None
 

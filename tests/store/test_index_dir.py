@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+import textwrap
 from pathlib import Path
 
 import pyarrow as pa
@@ -18,6 +21,47 @@ def test_a_second_writer_is_refused_while_the_first_holds_the_lock(tmp_path: Pat
     with IndexDir(tmp_path / "idx"), locked:
         IndexDir(tmp_path / "idx").__enter__()
     with IndexDir(tmp_path / "idx"):  # released: the next run gets it
+        pass
+
+
+def test_the_store_imports_without_fcntl_and_still_refuses_a_second_writer(
+    tmp_path: Path,
+) -> None:
+    """Windows has no fcntl: importing the store must not need it, and the lock (filelock's
+    native one) still refuses a second writer with the same message."""
+    script = textwrap.dedent("""
+        import sys
+        sys.modules["fcntl"] = None  # as on Windows: `import fcntl` raises ImportError
+        import cvtstream.store
+        from cvtstream.store.index_dir import IndexDir
+        print("imported")
+    """)
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          timeout=120, check=False)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "imported"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", textwrap.dedent(f"""
+            import sys
+            from cvtstream.store.index_dir import IndexDir
+            with IndexDir({str(tmp_path / "idx")!r}):
+                print("locked", flush=True)
+                sys.stdin.read()
+        """)],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        assert holder.stdout is not None and holder.stdout.readline().strip() == "locked"
+        with pytest.raises(IndexLockedError) as refused:
+            IndexDir(tmp_path / "idx").__enter__()
+        assert str(refused.value) == (
+            f"{tmp_path / 'idx'}: another run is writing this index (pid {holder.pid}); wait "
+            "for it or use another --out"
+        )
+    finally:
+        holder.kill()  # SIGKILL: the OS releases its lock, nothing stale is left
+        holder.wait(timeout=60)
+    with IndexDir(tmp_path / "idx"):
         pass
 
 
