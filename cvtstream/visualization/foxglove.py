@@ -7,7 +7,8 @@
    (:func:`_read_sessions`), one session at a time and never the descriptors;
 3. build the trajectories and the match lines (:func:`_trajectories`, :func:`_match_lines`);
 4. with ``clouds``, read the matched scans back from their logs (:func:`_clouds`);
-5. write it all into one MCAP that takes its name only when whole (:mod:`cvtstream.atomic`).
+5. write it all into one MCAP that takes its name only when whole (:mod:`cvtstream.atomic`),
+   and beside it a Foxglove layout (:func:`layout`) whose panels show what the MCAP holds.
 
 Everything is drawn in the index's world frame, named ``map``: clouds carry their scan's pose,
 so no transforms are needed. Trajectories and matches are one ``SceneUpdate`` each, stamped at
@@ -22,11 +23,12 @@ rejected deeper candidates would only be clutter. Without verification: the rank
 
 from __future__ import annotations
 
+import json
 from collections import defaultdict
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import IO, Any, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -41,10 +43,13 @@ from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 from foxglove_schemas_protobuf.Pose_pb2 import Pose
 from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
-from mcap_protobuf.writer import Writer
+from mcap.well_known import MessageEncoding
+from mcap.writer import Writer as McapWriter
+from mcap_protobuf.schema import register_schema
 
-from cvtstream.atomic import atomic_file
-from cvtstream.errors import ConfigError, SourceError
+from cvtstream import __version__
+from cvtstream.atomic import atomic_file, write_text_atomic
+from cvtstream.errors import ConfigError, InvalidArgumentError, SourceError
 from cvtstream.evaluation.direction import pair_label
 from cvtstream.retrieval.matches import iter_parts
 from cvtstream.retrieval.matching import select
@@ -53,7 +58,7 @@ from cvtstream.store.descriptors import read_session
 from cvtstream.store.index_dir import IndexDir
 
 __all__ = ["CLASS_COLORS", "CLOUDS", "FRAME", "MATCHES", "TRAJECTORIES", "ViewSummary",
-           "match_class", "write_view"]  # fmt: skip
+           "layout", "layout_path", "match_class", "write_view"]  # fmt: skip
 
 FRAME = "map"
 TRAJECTORIES = "/cvtstream/trajectories"
@@ -98,10 +103,12 @@ class ViewSummary:
     skipped_clouds: list[str]
     skipped_sessions: list[str]
     lines_without_pose: int  # rows picked but not drawn: a scan without a pose
+    layout: Path  # the Foxglove layout written beside ``out``
 
     def summary(self) -> dict[str, Any]:
         """What ``foxglove --json`` ends with."""
-        return {"out": str(self.out), "sessions": self.sessions, "lines": self.lines,
+        return {"out": str(self.out), "layout": str(self.layout), "sessions": self.sessions,
+                "lines": self.lines,
                 "clouds": self.clouds, "skipped_clouds": self.skipped_clouds,
                 "skipped_sessions": self.skipped_sessions,
                 "lines_without_pose": self.lines_without_pose}  # fmt: skip
@@ -150,15 +157,17 @@ def write_view(
     paths, scans, start_ns, skipped_sessions = _read_sessions(index, parts, shown, wanted)
     drawn = [r for r in rows if (r.query, r.query_seq) in scans and (r.db, r.db_seq) in scans]
     with atomic_file(out) as f:
-        writer = Writer(f)
-        writer.write_message(TRAJECTORIES, _trajectories(paths, start_ns), start_ns, start_ns)
-        writer.write_message(MATCHES, _match_lines(drawn, scans, start_ns), start_ns, start_ns)
+        writer = _ViewWriter(f)
+        writer.write(TRAJECTORIES, _trajectories(paths, start_ns), start_ns)
+        writer.write(MATCHES, _match_lines(drawn, scans, start_ns), start_ns)
         written, skipped_clouds = 0, list[str]()
         if clouds:
             for stamp, cloud in _clouds(drawn, scans, max_clouds, skipped_clouds):
-                writer.write_message(CLOUDS, cloud, stamp, stamp)
+                writer.write(CLOUDS, cloud, stamp)
                 written += 1
-        writer.finish()  # type: ignore[no-untyped-call]
+        writer.finish()
+    beside = layout_path(out)
+    write_text_atomic(beside, json.dumps(layout(writer.topics), indent=2) + "\n")
     return ViewSummary(
         out=Path(out),
         sessions=list(paths),
@@ -167,7 +176,94 @@ def write_view(
         skipped_clouds=skipped_clouds,
         skipped_sessions=skipped_sessions,
         lines_without_pose=len(rows) - len(drawn),
+        layout=beside,
     )
+
+
+class _ViewWriter:
+    """Protobuf messages into an MCAP whose header names cvtstream (mcap_protobuf's Writer
+    names itself and registers a schema per channel: here each schema is written once and
+    shared by every channel of its type)."""
+
+    def __init__(self, output: IO[bytes]) -> None:
+        self._writer = McapWriter(output)
+        self._writer.start(profile="", library=f"cvtstream {__version__}")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self.topics: dict[str, str] = {}  # topic: schema name, in the order first written
+
+    def write(self, topic: str, message: Any, stamp_ns: int) -> None:
+        name = type(message).DESCRIPTOR.full_name
+        if topic not in self._channels:
+            if name not in self._schemas:
+                self._schemas[name] = register_schema(self._writer, type(message))
+            self._channels[topic] = self._writer.register_channel(
+                topic=topic, message_encoding=MessageEncoding.Protobuf,
+                schema_id=self._schemas[name],
+            )  # fmt: skip
+            self.topics[topic] = name
+        elif self.topics[topic] != name:
+            raise InvalidArgumentError(f"topic {topic} holds {self.topics[topic]}, not {name}")
+        self._writer.add_message(channel_id=self._channels[topic], log_time=stamp_ns,
+                                 publish_time=stamp_ns,
+                                 data=message.SerializeToString())  # fmt: skip
+
+    def finish(self) -> None:
+        self._writer.finish()  # type: ignore[no-untyped-call]
+
+
+def layout_path(out: str | Path) -> Path:
+    """Where the layout of the view ``out`` goes: ``VIEW.mcap`` -> ``VIEW.layout.json``."""
+    path = Path(out)
+    return path.with_name(f"{path.stem if path.suffix == '.mcap' else path.name}.layout.json")
+
+
+def layout(topics: dict[str, str]) -> dict[str, Any]:
+    """A Foxglove layout (Layouts > Import from file) for a view with these topics: a 3D panel
+    in the ``map`` frame showing each of them, beside the match lines' messages (each line's
+    entity says which scans it joins and its class), so the matches show without arranging
+    panels."""
+    scene, raw = "3D!cvtstream", "RawMessages!cvtstream"
+    shown: dict[str, dict[str, Any]] = {}
+    for topic, schema in topics.items():
+        shown[topic] = {"visible": True}
+        if schema.endswith("PointCloud"):
+            shown[topic] |= {"colorField": "z", "colorMode": "colormap", "pointSize": 2}
+    camera = {
+        "perspective": True,
+        "distance": 150,
+        "phi": 50,
+        "thetaOffset": 45,
+        "target": [0, 0, 0],
+        "targetOffset": [0, 0, 0],
+        "targetOrientation": [0, 0, 0, 1],
+        "fovy": 45,
+        "near": 0.5,
+        "far": 5000,
+    }
+    grid = {"layerId": "foxglove.Grid", "visible": True, "frameId": FRAME, "size": 500}
+    return {
+        "configById": {
+            scene: {
+                "followMode": "follow-none",
+                "followTf": FRAME,
+                "cameraState": camera,
+                "topics": shown,
+                "layers": {"grid": grid},
+            },
+            raw: {
+                "topicPath": MATCHES if MATCHES in topics else next(iter(topics), ""),
+                "diffEnabled": False,
+                "diffMethod": "custom",
+                "diffTopicPath": "",
+                "showFullMessageForDiff": False,
+            },
+        },
+        "globalVariables": {},
+        "userNodes": {},
+        "playbackConfig": {"speed": 1.0},
+        "layout": {"first": scene, "second": raw, "direction": "row", "splitPercentage": 70},
+    }
 
 
 def match_class(is_true: bool | None, verified: bool | None) -> str:

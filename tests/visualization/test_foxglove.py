@@ -4,6 +4,7 @@ and a view that is whole or absent whatever goes wrong on the way."""
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -406,7 +407,8 @@ def test_a_crash_mid_write_leaves_no_view_and_an_earlier_one_untouched(
     monkeypatch.setattr(fx, "_cloud", crash)
     with pytest.raises(RuntimeError, match="killed"):
         write_view(index, matches, out, clouds=True)
-    assert out.read_bytes() == before and list(tmp_path.iterdir()) == [out]
+    assert out.read_bytes() == before
+    assert sorted(tmp_path.iterdir()) == sorted([out, fx.layout_path(out)])  # no temporaries
 
 
 def test_kitti_08_s_reverse_revisit_view_reads_back_with_its_clouds(tmp_path: Path) -> None:
@@ -435,3 +437,51 @@ def test_kitti_08_s_reverse_revisit_view_reads_back_with_its_clouds(tmp_path: Pa
     in_map = _gap(placed[0], placed[1], raws[0], raws[1])
     as_recorded = _gap(raws[0], raws[1], raws[0], raws[1])
     assert in_map < 0.75 and as_recorded > 2 * in_map, (in_map, as_recorded)
+
+
+def test_the_header_names_cvtstream_and_each_schema_is_written_once(
+    fleet_view: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """The header says what wrote the file (not the mcap library), and trajectories and
+    matches, both SceneUpdate, share one schema record."""
+    import cvtstream
+
+    index, matches = fleet_view
+    out = tmp_path / "view.mcap"
+    write_view(index, matches, out, clouds=True, max_clouds=2, sessions=["00-base", "01-*"])
+    with out.open("rb") as f:
+        reader = make_reader(f)
+        header = reader.get_header()
+        summary = reader.get_summary()
+    assert header.library == f"cvtstream {cvtstream.__version__}"
+    assert summary is not None
+    names = sorted(schema.name for schema in summary.schemas.values())
+    assert names == ["foxglove.PointCloud", "foxglove.SceneUpdate"]
+    by_topic = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
+    assert by_topic == {TRAJECTORIES: "foxglove.SceneUpdate", MATCHES: "foxglove.SceneUpdate",
+                        CLOUDS: "foxglove.PointCloud"}  # fmt: skip
+
+
+@pytest.mark.parametrize("clouds", [False, True])
+def test_a_layout_beside_the_view_shows_the_topics_it_holds(
+    fleet_view: tuple[Path, Path], tmp_path: Path, clouds: bool
+) -> None:
+    index, matches = fleet_view
+    out = tmp_path / "view.mcap"
+    summary = write_view(index, matches, out, clouds=clouds, max_clouds=2)
+    assert summary.layout == tmp_path / "view.layout.json" == fx.layout_path(out)
+    assert summary.summary()["layout"] == str(summary.layout)
+    layout = json.loads(summary.layout.read_text())
+    with out.open("rb") as f:
+        written = make_reader(f).get_summary()
+    assert written is not None
+    topics = {c.topic for c in written.channels.values()}
+    assert topics == ({TRAJECTORIES, MATCHES, CLOUDS} if clouds else {TRAJECTORIES, MATCHES})
+    panels = layout["configById"]
+    scene = next(v for k, v in panels.items() if k.startswith("3D!"))
+    assert set(scene["topics"]) == topics and scene["followTf"] == "map"
+    assert all(shown["visible"] for shown in scene["topics"].values())
+    raw = next(v for k, v in panels.items() if k.startswith("RawMessages!"))
+    assert raw["topicPath"] == MATCHES
+    tree = layout["layout"]  # every panel the tree names is configured, and the reverse
+    assert {tree["first"], tree["second"]} == set(panels)
