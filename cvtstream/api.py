@@ -52,6 +52,26 @@ class Index:
         self._store = IndexDir(root)
         self._embedding: tuple[Embedding, int] | None = None
 
+    def __repr__(self) -> str:
+        """Which index this is and how big, at a glance in a notebook: read from index.json
+        and the part files' footers, never the table itself."""
+        import pyarrow.parquet as pq
+
+        made = self.identity.get("descriptor") or {}
+        model = made.get("model") or "no model yet"
+        try:
+            parts = self._store.sessions()
+        except SourceError:  # created, nothing added yet
+            parts = {}
+        try:
+            scans: int | str = sum(pq.read_metadata(p).num_rows for ps in parts.values()
+                                   for p in ps)  # fmt: skip
+        except (OSError, pa.ArrowException):  # a damaged part: the repr still answers
+            scans = "?"
+        dim = f", dim={made['dim']}" if made.get("dim") else ""
+        return (f"Index({str(self.root)!r}, model={model!r}{dim}, sessions={len(parts)}, "
+                f"scans={scans})")  # fmt: skip
+
     @classmethod
     def open(cls, path: str | Path, *, backend: str = "auto") -> Index:
         """The index at ``path``; ``backend`` runs the model for queries given as points."""

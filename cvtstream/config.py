@@ -11,25 +11,42 @@ from __future__ import annotations
 import contextvars
 import functools
 import importlib.resources
+import re
 from pathlib import Path
 from typing import Any, ClassVar, TypeVar
 
 import yaml
 from pydantic import BaseModel, ConfigDict, ValidationError
 
-from cvtstream.errors import ConfigError
+from cvtstream.errors import ConfigError, SettingsError
 
 __all__ = ["Settings", "describe", "load_presets", "load_yaml", "load_yaml_file", "pick"]
 
 
+#: What pydantic puts before a validator's own message: the message says it all.
+_PREFIXES = ("Value error, ", "Assertion failed, ")
+#: A location part naming a union member's schema ("lax-or-strict[...]", "literal['random']"):
+#: pydantic's internals, not a field the user wrote.
+_SCHEMA_TAG = re.compile(r"^[a-z][a-z0-9_-]*\[.*\]$")
+
+
 def describe(exc: ValidationError) -> str:
-    """One line per problem, ``field: message``, instead of pydantic's multi-line report."""
-    parts = []
+    """One line per problem, ``field: message``, instead of pydantic's multi-line report: no
+    "Value error, " before a validator's message, no union member tags in the location, and a
+    union's refusals of one field as one problem ("... or ...")."""
+    problems: dict[str, list[str]] = {}
     for err in exc.errors():
-        where = ".".join(str(p) for p in err["loc"])
-        msg = str(err["msg"]).removeprefix("Value error, ")  # our validators say it all
-        parts.append(f"{where}: {msg}" if where else msg)
-    return "; ".join(parts)
+        loc = [str(p) for p in err["loc"] if not (isinstance(p, str) and _SCHEMA_TAG.match(p))]
+        msg = str(err["msg"])
+        for prefix in _PREFIXES:
+            msg = msg.removeprefix(prefix)
+        said = problems.setdefault(".".join(loc), [])
+        if msg not in said:
+            said.append(msg)
+    return "; ".join(
+        f"{where}: {' or '.join(msgs)}" if where else " or ".join(msgs)
+        for where, msgs in problems.items()
+    )
 
 
 class Settings(BaseModel):
@@ -50,7 +67,7 @@ class Settings(BaseModel):
         except ValidationError as exc:
             if _DEPTH.get() > 1:
                 raise
-            raise ConfigError(f"invalid {self.what}: {describe(exc)}") from exc
+            raise SettingsError(self.what, describe(exc)) from exc
         finally:
             _DEPTH.reset(token)
 

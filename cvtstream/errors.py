@@ -14,6 +14,19 @@ class ConfigError(CvtstreamError):
     """A setting, preset or pipeline definition is invalid."""
 
 
+class SettingsError(ConfigError):
+    """Settings that fail validation: ``what`` they are ("match stage") and ``problems``, one
+    ``field: message`` per problem, so a caller can word the message for its own audience."""
+
+    def __init__(self, what: str, problems: str) -> None:
+        self.what = what
+        self.problems = problems
+        super().__init__(f"invalid {what}: {problems}")
+
+    def __reduce__(self) -> tuple[type, tuple[str, str]]:  # crosses process boundaries whole
+        return (type(self), (self.what, self.problems))
+
+
 class InvalidArgumentError(CvtstreamError, ValueError):
     """A library call got a value it cannot use (a wrong array shape, an unknown name)."""
 

@@ -172,3 +172,20 @@ def test_an_imported_index_refuses_to_embed_scans_and_another_model(tmp_path: Pa
     (tmp_path / "file").write_text("")
     with pytest.raises(SourceError, match="not a folder"):
         Index.create(tmp_path / "file")
+
+
+def test_an_index_s_repr_says_which_and_how_big_without_reading_the_table(
+    kitti: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import pyarrow.dataset
+
+    def no_table(*_: object, **__: object) -> None:
+        raise AssertionError("repr read the table")
+
+    monkeypatch.setattr(pyarrow.dataset, "dataset", no_table)
+    assert repr(Index.open(kitti)) == (
+        f"Index({str(kitti)!r}, model='scancontext', dim=1200, sessions=1, scans=10)"
+    )
+    assert repr(Index.create(tmp_path / "new")) == (
+        f"Index({str(tmp_path / 'new')!r}, model='no model yet', sessions=0, scans=0)"
+    )

@@ -259,7 +259,7 @@ def test_convert_nclt_folder_on_the_command_line(tmp_path: Path) -> None:
         "convert", "nclt", str(src), "--out", str(out), "--poses", str(tmp_path / "gt.csv")
     )
     assert result.returncode == 0, result.stderr
-    assert "1 scans (1 with pose, 0 without, 0 skipped)" in result.stdout and out.exists()
+    assert "1 scan (1 with pose, 0 without, 0 skipped)" in result.stdout and out.exists()
     wrong = _run("convert", "nclt", str(src), "--out", str(out), "--start-ns", "5")
     errors = [line for line in wrong.stderr.splitlines() if line.startswith("error")]
     assert wrong.returncode == 2 and len(errors) == 1
@@ -474,7 +474,7 @@ def test_a_match_stage_file_gives_the_rare_settings_and_options_given_win(
     typo.write_text("top_kk: 3\n")
     refused = _run(*base, "--out", tmp_path / "m2", "--config", typo)
     assert refused.returncode == 2, refused.stderr
-    assert f"{typo}: invalid match stage: top_kk" in refused.stderr
+    assert f"{typo}: invalid settings: top_kk" in refused.stderr
     assert len(refused.stderr.strip().splitlines()) == 1
 
 
@@ -772,3 +772,117 @@ def test_cvtnet_without_weights_is_refused_and_random_must_be_asked_for(tmp_path
     assert made["random_seed"] == 0 and made["weights_sha256"] is None  # "random, seed 0"
     context = _run("index", log, "--out", tmp_path / "sc", "--descriptor", "scancontext")
     assert context.returncode == 0, context.stderr  # Scan Context needs no weights
+
+
+def _commands() -> list[list[str]]:
+    """Every command line that has a help page: the app, each command, each subcommand."""
+    import typer
+
+    from cvtstream.cli import app
+
+    group = typer.main.get_command(app)
+    found: list[list[str]] = [[]]
+    for name, command in group.commands.items():  # type: ignore[attr-defined]
+        found.append([name])
+        found += [[name, sub] for sub in getattr(command, "commands", {})]
+    return found
+
+
+def test_help_keeps_square_brackets_rich_would_take_for_markup() -> None:
+    shown = _run("posegraph", "--help")
+    assert shown.returncode == 0, shown.stderr
+    assert "pip install 'cvtstream[optimize]'" in " ".join(shown.stdout.split())
+
+
+def test_no_help_shows_a_bool_metavar_for_a_flag() -> None:
+    commands = _commands()
+    assert ["weights", "list"] in commands and ["posegraph"] in commands
+    for words in commands:
+        shown = _run(*words, "--help")
+        assert shown.returncode == 0, (words, shown.stderr)
+        assert "--help" in shown.stdout and "<bool>" not in shown.stdout, words
+
+
+def test_which_commands_take_json() -> None:
+    """The list the README gives (keep them in step)."""
+    takes = [" ".join(w) for w in _commands() if w and "--json" in _run(*w, "--help").stdout]
+    assert takes == ["inspect", "scans", "index", "import", "run", "match", "posegraph",
+                     "foxglove", "report", "train", "weights list", "weights add"]  # fmt: skip
+
+
+def test_a_missing_query_session_is_named_before_any_setting(context_index: Path,
+                                                             tmp_path: Path) -> None:  # fmt: skip
+    refused = _run("match", "--index", context_index, "--out", tmp_path / "m", "--query",
+                   "nosuch")  # fmt: skip
+    assert refused.returncode == 2
+    assert refused.stderr.strip() == (
+        f"error: {context_index}: no session nosuch (sessions: 00-base, 01-reverse, 02-lane)"
+    )
+    settings = _run("match", "--index", context_index, "--out", tmp_path / "m", "--query",
+                    "00-base")  # fmt: skip
+    assert settings.returncode == 2 and "stage" not in settings.stderr
+    assert settings.stderr.strip() == (
+        "error: invalid settings: cross-session matching needs --db sessions (or --loop, or "
+        "--against all-others)"
+    )
+
+
+def test_a_fleet_s_sessions_are_listed_a_few_only() -> None:
+    from cvtstream.errors import ConfigError
+    from cvtstream.retrieval.matching import select
+
+    names = [f"s{i:03d}" for i in range(100)]
+    with pytest.raises(ConfigError) as refused:
+        select(names, ["nosuch"], "idx")
+    assert str(refused.value) == (
+        "idx: no session nosuch (sessions: s000, s001, s002, s003, s004, s005, s006, s007, "
+        "... 100 in all)"
+    )
+
+
+def test_counts_of_one_are_singular(context_index: Path, tmp_path: Path) -> None:
+    done = _run("match", "--index", context_index, "--out", tmp_path / "m", "--query",
+                "01-reverse", "--db", "00-base", "--top-k", "1")  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert "1 query session: 1 searched now" in done.stdout
+    assert "1 query sessions" not in done.stdout
+
+
+def test_scans_prints_no_negative_zero(tmp_path: Path) -> None:
+    scan = shared_path("data", "real", "nclt", "2012-01-15_1326652795280148.bin")
+    src = tmp_path / "velodyne_sync"
+    src.mkdir()
+    (src / "1326652795280148.bin").write_bytes(scan.read_bytes())
+    (tmp_path / "gt.csv").write_text(  # a hair from the origin, below zero on every axis
+        "1326652795230148,-0.001,-0.002,-0.003,0.0,0.0,0.0\n"
+        "1326652795330148,-0.001,-0.002,-0.003,0.0,0.0,0.0\n"
+    )
+    out = tmp_path / "nclt.mcap"
+    made = _run("convert", "nclt", src, "--out", out, "--poses", tmp_path / "gt.csv")
+    assert made.returncode == 0, made.stderr
+    shown = _run("scans", out)
+    assert shown.returncode == 0, shown.stderr
+    row = next(line for line in shown.stdout.splitlines() if "1326652795" in line)
+    assert row.split()[-3:] == ["0.00", "0.00", "0.00"], row
+
+
+def test_run_json_gives_events_then_a_summary(tmp_path: Path, small_fleet: Path) -> None:
+    import yaml
+
+    pipeline = tmp_path / "p.yaml"
+    pipeline.write_text(yaml.safe_dump({
+        "index": {"sources": [str(small_fleet / "02-lane.mcap")], "out": str(tmp_path / "idx"),
+                  "models": {"sc": {"descriptor": "scancontext"}}},
+        "match": {"out": str(tmp_path / "m"), "queries": ["*"], "loop": True, "top_k": 1},
+    }))  # fmt: skip
+    done = _run("run", pipeline, "--json")
+    assert done.returncode == 0, done.stderr
+    events = _events(done.stdout)
+    assert [e["event"] for e in events] == ["unit", "match", "summary"]
+    assert events[0]["model"] == "sc" and events[0]["rows"] == 30
+    summary = events[-1]
+    assert summary["exit_code"] == 0 and summary["report"] is None
+    assert summary["index"]["sc"]["scans"] == 30 and set(summary["matches"]) == {"sc"}
+    helped = " ".join(_run("run", "--help").stdout.split())
+    assert "simulate, then index" not in helped and "--json" in helped
+    assert "synth:" in helped and "report:" in helped

@@ -6,12 +6,13 @@ from __future__ import annotations
 import logging
 import sys
 import warnings
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
+from typer.core import TyperGroup, TyperOption
 
 from cvtstream.cli.output import console, emit, err_console, wants_json
-from cvtstream.errors import ConfigError, CvtstreamError, InvalidArgumentError
+from cvtstream.errors import ConfigError, CvtstreamError, InvalidArgumentError, SettingsError
 
 app = typer.Typer(
     name="cvtstream",
@@ -72,10 +73,42 @@ def _error(message: str, code: int) -> None:
     sys.exit(code)
 
 
+_typer_display_type = TyperOption.display_type_rich
+
+
+def _display_type(self: TyperOption, ctx: Any) -> str | None:
+    """A flag's type column is empty: typer gives every boolean option ``<bool>``, as if it took
+    a value (``--json <bool>``)."""
+    return None if self.is_flag else _typer_display_type(self, ctx)
+
+
+TyperOption.display_type_rich = _display_type  # type: ignore[method-assign]
+
+
+def _literal_help(command: Any) -> Any:
+    """``command`` and its subcommands with help text shown as written, not read as rich
+    markup, which took ``[optimize]`` in ``pip install 'cvtstream[optimize]'`` for a style."""
+    from rich.markup import escape
+
+    for attr in ("help", "short_help", "epilog"):
+        text = getattr(command, attr, None)
+        if text:
+            setattr(command, attr, escape(text))
+    for param in command.params:
+        if isinstance(param, TyperOption) and param.help:
+            param.help = escape(param.help)
+    if isinstance(command, TyperGroup):
+        for sub in command.commands.values():
+            _literal_help(sub)
+    return command
+
+
 def main() -> None:
     """Console entry point: library errors become one line; exit 2 for usage, 1 for inputs."""
     try:
-        code = app(prog_name="cvtstream", standalone_mode=False)
+        code = _literal_help(typer.main.get_command(app))(
+            prog_name="cvtstream", standalone_mode=False
+        )
     except typer.Abort:  # ^C at a prompt
         sys.exit(130)
     except typer.TyperException as exc:  # usage errors: click's boxed report as one line
@@ -84,6 +117,9 @@ def main() -> None:
         if exc.format_message():  # empty when the help was shown instead (no arguments)
             _error(f"{exc.format_message()} (see {where} --help)", getattr(exc, "exit_code", 2))
         sys.exit(getattr(exc, "exit_code", 2))
+    except SettingsError as exc:  # options refused: say so without the pipeline's "stage"
+        what = "settings" if exc.what.endswith("stage") else exc.what
+        _error(f"invalid {what}: {exc.problems}", 2)
     except (ConfigError, InvalidArgumentError) as exc:
         _error(str(exc), 2)
     except CvtstreamError as exc:

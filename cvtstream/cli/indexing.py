@@ -11,13 +11,21 @@ from rich.table import Table
 from cvtstream.choices import Backend, EngineKind, Precision
 from cvtstream.cli.choices import CVTNET, Descriptor, Preset
 from cvtstream.cli.matching import print_match_result
-from cvtstream.cli.output import JsonFlag, command_line, console, emit, err_console, progress_bar
+from cvtstream.cli.output import (
+    JsonFlag,
+    command_line,
+    console,
+    count,
+    emit,
+    err_console,
+    progress_bar,
+)
 from cvtstream.cli.training import print_epoch
 
 if TYPE_CHECKING:
     from rich.progress import Progress
 
-    from cvtstream.pipeline import IndexEvents, IndexResult
+    from cvtstream.pipeline import IndexEvents, IndexResult, PipelineEvents
 
 
 def _index_events(label: str, bar: Progress) -> IndexEvents:
@@ -28,7 +36,7 @@ def _index_events(label: str, bar: Progress) -> IndexEvents:
 
     def planned(todo: int, done: int, scans: int) -> None:
         state["task"] = bar.add_task(
-            f"{label}: {todo} units ({done} already done)", total=scans or None
+            f"{label}: {count(todo, 'unit')} ({done} already done)", total=scans or None
         )
 
     def advance(n: int) -> None:
@@ -60,9 +68,9 @@ def print_index_result(name: str, result: IndexResult) -> None:
     console.print(table)
     rate = result.rows_written / result.seconds if result.seconds else 0.0
     console.print(
-        f"{result.units} units: {result.indexed} indexed now ({result.rows_written} scans, "
-        f"{rate:.1f} scans/s), {result.already_done} already done; {result.scans} scans in "
-        f"the table; {result.seconds:.1f} s"
+        f"{count(result.units, 'unit')}: {result.indexed} indexed now "
+        f"({count(result.rows_written, 'scan')}, {rate:.1f} scans/s), {result.already_done} "
+        f"already done; {count(result.scans, 'scan')} in the table; {result.seconds:.1f} s"
     )
     console.print(f"descriptors: {result.out / 'descriptors'}/*/part-*.parquet")
     for line in result.empty:
@@ -161,24 +169,35 @@ def index(
 
 def run(
     pipeline: Annotated[Path, typer.Argument(help="Pipeline file (pipelines/*.yaml).")],
+    as_json: JsonFlag = False,
 ) -> None:
-    """Run a whole job declared in YAML: simulate (optional), then index with each model."""
-    from cvtstream.pipeline import PipelineEvents, load_pipeline, run_pipeline
-    from cvtstream.pipeline.train import TrainEvents
+    """Run a whole job declared in YAML: each of its sections, in this order.
+
+    synth: simulate a fleet of logs (kept once written); train: CVTNet weights on its sessions
+    (resumed, or skipped when done), for the index models it names; index: every source with
+    each model, an index per model in OUT/<model>/; match: each model's index, as the match
+    command; report: the models side by side. Only index: is required.
+
+    Re-runs continue: finished index units and matched query sessions are skipped.
+    """
+    from cvtstream.pipeline import load_pipeline, run_pipeline
 
     config = load_pipeline(pipeline)
-    with progress_bar() as bar:
-        results = run_pipeline(config, PipelineEvents(
-            synth=lambda stage: console.print(f"writing the simulated fleet to {stage.out} ..."),
-            train=lambda stage: console.print(
-                f"training CVTNet for {stage.epochs} epoch(s) "
-                + ("from random weights " if stage.weights is None else "")
-                + f"into {stage.out} (resumes, or skips when done) ..."
-            ),
-            index=lambda name: _index_events(name, bar),
-            match=lambda name: console.print(f"matching with {name} ..."),
-            training=TrainEvents(epoch=print_epoch),
-        ), command=command_line())  # fmt: skip
+    if as_json:
+        results = run_pipeline(config, _json_pipeline_events(), command=command_line())
+    else:
+        with progress_bar() as bar:
+            results = run_pipeline(config, _pipeline_events(bar), command=command_line())
+    code = max((r.exit_code for r in results.index.values()), default=0)
+    if as_json:
+        report = None
+        if config.report is not None:
+            report = {"out": str(config.report.out),
+                      "models": {n: r.summary() for n, r in results.reports.items()}}  # fmt: skip
+        emit("summary", index={n: r.summary() for n, r in results.index.items()},
+             matches={n: r.summary() for n, r in results.matches.items()}, report=report,
+             exit_code=code)  # fmt: skip
+        raise typer.Exit(code)
     for name, result in results.index.items():
         print_index_result(name, result)
     for name, matched in results.matches.items():
@@ -191,4 +210,43 @@ def run(
         console.print(
             f"[bold green]report:[/] {out / 'report.html'} and {out / 'report.md'}{several}"
         )
-    raise typer.Exit(max((r.exit_code for r in results.index.values()), default=0))
+    raise typer.Exit(code)
+
+
+def _pipeline_events(bar: Progress) -> PipelineEvents:
+    """What a person sees of a pipeline run: a line as each section starts, bars, epochs."""
+    from cvtstream.pipeline import PipelineEvents
+    from cvtstream.pipeline.train import TrainEvents
+
+    return PipelineEvents(
+        synth=lambda stage: console.print(f"writing the simulated fleet to {stage.out} ..."),
+        train=lambda stage: console.print(
+            f"training CVTNet for {count(stage.epochs, 'epoch')} "
+            + ("from random weights " if stage.weights is None else "")
+            + f"into {stage.out} (resumes, or skips when done) ..."
+        ),
+        index=lambda name: _index_events(name, bar),
+        match=lambda name: console.print(f"matching with {name} ..."),
+        training=TrainEvents(epoch=print_epoch),
+    )
+
+
+def _json_pipeline_events() -> PipelineEvents:
+    """``run --json``: the events index and train --json give, each naming its model, and
+    a line as the synth, train and match sections start."""
+    from cvtstream.pipeline import IndexEvents, PipelineEvents
+    from cvtstream.pipeline.train import TrainEvents
+
+    def index(name: str) -> IndexEvents:
+        return IndexEvents(unit_done=lambda unit, entry: emit(
+            "unit", model=name, log=unit.log, session=unit.session, topic=unit.topic,
+            part=unit.part, rows=entry["rows"], error=entry.get("report", {}).get("error"),
+        ), preset_chosen=lambda note: emit("preset", model=name, note=note))  # fmt: skip
+
+    return PipelineEvents(
+        synth=lambda stage: emit("synth", out=stage.out),
+        train=lambda stage: emit("train", out=stage.out, epochs=stage.epochs),
+        index=index,
+        match=lambda name: emit("match", model=name),
+        training=TrainEvents(epoch=lambda record: emit("epoch", **record)),
+    )

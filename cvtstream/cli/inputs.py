@@ -11,7 +11,7 @@ from rich.table import Table
 
 from cvtstream.choices import Axes, DatasetKind, Distance, World
 from cvtstream.cli.choices import HDL32E, Sensor
-from cvtstream.cli.output import JsonFlag, console, emit, err_console
+from cvtstream.cli.output import JsonFlag, console, count, emit, err_console
 
 
 def convert(
@@ -32,7 +32,7 @@ def convert(
     result = run_convert(ConvertStage(kind=kind, src=src, out=out, poses=poses, calib=calib,
                                       times=times, start_ns=start_ns, axes=axes))  # fmt: skip
     console.print(
-        f"wrote {result.out}: {result.scans} scans ({result.with_pose} with pose, "
+        f"wrote {result.out}: {count(result.scans, 'scan')} ({result.with_pose} with pose, "
         f"{result.without_pose} without, {result.skipped} skipped)"
     )
     raise typer.Exit(1 if result.skipped else 0)
@@ -111,7 +111,7 @@ def import_(
         f"{', replaced' if name in result.replaced else ''})"
         for name, rows in result.sessions.items()
     )
-    console.print(f"{result.index}: {result.rows} descriptors of {result.model} (dimension "
-                  f"{result.dim}, {result.distance}) in {sessions}")  # fmt: skip
+    console.print(f"{result.index}: {count(result.rows, 'descriptor')} of {result.model} "
+                  f"(dimension {result.dim}, {result.distance}) in {sessions}")  # fmt: skip
     if result.ignored_columns:
         err_console.print(f"[yellow]columns not used: {', '.join(result.ignored_columns)}")

@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from cvtstream.cli.output import JsonFlag, console, emit, err_console
+from cvtstream.cli.output import JsonFlag, console, count, emit, err_console
 from cvtstream.errors import ConfigError
 
 
@@ -124,6 +124,10 @@ def foxglove(
     Each session's trajectory, and a line per match coloured by what it is (verified, true,
     false, unknown), as foxglove.SceneUpdate; with --clouds the matched scans as
     foxglove.PointCloud in the map frame.
+
+    Beside OUT goes a Foxglove layout, OUT's name with .layout.json for .mcap (view.mcap:
+    view.layout.json): import it (Layouts, Import from file) for a 3D panel showing every
+    topic of the view and the match lines' messages, without arranging panels.
     """
     from cvtstream.pipeline.foxglove import FoxgloveStage, run_foxglove
 
@@ -133,7 +137,8 @@ def foxglove(
     if as_json:
         emit("summary", **view.summary(), exit_code=0)
         return
-    console.print(f"{view.out}: {len(view.sessions)} trajectories, {view.lines} match lines, "
-                  f"{view.clouds} clouds")  # fmt: skip
+    console.print(f"{view.out}: {count(len(view.sessions), 'trajectory', 'trajectories')}, "
+                  f"{count(view.lines, 'match line')}, {count(view.clouds, 'cloud')}; Foxglove "
+                  f"layout: {view.layout}")  # fmt: skip
     for reason in [*view.skipped_sessions, *view.skipped_clouds][:20]:
         err_console.print(f"[yellow]skipped: {reason}")

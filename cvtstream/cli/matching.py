@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 
 from cvtstream.choices import DEFAULT_TOP_K, Against, EngineKind, SearchMethod
-from cvtstream.cli.output import JsonFlag, console, emit, err_console
+from cvtstream.cli.output import JsonFlag, console, count, emit, err_console
 from cvtstream.cli.stage_file import ConfigFile, layered, validated
 from cvtstream.errors import ConfigError
 
@@ -30,7 +30,8 @@ def _part_printer() -> Callable[[TaskResult], None]:
         dbs = done.task.dbs
         named = ", ".join(dbs) if len(dbs) <= 5 else f"{len(dbs)} sessions"
         if shown[0] <= 20:
-            console.print(f"{done.task.query}: {done.table.num_rows} matches against {named} "
+            found = count(done.table.num_rows, "match", "matches")
+            console.print(f"{done.task.query}: {found} against {named} "
                           f"({done.method}){_verified_note(done.table)}")  # fmt: skip
 
     return show
@@ -54,16 +55,29 @@ def print_match_result(result: MatchResult) -> None:
     recall = result.recall
     note = ""
     if recall.get("recall_sample"):
-        note = (f"; against exact search on {recall['recall_sample']} sampled queries: "
+        sampled = count(recall["recall_sample"], "sampled query", "sampled queries")
+        note = (f"; against exact search on {sampled}: "
                 f"Recall@1 {recall['recall_at_1_vs_exact']:.3f}, top-k overlap "
                 f"{recall['recall_vs_exact']:.3f}")  # fmt: skip
-    nodes = f" on {len(result.nodes)} Ray nodes" if result.nodes else ""
+    nodes = f" on {count(len(result.nodes), 'Ray node')}" if result.nodes else ""
     console.print(
-        f"{len(result.queries)} query sessions: {result.searched} searched now{nodes} "
-        f"({result.rows} matches), {result.already_done} already done; {result.method}{note}; "
+        f"{count(len(result.queries), 'query session')}: {result.searched} searched now{nodes} "
+        f"({count(result.rows, 'match', 'matches')}), {result.already_done} already done; "
+        f"{result.method}{note}; "
         f"{result.seconds:.1f} s"
     )
     console.print(f"matches: {result.out / 'matches'}/*/part-0.parquet")
+
+
+def _check_sessions(index_dir: Path, patterns: list[str]) -> None:
+    """A session the index does not hold is named first: a typo in --query is the problem,
+    not the settings refused for want of the --db that would follow."""
+    from cvtstream.retrieval.matching import select
+    from cvtstream.store.index_dir import IndexDir
+
+    known = list(IndexDir(index_dir).sessions())
+    if known:  # no index there: match says so, in its own words
+        select(known, patterns, str(index_dir))
 
 
 def match(
@@ -134,6 +148,9 @@ def match(
     })  # fmt: skip
     if "queries" not in fields:
         raise ConfigError("Missing option '--query' (or queries: in the --config file)")
+    named = [fields.get("queries"), fields.get("db")]
+    _check_sessions(index_dir, [p for ps in named if isinstance(ps, list) for p in ps
+                                if isinstance(p, str)])  # fmt: skip
     if verify and not fields.get("verify"):
         fields["verify"] = {}  # --verify with the file's verify: section, or the defaults
     stage = validated(MatchStage, config, fields)

@@ -52,6 +52,18 @@ def wants_json() -> bool:
     return "--json" in sys.argv[1:]
 
 
+def count(n: int, noun: str, plural: str | None = None) -> str:
+    """``n noun`` in the right number: "1 query session", "2 query sessions"."""
+    return f"{n} {noun if n == 1 else plural or noun + 's'}"
+
+
+def fixed(value: float, digits: int = 2) -> str:
+    """``value`` with ``digits`` decimals, never ``-0.00``: a coordinate a hair below zero is
+    zero as printed."""
+    text = f"{value:.{digits}f}"
+    return text[1:] if text.startswith("-") and float(text) == 0 else text
+
+
 def ns_to_s(ns: int | None) -> str:
     return "-" if ns is None else f"{ns / 1e9:.3f}"
 

@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 from rich.table import Table
 
-from cvtstream.cli.output import JsonFlag, console, emit, err_console, ns_to_s
+from cvtstream.cli.output import JsonFlag, console, count, emit, err_console, fixed, ns_to_s
 
 if TYPE_CHECKING:
     from cvtstream.sources.inspection import LogInspection
@@ -32,7 +32,7 @@ def _print_inspection(info: LogInspection) -> None:
     note = f" ({info.summary_note})" if info.summary_note else ""
     console.print(
         f"{(info.size_bytes or 0) / 1e6:.1f} MB, summary: {summary}{note}, read: {info.read_mode}, "
-        f"{info.messages} messages, time {span}"
+        f"{count(info.messages, 'message')}, time {span}"
     )
     topics = Table("topic", "schema", "encoding", "messages", box=None, pad_edge=False)
     for t in info.topics:
@@ -155,7 +155,7 @@ def scans(
                 str(scan.seq),
                 ns_to_s(scan.stamp_ns),
                 str(scan.num_points),
-                *(f"{v:.2f}" for v in xyz) if xyz is not None else ("-", "-", "-"),
+                *(fixed(float(v)) for v in xyz) if xyz is not None else ("-", "-", "-"),
             )
         if limit and i + 1 >= limit:
             stopped = True  # the rest is not decoded: --limit is for a quick look
@@ -169,7 +169,7 @@ def scans(
     console.print(table)
     _print_read_report(reader.report)
     if stopped:
-        console.print(f"stopped after {limit} scans (--limit 0 reads every scan)")
+        console.print(f"stopped after {count(limit, 'scan')} (--limit 0 reads every scan)")
     raise typer.Exit(code)
 
 

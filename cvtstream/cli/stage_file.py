@@ -10,7 +10,7 @@ from typing import Annotated, Any, TypeVar
 import typer
 
 from cvtstream.config import Settings, load_yaml_file
-from cvtstream.errors import ConfigError
+from cvtstream.errors import ConfigError, SettingsError
 
 __all__ = ["ConfigFile", "layered", "validated"]
 
@@ -61,5 +61,8 @@ def validated(model: type[S], config: Path | None, fields: dict[str, Any]) -> S:
     """``model`` of the layered fields; an invalid one is refused naming the file."""
     try:
         return model.model_validate(fields)
+    except SettingsError as exc:  # "invalid match stage": a pipeline's word, not the CLI's
+        where = f"{config}: " if config is not None else ""
+        raise ConfigError(f"{where}invalid settings: {exc.problems}") from exc
     except ConfigError as exc:
         raise ConfigError(f"{config}: {exc}" if config is not None else str(exc)) from exc

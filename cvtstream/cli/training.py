@@ -10,7 +10,7 @@ from rich.table import Table
 
 from cvtstream.choices import BevHead, ExportFormat, Labels, Mining, Precision, Runtime
 from cvtstream.cli.choices import OFFICIAL_NCLT, Preset
-from cvtstream.cli.output import JsonFlag, console, emit, err_console
+from cvtstream.cli.output import JsonFlag, console, count, emit, err_console
 from cvtstream.errors import InvalidArgumentError
 
 
@@ -100,7 +100,9 @@ def train(
                       f"{', '.join(result.without_positives)}")  # fmt: skip
     best = "-" if result.best_recall is None else f"{100 * result.best_recall:.1f} %"
     stopped = (
-        f"; stopped: {patience} epochs without a better Recall@1" if result.stopped_early else ""
+        f"; stopped: {count(patience or 0, 'epoch')} without a better Recall@1"
+        if result.stopped_early
+        else ""
     )
     which = f"epoch {result.best_epoch}"
     if result.best_epoch == 0:

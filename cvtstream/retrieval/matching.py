@@ -115,14 +115,23 @@ class QueryTask:
     dbs: tuple[str, ...]
 
 
+def some(names: Sequence[str], shown: int = 8) -> str:
+    """The first few ``names`` and how many in all: a fleet's hundred sessions would bury the
+    message that lists them."""
+    if not names:
+        return "none"
+    if len(names) <= shown:
+        return ", ".join(names)
+    return f"{', '.join(names[:shown])}, ... {len(names)} in all"
+
+
 def select(known: Sequence[str], patterns: Sequence[str], where: str) -> list[str]:
     """The sessions named by ``patterns`` (names or globs), in the index's order."""
     chosen: set[str] = set()
     for pattern in patterns:
         hits = [n for n in known if fnmatch.fnmatchcase(n, pattern)]
         if not hits:
-            raise ConfigError(f"{where}: no session {pattern} (sessions: "
-                              f"{', '.join(known) or 'none'})")  # fmt: skip
+            raise ConfigError(f"{where}: no session {pattern} (sessions: {some(known)})")
         chosen.update(hits)
     return [n for n in known if n in chosen]
 
