@@ -886,3 +886,17 @@ def test_run_json_gives_events_then_a_summary(tmp_path: Path, small_fleet: Path)
     helped = " ".join(_run("run", "--help").stdout.split())
     assert "simulate, then index" not in helped and "--json" in helped
     assert "synth:" in helped and "report:" in helped
+
+
+def test_help_paragraphs_wrap_at_the_terminal_not_at_the_docstring_s_line_breaks() -> None:
+    shown = _run("run", "--help").stdout.splitlines()
+    text = [line.strip() for line in shown[: next(i for i, s in enumerate(shown) if "╭" in s)]]
+    paragraphs: list[list[str]] = [[]]
+    for line in text[text.index(next(t for t in text if t.startswith("Usage"))) + 1 :]:
+        if line:
+            paragraphs[-1].append(line)
+        elif paragraphs[-1]:
+            paragraphs.append([])
+    assert len([p for p in paragraphs if p]) >= 3
+    for paragraph in paragraphs:  # each line but a paragraph's last fills the width
+        assert all(len(line) > 60 for line in paragraph[:-1]), paragraph

@@ -85,6 +85,12 @@ def _display_type(self: TyperOption, ctx: Any) -> str | None:
 TyperOption.display_type_rich = _display_type  # type: ignore[method-assign]
 
 
+def _reflowed(text: str) -> str:
+    """Each paragraph on one line, for the terminal to wrap: rich markup mode keeps a
+    docstring's line breaks, so its paragraphs printed broken mid-sentence."""
+    return "\n\n".join(" ".join(p.split()) for p in text.split("\n\n"))
+
+
 def _literal_help(command: Any) -> Any:
     """``command`` and its subcommands with help text shown as written, not read as rich
     markup, which took ``[optimize]`` in ``pip install 'cvtstream[optimize]'`` for a style."""
@@ -93,7 +99,7 @@ def _literal_help(command: Any) -> Any:
     for attr in ("help", "short_help", "epilog"):
         text = getattr(command, attr, None)
         if text:
-            setattr(command, attr, escape(text))
+            setattr(command, attr, escape(_reflowed(text)))
     for param in command.params:
         if isinstance(param, TyperOption) and param.help:
             param.help = escape(param.help)
