@@ -8,7 +8,7 @@ from typing import Annotated
 import typer
 
 from cvtstream.choices import TrajectoryFormat
-from cvtstream.cli.output import JsonFlag, console, emit, err_console
+from cvtstream.cli.output import JsonFlag, console, count, emit, err_console
 from cvtstream.errors import ConfigError
 
 
@@ -68,7 +68,7 @@ def posegraph(
     session's consecutive scans and a loop edge per verified match (EDGE_SE3:QUAT, information
     from the fitness); OUT-vertices.csv beside it names the scan behind each vertex. The
     matches must come from match --verify. With --optimize (pip install
-    'cvtstream\\[optimize]'), the sessions are merged into the anchor's frame through their
+    'cvtstream[optimize]'), the sessions are merged into the anchor's frame through their
     loop edges and solved; the same graph with the optimised values goes to
     OUT-optimized.g2o, and a TUM file per session to OUT-tum/. With --gnss, fixes read from
     the logs hold the graph instead of the anchor, and the poses are east-north-up metres
@@ -91,27 +91,34 @@ def posegraph(
     if as_json:
         emit("summary", **facts, exit_code=0)
         return
-    edges = f"{facts['odometry_edges']} odometry and {facts['loop_edges']} loop edges"
-    console.print(f"{out}: {facts['vertices']} vertices in {len(facts['sessions'])} sessions, "
-                  f"{edges}; vertex map {facts['vertex_map']}")  # fmt: skip
+    edges = (f"{count(facts['odometry_edges'], 'odometry edge')} and "
+             f"{count(facts['loop_edges'], 'loop edge')}")  # fmt: skip
+    console.print(f"{out}: {count(facts['vertices'], 'vertex', 'vertices')} in "
+                  f"{count(len(facts['sessions']), 'session')}, {edges}; vertex map "
+                  f"{facts['vertex_map']}", markup=False)  # fmt: skip
     for reason, n in result.graph.skipped.items():
-        console.print(f"  skipped {n}: {reason}")
+        console.print(f"  skipped {n}: {reason}", markup=False)
     for name, problem in facts.get("gnss_problems", {}).items():
-        console.print(f"[yellow]{name}: {problem}")
+        err_console.print(f"{name}: {problem}", style="yellow", markup=False)
     if result.solved is None:
         return
     frame = (f"east-north-up from {', '.join(f'{v:.7g}' for v in facts['datum'])} "
-             f"({facts['gnss_priors_used']} GNSS priors)" if facts["datum"]
+             f"({count(facts['gnss_priors_used'], 'GNSS prior')})" if facts["datum"]
              else f"{facts['merged'][0]}'s frame")  # fmt: skip
-    console.print(f"optimised in {facts['iterations']} iterations (error "
+    sigmas = facts["odometry_noise"]
+    console.print(f"optimised in {count(facts['iterations'], 'iteration')} (error "
                   f"{facts['initial_error']:.4g} -> {facts['final_error']:.4g}; "
-                  f"{facts['outlier_loops']} loop edges dropped as outliers); merged into "
-                  f"{frame}: {', '.join(facts['merged'])}; solved graph "
-                  f"{facts['optimized_out']}, TUM files in {stage.tum_folder}")  # fmt: skip
+                  f"{count(facts['outlier_loops'], 'loop edge')} dropped as outliers; odometry "
+                  f"sigmas a step {sigmas['xy_m']:.3g} m, {sigmas['z_m']:.3g} m up, "
+                  f"{sigmas['yaw_deg']:.3g} deg yaw, {sigmas['tilt_deg']:.3g} deg tilt); merged "
+                  f"into {frame}: {', '.join(facts['merged'])}; solved graph "
+                  f"{facts['optimized_out']}, TUM files in {stage.tum_folder}",
+                  markup=False)  # fmt: skip
     if facts["unconnected"]:
         alone = ", ".join(facts["unconnected"])
-        console.print("[yellow]not linked to the anchor by any verified loop closure "
-                      f"(left in their own frames): {alone}")  # fmt: skip
+        err_console.print("not linked to the anchor by any verified loop closure "
+                          f"(left in their own frames): {alone}", style="yellow",
+                          markup=False)  # fmt: skip
 
 
 def poses(
@@ -157,15 +164,15 @@ def poses(
     result = export_poses(stage)
     facts = result.summary()
     for problem in result.problems:
-        err_console.print(f"[yellow]{problem}", markup=False)
+        err_console.print(problem, style="yellow", markup=False)
     if as_json:
         emit("summary", **facts, exit_code=1 if result.problems else 0)
     else:
         total = sum(result.poses.values())
-        files = "file" if len(result.files) == 1 else "files"
-        console.print(f"{out}: {len(result.files)} {fmt.upper()} {files}, {total} poses")
+        files = count(len(result.files), f"{fmt.upper()} file")
+        console.print(f"{out}: {files}, {count(total, 'pose')}", markup=False)
         for reason, n in result.skipped.items():
-            console.print(f"  skipped {n}: {reason}")
+            console.print(f"  skipped {n}: {reason}", markup=False)
     if result.problems:
         raise typer.Exit(1)
 
@@ -188,6 +195,10 @@ def foxglove(
     Each session's trajectory, and a line per match coloured by what it is (verified, true,
     false, unknown), as foxglove.SceneUpdate; with --clouds the matched scans as
     foxglove.PointCloud in the map frame.
+
+    Beside OUT goes a Foxglove layout, OUT's name with .layout.json for .mcap (view.mcap:
+    view.layout.json): import it (Layouts, Import from file) for a 3D panel showing every
+    topic of the view and the match lines' messages, without arranging panels.
     """
     from cvtstream.pipeline.foxglove import FoxgloveStage, run_foxglove
 
@@ -197,7 +208,8 @@ def foxglove(
     if as_json:
         emit("summary", **view.summary(), exit_code=0)
         return
-    console.print(f"{view.out}: {len(view.sessions)} trajectories, {view.lines} match lines, "
-                  f"{view.clouds} clouds")  # fmt: skip
+    console.print(f"{view.out}: {count(len(view.sessions), 'trajectory', 'trajectories')}, "
+                  f"{count(view.lines, 'match line')}, {count(view.clouds, 'cloud')}; Foxglove "
+                  f"layout: {view.layout}")  # fmt: skip
     for reason in [*view.skipped_sessions, *view.skipped_clouds][:20]:
         err_console.print(f"[yellow]skipped: {reason}")
