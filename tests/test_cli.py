@@ -804,9 +804,15 @@ def test_no_help_shows_a_bool_metavar_for_a_flag() -> None:
 
 
 def test_which_commands_take_json() -> None:
-    """The list the README gives (keep them in step)."""
+    """Exactly the list the README gives, in the order ``--help`` lists them."""
+    import re
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    sentence = readme.split("`--json` (on ", 1)[1].split("):", 1)[0]
+    listed = re.findall(r"`([^`]+)`", sentence)
     takes = [" ".join(w) for w in _commands() if w and "--json" in _run(*w, "--help").stdout]
-    assert takes == ["inspect", "scans", "index", "import", "run", "match", "posegraph",
+    assert takes == listed
+    assert takes == ["inspect", "scans", "index", "import", "run", "match", "posegraph", "poses",
                      "foxglove", "report", "train", "weights list", "weights add"]  # fmt: skip
 
 

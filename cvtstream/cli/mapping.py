@@ -66,13 +66,14 @@ def posegraph(
 
     A vertex per posed scan (VERTEX_SE3:QUAT, the index's poses), odometry edges between a
     session's consecutive scans and a loop edge per verified match (EDGE_SE3:QUAT, information
-    from the fitness); OUT-vertices.csv beside it names the scan behind each vertex. The
-    matches must come from match --verify. With --optimize (pip install
-    'cvtstream[optimize]'), the sessions are merged into the anchor's frame through their
-    loop edges and solved; the same graph with the optimised values goes to
-    OUT-optimized.g2o, and a TUM file per session to OUT-tum/. With --gnss, fixes read from
-    the logs hold the graph instead of the anchor, and the poses are east-north-up metres
-    from the datum.
+    from the fitness). The matches must come from match --verify. Beside OUT, OUT's stem +
+    -vertices.csv names the scan behind each vertex. With --optimize (pip install
+    'cvtstream[optimize]') the sessions are merged into the anchor's frame through their loop
+    edges and solved: the same graph with the optimised values goes to the stem +
+    -optimized.g2o, and a TUM file per session to the stem + -tum/ (for --out graph.g2o:
+    graph-vertices.csv, graph-optimized.g2o, graph-tum/). With --gnss, fixes read from the
+    logs hold the graph instead of the anchor, and the poses are east-north-up metres from
+    the datum.
     """
     from cvtstream.pipeline.posegraph import PosegraphStage, run_posegraph
     from cvtstream.posegraph import GnssSettings
@@ -151,10 +152,12 @@ def poses(
 
     From logs with any pose source (the ground truth, the odometry) at every scan's stamp,
     from an index (the poses it was indexed with), or from a pose graph's g2o file (the
-    optimised one included). For example:
-    cvtstream poses fleet/ --poses topic:/ground_truth/pose --out gt;
-    cvtstream posegraph ... --out graph.g2o --optimize;
-    cvtstream poses --graph graph-optimized.g2o --out opt;
+    optimised one included), one SESSION.tum or SESSION.kitti per session in OUT.
+
+    cvtstream poses fleet/ --poses topic:/ground_truth/pose --out gt
+
+    cvtstream poses --graph graph-optimized.g2o --out opt
+
     evo_ape tum gt/00-base.tum opt/00-base.tum
     """
     from cvtstream.pipeline.poses import PosesStage, export_poses
