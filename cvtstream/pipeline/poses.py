@@ -33,7 +33,7 @@ class PosesStage(Settings):
     """Where the poses come from (exactly one of ``index``, ``logs``, ``graph``), which
     sessions, and the files' format."""
 
-    what: ClassVar[str] = "poses settings"
+    what: ClassVar[str] = "poses stage"
 
     out: Path = Field(description="the folder for SESSION.tum or SESSION.kitti")
     format: TrajectoryFormat = "tum"
