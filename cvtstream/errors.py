@@ -5,6 +5,8 @@ Library code raises these; only the CLI turns them into one-line messages and ex
 
 from __future__ import annotations
 
+from pathlib import Path
+
 
 class CvtstreamError(Exception):
     """Base of every error the library raises on purpose."""
@@ -39,6 +41,15 @@ class OutputError(FileError):
 
     Nothing partial is left under the output's name, so a later run continues.
     """
+
+
+class LogNotFoundError(SourceError):
+    """A log an index names is not where its stored path (or ``--logs``) leads; ``tried``
+    lists where it was looked for, first the most likely."""
+
+    def __init__(self, path: object, reason: str, tried: list[Path] | None = None) -> None:
+        super().__init__(path, reason)
+        self.tried = list(tried or [Path(str(path))])
 
 
 class NotMcapError(SourceError):

@@ -26,6 +26,7 @@ from cvtstream.sources.pose_source import NoPoses
 from cvtstream.sources.scans import read_scans
 from cvtstream.store.descriptors import read_session
 from cvtstream.store.index_dir import IndexDir
+from cvtstream.store.logs import resolve_log
 
 __all__ = ["parse_angles", "rotation_study", "with_yaw_study"]
 
@@ -80,10 +81,12 @@ def rotation_study(
     radius: float,
     batch: int = 8,
     backend: str = "auto",
+    logs: str | Path | None = None,
 ) -> YawStudy:
     """Recall@1 of ``query`` against ``db`` with every query scan turned by each angle, embedded
     again by the index's own model (on ``backend``: the index does not record one, since both
-    give descriptors within the same bound)."""
+    give descriptors within the same bound). The scans are read from the logs the index names
+    (under ``logs``, the folder holding them now, when given)."""
     root = Path(index_dir)
     embedding = IndexSpec.of_index(root, backend).load()
     base, q = load_sessions(root, [db, query])
@@ -92,15 +95,16 @@ def rotation_study(
     table = read_session(IndexDir(root).sessions()[query], ["log", "topic", "seq"])  # as loaded
     keys = list(zip(*(table.column(c).to_pylist() for c in ("log", "topic", "seq")), strict=True))
     row_of = {key: i for i, key in enumerate(keys)}
-    logs = sorted({log for log, _, _ in keys})
+    paths = {log: str(resolve_log(log, root, logs)) for log in sorted({k[0] for k in keys})}
+    stored = {path: log for log, path in paths.items()}  # a scan names the file it came from
     topics = {topic for _, topic, _ in keys}
     topic = next(iter(topics)) if len(topics) == 1 else None  # a session per topic: read one
     recall = []
     for angle in angles:
         hits = np.zeros(len(q), dtype=bool)
         pending: list[tuple[int, np.ndarray]] = []
-        for scan in read_scans(logs, topic=topic, session=query, poses=NoPoses()):
-            row = row_of.get((scan.log, scan.topic, scan.seq))
+        for scan in read_scans(list(paths.values()), topic=topic, session=query, poses=NoPoses()):
+            row = row_of.get((stored.get(scan.log, scan.log), scan.topic, scan.seq))
             if row is None:
                 continue
             pending.append((row, _turn(scan.points, angle)))
@@ -120,6 +124,7 @@ def with_yaw_study(
     *,
     backend: str = "auto",
     on_pair: Callable[[Pair], None] | None = None,
+    logs: str | Path | None = None,
 ) -> Report:
     """``report`` with the yaw study of each of its cross pairs (``on_pair`` is told of each
     before it runs), judged by the report's radius."""
@@ -129,5 +134,6 @@ def with_yaw_study(
             if on_pair is not None:
                 on_pair(pair)
             studies[i] = rotation_study(index_dir, db=pair.db, query=pair.query, angles=angles,
-                                        radius=report.radius_m, backend=backend)  # fmt: skip
+                                        radius=report.radius_m, backend=backend,
+                                        logs=logs)  # fmt: skip
     return report.with_yaw_studies(studies)

@@ -772,3 +772,78 @@ def test_cvtnet_without_weights_is_refused_and_random_must_be_asked_for(tmp_path
     assert made["random_seed"] == 0 and made["weights_sha256"] is None  # "random, seed 0"
     context = _run("index", log, "--out", tmp_path / "sc", "--descriptor", "scancontext")
     assert context.returncode == 0, context.stderr  # Scan Context needs no weights
+
+
+# ----------------------------------------------------------------- a fleet that moves
+def _fleet_and_index(small_fleet: Path, root: Path) -> tuple[Path, Path]:
+    """root/fleet (a copy of the small fleet) indexed with Scan Context into root/idx."""
+    import shutil
+
+    fleet = root / "fleet"
+    shutil.copytree(small_fleet, fleet)
+    made = run_cli("index", fleet, "--out", root / "idx", "--descriptor", "scancontext")
+    assert made.returncode == 0, made.stderr
+    return fleet, root / "idx"
+
+
+def _verify_and_view(index: Path, out: Path, *extra: str | Path) -> tuple[list[Any], Any]:
+    """match --verify (one query session) and foxglove --clouds of it: the verify columns and
+    the view's summary."""
+    from cvtstream.retrieval import read_matches
+
+    found = run_cli("match", "--index", index, "--out", out / "m", "--query", "01-reverse",
+                    "--db", "00-base", "--verify", *extra)  # fmt: skip
+    assert found.returncode == 0, found.stderr
+    table = read_matches(out / "m").sort_by([("query_seq", "ascending"), ("rank", "ascending")])
+    cols = ["query_seq", "db_seq", "verify_status", "verify_reason", "rel_x", "rel_y", "rel_qz"]
+    rows = [tuple(round(v, 6) if isinstance(v, float) else v for v in r.values())
+            for r in table.select(cols).to_pylist()]  # fmt: skip
+    view = run_cli("foxglove", "--index", index, "--matches", out / "m", "--out",
+                   out / "view.mcap", "--clouds", "--json", *extra)  # fmt: skip
+    assert view.returncode == 0, view.stderr
+    summary = _events(view.stdout)[-1]
+    return rows, {k: summary[k] for k in ("sessions", "lines", "clouds", "skipped_clouds")}
+
+
+def test_a_fleet_moved_with_its_index_verifies_and_shows_its_clouds_as_before(
+    small_fleet: Path, tmp_path: Path
+) -> None:
+    _, index = _fleet_and_index(small_fleet, tmp_path / "here")
+    before = _verify_and_view(index, tmp_path / "before")
+    assert sum(r[2] == "verified" for r in before[0]) > 20 and before[1]["clouds"] > 0
+    assert before[1]["skipped_clouds"] == []
+    (tmp_path / "here").rename(tmp_path / "there")  # logs and index together
+    moved = tmp_path / "there" / "idx"
+    assert _verify_and_view(moved, tmp_path / "after") == before
+    again = run_cli("index", tmp_path / "there" / "fleet", "--out", moved,
+                    "--descriptor", "scancontext", "--json")  # fmt: skip
+    summary = _events(again.stdout)[-1]
+    assert again.returncode == 0 and summary["indexed"] == 0, again.stdout
+    assert summary["already_done"] == summary["units"] == 3  # the move re-indexes nothing
+
+
+def test_logs_moved_alone_are_found_with_logs_and_refused_in_one_line_without(
+    small_fleet: Path, tmp_path: Path
+) -> None:
+    _, index = _fleet_and_index(small_fleet, tmp_path)
+    before = _verify_and_view(index, tmp_path / "before")
+    (tmp_path / "disk2").mkdir()
+    (tmp_path / "fleet").rename(tmp_path / "disk2" / "fleet")  # the logs alone, elsewhere
+    new_root = tmp_path / "disk2" / "fleet"
+    assert _verify_and_view(index, tmp_path / "after", "--logs", new_root) == before
+    assert _verify_and_view(index, tmp_path / "above", "--logs", tmp_path / "disk2") == before
+    for command in (
+        ["match", "--index", index, "--out", tmp_path / "m", "--query", "01-reverse",
+         "--db", "00-base", "--verify"],
+        ["foxglove", "--index", index, "--matches", tmp_path / "before" / "m",
+         "--out", tmp_path / "v.mcap", "--clouds"],
+    ):  # fmt: skip
+        refused = run_cli(*command)
+        assert refused.returncode == 1, refused.stdout
+        (line,) = refused.stderr.strip().splitlines()
+        assert line.startswith("error: ../fleet/") and "log not found" in line, line
+        assert str(tmp_path / "fleet") in line and "--logs" in line, line
+    assert not (tmp_path / "m" / "matches").exists() and not (tmp_path / "v.mcap").exists()
+    wrong = run_cli("match", "--index", index, "--out", tmp_path / "m", "--query", "01-reverse",
+                    "--db", "00-base", "--verify", "--logs", tmp_path / "nowhere")  # fmt: skip
+    assert wrong.returncode == 1 and "is --logs the folder" in wrong.stderr, wrong.stderr

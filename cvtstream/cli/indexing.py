@@ -146,7 +146,7 @@ def index(
 
     if as_json:
         result = run(IndexEvents(unit_done=lambda unit, entry: emit(
-            "unit", log=unit.log, session=unit.session, topic=unit.topic, part=unit.part,
+            "unit", log=unit.path, session=unit.session, topic=unit.topic, part=unit.part,
             rows=entry["rows"], error=entry.get("report", {}).get("error"),
         ), preset_chosen=lambda note: emit("preset", note=note)))  # fmt: skip
     else:

@@ -8,6 +8,7 @@ from typing import Annotated
 import typer
 
 from cvtstream.cli.output import JsonFlag, console, emit, err_console
+from cvtstream.cli.stage_file import LogsRoot
 from cvtstream.errors import ConfigError
 
 
@@ -55,6 +56,7 @@ def posegraph(
         str | None,
         typer.Option(help="--gnss: the ENU origin LAT,LON,ALT (default: the first prior)."),
     ] = None,
+    logs: LogsRoot = None,
     as_json: JsonFlag = False,
 ) -> None:
     """Write the pose graph of an index and its verified loop closures as g2o.
@@ -76,7 +78,7 @@ def posegraph(
     )  # fmt: skip
     stage = PosegraphStage(
         index=index_dir, matches=matches_dir, out=out, sessions=session, optimize=optimize,
-        anchor=anchor, tum_dir=tum_dir, gnss=priors,
+        anchor=anchor, tum_dir=tum_dir, gnss=priors, logs=logs,
     )  # fmt: skip
     result = run_posegraph(stage)
     facts = result.summary()
@@ -117,6 +119,7 @@ def foxglove(
     session: Annotated[
         list[str] | None, typer.Option(help="Sessions shown (names or globs; repeat).")
     ] = None,
+    logs: LogsRoot = None,
     as_json: JsonFlag = False,
 ) -> None:
     """Write a Foxglove view of an index and its matches: one MCAP to open in Foxglove.
@@ -128,7 +131,7 @@ def foxglove(
     from cvtstream.pipeline.foxglove import FoxgloveStage, run_foxglove
 
     stage = FoxgloveStage(index=index_dir, matches=matches_dir, out=out, clouds=clouds,
-                          max_clouds=max_clouds, sessions=session)  # fmt: skip
+                          max_clouds=max_clouds, sessions=session, logs=logs)  # fmt: skip
     view = run_foxglove(stage)
     if as_json:
         emit("summary", **view.summary(), exit_code=0)

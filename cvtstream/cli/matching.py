@@ -9,7 +9,7 @@ import typer
 
 from cvtstream.choices import DEFAULT_TOP_K, Against, EngineKind, SearchMethod
 from cvtstream.cli.output import JsonFlag, console, emit, err_console
-from cvtstream.cli.stage_file import ConfigFile, layered, validated
+from cvtstream.cli.stage_file import ConfigFile, LogsRoot, layered, validated
 from cvtstream.errors import ConfigError
 
 if TYPE_CHECKING:
@@ -102,6 +102,7 @@ def match(
     verify: Annotated[
         bool, typer.Option(help="Register each query's best candidates against their scans.")
     ] = False,
+    logs: LogsRoot = None,
     config: ConfigFile = None,
     as_json: JsonFlag = False,
 ) -> None:
@@ -136,6 +137,10 @@ def match(
         raise ConfigError("Missing option '--query' (or queries: in the --config file)")
     if verify and not fields.get("verify"):
         fields["verify"] = {}  # --verify with the file's verify: section, or the defaults
+    if logs is not None:
+        if not isinstance(fields.get("verify"), dict):
+            raise ConfigError("--logs says where --verify reads the scans: pass --verify too")
+        fields["verify"]["logs"] = str(logs)
     stage = validated(MatchStage, config, fields)
     if as_json:
         result = match_index(index_dir, stage, MatchEvents(part=lambda part: emit(

@@ -9,6 +9,7 @@ import typer
 
 from cvtstream.choices import Backend, EvalProtocol
 from cvtstream.cli.output import JsonFlag, command_line, console, emit
+from cvtstream.cli.stage_file import LogsRoot
 from cvtstream.errors import InvalidArgumentError
 
 
@@ -32,6 +33,7 @@ def report(
     backend: Annotated[
         Backend, typer.Option(help="The yaw study's model runtime.", envvar="CVTSTREAM_BACKEND")
     ] = "auto",
+    logs: LogsRoot = None,
     as_json: JsonFlag = False,
 ) -> None:
     """Recall@N, Recall@1%, PR, F1max and AUC per session pair, per session and pooled.
@@ -50,7 +52,7 @@ def report(
     if len(set(names)) != len(names):
         names = [f"{p.name}-{i}" for i, p in enumerate(index_dir)]
     stage = ReportStage(out=out, radius=radius, protocol=protocol, logg3d=logg3d,
-                        rotate_queries=rotate_queries, backend=backend)  # fmt: skip
+                        rotate_queries=rotate_queries, backend=backend, logs=logs)  # fmt: skip
     models = dict(zip(names, zip(index_dir, matches_dir, strict=True), strict=True))
 
     def study(name: str, pair: Pair) -> None:

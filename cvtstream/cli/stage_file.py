@@ -12,7 +12,7 @@ import typer
 from cvtstream.config import Settings, load_yaml_file
 from cvtstream.errors import ConfigError
 
-__all__ = ["ConfigFile", "layered", "validated"]
+__all__ = ["ConfigFile", "LogsRoot", "layered", "validated"]
 
 ConfigFile = Annotated[
     Path | None,
@@ -21,6 +21,16 @@ ConfigFile = Annotated[
         help="Stage YAML: this command's settings as a pipeline's section holds them "
         "(every field, the rarely changed ones too); options given here win.",
         dir_okay=False,
+    ),
+]
+
+LogsRoot = Annotated[
+    Path | None,
+    typer.Option(
+        "--logs",
+        help="The folder that holds the indexed logs now, if they moved since indexing "
+        "(the fleet folder given to index, or one above it).",
+        file_okay=False,
     ),
 ]
 

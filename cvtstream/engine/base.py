@@ -110,7 +110,7 @@ def run_unit(unit: Unit, job: DescriptorJob, progress: Callable[[int], None] | N
     except CvtstreamError as exc:
         raise UnitFailure(str(exc)) from exc
     except OSError as exc:
-        raise UnitFailure(f"{unit.log}: {exc.strerror or exc}") from exc
+        raise UnitFailure(f"{unit.path}: {exc.strerror or exc}") from exc
 
 
 class SessionMatcher:

@@ -214,11 +214,11 @@ def _collect(
             elif sum(p.num_rows for p in parts) == info["rows"]:
                 del waiting[unit_id]
                 table = pa.concat_tables(parts) if parts else _schema(block).empty_table()
-                report = LogReport.from_record(info["report"], path=unit.log, session=unit.session)
+                report = LogReport.from_record(info["report"], path=unit.path, session=unit.session)
                 on_output(UnitOutput(unit, table, report))
     for unit_id, (unit, _, _) in waiting.items():
         if unit is not None:
-            on_failure(unit, f"{unit.log}: the Ray engine lost part of unit {unit_id}")
+            on_failure(unit, f"{unit.path}: the Ray engine lost part of unit {unit_id}")
 
 
 def _schema(block: pa.Table) -> pa.Schema:

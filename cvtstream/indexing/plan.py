@@ -23,6 +23,7 @@ from cvtstream.errors import CvtstreamError
 from cvtstream.sources.discovery import LogFile, expand_paths, topic_session
 from cvtstream.sources.mcap_log import ChunkSpan, McapLog
 from cvtstream.sources.messages import POINT_CLOUD_SCHEMAS
+from cvtstream.store.logs import stored_log_path
 
 __all__ = ["DEFAULT_SPLIT_BYTES", "Plan", "Unit", "fingerprint", "plan_units"]
 
@@ -33,7 +34,9 @@ _PROBE = 1024 * 1024
 @dataclass(frozen=True)
 class Unit:
     """One piece of work: scans of ``topic`` (None: every cloud topic) with log time in
-    [start_ns, end_ns) (None: open) of one log."""
+    [start_ns, end_ns) (None: open) of one log. ``log`` is the log as the index stores it
+    (relative to the index folder, see :mod:`cvtstream.store.logs`), ``path`` where it is read
+    now."""
 
     id: str
     log: str
@@ -45,9 +48,17 @@ class Unit:
     parts: int
     expected_scans: int | None
     fingerprint: str
+    path: str
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+    def record(self) -> dict[str, Any]:
+        """What the manifest keeps: everything but ``path``, which says where the log was
+        read, not where it is once the fleet moves."""
+        out = self.as_dict()
+        del out["path"]
+        return out
 
 
 @dataclass
@@ -122,15 +133,20 @@ def plan_units(
     split_bytes: int = DEFAULT_SPLIT_BYTES,
     start_ns: int | None = None,
     end_ns: int | None = None,
+    index_dir: str | Path | None = None,
 ) -> Plan:
     """The units for files, folders and globs, in input order; ``start_ns``/``end_ns`` keep
-    the scans of that log time only (start inclusive, end exclusive), as ``read_scans``."""
+    the scans of that log time only (start inclusive, end exclusive), as ``read_scans``.
+    With ``index_dir``, a unit's ``log`` (and id) is the log's path as that index stores it;
+    without, its absolute path."""
     logs, missing = expand_paths(list(paths))
     plan = Plan(units=[], failed=[str(e) for e in missing], empty=[])
     window = (start_ns, end_ns)
     for logfile in logs:
         try:
-            plan.units.extend(_log_units(logfile, topic, session, split_bytes, plan, window))
+            plan.units.extend(
+                _log_units(logfile, topic, session, split_bytes, plan, window, index_dir)
+            )
         except CvtstreamError as exc:
             plan.failed.append(str(exc))
         except OSError as exc:
@@ -154,8 +170,10 @@ def _log_units(
     split_bytes: int,
     plan: Plan,
     window: tuple[int | None, int | None] = (None, None),
+    index_dir: str | Path | None = None,
 ) -> list[Unit]:
     path = logfile.path.resolve()
+    log = stored_log_path(path, index_dir) if index_dir is not None else str(path)
     mcap = McapLog(path)
     found = _cloud_topics(mcap)
     if found is not None and not found:
@@ -192,8 +210,8 @@ def _log_units(
             )  # fmt: skip
             units.append(
                 Unit(
-                    id=_unit_id(str(path), t, start, end),
-                    log=str(path),
+                    id=_unit_id(log, t, start, end),
+                    log=log,
                     session=topic_session(base, t) if several and t is not None else base,
                     topic=t,
                     start_ns=start,
@@ -202,6 +220,7 @@ def _log_units(
                     parts=len(splits),
                     expected_scans=expected,
                     fingerprint=digest,
+                    path=str(path),
                 )
             )
     return units

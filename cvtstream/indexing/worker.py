@@ -195,7 +195,7 @@ def embed_unit(
     """Read, project and embed one unit; rows come back as one table (scan order)."""
     spec = job.spec
     reader = read_scans(
-        [unit.log],
+        [unit.path],
         topic=unit.topic,
         session=unit.session,
         start_ns=unit.start_ns,
@@ -212,7 +212,7 @@ def embed_unit(
         topics.update(s.topic for s in scans)
         if unit.topic is None and len(topics) > 1:  # no summary said so when it was planned
             raise SourceError(
-                Path(unit.log), f"point clouds on several topics ({', '.join(sorted(topics))}) "
+                Path(unit.path), f"point clouds on several topics ({', '.join(sorted(topics))}) "
                 "and no summary to plan one session per topic by: pass --topic, once per topic",
             )  # fmt: skip
         signatures = job.embedding.signatures([s.points for s in scans], images)
@@ -224,6 +224,6 @@ def embed_unit(
             release_memory()
     table = pa.concat_tables(tables) if tables else schema.empty_table()
     logs = reader.report.logs
-    report = logs[0] if logs else LogReport(unit.log, unit.session, error="log was not read")
+    report = logs[0] if logs else LogReport(unit.path, unit.session, error="log was not read")
     release_memory()
     return UnitOutput(unit, table, report)

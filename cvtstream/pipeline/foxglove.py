@@ -28,10 +28,14 @@ class FoxgloveStage(Settings):
     clouds: bool = Field(default=False, description="add the matched scans' point clouds")
     max_clouds: int = Field(default=200, ge=0)
     sessions: list[str] | None = Field(default=None, description="names or globs")
+    logs: Path | None = Field(
+        default=None, description="the folder that holds the logs now, if they moved (clouds)"
+    )
 
 
 def run_foxglove(stage: FoxgloveStage) -> ViewSummary:
     from cvtstream.visualization import write_view
 
     return write_view(stage.index, stage.matches, stage.out, clouds=stage.clouds,
-                      max_clouds=stage.max_clouds, sessions=stage.sessions)  # fmt: skip
+                      max_clouds=stage.max_clouds, sessions=stage.sessions,
+                      logs=stage.logs)  # fmt: skip

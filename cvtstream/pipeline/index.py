@@ -6,9 +6,10 @@ done, run the rest on an engine, write each unit's part file and then its manife
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -16,12 +17,13 @@ from typing import Any
 import pyarrow as pa
 
 from cvtstream.engine import EngineSettings, engine_for
-from cvtstream.errors import ConfigError
+from cvtstream.errors import ConfigError, SourceError
 from cvtstream.indexing.plan import DEFAULT_SPLIT_BYTES, Unit, plan_units
 from cvtstream.indexing.spec import IndexSpec
 from cvtstream.indexing.worker import DescriptorJob, UnitOutput
 from cvtstream.sources.read_report import LogReport, ReadReport
 from cvtstream.store.index_dir import IndexDir, check_session
+from cvtstream.store.logs import record_location, resolve_log
 from cvtstream.store.parquet import PartWriter
 
 __all__ = ["EngineSettings", "IndexEvents", "IndexResult", "check_session", "index_logs"]
@@ -84,15 +86,45 @@ def _is_done(index: IndexDir, unit: Unit) -> bool:
     return part is None or index.recorded_part(part).exists()
 
 
-def _reconcile(index: IndexDir, units: list[Unit]) -> None:
-    """Drop parts of logs that changed, or were cut into other units, since they were indexed:
-    otherwise their old rows would sit beside the new ones."""
-    planned: dict[str, dict[str, str]] = {}
-    for unit in units:
-        planned.setdefault(unit.log, {})[unit.id] = unit.fingerprint
+def _recorded_path(index: IndexDir, meta: dict[str, Any]) -> str | None:
+    """The real path of the log a manifest entry names (stored relative by this version,
+    absolute by earlier ones); None when it is not found."""
+    try:
+        return os.path.realpath(resolve_log(str(meta["log"]), index.root))
+    except (KeyError, SourceError):
+        return None
+
+
+def _adopt(index: IndexDir, units: list[Unit]) -> list[Unit]:
+    """Units already done under another name of the same log (an index written when logs
+    were stored by absolute path, or from another folder) keep that entry's id and ``log``,
+    so a re-run skips them instead of indexing the log again beside its old rows."""
+    done: dict[tuple[Any, ...], dict[str, Any]] = {}
     for entry in index.entries():
         meta = entry.get("unit", {})
-        ids = planned.get(meta.get("log"))
+        where = _recorded_path(index, meta)
+        if where is not None:
+            done[(where, meta.get("topic"), meta.get("start_ns"), meta.get("end_ns"))] = meta
+    out = []
+    for unit in units:
+        meta = done.get((unit.path, unit.topic, unit.start_ns, unit.end_ns))
+        if meta and meta.get("id") != unit.id and meta.get("fingerprint") == unit.fingerprint:
+            unit = replace(unit, id=str(meta["id"]), log=str(meta["log"]))
+        out.append(unit)
+    return out
+
+
+def _reconcile(index: IndexDir, units: list[Unit]) -> None:
+    """Drop parts of logs that changed, or were cut into other units, since they were indexed:
+    otherwise their old rows would sit beside the new ones. Logs are compared by where they
+    are, whatever path the entry stores."""
+    planned: dict[str, dict[str, str]] = {}
+    for unit in units:
+        planned.setdefault(unit.path, {})[unit.id] = unit.fingerprint
+    for entry in index.entries():
+        meta = entry.get("unit", {})
+        where = _recorded_path(index, meta)
+        ids = planned.get(where) if where is not None else None
         if ids is None or ids.get(meta.get("id")) == meta.get("fingerprint"):
             continue
         if entry.get("part"):
@@ -113,8 +145,8 @@ def _choose_preset(out: Path, units: list[Unit], events: IndexEvents) -> str:
         if not units:
             raise ConfigError("preset auto: no log with point clouds to tell the sensor by")
         first = units[0]
-        guess = guess_log_preset(first.log, first.topic)
-        name, note = guess.name, f"{guess.note}, from {guess.scans} scans of {first.log}"
+        guess = guess_log_preset(first.path, first.topic)
+        name, note = guess.name, f"{guess.note}, from {guess.scans} scans of {first.path}"
     if events.preset_chosen is not None:
         events.preset_chosen(note)
     return name
@@ -138,7 +170,9 @@ def index_logs(
     ``start_ns``/``end_ns`` keep the scans of that log time only; the index then holds each
     log's scans of the last window asked for (as a log cut into other units does).
 
-    Re-runs skip what is done (same unit, same input fingerprint); a run killed at any moment
+    The table and manifest store each log's path relative to ``out`` where they can (see
+    :mod:`cvtstream.store.logs`). Re-runs skip what is done (same unit, same input
+    fingerprint; indexes that stored absolute paths included); a run killed at any moment
     and run again ends with exactly the rows of a clean run. Logs that cannot be read, or are
     damaged, are listed in the result and the rest is indexed.
     """
@@ -150,7 +184,7 @@ def index_logs(
     if session is not None:
         check_session(session)
     plan = plan_units(sources, topic=topic, session=session, split_bytes=split_bytes,
-                      start_ns=start_ns, end_ns=end_ns)  # fmt: skip
+                      start_ns=start_ns, end_ns=end_ns, index_dir=out)  # fmt: skip
     for unit in plan.units:
         check_session(unit.session)
     result = IndexResult(out=Path(out), failed=list(plan.failed), empty=list(plan.empty))
@@ -160,6 +194,8 @@ def index_logs(
     with IndexDir(out) as index:
         job = DescriptorJob.load(spec)  # the identity needs the model (weights hash, ...)
         index.claim(job.identity())
+        record_location(index.root)
+        plan.units = _adopt(index, plan.units)
         _reconcile(index, plan.units)
         todo = [u for u in plan.units if not _is_done(index, u)]
         result.already_done = len(plan.units) - len(todo)
@@ -175,7 +211,7 @@ def index_logs(
             part = None
             if output.table.num_rows:
                 path = index.part_path(unit.session, unit.id)
-                with PartWriter(path, schema, {**metadata, "unit": unit.as_dict()}) as writer:
+                with PartWriter(path, schema, {**metadata, "unit": unit.record()}) as writer:
                     # One row group per ROW_GROUP rows, not per model batch: readers prune by
                     # row-group statistics, which 8-row groups make useless.
                     rows = output.table.combine_chunks()
@@ -183,7 +219,7 @@ def index_logs(
                         writer.write(pa.Table.from_batches([batch]))
                 part = str(path.relative_to(index.root))
             entry = {
-                "unit": unit.as_dict(),
+                "unit": unit.record(),
                 "rows": output.table.num_rows,
                 "part": part,
                 "report": output.report.record(),
@@ -200,16 +236,17 @@ def index_logs(
 
         runner.index(todo, spec, on_output=write, on_failure=fail, progress=events.advance,
                      job=local_job)  # fmt: skip
-        planned = {u.id for u in plan.units}
+        planned = {u.id: u.path for u in plan.units}  # reported by where each log is read
         for entry in index.entries():
             meta = entry.get("unit", {})
             if meta.get("id") not in planned:
                 continue
+            log = planned[meta["id"]]
             report = LogReport.from_record(
-                entry.get("report") or {}, path=meta["log"], session=meta["session"]
+                entry.get("report") or {}, path=log, session=meta["session"]
             )
-            result.logs.setdefault(meta["log"], ReadReport()).logs.append(report)
+            result.logs.setdefault(log, ReadReport()).logs.append(report)
             if report.error:
-                result.failed.append(f"{meta['log']}: {report.error}")
+                result.failed.append(f"{log}: {report.error}")
     result.seconds = time.perf_counter() - clock
     return result

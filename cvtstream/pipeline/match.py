@@ -75,7 +75,7 @@ def verify_metadata(settings: VerifySettings) -> dict[str, Any]:
     """What a verified part records of how it was verified."""
     import importlib.metadata
 
-    return {**settings.model_dump(mode="json"), "library": "small_gicp",
+    return {**settings.model_dump(mode="json", exclude={"logs"}), "library": "small_gicp",
             "library_version": importlib.metadata.version("small_gicp")}  # fmt: skip
 
 
@@ -115,6 +115,8 @@ def _task_settings(run: Prepared, task: QueryTask) -> dict[str, Any]:
     kept = {k: v for k, v in settings.items() if k not in ("out", "engine", "overwrite")}
     if kept.get("verify") is None:  # parts from before verification existed stay comparable
         kept.pop("verify", None)
+    else:  # where the logs are read from does not change what is found
+        kept["verify"].pop("logs", None)
     if not run.fleet.retrieval:  # nor do the re-ranking settings matter to plain L2 search
         kept.pop("rerank", None)
     return {**kept, "query": task.query, "db": list(task.dbs)}
@@ -192,7 +194,8 @@ def match_index(
     root = Path(index_dir)
     run = prepare(root, stage)
     if stage.verify is not None:
-        require_logs(root, list(dict.fromkeys(n for t in run.tasks for n in (t.query, *t.dbs))))
+        require_logs(root, list(dict.fromkeys(n for t in run.tasks for n in (t.query, *t.dbs))),
+                     stage.verify.logs)  # fmt: skip
     out = Path(stage.out)
     try:
         plain_partitions(out / "matches", HIVE_PREFIX)  # an earlier layout's folders

@@ -32,6 +32,9 @@ class PosegraphStage(Settings):
     anchor: str | None = Field(default=None, description="the session whose frame is kept")
     tum_dir: Path | None = Field(default=None, description="default: OUT's stem + '-tum'")
     gnss: GnssSettings | None = Field(default=None, description="fixes that hold the graph")
+    logs: Path | None = Field(
+        default=None, description="gnss: the folder that holds the logs now, if they moved"
+    )
 
     @model_validator(mode="after")
     def _priors_need_a_solve(self) -> PosegraphStage:
@@ -81,7 +84,7 @@ def run_posegraph(stage: PosegraphStage) -> PosegraphResult:
     from cvtstream.posegraph import build_graph, gnss_priors, optimize, write_g2o, write_tum
 
     graph = build_graph(stage.index, stage.matches, sessions=stage.sessions)
-    priors = gnss_priors(graph, stage.index, stage.gnss) if stage.gnss is not None else None
+    priors = None if stage.gnss is None else gnss_priors(graph, stage.index, stage.gnss, stage.logs)
     if not stage.optimize:
         write_g2o(graph, stage.out)
         return PosegraphResult(stage, graph, priors)

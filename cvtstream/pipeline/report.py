@@ -37,6 +37,9 @@ class ReportStage(Settings):
     logg3d: bool = False
     rotate_queries: str | None = Field(default=None, description="yaw study: start:stop:step")
     backend: Backend = Field(default="auto", description="the yaw study's model runtime")
+    logs: Path | None = Field(
+        default=None, description="the yaw study: the folder that holds the logs now, if they moved"
+    )
 
     @field_validator("rotate_queries")
     @classmethod
@@ -93,7 +96,8 @@ def report_models(
 
             told = None if events.study is None else partial(events.study, name)
             built = with_yaw_study(built, index_dir, parse_angles(stage.rotate_queries),
-                                   backend=stage.backend, on_pair=told)  # fmt: skip
+                                   backend=stage.backend, on_pair=told,
+                                   logs=stage.logs)  # fmt: skip
         reports[name] = built
     if len(reports) == 1:
         ((name, built),) = reports.items()

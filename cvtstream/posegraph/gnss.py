@@ -31,6 +31,7 @@ from cvtstream.posegraph.graph import PoseGraph
 from cvtstream.sources.gnss import Fixes, read_fixes
 from cvtstream.store.descriptors import read_session
 from cvtstream.store.index_dir import IndexDir
+from cvtstream.store.logs import resolve_log
 
 __all__ = ["GnssPriors", "GnssSettings", "gnss_priors"]
 
@@ -98,9 +99,13 @@ def _spaced(stamps: I64, every_ns: int) -> I64:
 
 
 def gnss_priors(
-    graph: PoseGraph, index_dir: str | Path, settings: GnssSettings | None = None
+    graph: PoseGraph,
+    index_dir: str | Path,
+    settings: GnssSettings | None = None,
+    logs: str | Path | None = None,
 ) -> GnssPriors:
-    """GNSS priors for the graph's vertices, read from the logs the index names.
+    """GNSS priors for the graph's vertices, read from the logs the index names (under
+    ``logs``, the folder holding them now, when given).
 
     A log that cannot give fixes costs its session those priors, with the reason in
     ``problems``; the rest go on.
@@ -114,17 +119,17 @@ def gnss_priors(
         seq, stamps = trajectory.seq, trajectory.stamp_ns
         table = read_session(parts[session], ["seq", "log", "frame_id"]).sort_by("seq")
         at = np.searchsorted(table.column("seq").to_numpy(), seq)
-        logs = np.array(table.column("log").to_pylist(), dtype=object)[at]
+        stored = np.array(table.column("log").to_pylist(), dtype=object)[at]
         frames = np.array(table.column("frame_id").to_pylist(), dtype=object)[at]
         groups: dict[tuple[str, str], list[int]] = defaultdict(list)
-        for k, key in enumerate(zip(logs.tolist(), frames.tolist(), strict=True)):
+        for k, key in enumerate(zip(stored.tolist(), frames.tolist(), strict=True)):
             groups[key].append(k)
         for (log, frame), rows in groups.items():
             if log is None:  # imported without its logs: no fixes to read
                 problems[session] = f"{session}: imported without its logs, no GNSS fixes to read"
                 continue
             try:
-                fixes = read_fixes(log, settings.topic)
+                fixes = read_fixes(resolve_log(log, index_dir, logs), settings.topic)
             except SourceError as exc:
                 problems[session] = str(exc)
                 continue

@@ -3,6 +3,7 @@
 Layout::
 
     OUT/index.json                              identity: schema, descriptor model, projection
+    OUT/logs.json                               where OUT was first written (store/logs.py)
     OUT/descriptors/NAME/part-UNIT.parquet      NAME: the session (also a column)
     OUT/manifest/UNIT.json                      one per finished unit of work
     OUT/search/                                 the search index built from the table

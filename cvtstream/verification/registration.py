@@ -98,6 +98,11 @@ class VerifySettings(Settings):
     min_inlier_ratio: float = Field(default=0.7, ge=0, le=1)
     max_fitness_m: float = Field(default=0.6, gt=0)
     threads: int = Field(default=1, ge=1, le=256, description="small_gicp threads per worker")
+    logs: str | None = Field(
+        default=None,
+        description="the folder that holds the logs now, where they moved since indexing "
+        "(where scans are read from: not part of the results' settings)",
+    )
 
 
 @dataclass(frozen=True)

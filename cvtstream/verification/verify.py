@@ -29,12 +29,13 @@ import numpy.typing as npt
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from cvtstream.errors import ConfigError
+from cvtstream.errors import ConfigError, LogNotFoundError
 from cvtstream.geometry import quats_from_rotations, scale_rotations
 from cvtstream.sources.readback import ScanRef, Unreadable, read_back
 from cvtstream.store.descriptors import pose_matrices, read_session
 from cvtstream.store.importer import imported
 from cvtstream.store.index_dir import IndexDir
+from cvtstream.store.logs import resolve_log, resolve_logs
 from cvtstream.verification.registration import (
     Cloud,
     VerifySettings,
@@ -87,25 +88,47 @@ def without_logs(index_dir: str | Path, session: str) -> str:
             "topic and log_time_ns, or match without --verify")  # fmt: skip
 
 
-def require_logs(index_dir: str | Path, sessions: Sequence[str]) -> None:
+def require_logs(
+    index_dir: str | Path, sessions: Sequence[str], logs: str | Path | None = None
+) -> None:
     """Refuse, before anything is searched, to verify sessions imported without their logs
-    (what each part's import record says; parts ``cvtstream index`` wrote always have them)."""
+    (what each part's import record says; parts ``cvtstream index`` wrote always have them),
+    or whose logs are none of them where the index (or ``logs``) says: one line for a moved
+    fleet, not one a candidate (a few missing logs make their candidates unverifiable)."""
     parts = IndexDir(index_dir).sessions()
+    names: list[str] = []
     for name in sessions:
         for part in parts.get(name, []):
             record = imported(part)
             if record is not None and not record.get("logs"):
                 raise ConfigError(without_logs(index_dir, name))
+        if name in parts:
+            names += read_session(parts[name], ["log"]).column("log").unique().to_pylist()
+    resolve_logs([n for n in names if n is not None], index_dir, logs)
 
 
 class ScanBook:
     """Where each indexed scan lives and its pose, by (session, seq): the descriptor table's
-    small columns, read once per session as it is first needed (never the descriptors)."""
+    small columns, read once per session as it is first needed (never the descriptors).
+    A ref's ``log`` is the file to read (the stored path resolved, under ``logs`` if given)."""
 
-    def __init__(self, index_dir: str | Path) -> None:
+    def __init__(self, index_dir: str | Path, logs: str | Path | None = None) -> None:
         self.index_dir = Path(index_dir)
+        self.logs = logs
         self.parts = IndexDir(index_dir).sessions()
         self._sessions: dict[str, _Session] = {}
+        self._paths: dict[str, str] = {}
+
+    def _path(self, stored: str) -> str:
+        """The file to read; a log not found, where it was looked for first (its scans then
+        read back as not found: their candidates are unverifiable, the others go on)."""
+        if stored not in self._paths:
+            try:
+                found = resolve_log(stored, self.index_dir, self.logs)
+            except LogNotFoundError as exc:
+                found = exc.tried[0]
+            self._paths[stored] = str(found)
+        return self._paths[stored]
 
     def _session(self, name: str) -> _Session:
         if name not in self._sessions:
@@ -116,7 +139,7 @@ class ScanBook:
             num = {c: t.column(c).to_numpy() for c in ("stamp_ns", "log_time_ns")}
             seq = t.column("seq").to_numpy().astype(np.int64)
             refs = [
-                ScanRef(log, topic, int(s), int(st), int(lt))
+                ScanRef(self._path(log), topic, int(s), int(st), int(lt))
                 for log, topic, s, st, lt in zip(cols["log"], cols["topic"], seq,
                                                  num["stamp_ns"], num["log_time_ns"], strict=True)
             ]  # fmt: skip
@@ -222,7 +245,7 @@ class Verifier:
     registering with ``settings.threads`` threads); a context manager owning the pool."""
 
     def __init__(self, index_dir: str | Path, settings: VerifySettings, workers: int = 1) -> None:
-        self.book = ScanBook(index_dir)
+        self.book = ScanBook(index_dir, settings.logs)
         self.settings = settings
         self.workers = workers
         self._pool: ProcessPoolExecutor | None = None

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 from collections import defaultdict
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -51,6 +51,7 @@ from cvtstream.retrieval.matching import select
 from cvtstream.sources.readback import ScanRef, Unreadable, read_back
 from cvtstream.store.descriptors import read_session
 from cvtstream.store.index_dir import IndexDir
+from cvtstream.store.logs import resolve_logs
 
 __all__ = ["CLASS_COLORS", "CLOUDS", "FRAME", "MATCHES", "TRAJECTORIES", "ViewSummary",
            "match_class", "write_view"]  # fmt: skip
@@ -130,6 +131,7 @@ def write_view(
     clouds: bool = False,
     max_clouds: int = 200,
     sessions: Sequence[str] | None = None,
+    logs: str | Path | None = None,
 ) -> ViewSummary:
     """Write the Foxglove view of ``index_dir`` and ``matches_dir`` to ``out``.
 
@@ -149,6 +151,8 @@ def write_view(
         wanted[row.db].add(row.db_seq)
     paths, scans, start_ns, skipped_sessions = _read_sessions(index, parts, shown, wanted)
     drawn = [r for r in rows if (r.query, r.query_seq) in scans and (r.db, r.db_seq) in scans]
+    if clouds:
+        scans = _located(scans, index, logs)
     with atomic_file(out) as f:
         writer = Writer(f)
         writer.write_message(TRAJECTORIES, _trajectories(paths, start_ns), start_ns, start_ns)
@@ -243,6 +247,13 @@ def _scans(
             xyz[i], rotation if np.isfinite(q).all() else None, ScanRef(**r)
         ))  # fmt: skip
     return out
+
+
+def _located(scans: dict[Key, _Scan], index: Path, logs: str | Path | None) -> dict[Key, _Scan]:
+    """The scans with each ref naming the file to read (the stored log resolved)."""
+    found = resolve_logs((s.ref.log for s in scans.values() if s.ref.log), index, logs)
+    return {k: replace(s, ref=replace(s.ref, log=str(found.get(s.ref.log, s.ref.log))))
+            for k, s in scans.items()}  # fmt: skip
 
 
 def _color(rgba: RGBA) -> Color:

@@ -14,6 +14,7 @@ from cvtstream.indexing.worker import IndexSpec
 from cvtstream.pipeline import index_logs
 from cvtstream.sources.mcap_log import Damage
 from cvtstream.sources.read_report import LogReport
+from cvtstream.store.logs import resolve_log
 
 #: A unit's report as manifests hold it, every key of the format.
 RECORD: dict[str, Any] = {
@@ -59,7 +60,7 @@ def test_an_index_on_disk_reopens_with_the_reports_its_manifest_holds(
     entries = sorted((out / "manifest").glob("*.json"))
     assert entries and all(set(json.loads(p.read_text())["report"]) == set(RECORD) for p in entries)
     first = json.loads(entries[0].read_text())
-    log = first["unit"]["log"]
+    log = str(resolve_log(first["unit"]["log"], out))  # the run names each log where it is
     first["report"] |= {"skipped": {"bad point cloud": 2}, "damage": RECORD["damage"]}
     entries[0].write_text(json.dumps(first))
 

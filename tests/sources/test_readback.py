@@ -16,6 +16,7 @@ from cvtstream.sources.readback import ScanRef, Unreadable, read_back
 from cvtstream.sources.scans import read_scans
 from cvtstream.store.descriptors import read_session
 from cvtstream.store.index_dir import IndexDir
+from cvtstream.store.logs import resolve_log
 from tests.conftest import shared_path
 
 REF_COLUMNS = ["seq", "log", "topic", "stamp_ns", "log_time_ns"]
@@ -23,13 +24,16 @@ REF_COLUMNS = ["seq", "log", "topic", "stamp_ns", "log_time_ns"]
 
 @pytest.fixture(scope="module")
 def fleet_refs(context_index: Path) -> dict[str, list[ScanRef]]:
-    """Each session's scan refs, in seq order, as the Scan Context index recorded them."""
+    """Each session's scan refs, in seq order, as the Scan Context index recorded them (each
+    log as the index resolves it)."""
     out: dict[str, list[ScanRef]] = {}
     for name, parts in IndexDir(context_index).sessions().items():
         rows = read_session(parts, REF_COLUMNS).sort_by("seq").to_pylist()
         out[name] = [
-            ScanRef(r["log"], r["topic"], r["seq"], r["stamp_ns"], r["log_time_ns"]) for r in rows
-        ]
+            ScanRef(str(resolve_log(r["log"], context_index)), r["topic"], r["seq"],
+                    r["stamp_ns"], r["log_time_ns"])
+            for r in rows
+        ]  # fmt: skip
     return out
 
 

@@ -160,8 +160,9 @@ def test_the_part_metadata_records_the_verify_settings_and_the_small_gicp_versio
         recorded = meta["verify"]
         assert recorded["library"] == "small_gicp"
         assert recorded["library_version"] == importlib.metadata.version("small_gicp")
-        for name, value in SETTINGS.model_dump(mode="json").items():
+        for name, value in SETTINGS.model_dump(mode="json", exclude={"logs"}).items():
             assert recorded[name] == value, name
+        assert "logs" not in recorded  # where the logs were read from is no setting of the result
         schema = read_matches(verified.out).schema
         assert schema.names == table_schema("matches").names == V1_COLUMNS + V2_COLUMNS
 

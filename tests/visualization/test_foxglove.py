@@ -28,6 +28,7 @@ from cvtstream.sources.messages import MessageDecoder, decode_cloud
 from cvtstream.sources.readback import ScanRef, read_back
 from cvtstream.store.descriptors import read_session
 from cvtstream.store.index_dir import IndexDir
+from cvtstream.store.logs import resolve_log
 from cvtstream.store.parquet import PartWriter, part_metadata
 from cvtstream.visualization import (
     CLASS_COLORS,
@@ -240,8 +241,10 @@ def test_clouds_decode_and_lie_where_their_scan_poses_put_them(
     assert summary.clouds == len(clouds) == len(ends)  # each end of a line, once
     rows = [scans[c.timestamp.ToNanoseconds()] for _, _, c in clouds]
     refs = [
-        ScanRef(*(r[k] for k in ("log", "topic", "seq", "stamp_ns", "log_time_ns"))) for r in rows
-    ]
+        ScanRef(str(resolve_log(r["log"], index)),
+                *(r[k] for k in ("topic", "seq", "stamp_ns", "log_time_ns")))
+        for r in rows
+    ]  # fmt: skip
     placed, raws = {}, {}
     for (schema, log_time, cloud), row, points in zip(clouds, rows, read_back(refs), strict=True):
         stamp = row["stamp_ns"]
