@@ -832,6 +832,11 @@ def test_logs_moved_alone_are_found_with_logs_and_refused_in_one_line_without(
     new_root = tmp_path / "disk2" / "fleet"
     assert _verify_and_view(index, tmp_path / "after", "--logs", new_root) == before
     assert _verify_and_view(index, tmp_path / "above", "--logs", tmp_path / "disk2") == before
+    resumed = run_cli("match", "--index", index, "--out", tmp_path / "before" / "m", "--query",
+                      "01-reverse", "--db", "00-base", "--verify", "--logs", new_root,
+                      "--json")  # fmt: skip
+    assert resumed.returncode == 0, resumed.stderr  # where the logs are is no match setting:
+    assert _events(resumed.stdout)[-1]["already_done"] == 1  # the part made before is kept
     for command in (
         ["match", "--index", index, "--out", tmp_path / "m", "--query", "01-reverse",
          "--db", "00-base", "--verify"],
