@@ -41,3 +41,30 @@ def test_cvtnet_is_yaw_invariant_for_whole_columns(cvtnet_index: Path, tmp_path:
                            radius=15.0)  # fmt: skip
     first = study.recall_at_1[0]
     assert first is not None and all(v == pytest.approx(first) for v in study.recall_at_1)
+
+
+def test_the_study_reads_logs_moved_since_indexing_under_logs(
+    tmp_path: Path, small_fleet: Path
+) -> None:
+    import shutil
+
+    from cvtstream.errors import LogNotFoundError
+    from cvtstream.indexing.spec import IndexSpec
+    from cvtstream.pipeline import index_logs
+
+    shutil.copytree(small_fleet, tmp_path / "fleet")
+    index = tmp_path / "idx"
+    assert (
+        index_logs([tmp_path / "fleet"], index, IndexSpec(descriptor="scancontext")).exit_code == 0
+    )
+
+    def study(**logs: Path) -> list[float | None]:
+        return rotation_study(index, db="00-base", query="01-reverse", angles=[0, 90],
+                              radius=15.0, **logs).recall_at_1  # fmt: skip
+
+    before = study()
+    assert before[0]  # the scans read are matched to their rows
+    (tmp_path / "fleet").rename(tmp_path / "moved")
+    assert study(logs=tmp_path / "moved") == before
+    with pytest.raises(LogNotFoundError, match=r"^\.\./fleet/01-reverse\.mcap: log not found"):
+        study()

@@ -188,3 +188,18 @@ def test_settings_are_checked() -> None:
         GnssSettings(datum=(91.0, 0.0, 0.0))
     with pytest.raises(ConfigError, match="every_s"):
         GnssSettings(every_s=-1.0)
+
+
+def test_fixes_are_read_from_logs_moved_since_indexing_under_logs(
+    tmp_path: Path, drive: Session
+) -> None:
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    _write_log(logs, 0, drive)
+    index = _write_index(tmp_path / "idx", [drive], logs=logs)  # absolute, as imports store
+    graph = build_graph(index, _rejected_only(tmp_path / "m", drive))
+    logs.rename(tmp_path / "moved")
+    lost = gnss_priors(graph, index, GnssSettings(datum=DATUM))
+    assert len(lost) == 0 and "log not found" in lost.problems["drive"]
+    found = gnss_priors(graph, index, GnssSettings(datum=DATUM), logs=tmp_path / "moved")
+    assert len(found) == 40 and not found.problems
