@@ -117,14 +117,23 @@ def _adopt(index: IndexDir, units: list[Unit]) -> list[Unit]:
 def _reconcile(index: IndexDir, units: list[Unit]) -> None:
     """Drop parts of logs that changed, or were cut into other units, since they were indexed:
     otherwise their old rows would sit beside the new ones. Logs are compared by where they
-    are, whatever path the entry stores."""
+    are, whatever path the entry stores; an entry whose log is not where it says, with the
+    fingerprint of a planned unit, is that log moved: dropped, so it is indexed again under
+    its path now rather than twice."""
     planned: dict[str, dict[str, str]] = {}
     for unit in units:
         planned.setdefault(unit.path, {})[unit.id] = unit.fingerprint
+    moved = {(u.fingerprint, u.topic, u.start_ns, u.end_ns) for u in units}
     for entry in index.entries():
         meta = entry.get("unit", {})
         where = _recorded_path(index, meta)
-        ids = planned.get(where) if where is not None else None
+        ids: dict[str, str] | None
+        if where is None:  # its log is gone from where the entry says: moved, if planned now
+            work = (meta.get("fingerprint"), meta.get("topic"), meta.get("start_ns"),
+                    meta.get("end_ns"))  # fmt: skip
+            ids = {} if work in moved else None
+        else:
+            ids = planned.get(where)
         if ids is None or ids.get(meta.get("id")) == meta.get("fingerprint"):
             continue
         if entry.get("part"):

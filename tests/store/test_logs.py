@@ -179,3 +179,19 @@ def test_a_log_that_changed_in_an_index_with_absolute_paths_is_indexed_again_onc
     assert table.num_rows == 30 and set(table.column("log").to_pylist()) == {
         "../fleet/00-base.mcap"
     }  # the old rows are gone, the new ones stored relative
+
+
+def test_an_index_with_absolute_paths_moved_with_its_fleet_is_indexed_again_once(
+    small_fleet: Path, tmp_path: Path
+) -> None:
+    _index_of_a_fleet(small_fleet, tmp_path / "here")
+    _as_earlier_versions_wrote(tmp_path / "here" / "idx")
+    (tmp_path / "here").rename(tmp_path / "there")  # its absolute paths lead nowhere now
+    index = tmp_path / "there" / "idx"
+    again = index_logs([tmp_path / "there" / "fleet"], index, SPEC)
+    assert (again.indexed, again.already_done) == (3, 0)  # the old rows cannot be read back
+    parts = IndexDir(index).sessions()
+    assert sum(read_session(p, ["seq"]).num_rows for p in parts.values()) == 90  # not twice
+    assert {e["unit"]["log"] for e in IndexDir(index).entries()} == {
+        f"../fleet/{s}.mcap" for s in ("00-base", "01-reverse", "02-lane")
+    }
