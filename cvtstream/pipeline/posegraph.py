@@ -36,6 +36,9 @@ class PosegraphStage(Settings):
         default=None, description="default: beside OUT, its stem + '-tum' (graph-tum/)"
     )
     gnss: GnssSettings | None = Field(default=None, description="fixes that hold the graph")
+    logs: Path | None = Field(
+        default=None, description="gnss: the folder that holds the logs now, if they moved"
+    )
 
     @model_validator(mode="after")
     def _priors_need_a_solve(self) -> PosegraphStage:
@@ -100,7 +103,7 @@ def run_posegraph(stage: PosegraphStage) -> PosegraphResult:
 
     graph = build_graph(stage.index, stage.matches, sessions=stage.sessions,
                         unverified_ok=stage.gnss is not None)  # fmt: skip
-    priors = gnss_priors(graph, stage.index, stage.gnss) if stage.gnss is not None else None
+    priors = None if stage.gnss is None else gnss_priors(graph, stage.index, stage.gnss, stage.logs)
     write_g2o(graph, stage.out)
     write_vertex_map(graph, stage.vertex_map)
     if not stage.optimize:
