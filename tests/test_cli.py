@@ -906,6 +906,8 @@ def test_help_paragraphs_wrap_at_the_terminal_not_at_the_docstring_s_line_breaks
     assert len([p for p in paragraphs if p]) >= 3
     for paragraph in paragraphs:  # each line but a paragraph's last fills the width
         assert all(len(line) > 60 for line in paragraph[:-1]), paragraph
+
+
 # ----------------------------------------------------------------- a fleet that moves
 def _fleet_and_index(small_fleet: Path, root: Path) -> tuple[Path, Path]:
     """root/fleet (a copy of the small fleet) indexed with Scan Context into root/idx."""

@@ -29,6 +29,7 @@ from pathlib import Path
 
 from cvtstream.atomic import write_text_atomic
 from cvtstream.errors import LogNotFoundError
+from cvtstream.sources.rosbag_log import is_rosbag2_folder
 
 __all__ = ["LOGS_FILE", "record_location", "resolve_log", "resolve_logs", "stored_log_path"]
 
@@ -87,12 +88,13 @@ def _not_found(stored: str, tried: list[Path], logs: object, others: int = 0) ->
 
 
 def resolve_log(stored: str, index_dir: str | Path, logs: str | Path | None = None) -> Path:
-    """The file a ``log`` value of the index at ``index_dir`` names (the rule is the module's);
+    """The log a ``log`` value of the index at ``index_dir`` names (a file, or a rosbag2 bag's
+    folder; the rule is the module's);
     :class:`LogNotFoundError` naming the stored path and where it was looked for when none
     exists."""
     tried = _candidates(stored, index_dir, logs)
     for path in tried:
-        if path.is_file():
+        if path.is_file() or is_rosbag2_folder(path):
             return path
     raise _not_found(stored, tried, logs)
 
