@@ -105,14 +105,40 @@ uint32 count
 """
 
 
+def built_once(
+    factory: pytest.TempPathFactory, name: str, build: Callable[[Path], None], *, copy: bool = False
+) -> Path:
+    """A session fixture's folder built once for the whole run, by the first xdist worker that
+    asks (the others wait for it), instead of once per worker: the CVTNet indexes cost 13-20 s
+    each. ``copy``: each worker gets its own copy, at the same depth so that the relative log
+    paths an index stores still lead to the shared logs, for fixtures a test may write into
+    (an index gets its search files and lock when first matched)."""
+    from filelock import FileLock
+
+    worker = os.environ.get("PYTEST_XDIST_WORKER")
+    root = factory.getbasetemp().parent if worker else factory.getbasetemp()
+    built = root / f"shared-{name}"
+    with FileLock(f"{built}.lock"):
+        if not (built / ".built").is_file():
+            shutil.rmtree(built, ignore_errors=True)
+            built.mkdir()
+            build(built)
+            (built / ".built").touch()
+    if not copy:
+        return built
+    mine = root / f"{worker or 'main'}-{name}"
+    if not mine.exists():
+        shutil.copytree(built, mine)
+    return mine
+
+
 @pytest.fixture(scope="session")
 def small_fleet(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Three simulated VLP-16 sessions of 30 scans (base, reverse, lane): read-only, shared."""
     from cvtstream.synth import FleetConfig, write_fleet
 
-    out = tmp_path_factory.mktemp("small_fleet")
-    write_fleet(out, FleetConfig(sessions=3, scans_per_session=30, sensor="vlp16", seed=2))
-    return out
+    return built_once(tmp_path_factory, "small_fleet", lambda out: write_fleet(
+        out, FleetConfig(sessions=3, scans_per_session=30, sensor="vlp16", seed=2)))  # fmt: skip
 
 
 @pytest.fixture(scope="session")
@@ -122,9 +148,8 @@ def training_fleet(tmp_path_factory: pytest.TempPathFactory) -> Path:
     embedding work."""
     from cvtstream.synth import FleetConfig, write_fleet
 
-    out = tmp_path_factory.mktemp("training_fleet")
-    write_fleet(out, FleetConfig(sessions=3, scans_per_session=18, sensor="vlp16", seed=2))
-    return out
+    return built_once(tmp_path_factory, "training_fleet", lambda out: write_fleet(
+        out, FleetConfig(sessions=3, scans_per_session=18, sensor="vlp16", seed=2)))  # fmt: skip
 
 
 @pytest.fixture(scope="session")
@@ -132,9 +157,12 @@ def reference_weights(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """``make_reference_weights.py`` run into a temporary folder (released checkpoint layout)."""
     script = shared_path("reference", "make_reference_weights.py")
     shapes = shared_path("reference", "cvtnet_state_dict_shapes.json")
-    out = tmp_path_factory.mktemp("weights") / "reference.pth.tar"
-    subprocess.run([sys.executable, str(script), str(shapes), str(out)], check=True, timeout=300)
-    return out
+
+    def build(out: Path) -> None:
+        subprocess.run([sys.executable, str(script), str(shapes), str(out / "reference.pth.tar")],
+                       check=True, timeout=300)  # fmt: skip
+
+    return built_once(tmp_path_factory, "weights", build) / "reference.pth.tar"
 
 
 def trained_like(path: Path, name: str = "vlp16", **changed: object) -> Path:
@@ -243,11 +271,13 @@ def cvtnet_index(tmp_path_factory: pytest.TempPathFactory, small_fleet: Path) ->
     from cvtstream.indexing.spec import IndexSpec
     from cvtstream.pipeline import index_logs
 
-    out = tmp_path_factory.mktemp("cvt") / "idx"
     spec = IndexSpec(descriptor="cvtnet", weights="random", preset="vlp16", precision="fp32",
                      batch_size=8)  # fmt: skip
-    assert index_logs([small_fleet], out, spec).exit_code == 0
-    return out
+
+    def build(out: Path) -> None:
+        assert index_logs([small_fleet], out / "idx", spec).exit_code == 0
+
+    return built_once(tmp_path_factory, "cvtnet_index", build, copy=True) / "idx"
 
 
 @pytest.fixture(scope="session")
