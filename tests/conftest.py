@@ -33,9 +33,9 @@ def pytest_configure(config: pytest.Config) -> None:
     if not worker.startswith("gw") or count < 2 or not hasattr(os, "sched_setaffinity"):
         return
     cpus = sorted(os.sched_getaffinity(0))
-    share = cpus[int(worker[2:]) % count :: count]
-    if len(cpus) < count or not share:
-        return
+    # More workers than CPUs (-n 3 on 2 cores, to fill the time one waits on a process it
+    # started): each still gets one CPU of its own share, round the CPUs there are.
+    share = cpus[int(worker[2:]) % count :: count] or [cpus[int(worker[2:]) % len(cpus)]]
     os.sched_setaffinity(0, share)
     if "torch" in sys.modules:  # its pool was sized when it loaded
         sys.modules["torch"].set_num_threads(len(share))
@@ -150,6 +150,44 @@ def training_fleet(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
     return built_once(tmp_path_factory, "training_fleet", lambda out: write_fleet(
         out, FleetConfig(sessions=3, scans_per_session=18, sensor="vlp16", seed=2)))  # fmt: skip
+
+
+@pytest.fixture(scope="session")
+def validation_log(tmp_path_factory: pytest.TempPathFactory, training_fleet: Path) -> Path:
+    """The training fleet's 02-lane cut to its first 4 scans (every message up to the 5th
+    cloud, as recorded): the validation sessions of the training tests. Validation embeds
+    these and every training scan after each epoch, so 4 scans instead of 18 take a third
+    off every training run."""
+    from mcap.reader import make_reader as reader_of
+    from mcap.writer import Writer
+
+    def build(out: Path) -> None:
+        channels: dict[int, int] = {}
+        schemas: dict[int, int] = {}
+        clouds = 0
+        with (
+            open(training_fleet / "02-lane.mcap", "rb") as f,
+            open(out / "02-lane.mcap", "wb") as g,
+        ):
+            writer = Writer(g)
+            writer.start()
+            for schema, channel, message in reader_of(f).iter_messages(log_time_order=True):
+                if schema is not None and schema.name.endswith("PointCloud2"):
+                    clouds += 1
+                    if clouds > 4:
+                        break
+                if schema is not None and schema.id not in schemas:
+                    schemas[schema.id] = writer.register_schema(schema.name, schema.encoding,
+                                                                schema.data)  # fmt: skip
+                if channel.id not in channels:
+                    channels[channel.id] = writer.register_channel(
+                        channel.topic, channel.message_encoding,
+                        schemas.get(channel.schema_id, 0), channel.metadata)  # fmt: skip
+                writer.add_message(channels[channel.id], message.log_time, message.data,
+                                   message.publish_time, message.sequence)  # fmt: skip
+            writer.finish()
+
+    return built_once(tmp_path_factory, "validation_log", build) / "02-lane.mcap"
 
 
 @pytest.fixture(scope="session")

@@ -417,9 +417,11 @@ def test_errors_are_json_too_and_choices_are_checked(tmp_path: Path) -> None:
     assert bad.returncode == 2 and "CVTSTREAM_BACKEND" in bad.stderr
 
 
-def test_train_json_gives_one_object_per_epoch(tmp_path: Path, training_fleet: Path) -> None:
+def test_train_json_gives_one_object_per_epoch(
+    tmp_path: Path, training_fleet: Path, validation_log: Path
+) -> None:
     log = training_fleet / "00-base.mcap"
-    done = _run("train", "--sessions", log, "--val", training_fleet / "02-lane.mcap", "--out",
+    done = _run("train", "--sessions", log, "--val", validation_log, "--out",
                 tmp_path / "m.pth.tar", "--epochs", "1", "--preset", "vlp16", "--anchors-every",
                 "15", "--max-steps", "1", "--precision", "fp32", "--json")  # fmt: skip
     assert done.returncode == 0, done.stderr
@@ -430,7 +432,7 @@ def test_train_json_gives_one_object_per_epoch(tmp_path: Path, training_fleet: P
     assert summary["event"] == "summary" and summary["best_epoch"] == (1 if better else 0)
     # The logs as arguments, as index takes them (--sessions is the older spelling).
     again = _run("train", log, "--out", tmp_path / "m.pth.tar", "--epochs", "1", "--preset",
-                 "vlp16", "--val", training_fleet / "02-lane.mcap", "--anchors-every", "15",
+                 "vlp16", "--val", validation_log, "--anchors-every", "15",
                  "--max-steps", "1", "--precision", "fp32", "--json")  # fmt: skip
     assert again.returncode == 0, again.stderr  # the same settings: found done
     assert _events(again.stdout)[-1]["epochs_run"] == 0

@@ -240,7 +240,9 @@ def _cluster(settings: EngineSettings) -> Iterator[None]:
     started = not ray.is_initialized()
     if started:
         ray.init(
-            address=address,
+            # No address: a cluster of its own, even where another runs on this machine (Ray
+            # would join that one, and refuse the num_cpus asked for).
+            address=address or "local",
             num_cpus=None if address else settings.num_cpus,
             include_dashboard=False,
             log_to_driver=False,

@@ -92,11 +92,11 @@ def test_tuples_hold_positives_near_and_negatives_far(cache, labels: str) -> Non
 
 
 def test_a_short_run_checkpoints_in_the_released_format_and_resumes(
-    tmp_path: Path, training_fleet: Path
+    tmp_path: Path, training_fleet: Path, validation_log: Path
 ) -> None:
     out = tmp_path / "model.pth.tar"
     config = TrainConfig(
-        sessions=[training_fleet / "00-base.mcap"], val=[training_fleet / "02-lane.mcap"], out=out,
+        sessions=[training_fleet / "00-base.mcap"], val=[validation_log], out=out,
         epochs=1, preset="vlp16", anchors_every=10, max_steps=2, precision="fp32", positives=2,
         negatives=2, positive_m=3.0, negative_m=8.0,
     )  # fmt: skip
@@ -123,11 +123,11 @@ def test_a_short_run_checkpoints_in_the_released_format_and_resumes(
 
 
 def test_validation_without_a_true_match_keeps_the_latest(
-    tmp_path: Path, training_fleet: Path
+    tmp_path: Path, training_fleet: Path, validation_log: Path
 ) -> None:
     out = tmp_path / "m.pth.tar"
     config = TrainConfig(sessions=[training_fleet / "00-base.mcap"],
-                         val=[training_fleet / "02-lane.mcap"], out=out, epochs=1, preset="vlp16",
+                         val=[validation_log], out=out, epochs=1, preset="vlp16",
                          anchors_every=10, max_steps=1, precision="fp32", positives=2, negatives=2,
                          val_radius_m=0.001)  # fmt: skip
     done = train(config)  # no lane scan lies within 1 mm of a training scan: nothing to measure
@@ -142,12 +142,14 @@ def test_no_positives_is_a_clear_error(tmp_path: Path, training_fleet: Path) -> 
         train(config)
 
 
-def test_train_on_the_command_line(tmp_path: Path, training_fleet: Path) -> None:
+def test_train_on_the_command_line(
+    tmp_path: Path, training_fleet: Path, validation_log: Path
+) -> None:
     out = tmp_path / "cli.pth.tar"
     log = str(training_fleet / "00-base.mcap")
     run = ["train", "--sessions", log, "--out", str(out)]
     run += ["--epochs", "1", "--preset", "vlp16", "--anchors-every", "15", "--max-steps", "1"]
-    run += ["--precision", "fp32", "--augment", "--val", str(training_fleet / "02-lane.mcap")]
+    run += ["--precision", "fp32", "--augment", "--val", str(validation_log)]
     done = run_cli(*run)
     assert done.returncode == 0, done.stderr
     assert "start: Recall@1" in done.stdout and "epoch 1: loss" in done.stdout and out.exists()
@@ -215,13 +217,13 @@ def test_sessions_that_give_no_positives_are_named(tmp_path: Path, training_flee
 
 
 def test_patience_stops_by_validation_and_the_checkpoint_records_the_schedule(
-    tmp_path: Path, training_fleet: Path
+    tmp_path: Path, training_fleet: Path, validation_log: Path
 ) -> None:
     out = tmp_path / "model.pth.tar"
     # A learning rate too small to change Recall@1: no epoch beats the start, which stays
     # the best, and patience 1 stops after the first epoch.
     config = TrainConfig(
-        sessions=[training_fleet / "00-base.mcap"], val=[training_fleet / "02-lane.mcap"], out=out,
+        sessions=[training_fleet / "00-base.mcap"], val=[validation_log], out=out,
         epochs=3, preset="vlp16", anchors_every=10, max_steps=1, precision="fp32", positives=2,
         negatives=2, lr=1e-12, patience=1,
     )  # fmt: skip
@@ -262,7 +264,7 @@ def test_hard_negatives_are_the_nearest_far_scans_in_descriptor_space(cache) -> 
 
 
 def test_hard_mining_refreshes_every_epoch_from_the_validation_embedding(
-    tmp_path: Path, training_fleet: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, training_fleet: Path, validation_log: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     refreshed: list[np.ndarray] = []
     original = TupleSampler.refresh
@@ -273,7 +275,7 @@ def test_hard_mining_refreshes_every_epoch_from_the_validation_embedding(
 
     monkeypatch.setattr(TupleSampler, "refresh", spy)
     config = TrainConfig(sessions=[training_fleet / "00-base.mcap"],
-                         val=[training_fleet / "02-lane.mcap"], out=tmp_path / "m.pth.tar",
+                         val=[validation_log], out=tmp_path / "m.pth.tar",
                          preset="vlp16", epochs=2, anchors_every=10, max_steps=2,
                          precision="fp32", positives=2, negatives=2, mining="hard",
                          positive_m=3.0, negative_m=8.0, lr=1e-3)  # fmt: skip
@@ -294,7 +296,7 @@ def test_hard_mining_refreshes_every_epoch_from_the_validation_embedding(
 
 
 def test_a_trained_checkpoint_carries_its_projection_and_provenance_into_index(
-    tmp_path: Path, training_fleet: Path
+    tmp_path: Path, training_fleet: Path, validation_log: Path
 ) -> None:
     from cvtstream import __version__
     from cvtstream.indexing.spec import IndexSpec
@@ -302,7 +304,7 @@ def test_a_trained_checkpoint_carries_its_projection_and_provenance_into_index(
     from tests.conftest import shared_path
 
     out = tmp_path / "model.pth.tar"
-    base, lane = training_fleet / "00-base.mcap", training_fleet / "02-lane.mcap"
+    base, lane = training_fleet / "00-base.mcap", validation_log
     config = TrainConfig(sessions=[base], val=[lane], out=out, epochs=1, preset="vlp16",
                          anchors_every=10, max_steps=1, precision="fp32", positives=2,
                          negatives=2)  # fmt: skip
