@@ -10,7 +10,7 @@ import errno
 import os
 import tempfile
 from abc import ABC, abstractmethod
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from types import TracebackType
 from typing import IO, TypeVar
@@ -129,3 +129,18 @@ def atomic_file(path: str | Path) -> Iterator[IO[bytes]]:
 def write_text_atomic(path: str | Path, text: str) -> None:
     with atomic_file(path) as f:
         f.write(text.encode("utf-8"))
+
+
+def write_lines_atomic(path: str | Path, lines: Iterable[str], batch: int = 4096) -> Path:
+    """Text lines to ``path``, whole or not at all, ``batch`` lines a write: a pose graph of a
+    million edges is never one string in memory."""
+    target = Path(path)
+    with atomic_file(target) as f:
+        pending: list[str] = []
+        for line in lines:
+            pending.append(line)
+            if len(pending) >= batch:
+                f.write("".join(pending).encode("utf-8"))
+                pending.clear()
+        f.write("".join(pending).encode("utf-8"))
+    return target

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from cvtstream.atomic import atomic_file
+from cvtstream.atomic import atomic_file, write_lines_atomic
 from cvtstream.errors import InvalidArgumentError, SourceError
 from cvtstream.geometry import pose_from_quat
 from cvtstream.posegraph.graph import Edges, PoseGraph
@@ -39,7 +39,6 @@ __all__ = ["VERTEX_MAP_COLUMNS", "read_g2o_vertices", "write_g2o", "write_vertex
 
 VERTEX_MAP_COLUMNS = ("vertex", "session", "topic", "seq", "stamp_ns")
 _UPPER = np.triu_indices(6)
-_LINES_PER_WRITE = 4096
 
 
 def _number(value: float) -> str:
@@ -87,15 +86,7 @@ def write_g2o(
             raise InvalidArgumentError(
                 f"values hold {poses.shape[0]} poses, the graph {graph.num_vertices} vertices"
             )
-    with atomic_file(path) as f:
-        batch: list[str] = []
-        for line in _lines(graph, poses):
-            batch.append(line)
-            if len(batch) >= _LINES_PER_WRITE:
-                f.write("".join(batch).encode("ascii"))
-                batch.clear()
-        f.write("".join(batch).encode("ascii"))
-    return path
+    return write_lines_atomic(path, _lines(graph, poses))
 
 
 def write_vertex_map(graph: PoseGraph, out: str | Path) -> Path:

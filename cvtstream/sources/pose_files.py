@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from cvtstream.atomic import atomic_file
+from cvtstream.atomic import write_lines_atomic
 from cvtstream.errors import InvalidArgumentError, PoseFileError
 from cvtstream.geometry import matrix_to_quat, pose_from_quat
 from cvtstream.sources.trajectory import StampedTrajectory
@@ -28,7 +28,6 @@ from cvtstream.sources.trajectory import StampedTrajectory
 FORMATS = ("kitti", "kitti-times", "tum", "csv")
 #: What :func:`write_pose_file` writes: TUM (stamped) and plain KITTI (3x4 a line, no time).
 WRITE_FORMATS = ("tum", "kitti")
-_LINES_PER_WRITE = 4096
 
 _NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
 _SPLIT = re.compile(r"[,\s]+")
@@ -328,13 +327,4 @@ def write_pose_file(
         )
     if not np.isfinite(mats).all():
         raise InvalidArgumentError("poses: every pose must be finite (leave unposed scans out)")
-    target = Path(path)
-    with atomic_file(target) as f:
-        batch: list[str] = []
-        for line in _pose_lines(stamps, mats, format):
-            batch.append(line)
-            if len(batch) >= _LINES_PER_WRITE:
-                f.write("".join(batch).encode("ascii"))
-                batch.clear()
-        f.write("".join(batch).encode("ascii"))
-    return target
+    return write_lines_atomic(path, _pose_lines(stamps, mats, format))

@@ -226,3 +226,29 @@ def test_kitti_mcap_tf_and_pose_topic_match_ground_truth() -> None:
         assert np.abs(got["tf"][:3, 3] - cam[:3, 3]).max() > 0.1 or frame == 0
     frame52 = scans[KITTI00_FRAMES.index(52)][1]["tf"]
     np.testing.assert_allclose(frame52[:3, 3], [48.59, 2.80, 1.33], atol=0.01)
+
+
+@pytest.mark.parametrize("fmt", ["tum", "kitti"])
+def test_written_pose_files_read_back_to_the_same_floats(tmp_path: Path, fmt: str) -> None:
+    from scipy.spatial.transform import Rotation
+
+    from cvtstream.errors import InvalidArgumentError
+    from cvtstream.sources.pose_files import write_pose_file
+
+    rng = np.random.default_rng(4)
+    poses = np.tile(np.eye(4), (5, 1, 1))
+    poses[:, :3, :3] = Rotation.from_rotvec(rng.normal(0, 1, (5, 3))).as_matrix()
+    poses[:, :3, 3] = rng.normal(0, 100, (5, 3))
+    stamps = 1_317_354_005_390_861_001 + np.arange(5) * 100_000_007
+    path = write_pose_file(tmp_path / f"t.{fmt}", stamps, poses, format=fmt)
+    read = read_pose_file(path, format=fmt)
+    if fmt == "tum":
+        assert read.trajectory is not None
+        np.testing.assert_array_equal(read.trajectory.stamps_ns, stamps)  # exact to the ns
+        np.testing.assert_allclose(read.trajectory.matrices, poses, atol=1e-12)
+    else:
+        np.testing.assert_array_equal(read.by_index, poses)  # the 3x4 numbers as they were
+    poses[2, 0, 3] = np.nan
+    with pytest.raises(InvalidArgumentError, match="finite"):
+        write_pose_file(tmp_path / "bad", stamps, poses, format=fmt)
+    assert not (tmp_path / "bad").exists()
