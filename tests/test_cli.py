@@ -888,6 +888,7 @@ def test_run_json_gives_events_then_a_summary(tmp_path: Path, small_fleet: Path)
     events = _events(done.stdout)
     assert [e["event"] for e in events] == ["unit", "match", "summary"]
     assert events[0]["model"] == "sc" and events[0]["rows"] == 30
+    assert events[0]["log"] == str((small_fleet / "02-lane.mcap").resolve())  # as index --json
     summary = events[-1]
     assert summary["exit_code"] == 0 and summary["report"] is None
     assert summary["index"]["sc"]["scans"] == 30 and set(summary["matches"]) == {"sc"}

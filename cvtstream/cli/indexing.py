@@ -242,7 +242,7 @@ def _json_pipeline_events() -> PipelineEvents:
 
     def index(name: str) -> IndexEvents:
         return IndexEvents(unit_done=lambda unit, entry: emit(
-            "unit", model=name, log=unit.log, session=unit.session, topic=unit.topic,
+            "unit", model=name, log=unit.path, session=unit.session, topic=unit.topic,
             part=unit.part, rows=entry["rows"], error=entry.get("report", {}).get("error"),
         ), preset_chosen=lambda note: emit("preset", model=name, note=note))  # fmt: skip
 
