@@ -53,7 +53,14 @@ def convert(
 def synth(
     out: Annotated[Path, typer.Option("--out", help="Folder to write the session logs into.")],
     sessions: Annotated[int, typer.Option(help="Sessions (logs) to drive.")] = 3,
-    scans_per_session: Annotated[int, typer.Option(help="Sweeps per session (10 Hz).")] = 100,
+    scans_per_session: Annotated[
+        int | None,
+        typer.Option(
+            help="Sweeps per session (10 Hz; default 100, with --route as many as its frames "
+            "last: then a cap).",
+            show_default=False,
+        ),
+    ] = None,
     sensor: Annotated[Sensor, typer.Option(help="LiDAR to simulate.")] = HDL32E,
     seed: Annotated[int, typer.Option(help="Same seed, same town, same logs.")] = 0,
     gnss: Annotated[bool, typer.Option(help="Also record a NavSatFix topic.")] = False,
@@ -67,22 +74,41 @@ def synth(
             "gardens, road works, a sensor mount per vehicle."
         ),
     ] = "classic",
+    route: Annotated[
+        Path | None,
+        typer.Option(
+            help="Drive a real trajectory (KITTI, TUM or CSV pose file): the town is generated "
+            "around it and its own revisits become the fleet's.",
+            show_default=False,
+        ),
+    ] = None,
+    frames: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="With --route: one session's frames, FIRST-LAST (repeat it; default: the "
+            "route cut into --sessions equal parts).",
+            show_default=False,
+        ),
+    ] = None,
 ) -> None:
     """Simulate a fleet: sessions driving one procedural town, written as ROS 2 MCAP logs.
 
     Session 0 drives a route; the others revisit it (reverse, other lane, partly, again), with
-    parked cars, trees and a few buildings changed between days.
+    parked cars, trees and a few buildings changed between days. With --route the sessions
+    drive a real trajectory, cut by --frames (as KITTI's benchmarks cut 00 into 0-2999 and
+    3200-4540), and its loops and reverse passes are the revisits.
     """
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
 
     from cvtstream.pipeline.synth import SynthStage, run_synth
 
-    stage = SynthStage(out=out, sessions=sessions, scans_per_session=scans_per_session,
-                       sensor=sensor.value, seed=seed, gnss=gnss, blocks=blocks,
-                       world=world)  # fmt: skip
+    given = {} if scans_per_session is None else {"scans_per_session": scans_per_session}
+    stage = SynthStage(out=out, sessions=sessions, sensor=sensor.value, seed=seed, gnss=gnss,
+                       blocks=blocks, world=world, route=route,
+                       frames=None if not frames else tuple(frames), **given)  # fmt: skip
     columns = (*Progress.get_default_columns()[:1], BarColumn(), MofNCompleteColumn())
     with Progress(*columns, TimeRemainingColumn(), console=err_console) as bar:
-        task = bar.add_task(f"synth {sensor.value}", total=sessions * scans_per_session)
+        task = bar.add_task(f"synth {sensor.value}", total=stage.total_scans())
         result = run_synth(stage, progress=lambda n: bar.advance(task, n))
     table = Table("log", "kind", "scans", "route m", "lane", "start (UTC)", box=None)
     for log in result.logs:

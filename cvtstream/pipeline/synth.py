@@ -23,7 +23,7 @@ class SynthStage(FleetConfig):
     def written(self) -> bool:
         """Whether the folder already holds a log per session (a pipeline then skips it)."""
         have = sorted(self.out.glob("*.mcap")) if self.out.is_dir() else []
-        return len(have) >= self.sessions
+        return len(have) >= (self.sessions if self.frames is None else len(self.frames))
 
 
 @dataclass(frozen=True)
@@ -44,5 +44,5 @@ def run_synth(stage: SynthStage, progress: Callable[[int], None] | None = None) 
     """Write every session; ``progress`` is called with 1 after each scan."""
     from cvtstream.synth.fleet import write_fleet
 
-    config = FleetConfig(**stage.model_dump(exclude={"out"}))
+    config = FleetConfig(**stage.model_dump(exclude={"out"}, exclude_unset=True))
     return SynthResult(write_fleet(stage.out, config, progress=progress))

@@ -45,25 +45,27 @@ from __future__ import annotations
 import heapq
 import itertools
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar, get_args
+from typing import Any, ClassVar, Protocol, get_args
 
 import numpy as np
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 
 from cvtstream.choices import World
 from cvtstream.config import Settings
 from cvtstream.geometry import enu_to_geodetic, quat_from_yaw
 from cvtstream.sources.session_writer import SessionWriter
-from cvtstream.synth.motion import wheel_odometry
+from cvtstream.synth.corridor import corridor_traffic, generate_corridor
+from cvtstream.synth.motion import Motion, wheel_odometry
 from cvtstream.synth.raycast import cast_sweep
-from cvtstream.synth.routes import SessionKind, SessionPlan, plan_sessions
+from cvtstream.synth.route import FrameRange, Route, parse_frames, read_route
+from cvtstream.synth.routes import SessionKind, plan_sessions
 from cvtstream.synth.scene import Cylinders, Ellipsoids, Prisms, Scene
 from cvtstream.synth.sensors import SensorModel, sensor, sensors
-from cvtstream.synth.streetscape import Streetscape, generate_streetscape
-from cvtstream.synth.town import Town, generate_town
+from cvtstream.synth.streetscape import generate_streetscape
+from cvtstream.synth.town import generate_town
 from cvtstream.synth.traffic import generate_traffic
 from cvtstream.synth.vehicle import Mount, draw_mount
 
@@ -99,6 +101,33 @@ class FleetConfig(Settings):
         "facades, gardens, road works and a mount of its own per vehicle",
     )
 
+    route: Path | None = Field(
+        default=None,
+        description="drive a real trajectory (a KITTI, TUM or CSV pose file) instead of a "
+        "random one; the town is generated around it",
+    )
+    frames: tuple[str, ...] | None = Field(
+        default=None,
+        description="with route: each session's frames, FIRST-LAST (default: the route cut "
+        "into `sessions` equal parts)",
+    )
+
+    @field_validator("frames")
+    @classmethod
+    def _frame_ranges(cls, ranges: tuple[str, ...] | None) -> tuple[str, ...] | None:
+        if ranges is not None:
+            for text in ranges:
+                parse_frames(text)
+            if not ranges:
+                raise ValueError("give at least one frame range")
+        return ranges
+
+    @model_validator(mode="after")
+    def _frames_need_a_route(self) -> FleetConfig:
+        if self.frames is not None and self.route is None:
+            raise ValueError("frames are frames of a route: give route too")
+        return self
+
     @field_validator("world", mode="before")
     @classmethod
     def _known_world(cls, name: object) -> object:
@@ -115,6 +144,30 @@ class FleetConfig(Settings):
 
     def sensor_model(self) -> SensorModel:
         return sensor(self.sensor)
+
+    def session_frames(self, route: Route) -> list[FrameRange]:
+        """The frame range of every session on ``route``."""
+        if self.frames is None:
+            return route.split(self.sessions)
+        ranges = [parse_frames(text) for text in self.frames]
+        for frames in ranges:
+            route.check(frames)
+        return ranges
+
+    def route_scans(self, drive: Motion) -> int:
+        """Sweeps of a session on a route: as many as its frames last, capped by
+        ``scans_per_session`` when that is given."""
+        scans = int(drive.duration * self.sensor_model().rate_hz + 1e-6) + 1
+        if "scans_per_session" in self.model_fields_set:
+            scans = min(scans, self.scans_per_session)
+        return scans
+
+    def total_scans(self) -> int:
+        """Sweeps the whole fleet will write (reads the route, if any)."""
+        if self.route is None:
+            return self.sessions * self.scans_per_session
+        route = read_route(self.route)
+        return sum(self.route_scans(route.drive(f)) for f in self.session_frames(route))
 
     def town_blocks(self) -> int:
         """Blocks a side: enough that a session rarely drives a street twice."""
@@ -197,30 +250,43 @@ class _Ordered:
                 self.writer.write_message(topic, schema, msg, log_time)
 
 
+class _Traffic(Protocol):
+    def at(self, t: float, reach: float) -> Scene: ...
+
+
+@dataclass(frozen=True)
+class _Session:
+    """What writing one session needs, whichever town and route it comes from: the drive, the
+    town as that day finds it, its traffic (realistic world) and the road's slope."""
+
+    index: int
+    drive: Motion
+    scene: Scene
+    traffic: _Traffic | None
+    slope: Callable[[Any, Any], tuple[Any, Any]]
+    scans: int
+
+
 def _write_session(
     path: Path,
-    plan: SessionPlan,
-    town: Town,
+    plan: _Session,
     config: FleetConfig,
     start_ns: int,
     progress: Callable[[int], None] | None,
-    streetscape: Streetscape | None = None,
 ) -> int:
     model = config.sensor_model()
     mount: Mount | None = None
-    if streetscape is None:  # the classic world
-        scene = town.scene(plan.index)
+    scene, traffic = plan.scene, plan.traffic
+    if config.world == "classic":
         height = config.mount_height
     else:
-        scene = streetscape.scene(plan.index)
-        traffic = generate_traffic(town.grid, config.seed, plan)
         mount = draw_mount(config.seed, plan.index, config.mount_height)
         height = mount.height
         directions = mount.directions(model)
         own_body = mount.blocked(model)
     rng = np.random.default_rng([config.seed, 4, plan.index])
     sweep_s = 1.0 / model.rate_hz
-    scans = config.scans_per_session
+    scans = plan.scans
     duration = scans * sweep_s
     n_odom = round(duration * _ODOM_HZ) + _ODOM_HZ // 10 + 1
     t_odom = np.arange(n_odom, dtype=np.float64) / _ODOM_HZ
@@ -300,8 +366,8 @@ def _write_session(
                 )
             # The sweep: every column from where the sensor was when it fired.
             sx, sy, syaw = plan.drive.pose(t0 + col_t)
-            pitch, roll = _attitude(plan, town, t0 + sweep_s / 2)
-            if mount is None:
+            pitch, roll = _attitude(plan, t0 + sweep_s / 2)
+            if mount is None or traffic is None:
                 sweep = cast_sweep(
                     scene,
                     model,
@@ -342,13 +408,13 @@ def _write_session(
     return scans
 
 
-def _attitude(plan: SessionPlan, town: Town, t: float) -> tuple[float, float]:
+def _attitude(plan: _Session, t: float) -> tuple[float, float]:
     """Pitch (nose up) and roll (left up) of the body: the road's slope under it, plus the
     suspension's answer to braking, accelerating and cornering (about 0.4 and 0.5 degrees per
     m/s^2, as for a passenger car)."""
     _, accel, lateral = plan.drive.kinematics(t)
     x, y, yaw = plan.drive.pose(t)
-    gx, gy = town.terrain_slope(x, y)
+    gx, gy = plan.slope(x, y)
     c, s = math.cos(float(yaw)), math.sin(float(yaw))
     pitch = float(gx * c + gy * s) + math.radians(0.4) * float(accel)
     roll = float(-gx * s + gy * c) + math.radians(0.5) * float(lateral)
@@ -413,26 +479,54 @@ def write_fleet(
     model = config.sensor_model()
     folder = Path(out)
     folder.mkdir(parents=True, exist_ok=True)
-    blocks = config.town_blocks()
-    town = generate_town(config.seed, blocks, blocks)
-    streetscape = generate_streetscape(town) if config.world == "realistic" else None
-    duration = config.scans_per_session / model.rate_hz
-    plans = plan_sessions(town.grid, config.seed, config.sessions, duration)
     rng = np.random.default_rng([config.seed, 5])
     logs = []
-    for plan in plans:
-        start_ns = _EPOCH_NS + plan.index * _DAY_NS + int(rng.integers(0, 10 * 3600)) * 10**9
-        path = folder / f"{plan.index:02d}-{plan.kind}.mcap"
-        scans = _write_session(path, plan, town, config, start_ns, progress, streetscape)
+    for session, name, kind, lane in _sessions(config):
+        start_ns = _EPOCH_NS + session.index * _DAY_NS + int(rng.integers(0, 10 * 3600)) * 10**9
+        path = folder / f"{session.index:02d}-{name}.mcap"
+        scans = _write_session(path, session, config, start_ns, progress)
+        drive = session.drive
         logs.append(
             SessionLog(
-                index=plan.index,
-                kind=plan.kind,
+                index=session.index,
+                kind=kind,
                 path=path,
                 scans=scans,
                 start_ns=start_ns,
-                route_m=float(plan.drive.arc_at(scans / model.rate_hz) - plan.drive.arc_at(0.0)),
-                lane=plan.lane,
+                route_m=float(drive.arc_at(scans / model.rate_hz) - drive.arc_at(0.0)),
+                lane=lane,
             )
         )
     return logs
+
+
+def _sessions(config: FleetConfig) -> Iterator[tuple[_Session, str, SessionKind, int]]:
+    """Each session with its file name, kind and lane, the town built once and each session's
+    day made when it is written."""
+    realistic = config.world == "realistic"
+    if config.route is not None:
+        route = read_route(config.route)
+        corridor = generate_corridor(config.seed, route, realistic)
+        for index, frames in enumerate(config.session_frames(route)):
+            drive = route.drive(frames)
+            traffic: _Traffic | None = (
+                corridor_traffic(corridor, drive, config.seed, index) if realistic else None
+            )
+            session = _Session(index, drive, corridor.scene(index), traffic,
+                               corridor.terrain_slope, config.route_scans(drive))  # fmt: skip
+            yield session, f"frames-{frames}", "route", 0
+        return
+    model = config.sensor_model()
+    blocks = config.town_blocks()
+    town = generate_town(config.seed, blocks, blocks)
+    streetscape = generate_streetscape(town) if realistic else None
+    duration = config.scans_per_session / model.rate_hz
+    for plan in plan_sessions(town.grid, config.seed, config.sessions, duration):
+        if streetscape is None:
+            scene, traffic = town.scene(plan.index), None
+        else:
+            scene = streetscape.scene(plan.index)
+            traffic = generate_traffic(town.grid, config.seed, plan)
+        session = _Session(plan.index, plan.drive, scene, traffic, town.terrain_slope,
+                           config.scans_per_session)  # fmt: skip
+        yield session, plan.kind, plan.kind, plan.lane

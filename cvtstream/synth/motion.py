@@ -12,15 +12,30 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 import numpy.typing as npt
 
 from cvtstream.errors import InvalidArgumentError
 
-__all__ = ["Drive", "Odometry", "Path", "wheel_odometry"]
+__all__ = ["Drive", "Motion", "Odometry", "Path", "wheel_odometry"]
 
 F64 = npt.NDArray[np.float64]
+
+
+class Motion(Protocol):
+    """How a session moves in time: a planned :class:`Drive`, or a real route's
+    (:class:`~cvtstream.synth.route.RouteDrive`)."""
+
+    @property
+    def duration(self) -> float: ...
+
+    def arc_at(self, t: npt.ArrayLike) -> F64: ...
+
+    def kinematics(self, t: npt.ArrayLike, h: float = 0.25) -> tuple[F64, F64, F64]: ...
+
+    def pose(self, t: npt.ArrayLike) -> tuple[F64, F64, F64]: ...
 
 
 @dataclass(frozen=True)

@@ -21,8 +21,8 @@ from cvtstream.synth.town import ROAD_HALF_WIDTH, StreetGrid
 
 __all__ = ["KINDS", "SessionKind", "SessionPlan", "plan_sessions", "session_kind"]
 
-SessionKind = Literal["base", "reverse", "lane", "partial", "repeat"]
-KINDS: tuple[SessionKind, ...] = ("base", "reverse", "lane", "partial", "repeat")
+SessionKind = Literal["base", "reverse", "lane", "partial", "repeat", "route"]  # route: a real one
+KINDS: tuple[SessionKind, ...] = ("base", "reverse", "lane", "partial", "repeat")  # random routes
 Node = tuple[int, int]
 _STEPS = ((1, 0), (0, 1), (-1, 0), (0, -1))  # east, north, west, south
 _RIGHT_TURN_RADIUS = 6.0

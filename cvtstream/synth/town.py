@@ -78,13 +78,7 @@ class Town:
         The geometry stays flat; the gradient only tilts the vehicle (and so its sensor), the
         way uneven roads tilt real ones.
         """
-        x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
-        gx, gy = np.zeros_like(x), np.zeros_like(y)
-        for amp, kx, ky, phase in self.terrain:
-            k = math.hypot(kx, ky)
-            c = amp * np.cos(kx * x + ky * y + phase) / k
-            gx, gy = gx + c * kx, gy + c * ky
-        return gx, gy
+        return terrain_gradient(self.terrain, x, y)
 
     def _rng(self, session: int, what: int) -> np.random.Generator:
         return np.random.default_rng([self.seed, 7, session, what])
@@ -348,6 +342,18 @@ def generate_town(seed: int, blocks_x: int, blocks_y: int) -> Town:
         slots=_street_slots(grid, rng),
         terrain=_terrain(rng),
     )
+
+
+def terrain_gradient(terrain: F64, x: npt.ArrayLike, y: npt.ArrayLike) -> tuple[F64, F64]:
+    """Gradient at (x, y) of a surface of waves ``terrain`` [K, 4] (amplitude, wave vector x,
+    y, phase)."""
+    x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    gx, gy = np.zeros_like(x), np.zeros_like(y)
+    for amp, kx, ky, phase in terrain:
+        k = math.hypot(kx, ky)
+        c = amp * np.cos(kx * x + ky * y + phase) / k
+        gx, gy = gx + c * kx, gy + c * ky
+    return gx, gy
 
 
 def _terrain(rng: np.random.Generator, waves: int = 4) -> F64:
