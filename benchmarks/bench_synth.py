@@ -27,8 +27,24 @@ of no-return pixels in the top, middle and bottom third of the range view's rows
 each HDL-64E scan is drawn, range view above bird's-eye view (``--figure``, default
 ``benchmarks/figures/synth_vs_kitti.png``).
 
+Realism against the real image set (:func:`realism_against_real`). One real scan shows
+direction, not a fit; ``shared/data/real/bevplace-kitti`` holds a bird's-eye density image of
+every scan of KITTI 00, 02, 05 and 06 (13,064 real HDL-64E scans). Per world,
+``--realism-sessions`` sessions of ``--realism-scans`` HDL-64E sweeps are written, read back,
+rendered as those images were (:func:`cvtstream.synth.realism.render_bev_density`, the
+height cut 0.53 m above a ground plane fitted to each sweep, since the realistic world's
+mounts differ in height and tilt) and summarised as the real images are
+(:func:`cvtstream.synth.realism.image_statistics`). The
+yardstick is the real sequences' own spread: a world's mean is "within" when it lies between
+the lowest and highest of the four sequences' means, else its miss is given. The real
+sequences' statistics are cached in ``OUT/bevplace_kitti_statistics.json``, keyed by the
+number of PNGs per sequence and the statistics' names.
+
 Run ``.venv/bin/python benchmarks/bench_synth.py``; results go to ``--out`` (default
-``benchmarks/out``): ``synth_results.md`` and ``synth_results.json``.
+``benchmarks/out``): ``synth_results.md`` and ``synth_results.json``, and the part against the
+real image set also to ``synth_vs_real_set.md`` and ``synth_vs_real_set.json``. For that part
+alone (about a minute with the cache): ``--realism-only [--worlds realistic]
+[--realism-sessions S] [--realism-scans N]``.
 """
 
 from __future__ import annotations
@@ -43,9 +59,11 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
+
+from cvtstream.synth.realism import ground_heights
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -146,36 +164,6 @@ def _edges_label(edges: tuple[float, ...], i: int) -> str:
     if math.isinf(hi):
         return f">{lo:g}"
     return f"{lo:g}-{hi:g}"
-
-
-def ground_heights(xyz: Any) -> Any:
-    """Height of every point above the ground plane, fitted to the scan itself (RANSAC on the
-    points below the sensor, then least squares on the inliers): the same rule for real and
-    synthetic scans, whatever the mount height and tilt."""
-    rng = np.random.default_rng(0)
-    h = np.hypot(xyz[:, 0], xyz[:, 1])
-    low = xyz[(xyz[:, 2] < -0.4) & (h > 3.0) & (h < 30.0)]
-    if len(low) < 50:
-        return xyz[:, 2] - float(np.min(xyz[:, 2]))
-    pool = low[rng.choice(len(low), min(len(low), 5000), replace=False)]
-    best, best_count = None, -1
-    for _ in range(300):
-        a, b, c = pool[rng.choice(len(pool), 3, replace=False)]
-        normal = np.cross(b - a, c - a)
-        norm = float(np.linalg.norm(normal))
-        if norm < 1e-9 or abs(normal[2]) / norm < math.cos(math.radians(10.0)):
-            continue
-        normal = normal / norm
-        count = int((np.abs((pool - a) @ normal) < 0.12).sum())
-        if count > best_count:
-            best, best_count = (a, normal), count
-    if best is None:
-        return xyz[:, 2] - float(np.percentile(low[:, 2], 50))
-    a, normal = best
-    inl = pool[np.abs((pool - a) @ normal) < 0.12]
-    design = np.c_[inl[:, 0], inl[:, 1], np.ones(len(inl))]
-    coef, *_ = np.linalg.lstsq(design, inl[:, 2], rcond=None)
-    return xyz[:, 2] - (coef[0] * xyz[:, 0] + coef[1] * xyz[:, 1] + coef[2])
 
 
 def scan_statistics(points: Any, cfg: Any) -> dict[str, float]:
@@ -295,6 +283,199 @@ def realism_table(columns: dict[str, dict[str, float]]) -> list[str]:
     return lines
 
 
+BEVPLACE = REPO.parent / "shared" / "data" / "real" / "bevplace-kitti"
+REAL_CACHE = "bevplace_kitti_statistics.json"
+
+
+def real_set_statistics(out: Path, root: Path = BEVPLACE) -> dict[str, dict[str, Any]]:
+    """Each real sequence's image count, mean and std per statistic; computed once (about 25 s
+    for the 13,064 PNGs) and cached in ``out``, keyed by the PNGs per sequence and the
+    statistics' names."""
+    from cvtstream.synth.realism import real_statistics, sequence_images, statistic_names
+
+    key = {
+        "files": {name: len(files) for name, files in sequence_images(root).items()},
+        "statistics": statistic_names(),
+    }
+    cache = out / REAL_CACHE
+    if cache.exists():
+        cached = json.loads(cache.read_text())
+        if cached.get("key") == key:
+            seqs: dict[str, dict[str, Any]] = cached["sequences"]
+            return seqs
+    t0 = time.perf_counter()
+    seqs = {
+        name: {"images": st["images"], "mean": st["mean"], "std": st["std"]}
+        for name, st in real_statistics(root).items()
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    cache.write_text(json.dumps({"key": key, "seconds": time.perf_counter() - t0,
+                                 "sequences": seqs}, indent=1))  # fmt: skip
+    return seqs
+
+
+def simulated_set_statistics(
+    world: str, sessions: int, scans: int, seed: int, ground: float | Literal["fit"] = "fit"
+) -> dict[str, Any]:
+    """Write ``sessions`` HDL-64E sessions of ``scans`` sweeps in ``world``, render every sweep
+    as the real images were and pool the statistics of all sessions (persistence within a
+    session only)."""
+    from cvtstream.sources.scans import read_scans
+    from cvtstream.synth import FleetConfig, write_fleet
+    from cvtstream.synth.realism import image_statistics, render_bev_density
+
+    config = FleetConfig(
+        sessions=sessions, scans_per_session=scans, sensor="hdl64e", seed=seed, world=world
+    )
+    per: dict[str, list[float]] = {}
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        logs = write_fleet(tmp, config)
+        t1 = time.perf_counter()
+        for log in logs:
+            images = (render_bev_density(s.points, ground) for s in read_scans(log.path))
+            for name, values in image_statistics(images)["per_image"].items():
+                per.setdefault(name, []).extend(values)
+    t2 = time.perf_counter()
+    mean, std = {}, {}
+    for name, values in per.items():
+        arr = np.asarray(values, dtype=np.float64)
+        arr = arr[np.isfinite(arr)]
+        mean[name], std[name] = float(arr.mean()), float(arr.std())
+    return {
+        "world": world,
+        "sessions": sessions,
+        "scans_per_session": scans,
+        "seed": seed,
+        "ground": ground,
+        "images": len(per["occupied pixels"]),
+        "mean": mean,
+        "std": std,
+        "write_s": t1 - t0,
+        "render_s": t2 - t1,
+    }
+
+
+def _value(name: str, v: float) -> str:
+    return f"{v:,.0f}" if name == "occupied pixels" else f"{v:.1%}"
+
+
+def _delta(name: str, d: float) -> str:
+    return f"{d:+,.0f}" if name == "occupied pixels" else f"{100 * d:+.1f} pp"
+
+
+def _verdict(name: str, v: float, lo: float, hi: float) -> dict[str, Any]:
+    """Whether ``v`` lies in the real spread [lo, hi]; else how far out, absolute and relative
+    to the bound it misses."""
+    if lo <= v <= hi:
+        return {"within": True, "side": None, "miss": 0.0, "relative": 0.0, "text": "within"}
+    side, bound = ("below min", lo) if v < lo else ("above max", hi)
+    miss = abs(v - bound)
+    rel = miss / abs(bound) if bound else math.inf
+    digits = 2 if 100 * miss < 0.05 else 1  # "+0.0 pp above max" would read as within
+    unit = f"{miss:,.0f}" if name == "occupied pixels" else f"{100 * miss:.{digits}f} pp"
+    return {"within": False, "side": side, "miss": miss, "relative": rel,
+            "text": f"+{unit} {side} (+{rel:.{0 if rel >= 0.01 else 1}%})"}  # fmt: skip
+
+
+def realism_against_real(
+    worlds: tuple[str, ...] | list[str] = WORLDS,
+    sessions: int = 3,
+    scans: int = 60,
+    seed: int = 1,
+    out: Path = REPO / "benchmarks" / "out",
+    ground: float | Literal["fit"] = "fit",
+    info: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Simulated HDL-64E sweeps of each world against the 13,064 real KITTI bird's-eye images.
+
+    Returns the real sequences' statistics (``real``), their spread (``spread``: min and max
+    of the sequences' means), 00 against 02, 05 and 06 (``real_00_minus``: differences of the
+    means), each world's statistics (``simulated``), its verdict per statistic against the
+    spread (``verdict``), the markdown table (``table``) and the sentence above it
+    (``header``: when, where, what; ``info`` is :func:`common.machine`'s, taken here when not
+    given). Empty when the real set is missing. Writes ``synth_vs_real_set.md`` and ``.json``
+    to ``out``."""
+    from cvtstream.synth.realism import statistic_names
+
+    if not BEVPLACE.exists():
+        print(f"skipping realism against the real set: {BEVPLACE} is missing")
+        return {}
+    t0 = time.perf_counter()
+    real = real_set_statistics(out)
+    t_real = time.perf_counter() - t0
+    names = statistic_names()
+    seqs = sorted(real)
+    spread = {n: {"min": min(real[q]["mean"][n] for q in seqs),
+                  "max": max(real[q]["mean"][n] for q in seqs)} for n in names}  # fmt: skip
+    ref = seqs[0]
+    minus = {q: {n: real[ref]["mean"][n] - real[q]["mean"][n] for n in names} for q in seqs[1:]}
+    sim = {w: simulated_set_statistics(w, sessions, scans, seed, ground) for w in worlds}
+    verdict = {
+        w: {n: _verdict(n, sim[w]["mean"][n], spread[n]["min"], spread[n]["max"]) for n in names}
+        for w in worlds
+    }
+    head = [
+        "statistic",
+        *(f"real {q}" for q in seqs),
+        "real spread [min, max]",
+        f"{ref} − " + " / ".join(seqs[1:]),
+        *worlds,
+        *(f"{w} against the spread" for w in worlds),
+    ]
+    lines = ["| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
+    for n in names:
+        cells = [n, *(_value(n, real[q]["mean"][n]) for q in seqs)]
+        cells.append(f"[{_value(n, spread[n]['min'])}, {_value(n, spread[n]['max'])}]")
+        cells.append(" / ".join(_delta(n, minus[q][n]) for q in seqs[1:]))
+        cells += [_value(n, sim[w]["mean"][n]) for w in worlds]
+        cells += [verdict[w][n]["text"] for w in worlds]
+        lines.append("| " + " | ".join(cells) + " |")
+    within = {w: sum(v["within"] for v in verdict[w].values()) for w in worlds}
+    result = {
+        "config": {"worlds": list(worlds), "sessions": sessions, "scans_per_session": scans,
+                   "seed": seed, "ground": ground, "sensor": "hdl64e"},
+        "real": real,
+        "spread": spread,
+        "real_00_minus": minus,
+        "simulated": sim,
+        "verdict": verdict,
+        "within": within,
+        "statistics": names,
+        "table": lines,
+        "real_s": t_real,
+        "seconds": time.perf_counter() - t0,
+    }  # fmt: skip
+    if info is None:
+        from common import machine
+
+        info = machine("numpy", "mcap", "zstandard")
+    result["machine"] = info
+    result["header"] = real_set_header(result, info)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "synth_vs_real_set.md").write_text("\n".join([result["header"], "", *lines]) + "\n")
+    (out / "synth_vs_real_set.json").write_text(json.dumps(result, indent=1))
+    return result
+
+
+def real_set_header(against: dict[str, Any], info: dict[str, Any]) -> str:
+    """The sentence above the table against the real set: when, where, what was simulated."""
+    c = against["config"]
+    real = against["real"]
+    counts = ", ".join(f"{q}: {real[q]['images']:,}" for q in sorted(real))
+    sims = "; ".join(
+        f"{w} {s['images']} sweeps (write {s['write_s']:.0f} s, render {s['render_s']:.0f} s)"
+        for w, s in against["simulated"].items()
+    )
+    return (
+        f"Against the real image set, measured {info['date_utc']} UTC on "
+        f"`{info['cpu_model']}`, cvtstream `{info['git_head']}`: real bevplace-kitti images "
+        f"({counts}); simulated HDL-64E, seed {c['seed']}, {c['sessions']} sessions x "
+        f"{c['scans_per_session']} sweeps per world, ground {c['ground']!r}: {sims}; "
+        f"{against['seconds']:.0f} s in all. Means over images; shares of pixels in %."
+    )
+
+
 def _shown(path: Path) -> str:
     return str(path.relative_to(REPO)) if path.is_relative_to(REPO) else str(path)
 
@@ -306,7 +487,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--sensors", nargs="+", default=list(SENSORS), choices=SENSORS)
     parser.add_argument("--worlds", nargs="+", default=list(WORLDS), choices=WORLDS)
-    parser.add_argument("--no-speed", action="store_true", help="the realism part only")
+    parser.add_argument("--no-speed", action="store_true", help="the realism parts only")
+    parser.add_argument(
+        "--realism-only",
+        action="store_true",
+        help="only the realism against the real image set (no speed, no one-scan realism)",
+    )
+    parser.add_argument(
+        "--no-real-set", action="store_true", help="skip the realism against the real image set"
+    )
+    parser.add_argument(
+        "--realism-sessions", type=int, default=3, help="sessions per world against the real set"
+    )
+    parser.add_argument(
+        "--realism-scans", type=int, default=60, help="sweeps per session against the real set"
+    )
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "out")
     parser.add_argument(
         "--figure", type=Path, default=REPO / "benchmarks" / "figures" / "synth_vs_kitti.png"
@@ -323,6 +518,14 @@ def main(argv: list[str] | None = None) -> int:
     from common import machine
 
     info = machine("numpy", "mcap", "zstandard")
+    if args.realism_only:
+        only = realism_against_real(
+            args.worlds, args.realism_sessions, args.realism_scans, args.seed, args.out, info=info
+        )
+        if only:
+            print(only["header"], "", *only["table"], sep="\n")
+            print(f"({only['seconds']:.1f} s; {_shown(args.out / 'synth_vs_real_set.md')})")
+        return 0
     keys = [(n, w) for n in args.sensors for w in args.worlds]
     runs: dict[str, list[dict[str, Any]]] = {f"{n} {w}": [] for n, w in keys}
     for _ in range(0 if args.no_speed else args.repeat):
@@ -363,12 +566,21 @@ def main(argv: list[str] | None = None) -> int:
             "",
             *realism_table(columns),
         ]
+    against: dict[str, Any] = {}
+    if not args.no_real_set:
+        against = realism_against_real(
+            args.worlds, args.realism_sessions, args.realism_scans, args.seed, args.out, info=info
+        )
+    if against:
+        lines += ["", against["header"], "", *against["table"]]
     table = "\n".join(lines)
     print(table)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "synth_results.md").write_text(table + "\n")
     (args.out / "synth_results.json").write_text(
-        json.dumps({"machine": info, "runs": runs, "realism": columns}, indent=1)
+        json.dumps(
+            {"machine": info, "runs": runs, "realism": columns, "real_set": against}, indent=1
+        )
     )
     return 0
 
