@@ -72,6 +72,8 @@ KITTI = REPO.parent / "shared" / "data" / "real" / "kitti00_sessionA_first_pass.
 NCLT = REPO.parent / "shared" / "data" / "real" / "nclt" / "2012-01-15_1326652795280148.bin"
 NCLT_SENSOR_Z = 1.05  # the sensor above the scan's frame origin (cvtstream.projection's note)
 WORLDS = ("classic", "realistic")
+ROUTE_WORLD = "realistic-kitti00"  # the realistic world around KITTI 00's own route
+REAL_SET_WORLDS = (*WORLDS, ROUTE_WORLD)
 SWEEPS = (5, 15, 25, 35, 45)  # the sweeps of a session averaged per world
 RANGE_EDGES = (0.0, 5.0, 10.0, 20.0, 40.0, math.inf)
 HEIGHT_EDGES = (-math.inf, 0.3, 1.0, 2.0, 4.0, 8.0, math.inf)
@@ -324,9 +326,15 @@ def simulated_set_statistics(
     from cvtstream.synth import FleetConfig, write_fleet
     from cvtstream.synth.realism import image_statistics, render_bev_density
 
-    config = FleetConfig(
-        sessions=sessions, scans_per_session=scans, sensor="hdl64e", seed=seed, world=world
-    )
+    if world == ROUTE_WORLD:  # the realistic world around KITTI 00's own route
+        span = 4541 // sessions
+        frames = tuple(f"{k * span}-{k * span + scans - 1}" for k in range(sessions))
+        config = FleetConfig(route=BEVPLACE / "00" / "pose.txt", frames=frames,
+                             sensor="hdl64e", seed=seed, world="realistic")  # fmt: skip
+    else:
+        config = FleetConfig(
+            sessions=sessions, scans_per_session=scans, sensor="hdl64e", seed=seed, world=world
+        )
     per: dict[str, list[float]] = {}
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
@@ -379,7 +387,7 @@ def _verdict(name: str, v: float, lo: float, hi: float) -> dict[str, Any]:
 
 
 def realism_against_real(
-    worlds: tuple[str, ...] | list[str] = WORLDS,
+    worlds: tuple[str, ...] | list[str] = REAL_SET_WORLDS,
     sessions: int = 3,
     scans: int = 60,
     seed: int = 1,
@@ -486,7 +494,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--sensors", nargs="+", default=list(SENSORS), choices=SENSORS)
-    parser.add_argument("--worlds", nargs="+", default=list(WORLDS), choices=WORLDS)
+    parser.add_argument("--worlds", nargs="+", default=list(REAL_SET_WORLDS),
+                        choices=REAL_SET_WORLDS,
+                        help=f"{ROUTE_WORLD}: against the real image set only")  # fmt: skip
     parser.add_argument("--no-speed", action="store_true", help="the realism parts only")
     parser.add_argument(
         "--realism-only",
@@ -526,7 +536,7 @@ def main(argv: list[str] | None = None) -> int:
             print(only["header"], "", *only["table"], sep="\n")
             print(f"({only['seconds']:.1f} s; {_shown(args.out / 'synth_vs_real_set.md')})")
         return 0
-    keys = [(n, w) for n in args.sensors for w in args.worlds]
+    keys = [(n, w) for n in args.sensors for w in args.worlds if w in WORLDS]
     runs: dict[str, list[dict[str, Any]]] = {f"{n} {w}": [] for n, w in keys}
     for _ in range(0 if args.no_speed else args.repeat):
         for name, world in keys:

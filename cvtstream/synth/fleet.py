@@ -284,6 +284,7 @@ def _write_session(
         height = mount.height
         directions = mount.directions(model)
         own_body = mount.blocked(model)
+        rig_beam, rig_col, rig_range = mount.rig_returns(model)
     rng = np.random.default_rng([config.seed, 4, plan.index])
     sweep_s = 1.0 / model.rate_hz
     scans = plan.scans
@@ -397,6 +398,9 @@ def _write_session(
                 )
                 ranges = np.where(own_body, np.float32(0.0), sweep.ranges)
                 intensity = np.where(own_body, np.uint8(0), sweep.intensity)
+                seen = rng.random(len(rig_range)) < 0.9  # the rig's own points, most sweeps
+                ranges[rig_beam[seen], rig_col[seen]] = rig_range[seen]
+                intensity[rig_beam[seen], rig_col[seen]] = 40
                 cloud = model.cloud(ranges, intensity, directions=directions)
             out.put(
                 stamp + round(sweep_s * 1e9) + _RECEIPT_NS, model.topic, "cloud", (stamp, cloud)

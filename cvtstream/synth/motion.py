@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -19,9 +20,22 @@ import numpy.typing as npt
 
 from cvtstream.errors import InvalidArgumentError
 
-__all__ = ["Drive", "Motion", "Odometry", "Path", "wheel_odometry"]
+__all__ = ["Drive", "Motion", "Odometry", "Path", "differences", "wheel_odometry"]
 
 F64 = npt.NDArray[np.float64]
+
+
+def differences(
+    arc_at: Callable[[F64], F64], t: npt.ArrayLike, h: float, duration: float
+) -> tuple[F64, F64, F64]:
+    """Speed, acceleration and arc length at ``t`` by central differences over ``h`` seconds,
+    the window kept inside the drive: a log starts mid-drive, so before 0 there is no motion
+    to difference against (clamping there read a standing start: 30 m/s^2 at cruise)."""
+    t = np.asarray(t, dtype=np.float64)
+    lo = np.clip(t - h, 0.0, max(duration - 2.0 * h, 0.0))
+    hi = lo + 2.0 * h
+    s0, s1, s2 = arc_at(lo), arc_at(lo + h), arc_at(hi)
+    return (s2 - s0) / (2.0 * h), (s2 - 2.0 * s1 + s0) / (h * h), arc_at(t)
 
 
 class Motion(Protocol):
@@ -175,11 +189,8 @@ class Drive:
     def kinematics(self, t: npt.ArrayLike, h: float = 0.25) -> tuple[F64, F64, F64]:
         """Speed (m/s), acceleration along the path and lateral acceleration (m/s^2, left
         positive) at times ``t``, by central differences over ``h`` seconds."""
-        t = np.asarray(t, dtype=np.float64)
-        s0, s1, s2 = self.arc_at(t - h), self.arc_at(t), self.arc_at(t + h)
-        speed = (s2 - s0) / (2.0 * h)
-        accel = (s2 - 2.0 * s1 + s0) / (h * h)
-        *_, kappa = self.path.at(s1)
+        speed, accel, s = differences(self.arc_at, t, h, self.duration)
+        *_, kappa = self.path.at(s)
         return speed, accel, speed * speed * kappa
 
     def pose(self, t: npt.ArrayLike) -> tuple[F64, F64, F64]:

@@ -27,6 +27,7 @@ import numpy.typing as npt
 
 from cvtstream.errors import InvalidArgumentError, PoseFileError
 from cvtstream.sources.pose_files import read_pose_file
+from cvtstream.synth.motion import differences
 
 __all__ = ["FrameRange", "Route", "RouteDrive", "parse_frames", "read_route"]
 
@@ -148,12 +149,10 @@ class RouteDrive:
     def kinematics(self, t: npt.ArrayLike, h: float = 0.25) -> tuple[F64, F64, F64]:
         """Speed, acceleration along the route and lateral acceleration (left positive) at
         times ``t``, by central differences over ``h`` seconds."""
-        t = np.asarray(t, dtype=np.float64)
-        s0, s1, s2 = self.arc_at(t - h), self.arc_at(t), self.arc_at(t + h)
-        speed = (s2 - s0) / (2.0 * h)
-        accel = (s2 - 2.0 * s1 + s0) / (h * h)
-        _, _, y0 = self.pose(t - h)
-        _, _, y2 = self.pose(t + h)
+        speed, accel, _ = differences(self.arc_at, t, h, self.duration)
+        lo = np.clip(np.asarray(t, dtype=np.float64) - h, 0.0, max(self.duration - 2 * h, 0.0))
+        _, _, y0 = self.pose(lo)
+        _, _, y2 = self.pose(lo + 2.0 * h)
         return speed, accel, speed * (y2 - y0) / (2.0 * h)
 
 

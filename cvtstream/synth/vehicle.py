@@ -44,6 +44,28 @@ class Mount:
     body: float
     body_x: tuple[float, float]
     body_half_width: float
+    #: (azimuth rad, distance m) of the rig's parts that return a point: a rack, a mirror,
+    #: an antenna, about a metre above the road
+    rig: tuple[tuple[float, float], ...] = ()
+
+    def rig_returns(
+        self, model: SensorModel
+    ) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp], F64]:
+        """The few rays that come back from the vehicle itself (beam, column, range). Real
+        roof-mounted sensors see such points of their own car or rack in every sweep, always
+        in the same place (KITTI's HDL-64E: 4-6 pixels of its bird's-eye view, 1.2-2.1 m out,
+        0.9-1.2 m above the road)."""
+        d = self._base_directions(model)
+        beams, cols, ranges = [], [], []
+        for az, dist in self.rig:
+            col = int(np.argmin(np.abs(np.angle(np.exp(1j * (model.azimuths - az))))))
+            horizontal = np.hypot(d[0, :, col], d[1, :, col])
+            below = self.height + dist * d[2, :, col] / np.maximum(horizontal, 1e-9)
+            beam = int(np.argmin(np.abs(below - 1.05)))  # the beam reaching it at ~1 m
+            beams.append(beam)
+            cols.append(col)
+            ranges.append(dist / float(horizontal[beam]))
+        return np.array(beams, dtype=np.intp), np.array(cols, dtype=np.intp), np.array(ranges)
 
     def rotation(self) -> F64:
         """base_link_from_sensor rotation: roll about x, then pitch (nose up) about y."""
@@ -107,6 +129,8 @@ def draw_mount(seed: int, session: int, height: float) -> Mount:
     length = float(rng.uniform(4.3, 4.9))
     ahead = float(rng.uniform(-0.6, 0.2))  # sensor position ahead of the car's centre
     roof_len = float(rng.uniform(1.6, 2.3))
+    parts = int(rng.integers(6, 10))
+    rig_az, rig_dist = rng.uniform(-math.pi, math.pi, parts), rng.uniform(1.2, 2.0, parts)
     return Mount(
         height=h,
         pitch=pitch,
@@ -117,4 +141,5 @@ def draw_mount(seed: int, session: int, height: float) -> Mount:
         body=float(rng.uniform(0.95, 1.1)),
         body_x=(-length / 2 - ahead, length / 2 - ahead),
         body_half_width=float(rng.uniform(0.85, 0.95)),
+        rig=tuple(zip(rig_az.tolist(), rig_dist.tolist(), strict=True)),
     )

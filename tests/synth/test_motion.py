@@ -85,3 +85,16 @@ def test_odometry_is_exact_without_errors_and_drifts_with_them() -> None:
         drifts.append(np.hypot(odo.x[-1] - (x[-1] - x[0]), odo.y[-1] - (y[-1] - y[0])))
     # About 1 % of the 195 m driven: wheel odometry, not a ground truth in disguise.
     assert 0.3 < float(np.median(drifts)) < 8.0
+
+
+def test_a_drive_starts_moving_without_a_jolt() -> None:
+    """A log starts mid-drive: at t = 0 the car cruises, it does not accelerate from rest
+    (which pitched the first sweeps of every session by 6-10 degrees)."""
+    from cvtstream.synth.routes import plan_sessions
+    from cvtstream.synth.town import generate_town
+
+    town = generate_town(1, 6, 6)
+    (plan,) = plan_sessions(town.grid, 1, 1, 10.0)
+    speed, accel, _ = plan.drive.kinematics(np.array([0.0, 0.05, 0.1, 5.0]))
+    assert np.allclose(speed, plan.cruise, rtol=0.02)
+    assert np.abs(accel).max() < 0.5

@@ -22,9 +22,11 @@ from cvtstream.synth.routes import plan_sessions
 from cvtstream.synth.town import generate_town
 from cvtstream.synth.traffic import generate_traffic
 
-# sha256 over the bytes of both logs, in order, of the fleet below, as the simulator wrote it
-# before the realistic world existed (commit 21007f2): the classic world must not change.
-CLASSIC_SHA256 = "781ec2dbbbcb57bb23eb56417dccfe208b852f54e58e724416baee1025883b3d"
+# sha256 over the bytes of both logs, in order, of the fleet below: the classic world must not
+# change by accident. It was the bytes of commit 21007f2 (before the realistic world) until
+# the first two sweeps of a session stopped being pitched 6-10 degrees by a standing start
+# that the drive never made (motion.differences).
+CLASSIC_SHA256 = "43e83191ee7fcaca7a7c73b3f827717468f5cb8a25558155c8d98bf0e7bfcff1"
 
 
 def _tiny(world: str, sessions: int = 2, scans: int = 2, **extra: object) -> FleetConfig:
@@ -141,3 +143,26 @@ def test_the_command_line_takes_the_world(tmp_path: Path) -> None:
     (log,) = sorted((tmp_path / "f").glob("*.mcap"))
     (mount,) = _mounts(log)
     assert mount != (1.73, 0.0, 0.0)
+
+
+def test_the_recording_car_returns_a_few_points_of_its_own_in_the_realistic_world(
+    tmp_path: Path,
+) -> None:
+    """KITTI's HDL-64E sees 4-6 fixed points of its own car or rack, 1.2-2.1 m out, in every
+    sweep; the realistic world's cars do too, in the same place sweep after sweep."""
+    from cvtstream.sources.scans import read_scans
+
+    for world, expect in (("realistic", True), ("classic", False)):
+        config = FleetConfig(sessions=1, scans_per_session=3, sensor="hdl64e", seed=1,
+                             world=world)  # fmt: skip
+        (log,) = write_fleet(tmp_path / world, config)
+        near = []
+        for scan in read_scans(log.path):
+            p = scan.points
+            h = np.hypot(p[:, 0], p[:, 1])
+            own = p[(h > 1.15) & (h < 2.05) & (p[:, 2] < -0.4)]
+            near.append({(round(float(x), 1), round(float(y), 1)) for x, y in own[:, :2]})
+        if expect:  # in the same places sweep after sweep (traffic passes by)
+            assert 3 <= len(near[0] & near[1] & near[2]) <= 9, near
+        else:
+            assert not any(near)
