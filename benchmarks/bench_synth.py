@@ -316,8 +316,22 @@ def real_set_statistics(out: Path, root: Path = BEVPLACE) -> dict[str, dict[str,
     return seqs
 
 
+def _cut(scan: Any, ground: float | Literal["fit", "pose"]) -> float | Literal["fit"]:
+    """The height cut of one simulated sweep: ``pose`` cuts level in the sensor frame at the
+    sensor's true height above the road (its ground-truth z), as the real images were cut at
+    KITTI's 1.73 m, so the mount's tilt lifts the far ground into the image as the real
+    car's does; ``fit`` cuts against a plane fitted to the sweep."""
+    if ground == "pose":
+        return float(scan.pose[2, 3])
+    return ground
+
+
 def simulated_set_statistics(
-    world: str, sessions: int, scans: int, seed: int, ground: float | Literal["fit"] = "fit"
+    world: str,
+    sessions: int,
+    scans: int,
+    seed: int,
+    ground: float | Literal["fit", "pose"] = "pose",
 ) -> dict[str, Any]:
     """Write ``sessions`` HDL-64E sessions of ``scans`` sweeps in ``world``, render every sweep
     as the real images were and pool the statistics of all sessions (persistence within a
@@ -341,7 +355,7 @@ def simulated_set_statistics(
         logs = write_fleet(tmp, config)
         t1 = time.perf_counter()
         for log in logs:
-            images = (render_bev_density(s.points, ground) for s in read_scans(log.path))
+            images = (render_bev_density(s.points, _cut(s, ground)) for s in read_scans(log.path))
             for name, values in image_statistics(images)["per_image"].items():
                 per.setdefault(name, []).extend(values)
     t2 = time.perf_counter()
@@ -392,7 +406,7 @@ def realism_against_real(
     scans: int = 60,
     seed: int = 1,
     out: Path = REPO / "benchmarks" / "out",
-    ground: float | Literal["fit"] = "fit",
+    ground: float | Literal["fit", "pose"] = "pose",
     info: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Simulated HDL-64E sweeps of each world against the 13,064 real KITTI bird's-eye images.

@@ -47,6 +47,8 @@ _STEP = 1.0  # centre-line sample spacing, m
 _SAME_STREET = 6.0  # a sample this close to an earlier pass's is that street again
 _KINDS = ("residential", "urban", "open")
 _CLEARANCE = 4.5  # m: the lowest a crown may hang over the road
+_TRACK_CLEAR = 1.3  # m: nothing lower than the car's roof this close to the track
+_PARKED = 0.8  # share of a street's parking taken on a given day (residential streets are full)
 
 
 @dataclass(frozen=True)
@@ -86,7 +88,7 @@ class Corridor:
 
     def scene(self, session: int) -> Scene:
         """The route's town as session ``session`` finds it (session 0: as generated)."""
-        cars = _parked_cars(self.slots, self._rng(session, 0))
+        cars = _parked_cars(self.slots, self._rng(session, 0), share=_PARKED)
         if session == 0:
             buildings, trunks, crowns = self.buildings, self.trunks, self.crowns
         else:
@@ -220,8 +222,9 @@ def _streets(new: npt.NDArray[np.bool_], rng: np.random.Generator) -> list[_Stre
         while lo < end:
             hi = min(end, lo + int(rng.uniform(40.0, 160.0) / _STEP))
             kind = str(rng.choice(_KINDS, p=[0.55, 0.25, 0.2]))
-            half = rng.uniform(4.2, 7.5) if kind != "open" else rng.uniform(3.8, 6.0)
-            out.append(_Street(lo, hi, kind, float(half), float(rng.uniform(1.5, 3.5))))
+            half = {"urban": rng.uniform(4.5, 7.0), "residential": rng.uniform(3.8, 5.5),
+                    "open": rng.uniform(3.5, 5.0)}[kind]  # fmt: skip
+            out.append(_Street(lo, hi, kind, float(half), float(rng.uniform(1.5, 3.0))))
             lo = hi
     return out
 
@@ -243,7 +246,7 @@ def _furnish(
     for u in np.arange(0.0, length, 8.0):
         rows.prism(at(u + 4.0), side, 0.0, kerb + walk / 2, 0.0, CURB, 4.2, walk / 2, 0.25, 0)
     # Parked cars in rows, where the road is wide enough for a parking strip.
-    if w > 5.0 and rng.random() < 0.85:
+    if w > 4.0 and rng.random() < 0.9:
         for u in np.arange(rng.uniform(0.0, 4.0), length - 3.0, 6.0):
             if rng.random() < 0.9:
                 rows.slot(at(u), side, kerb - 1.1)
@@ -251,12 +254,25 @@ def _furnish(
     for u in np.arange(rng.uniform(3.0, 15.0), length, rng.uniform(22.0, 38.0)):
         rows.cylinder(at(u), side, 0.0, kerb + 0.5, 0.0, rng.uniform(6.0, 9.0), 0.11, 0.5, 0)
     # Street trees.
-    if rng.random() < (0.5 if street.kind == "urban" else 0.65):
-        for u in np.arange(rng.uniform(2.0, 8.0), length, rng.uniform(7.0, 14.0)):
+    if rng.random() < (0.5 if street.kind == "urban" else 0.75):
+        for u in np.arange(rng.uniform(2.0, 8.0), length, rng.uniform(6.0, 12.0)):
             _tree(rows, at(u + rng.uniform(-0.5, 0.5)), side, kerb + rng.uniform(0.8, 1.6), rng)
+    # Side streets: a gap in the row, furnished a block deep on both of its sides.
+    crossings: list[tuple[float, float]] = []
+    if street.kind != "open":
+        c = rng.uniform(15.0, 70.0)
+        while c < length - 20.0:
+            width = rng.uniform(9.0, 14.0)
+            crossings.append((c, c + width))
+            _side_street(rows, at(c + width / 2), side, line, width, street.kind, rng, groups)
+            c += width + rng.uniform(50.0, 130.0)
     # The property line and what stands behind it.
     u = rng.uniform(0.0, 6.0)
     while u < length - 4.0:
+        cross = next(((a, b) for a, b in crossings if a - 2.0 < u + 8.0 and u < b + 2.0), None)
+        if cross is not None:  # leave the side street's mouth open
+            u = cross[1] + 2.0
+            continue
         if street.kind == "urban":
             front = min(rng.uniform(10.0, 28.0), length - u)
             depth = rng.uniform(10.0, 16.0)
@@ -267,8 +283,8 @@ def _furnish(
             front = min(rng.uniform(8.0, 16.0), length - u)
             depth = rng.uniform(8.0, 14.0)
             height = rng.uniform(5.0, 11.0)
-            setback = rng.uniform(3.0, 10.0)
-            gap = rng.uniform(3.0, 10.0)
+            setback = rng.uniform(1.0, 6.0)
+            gap = rng.uniform(3.0, 12.0)
         else:
             front = min(rng.uniform(10.0, 40.0), length - u)
             depth = rng.uniform(8.0, 20.0)
@@ -295,9 +311,22 @@ def _furnish(
                 group,
                 turn,
             )
+        if street.kind != "open" and rng.random() < 0.6:  # a second row behind the first
+            back = line + setback + depth + rng.uniform(6.0, 16.0)
+            bdepth = rng.uniform(8.0, 14.0)
+            group = groups[-1] + 1 if groups else 0
+            groups.append(group)
+            rows.prism(mid, side, rng.uniform(-3.0, 3.0), back + bdepth / 2, CURB,
+                       CURB + height * rng.uniform(0.6, 1.3), front * rng.uniform(0.3, 0.5),
+                       bdepth / 2, rng.uniform(0.2, 0.6), 1, group)  # fmt: skip
+            for _ in range(int(rng.integers(0, 3))):  # backyard trees
+                _tree(rows, at(u + rng.uniform(0.0, front + gap)), side,
+                      line + setback + depth + rng.uniform(1.5, 6.0), rng)  # fmt: skip
         if street.kind == "residential":
             _boundary(rows, at, u, front + gap, side, line, rng)
             _garden(rows, mid, side, line, setback, front, rng)
+            if gap > 4.0 and rng.random() < 0.5:  # a tree or bushes between the houses
+                _tree(rows, at(u + front + gap / 2), side, line + setback + rng.uniform(0, 6), rng)
         elif street.kind == "open":
             _boundary(rows, at, u, front + gap, side, line + rng.uniform(0.0, 3.0), rng)
             for _ in range(int(rng.integers(0, 4))):
@@ -349,21 +378,49 @@ def _furnish(
             )
 
 
-def _tree(rows: _Rows, at: int, side: float, v: float, rng: np.random.Generator) -> None:
+def _side_street(rows: _Rows, at: int, side: float, line: float, width: float, kind: str,
+                 rng: np.random.Generator, groups: list[int]) -> None:  # fmt: skip
+    """Buildings, parked cars and trees along both sides of a side street leaving the route
+    at sample ``at``, ``width`` wide between its building lines, about a block deep."""
+    depth_out = rng.uniform(25.0, 45.0)
+    for flank in (-1.0, 1.0):
+        u_face = flank * width / 2  # the building line along the side street
+        v = line + rng.uniform(0.0, 3.0)
+        while v < line + depth_out:
+            front = rng.uniform(8.0, 18.0)
+            deep = rng.uniform(8.0, 14.0)
+            setback = rng.uniform(0.0, 1.0) if kind == "urban" else rng.uniform(2.0, 6.0)
+            group = groups[-1] + 1 if groups else 0
+            groups.append(group)
+            rows.prism(at, side, u_face + flank * (setback + deep / 2), v + front / 2, CURB,
+                       CURB + rng.uniform(5.0, 16.0), deep / 2, front / 2,
+                       rng.uniform(0.2, 0.6), 1, group)  # fmt: skip
+            if rng.random() < 0.6:  # a car parked along the side street
+                along = v + rng.uniform(2.0, front - 2.0)
+                top = rng.uniform(1.3, 1.6)
+                refl = rng.uniform(0.1, 0.8)
+                rows.prism(at, side, u_face - flank * 1.2, along, 0.25, top, 0.9, 2.2, refl, 2)
+            if rng.random() < 0.4:
+                _tree(rows, at, side, v + front / 2, rng, u=u_face + flank * setback / 2)
+            v += front + rng.uniform(1.0, 6.0)
+
+
+def _tree(rows: _Rows, at: int, side: float, v: float, rng: np.random.Generator,
+          u: float = 0.0) -> None:  # fmt: skip
     trunk_h = rng.uniform(1.8, 3.2)
     crown_r = rng.uniform(1.5, 3.5)
     crown_lo = trunk_h - 0.4
-    rows.cylinder(at, side, 0.0, v, 0.0, trunk_h, rng.uniform(0.12, 0.3), 0.3, 3)
+    rows.cylinder(at, side, u, v, 0.0, trunk_h, rng.uniform(0.12, 0.3), 0.3, 3)
     rows.ellipsoid(
         at,
         side,
-        0.0,
+        u,
         v,
         crown_lo,
         crown_lo + 2 * rng.uniform(1.4, 3.2),
         crown_r,
         0.35,
-        rng.uniform(0.2, 0.45),
+        rng.uniform(0.3, 0.55),
         3,
     )
 
@@ -379,7 +436,7 @@ def _boundary(
 ) -> None:
     """A fence, a wall or a hedge along the property line, with a gap for a gate or a drive."""
     r = rng.random()
-    if r < 0.2:
+    if r < 0.1:
         return
     gate = rng.uniform(0.0, max(length - 3.5, 0.1))
     pieces = [(0.0, gate), (gate + rng.uniform(2.5, 3.5), length)]
@@ -387,7 +444,7 @@ def _boundary(
         if b - a < 0.8:
             continue
         if r < 0.55:  # a fence or a wall
-            top = CURB + rng.uniform(0.7, 2.0)
+            top = CURB + rng.uniform(0.6, 1.5)
             rows.prism(
                 at(u + (a + b) / 2),
                 side,
@@ -402,7 +459,7 @@ def _boundary(
             )
         else:  # a hedge
             rad = rng.uniform(0.4, 0.8)
-            height = rng.uniform(0.9, 2.2)
+            height = rng.uniform(0.7, 1.8)
             for w in np.arange(a + rad, b - rad, 1.3 * rad):
                 rows.ellipsoid(
                     at(u + w),
@@ -413,7 +470,7 @@ def _boundary(
                     CURB + height,
                     rad,
                     0.4,
-                    rng.uniform(0.15, 0.35),
+                    rng.uniform(0.25, 0.5),
                     2,
                 )
 
@@ -430,7 +487,7 @@ def _garden(
     """Bushes, a small tree or a parked car in a front garden."""
     if setback < 2.0:
         return
-    for _ in range(int(rng.integers(0, 4))):
+    for _ in range(int(rng.integers(1, 7))):
         r = rng.uniform(0.4, min(1.5, setback / 2))
         rows.ellipsoid(
             at,
@@ -441,7 +498,7 @@ def _garden(
             CURB + rng.uniform(0.7, 2.4),
             r,
             0.38,
-            rng.uniform(0.2, 0.45),
+            rng.uniform(0.3, 0.55),
             2,
         )
     if setback > 5.0 and rng.random() < 0.3:  # a car in the drive
@@ -515,24 +572,33 @@ def generate_corridor(seed: int, route: Route, realistic: bool) -> Corridor:
     margin = np.where(pkind == 0, -0.3, 0.2)
     dist, near = tree.query(corners)
     ok = (dist.reshape(-1, 8) >= half[near].reshape(-1, 8) + margin[:, None]).all(axis=1)
+    # ... and nothing low within reach of the track itself, wherever the real car drove.
+    track = cKDTree(np.stack([route.x, route.y], axis=1))
+    low = prism_rows[:, 3] > 0.2  # the sidewalk slabs may pass under the mirrors
+    ok &= ~low | (track.query(corners)[0].reshape(-1, 8) >= _TRACK_CLEAR).all(axis=1)
     cyl = np.asarray(rows.cylinders, dtype=np.float64).reshape(-1, 6)
     ckind = np.asarray(rows.cyl_kind, dtype=np.int64)
     if len(cyl):
         d_c, n_c = tree.query(cyl[:, :2])
-        ok_c = d_c - cyl[:, 5] >= half[n_c] + 0.1
+        ok_c = (d_c - cyl[:, 5] >= half[n_c] + 0.1) & (
+            track.query(cyl[:, :2])[0] - cyl[:, 5] >= _TRACK_CLEAR
+        )
     else:
         ok_c = np.zeros(0, dtype=np.bool_)
     ell = np.asarray(rows.ellipsoids, dtype=np.float64).reshape(-1, 7)
     ekind = np.asarray(rows.ell_kind, dtype=np.int64)
     if len(ell):
         d_e, n_e = tree.query(ell[:, :2])
-        ok_e = d_e - np.where(ekind == 3, 0.5, ell[:, 5]) >= half[n_e] + 0.1
+        reach = np.where(ekind == 3, 0.5, ell[:, 5])
+        ok_e = (d_e - reach >= half[n_e] + 0.1) & (
+            (track.query(ell[:, :2])[0] - reach >= _TRACK_CLEAR) | (ell[:, 2] > _CLEARANCE - 1.0)
+        )
     else:
         ok_e = np.zeros(0, dtype=np.bool_)
     slots = np.asarray(rows.slots, dtype=np.float64).reshape(-1, 3)
     if len(slots):
         d_s, n_s = tree.query(slots[:, :2])
-        slots = slots[d_s >= half[n_s] - 1.6]
+        slots = slots[(d_s >= half[n_s] - 1.6) & (track.query(slots[:, :2])[0] >= 2.4)]
 
     clutter = -1 if realistic else 2  # the classic world keeps no small clutter
     keep_p = ok & (pkind != clutter)

@@ -27,6 +27,7 @@ __all__ = ["Streetscape", "generate_streetscape"]
 
 F64 = npt.NDArray[np.float64]
 _FLOOR = 3.0  # storey height
+_PARKED = 0.8  # share of the parking taken: real residential streets are full
 
 
 @dataclass(frozen=True)
@@ -50,7 +51,7 @@ class Streetscape:
         gone, scale = town.building_changes(session)
         keep = ~(gone | (scale != 1.0))[self.facade_group]
         sites, zones = self.construction(session)
-        cars = town.parked_cars(session)
+        cars = town.parked_cars(session, share=_PARKED)
         if len(zones):
             inside = (
                 (cars.cx[:, None] > zones[None, :, 0])

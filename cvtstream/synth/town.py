@@ -83,9 +83,10 @@ class Town:
     def _rng(self, session: int, what: int) -> np.random.Generator:
         return np.random.default_rng([self.seed, 7, session, what])
 
-    def parked_cars(self, session: int) -> Prisms:
-        """The cars parked on session ``session``'s day: about half the slots taken."""
-        return _parked_cars(self.slots, self._rng(session, 0))
+    def parked_cars(self, session: int, share: float = 0.55) -> Prisms:
+        """The cars parked on session ``session``'s day: about ``share`` of the slots taken
+        (the classic world: half)."""
+        return _parked_cars(self.slots, self._rng(session, 0), share)
 
     def buildings_in(self, session: int) -> Prisms:
         """The buildings as they stand on that day (session 0: as generated)."""
@@ -221,9 +222,10 @@ def _street_slots(grid: StreetGrid, rng: np.random.Generator) -> F64:
     return np.asarray(out, dtype=np.float64).reshape(-1, 3)
 
 
-def _parked_cars(slots: F64, rng: np.random.Generator) -> Prisms:
-    """Cars in about half the slots, each its own size and colour: a body and a cabin, or a van."""
-    taken = slots[rng.random(len(slots)) < 0.55]
+def _parked_cars(slots: F64, rng: np.random.Generator, share: float = 0.55) -> Prisms:
+    """Cars in about ``share`` of the slots, each its own size and colour: a body and a cabin,
+    or a van."""
+    taken = slots[rng.random(len(slots)) < share]
     n = len(taken)
     if n == 0:
         return prisms([])
