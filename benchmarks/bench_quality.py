@@ -81,12 +81,9 @@ def main(argv: list[str] | None = None) -> int:
     from cvtstream.evaluation.markdown import side_by_side
     from cvtstream.evaluation.report import build_report, write_report
     from cvtstream.evaluation.types import Report
-    from cvtstream.indexing.spec import IndexSpec
     from cvtstream.pipeline import index_logs
     from cvtstream.retrieval import search, write_matches
     from cvtstream.studies import parse_angles, with_yaw_study
-    from cvtstream.training.augment import Augmentation
-    from cvtstream.training.trainer import TrainConfig, train
 
     info = machine("torch", "numpy")
     out = args.out or REPO / "benchmarks" / "out" / f"quality-{args.world}"
@@ -94,30 +91,8 @@ def main(argv: list[str] | None = None) -> int:
     _fleet(fleets["home"], args.world, args.scans, args.seed)
     _fleet(fleets["unseen"], args.world, args.scans, args.unseen_seed)
     home = fleets["home"]
-    specs: dict[str, Any] = {}
-    training: dict[str, Any] = {}
-    for variant in args.variants.split(",") if "trained" in models else []:
-        recipe, _, rate = variant.partition("@")
-        mining, _, extra = recipe.partition("+")
-        lr = float(rate) if rate else args.lr
-        model = out / "model" / variant / "cvtnet.pth.tar"
-        clock = time.perf_counter()
-        done = train(
-            TrainConfig(sessions=[home / "00-base.mcap", home / "03-partial.mcap"],
-                        val=[home / "02-lane.mcap"], out=model, epochs=args.epochs,
-                        preset="vlp16", anchors_every=args.anchors_every, lr=lr,
-                        mining=mining, augment=Augmentation() if extra == "augment" else None),
-            on_epoch=lambda r: print("epoch", r, flush=True),
-        )  # fmt: skip
-        training[variant] = {"lr": lr, "best_epoch": done.best_epoch,
-                             "best_recall": done.best_recall,
-                             "minutes": (time.perf_counter() - clock) / 60,
-                             "history": done.history}  # fmt: skip
-        specs[f"cvtnet-{variant}"] = IndexSpec(weights=model, preset="vlp16")
-    if "random-init" in models:
-        specs["cvtnet-random-init"] = IndexSpec(weights="random", preset="vlp16")
-    if "scancontext" in models:  # as published: 10 ring-key candidates, so AR@20 is AR@10
-        specs["scancontext"] = IndexSpec(descriptor="scancontext")
+    specs, training = _models(args, models, [home / "00-base.mcap", home / "03-partial.mcap"],
+                              [home / "02-lane.mcap"], out)  # fmt: skip
     angles = parse_angles(args.angles)
     reports: dict[str, Report] = {}
     for name, spec in specs.items():
@@ -178,6 +153,42 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def _models(
+    args: argparse.Namespace, models: set[str], sessions: list[Path], val: list[Path], out: Path
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The index specs of the models compared (CVTNet trained once per variant on
+    ``sessions``, validated on ``val``; its random start; Scan Context as published) and how
+    each training went."""
+    from cvtstream.indexing.spec import IndexSpec
+    from cvtstream.training.augment import Augmentation
+    from cvtstream.training.trainer import TrainConfig, train
+
+    specs: dict[str, Any] = {}
+    training: dict[str, Any] = {}
+    for variant in args.variants.split(",") if "trained" in models else []:
+        recipe, _, rate = variant.partition("@")
+        mining, _, extra = recipe.partition("+")
+        lr = float(rate) if rate else args.lr
+        model = out / "model" / variant / "cvtnet.pth.tar"
+        clock = time.perf_counter()
+        done = train(
+            TrainConfig(sessions=sessions, val=val, out=model, epochs=args.epochs,
+                        preset="vlp16", anchors_every=args.anchors_every, lr=lr,
+                        mining=mining, augment=Augmentation() if extra == "augment" else None),
+            on_epoch=lambda r: print("epoch", r, flush=True),
+        )  # fmt: skip
+        training[variant] = {"lr": lr, "best_epoch": done.best_epoch,
+                             "best_recall": done.best_recall,
+                             "minutes": (time.perf_counter() - clock) / 60,
+                             "history": done.history}  # fmt: skip
+        specs[f"cvtnet-{variant}"] = IndexSpec(weights=model, preset="vlp16")
+    if "random-init" in models:
+        specs["cvtnet-random-init"] = IndexSpec(weights="random", preset="vlp16")
+    if "scancontext" in models:  # as published: 10 ring-key candidates, so AR@20 is AR@10
+        specs["scancontext"] = IndexSpec(descriptor="scancontext")
+    return specs, training
+
+
 def _route_fleet(folder: Path, route: Path, frames: tuple[str, ...], seed: int) -> list[str]:
     """A realistic VLP-16 fleet on ``route`` (written once); its session names."""
     from cvtstream.synth import FleetConfig, write_fleet
@@ -198,11 +209,8 @@ def routes(args: argparse.Namespace, models: set[str]) -> int:
 
     from cvtstream.evaluation.cells import pct
     from cvtstream.evaluation.report import build_report, write_report
-    from cvtstream.indexing.spec import IndexSpec
     from cvtstream.pipeline import index_logs
     from cvtstream.retrieval import search, write_matches
-    from cvtstream.training.augment import Augmentation
-    from cvtstream.training.trainer import TrainConfig, train
 
     info = machine("torch", "numpy")
     radius = args.radius or 5.0
@@ -214,30 +222,8 @@ def routes(args: argparse.Namespace, models: set[str]) -> int:
     for name, (route, db, queries) in TEST_ROUTES.items():
         tests[name] = (out / f"fleet-{name}", _route_fleet(out / f"fleet-{name}", route,
                                                            (db, queries), args.seed))  # fmt: skip
-    specs: dict[str, Any] = {}
-    training: dict[str, Any] = {}
-    for variant in args.variants.split(",") if "trained" in models else []:
-        recipe, _, rate = variant.partition("@")
-        mining, _, extra = recipe.partition("+")
-        lr = float(rate) if rate else args.lr
-        model = out / "model" / variant / "cvtnet.pth.tar"
-        clock = time.perf_counter()
-        done = train(
-            TrainConfig(sessions=[home / f"{n}.mcap" for n in names[:2]],
-                        val=[home / f"{names[2]}.mcap"], out=model, epochs=args.epochs,
-                        preset="vlp16", anchors_every=args.anchors_every, lr=lr,
-                        mining=mining, augment=Augmentation() if extra == "augment" else None),
-            on_epoch=lambda r: print("epoch", r, flush=True),
-        )  # fmt: skip
-        training[variant] = {"lr": lr, "best_epoch": done.best_epoch,
-                             "best_recall": done.best_recall,
-                             "minutes": (time.perf_counter() - clock) / 60,
-                             "history": done.history}  # fmt: skip
-        specs[f"cvtnet-{variant}"] = IndexSpec(weights=model, preset="vlp16")
-    if "random-init" in models:
-        specs["cvtnet-random-init"] = IndexSpec(weights="random", preset="vlp16")
-    if "scancontext" in models:
-        specs["scancontext"] = IndexSpec(descriptor="scancontext")
+    specs, training = _models(args, models, [home / f"{n}.mcap" for n in names[:2]],
+                              [home / f"{names[2]}.mcap"], out)  # fmt: skip
     rows: dict[str, dict[str, Any]] = {}
     for model_name, spec in specs.items():
         for where, (fleet, (db, query)) in tests.items():

@@ -32,8 +32,9 @@ direction, not a fit; ``shared/data/real/bevplace-kitti`` holds a bird's-eye den
 every scan of KITTI 00, 02, 05 and 06 (13,064 real HDL-64E scans). Per world,
 ``--realism-sessions`` sessions of ``--realism-scans`` HDL-64E sweeps are written, read back,
 rendered as those images were (:func:`cvtstream.synth.realism.render_bev_density`, the
-height cut 0.53 m above a ground plane fitted to each sweep, since the realistic world's
-mounts differ in height and tilt) and summarised as the real images are
+height cut level in the sensor frame 0.53 m above the road at the sensor's true height, as
+KITTI's were at 1.73 m; ``--ground fit``: against a plane fitted to each sweep) and
+summarised as the real images are
 (:func:`cvtstream.synth.realism.image_statistics`). The
 yardstick is the real sequences' own spread: a world's mean is "within" when it lies between
 the lowest and highest of the four sequences' means, else its miss is given. The real
@@ -43,7 +44,8 @@ number of PNGs per sequence and the statistics' names.
 Run ``.venv/bin/python benchmarks/bench_synth.py``; results go to ``--out`` (default
 ``benchmarks/out``): ``synth_results.md`` and ``synth_results.json``, and the part against the
 real image set also to ``synth_vs_real_set.md`` and ``synth_vs_real_set.json``. For that part
-alone (about a minute with the cache): ``--realism-only [--worlds realistic]
+alone (about two minutes with the cache): ``--realism-only [--worlds realistic
+realistic-kitti00]
 [--realism-sessions S] [--realism-scans N]``.
 """
 
@@ -502,6 +504,11 @@ def _shown(path: Path) -> str:
     return str(path.relative_to(REPO)) if path.is_relative_to(REPO) else str(path)
 
 
+def _against_real_set(args: argparse.Namespace, info: dict[str, Any]) -> dict[str, Any]:
+    return realism_against_real(args.worlds, args.realism_sessions, args.realism_scans,
+                                args.seed, args.out, ground=args.ground, info=info)  # fmt: skip
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scans", type=int, default=40, help="sweeps per measurement")
@@ -526,6 +533,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--realism-scans", type=int, default=60, help="sweeps per session against the real set"
     )
+    parser.add_argument("--ground", choices=["pose", "fit"], default="pose",
+                        help="cut sweeps level at the true sensor height, or against a "
+                        "plane fitted to each")  # fmt: skip
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "out")
     parser.add_argument(
         "--figure", type=Path, default=REPO / "benchmarks" / "figures" / "synth_vs_kitti.png"
@@ -543,9 +553,7 @@ def main(argv: list[str] | None = None) -> int:
 
     info = machine("numpy", "mcap", "zstandard")
     if args.realism_only:
-        only = realism_against_real(
-            args.worlds, args.realism_sessions, args.realism_scans, args.seed, args.out, info=info
-        )
+        only = _against_real_set(args, info)
         if only:
             print(only["header"], "", *only["table"], sep="\n")
             print(f"({only['seconds']:.1f} s; {_shown(args.out / 'synth_vs_real_set.md')})")
@@ -592,9 +600,7 @@ def main(argv: list[str] | None = None) -> int:
         ]
     against: dict[str, Any] = {}
     if not args.no_real_set:
-        against = realism_against_real(
-            args.worlds, args.realism_sessions, args.realism_scans, args.seed, args.out, info=info
-        )
+        against = _against_real_set(args, info)
     if against:
         lines += ["", against["header"], "", *against["table"]]
     table = "\n".join(lines)

@@ -125,6 +125,31 @@ def test_synth_refuses_an_unknown_sensor_as_a_usage_error(tmp_path: Path) -> Non
     assert not list(tmp_path.iterdir())
 
 
+def test_synth_drives_a_real_route_cut_by_frames(tmp_path: Path) -> None:
+    import numpy as np
+
+    from cvtstream.sources.scans import read_scans
+
+    route = shared_path("data", "real", "kitti08_gt_poses_with_times.txt")
+    out = tmp_path / "fleet"
+    result = _run("synth", "--out", out, "--route", route, "--frames", "720-724",
+                  "--frames", "1498-1502", "--sensor", "vlp16", "--world", "realistic")  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    logs = sorted(out.glob("*.mcap"))
+    assert [p.name for p in logs] == ["00-frames-720-724.mcap", "01-frames-1498-1502.mcap"]
+    assert "route" in result.stdout
+    # KITTI 08 frames 720 and 1500 are one place driven both ways (the data README).
+    first = [s.pose[:2, 3] for s in read_scans(logs[0])]
+    again = [s.pose[:2, 3] for s in read_scans(logs[1])]
+    assert min(float(np.hypot(*(a - b))) for a in first for b in again) < 4.0
+    bad = _run("synth", "--out", tmp_path / "x", "--route", route, "--frames", "4000-5000")
+    assert bad.returncode == 2  # a usage error: the frames asked for are not on the route
+    assert bad.stderr.strip().splitlines() == [
+        f"error: {route}: frame range 4000-5000 is past the route's last frame (4070)"
+    ]
+    assert not (tmp_path / "x").exists() or not list((tmp_path / "x").iterdir())
+
+
 def test_unknown_command_is_a_usage_error() -> None:
     assert _run("frobnicate").returncode == 2
 
