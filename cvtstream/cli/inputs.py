@@ -114,7 +114,7 @@ def synth(
     for log in result.logs:
         start = datetime.fromtimestamp(log.start_ns / 1e9, tz=timezone.utc)
         table.add_row(str(log.path), log.kind, str(log.scans), f"{log.route_m:.0f}",
-                      "inner" if log.lane == 0 else "outer",
+                      "-" if log.kind == "route" else "inner" if log.lane == 0 else "outer",
                       start.strftime("%Y-%m-%d %H:%M:%S"))  # fmt: skip
     console.print(table)
 

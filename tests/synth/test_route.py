@@ -142,3 +142,21 @@ def test_frames_without_a_route_are_refused() -> None:
         FleetConfig(frames=("0-9",))
     with pytest.raises(SettingsError, match="frame range"):
         FleetConfig(route="x.txt", frames=("9-0",))
+
+
+@pytest.mark.parametrize(
+    ("sequence", "frames", "first_loop"),
+    [("02", 4661, (4188, 4272)), ("05", 2761, (1292, 1565)), ("06", 1101, (831, 1100))],
+)
+def test_every_bevplace_sequence_is_a_route_with_its_loops(
+    sequence: str, frames: int, first_loop: tuple[int, int]
+) -> None:
+    route = read_route(shared_path("data", "real", "bevplace-kitti", sequence, "pose.txt"))
+    assert len(route) == frames
+    runs = [r for r in _runs(route.revisits(radius=5.0)) if r[1] - r[0] > 5]
+    assert runs[0] == first_loop
+    # a town can be generated around it, and a session driven on it
+    drive = route.drive(FrameRange(first_loop[0], first_loop[0] + 9))
+    speed, accel, lateral = drive.kinematics(np.arange(0.0, 0.9, 0.1))
+    assert (speed > 0).all() and speed.max() < 25.0  # KITTI drives at urban speeds
+    assert np.abs(accel).max() < 6.0 and np.abs(lateral).max() < 6.0
