@@ -18,8 +18,9 @@ setup: $(STAMP)
 demo: setup
 	$(VENV)/bin/cvtstream run pipelines/demo.yaml
 
-# Everything a change can break; the tests marked `ci` only repeat what it checks with more
-# seeds, and are what .ci/run adds (make test-ci).
+# Everything a change can break; the tests marked `ci` repeat what it checks with more seeds
+# or check a slow, narrow path (ONNX export, training patience, the validation runtimes), and
+# are what .ci/run adds (make test-ci).
 test: setup
 	$(PY) -m pytest -q -n 2 --dist worksteal -m "not ci"
 

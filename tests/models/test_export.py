@@ -33,6 +33,7 @@ def test_torchscript(
     assert np.abs(single - fp32_descriptors[:1]).max() <= EXPORT_ATOL  # batch axis is free
 
 
+@pytest.mark.ci  # slow and narrow: run by .ci/run (make test-ci), not make test
 def test_onnx_with_dynamic_batch(
     tmp_path: Path,
     reference_weights: Path,

@@ -40,6 +40,7 @@ def cache(tmp_path_factory: pytest.TempPathFactory, training_fleet: Path):  # ty
     return build_cache([training_fleet / "00-base.mcap"], out, preset("vlp16"))
 
 
+@pytest.mark.ci  # slow and narrow: run by .ci/run (make test-ci), not make test
 def test_validation_embeds_a_copy_alike_on_either_runtime_and_caches_nothing(
     cache: ScanCache, tmp_path: Path, training_fleet: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -216,6 +217,7 @@ def test_sessions_that_give_no_positives_are_named(tmp_path: Path, training_flee
         train(only)
 
 
+@pytest.mark.ci  # slow and narrow: run by .ci/run (make test-ci), not make test
 def test_patience_stops_by_validation_and_the_checkpoint_records_the_schedule(
     tmp_path: Path, training_fleet: Path, validation_log: Path
 ) -> None:
