@@ -10,13 +10,13 @@ synth:
   sensor: vlp16
   seed: 7
 
-train:                     # brief: 2 epochs of 30 tuples, about 4 minutes on 2 cores
+train:                     # brief: 2 epochs of 40 tuples, about 3.5 minutes on 2 cores
   out: demo-output/model/cvtnet.pth.tar
   sessions: [demo-output/fleet/00-base.mcap]
   val: [demo-output/fleet/02-lane.mcap]
   preset: vlp16
   epochs: 2
-  anchors_every: 4
+  anchors_every: 3
   lr: 5.0e-5               # from a random start; the paper's 5e-6 barely moves it in 2 epochs
   for_models: [cvtnet]     # the index's cvtnet model uses the trained checkpoint
 
