@@ -57,10 +57,11 @@ from cvtstream.choices import World
 from cvtstream.config import Settings
 from cvtstream.geometry import enu_to_geodetic, quat_from_yaw
 from cvtstream.sources.session_writer import SessionWriter
-from cvtstream.synth.corridor import corridor_traffic, generate_corridor
+from cvtstream.synth.corridor import generate_corridor
 from cvtstream.synth.motion import Motion, wheel_odometry
 from cvtstream.synth.raycast import cast_sweep
 from cvtstream.synth.route import FrameRange, Route, parse_frames, read_route
+from cvtstream.synth.route_traffic import corridor_traffic
 from cvtstream.synth.routes import SessionKind, plan_sessions
 from cvtstream.synth.scene import Cylinders, Ellipsoids, Prisms, Scene
 from cvtstream.synth.sensors import SensorModel, sensor, sensors

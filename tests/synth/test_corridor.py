@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cvtstream.synth.corridor import corridor_traffic, generate_corridor
+from cvtstream.synth.corridor import generate_corridor
 from cvtstream.synth.route import FrameRange, Route, read_route
+from cvtstream.synth.route_traffic import corridor_traffic
 from cvtstream.synth.scene import Scene
 from tests.conftest import shared_path
 
