@@ -17,6 +17,7 @@ __all__ = [
     "BevHead",
     "ComputePrecision",
     "DatasetKind",
+    "DescriptorName",
     "Distance",
     "EngineKind",
     "EvalProtocol",
@@ -67,6 +68,8 @@ DatasetKind = Literal["kitti", "nclt", "pcd", "rosbag"]
 Axes = Literal["flu", "released"]
 #: How CVTNet is exported for deployment.
 ExportFormat = Literal["torchscript", "onnx"]
+#: the descriptors of :data:`cvtstream.descriptors.DESCRIPTORS`, named without loading them
+DescriptorName = Literal["cvtnet", "scancontext"]
 #: The simulated town: clean, or with traffic, people and irregular streets.
 World = Literal["classic", "realistic"]
 

@@ -5,12 +5,14 @@ over the file; options left at their defaults do not."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Any, TypeVar
+from typing import TYPE_CHECKING, Annotated, Any, TypeVar
 
 import typer
 
-from cvtstream.config import Settings, load_yaml_file
 from cvtstream.errors import ConfigError, SettingsError
+
+if TYPE_CHECKING:  # pydantic loads when a command validates, not for --help
+    from cvtstream.config import Settings
 
 __all__ = ["ConfigFile", "LogsRoot", "layered", "validated"]
 
@@ -34,10 +36,12 @@ LogsRoot = Annotated[
     ),
 ]
 
-S = TypeVar("S", bound=Settings)
+S = TypeVar("S", bound="Settings")
 
 
 def _read(path: Path) -> dict[str, Any]:
+    from cvtstream.config import load_yaml_file
+
     data = load_yaml_file(path)
     if data is None:
         return {}

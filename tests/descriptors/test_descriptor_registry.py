@@ -78,3 +78,13 @@ def test_scan_context_s_own_image_size_is_recorded_and_searched_with(
     done = match_index(index, MatchStage(out=tmp_path / "m", queries=["01-reverse"],
                                          db=["00-base"], top_k=2))  # fmt: skip
     assert done.rows == 30 * 2
+
+
+def test_the_command_line_names_every_registered_descriptor() -> None:
+    """The CLI lists descriptor names without loading the registry (numpy, pyarrow): the names
+    it lists must be the registry's."""
+    from typing import get_args
+
+    from cvtstream.choices import DescriptorName
+
+    assert set(get_args(DescriptorName)) == set(DESCRIPTORS)
