@@ -16,6 +16,7 @@ is forward. Files without times (plain KITTI) are taken at KITTI's 10 Hz.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 import re
@@ -130,8 +131,9 @@ class RouteDrive:
     def duration(self) -> float:
         return float(self.t[-1])
 
-    @property
+    @functools.cached_property
     def s(self) -> F64:
+        """Distance driven up to each frame (computed once: every sweep looks it up)."""
         return np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(self.x), np.diff(self.y)))])
 
     def arc_at(self, t: npt.ArrayLike) -> F64:
