@@ -50,6 +50,12 @@ class Rows:
         out = np.array([-t[1], t[0]]) * side
         return p, t, out, math.atan2(t[1], t[0])
 
+    def point(self, at: int, side: float, u: float, v: float) -> F64:
+        """The plan point ``u`` along and ``v`` out from sample ``at``, on ``side``."""
+        p, t, out, _ = self.frame(at, side)
+        c: F64 = p + t * u + out * v
+        return c
+
     def prism(
         self,
         at: int,
@@ -83,8 +89,7 @@ class Rows:
         refl: float,
         kind: int,
     ) -> None:
-        p, t, out, _ = self.frame(at, side)
-        c = p + t * u + out * v
+        c = self.point(at, side, u, v)
         self.cylinders.append((c[0], c[1], z0, z1, refl, r))
         self.cyl_kind.append(kind)
 
@@ -101,8 +106,7 @@ class Rows:
         porosity: float,
         kind: int,
     ) -> None:
-        p, t, out, _ = self.frame(at, side)
-        c = p + t * u + out * v
+        c = self.point(at, side, u, v)
         self.ellipsoids.append((c[0], c[1], z0, z1, refl, r, porosity))
         self.ell_kind.append(kind)
 
